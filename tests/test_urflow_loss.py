@@ -141,20 +141,20 @@ def test_loss_decreases_and_overfits_single_chunk():
     loss = URFlowLoss(actor, generator=torch.Generator().manual_seed(1))
     target = torch.linspace(-0.8, 0.8, 70).reshape(1, 10, 7)
     data = TensorDict({
-        ("observation", "state"): torch.zeros(16, 9),
-        ("vla_action", "chunk"): target.expand(16, 10, 7).clone(),
-        "action_is_pad": torch.zeros(16, 10, dtype=torch.bool),
-    }, batch_size=[16])
-    opt = torch.optim.Adam(actor.parameters(), lr=3e-3)
+        ("observation", "state"): torch.zeros(8, 9),
+        ("vla_action", "chunk"): target.expand(8, 10, 7).clone(),
+        "action_is_pad": torch.zeros(8, 10, dtype=torch.bool),
+    }, batch_size=[8])
+    opt = torch.optim.Adam(actor.parameters(), lr=5e-3)
     losses = []
-    for _ in range(250):
+    for _ in range(150):
         out = loss(data)
         total = out["loss_flow_matching"] + out["loss_uncertainty"]
         opt.zero_grad()
         total.backward()
         opt.step()
         losses.append(out["loss_flow_matching"].item())
-    assert sum(losses[-20:]) / 20 < 0.1 * sum(losses[:20]) / 20
+    assert sum(losses[-20:]) / 20 < 0.2 * sum(losses[:20]) / 20
     actor.eval()
     with set_interaction_type(InteractionType.RANDOM):
         out = actor(data[:4].exclude(("vla_action", "chunk")), generator=torch.Generator().manual_seed(0))

@@ -37,7 +37,13 @@ class ContextStack(nn.Module):
         if len(tokens) != len(self.names):
             raise ValueError(f"ContextStack expects tokens {self.names}, got {len(tokens)} tensors.")
         shapes = {name: tuple(tok.shape) for name, tok in zip(self.names, tokens)}
-        if len({s for s in shapes.values()}) != 1 or tokens[0].ndim != 2:
+        if any(tok.ndim != 2 for tok in tokens):
+            raise ValueError(f"Observation tokens must all be [B, d]; got {shapes}.")
+        batch = max(tok.shape[0] for tok in tokens)
+        # A token of batch 1 (e.g. one instruction shared by the whole batch, which
+        # TensorDict hands over as a single string) is broadcast to the batch.
+        tokens = tuple(tok.expand(batch, -1) if tok.shape[0] == 1 else tok for tok in tokens)
+        if len({tok.shape for tok in tokens}) != 1:
             raise ValueError(f"Observation tokens must all be [B, d]; got {shapes}.")
         return torch.stack(tokens, dim=1)
 
