@@ -40,7 +40,8 @@ class SUREFlowActor(TensorDictModuleBase):
     Noise follows :func:`tensordict.nn.interaction_type`: ``RANDOM`` (default) draws
     ``z ~ N(0, I)`` (from ``generator`` when given: the same seed gives a bit-identical
     chunk); ``DETERMINISTIC``/``MODE``/``MEAN`` start from ``z = 0`` as TorchRL's
-    ``DiffusionActor`` does. Sampling runs under ``torch.no_grad()``.
+    ``DiffusionActor`` does. ``forward`` runs under ``torch.no_grad()`` (training goes through
+    :meth:`encode` and :meth:`velocity`, as :class:`~sureflow_rl.objectives.URFlowLoss` does).
 
     Works inside TorchRL as is: ``MultiStepActorWrapper(actor, n_steps=config.chunk)`` over a
     batched env with ``InitTracker``.
@@ -134,6 +135,11 @@ class SUREFlowActor(TensorDictModuleBase):
             else None
         )
         self.generator = generator
+        # Sampling settings (sweepable at evaluation without rebuilding the actor).
+        self.flow_steps = config.flow_steps
+        self.refine_steps = config.refine_steps if config.use_urflow else 0
+        self.refine_tau = config.refine_tau
+        self.refine_eta = config.refine_eta
         self.observation_encoder = self._build_observation_encoder()
         self.velocity_field = self._build_velocity_field(backbone)
         self._stats_sum: dict[str, float] = {}
@@ -298,21 +304,57 @@ class SUREFlowActor(TensorDictModuleBase):
         cfg = self.config
         if noise is None:
             noise = self.initial_noise(context.shape[0], context.device, generator)
-        chunk = euler_sample(self.velocity, noise, context, cfg.flow_steps if flow_steps is None else flow_steps)
+        steps = self.flow_steps if flow_steps is None else flow_steps
+        chunk = euler_sample(self.velocity, noise, context, steps)
         if cfg.use_urflow:
-            k = cfg.refine_steps if refine_steps is None else refine_steps
-            tau = cfg.refine_tau if tau is None else tau
+            k = self.refine_steps if refine_steps is None else refine_steps
+            tau = self.refine_tau if tau is None else tau
             if eta is None:
-                eta = cfg.eta if refine_steps is None else (0.5 / max(k, 1))
+                eta = self.refine_eta if self.refine_eta is not None else 0.5 / max(k, 1)
             chunk, stats = urflow_refine(self.velocity, chunk, context, k, tau, eta)
         else:
             nan = torch.full((chunk.shape[0],), math.nan, device=chunk.device)
             stats = {"fraction": torch.zeros_like(nan), "logvar_min": nan, "logvar_mean": nan, "logvar_max": nan}
         return chunk, stats
 
+    def set_sampling(
+        self,
+        *,
+        flow_steps: int | None = None,
+        refine_steps: int | None = None,
+        tau: float | None = None,
+        eta: float | None = None,
+    ) -> SUREFlowActor:
+        """Changes the sampler settings (``None`` keeps a setting); returns ``self``.
+
+        ``eta=None`` with a new ``refine_steps`` keeps the ``0.5 / K`` default of the authors'
+        code unless an explicit ``eta`` was set before.
+        """
+        if flow_steps is not None:
+            if flow_steps <= 0:
+                raise ValueError(f"flow_steps must be positive, got {flow_steps}.")
+            self.flow_steps = int(flow_steps)
+        if refine_steps is not None:
+            if refine_steps < 0:
+                raise ValueError(f"refine_steps must be >= 0, got {refine_steps}.")
+            if refine_steps > 0 and not self.config.use_urflow:
+                raise ValueError("Refinement needs the log-variance head (config.use_urflow).")
+            self.refine_steps = int(refine_steps)
+        if tau is not None:
+            self.refine_tau = float(tau)
+        if eta is not None:
+            self.refine_eta = float(eta)
+        return self
+
     # ------------------------------------------------------------------ forward
     def forward(
         self, tensordict: TensorDictBase, *, generator: torch.Generator | None = None, **sample_kwargs
+    ) -> TensorDictBase:
+        with torch.no_grad():
+            return self._forward(tensordict, generator=generator, **sample_kwargs)
+
+    def _forward(
+        self, tensordict: TensorDictBase, *, generator: torch.Generator | None, **sample_kwargs
     ) -> TensorDictBase:
         self.validate(tensordict)
         batch_shape = tensordict.batch_size

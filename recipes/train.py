@@ -1,0 +1,265 @@
+"""SUREFlow offline imitation training + evaluation (the main job).
+
+    python recipes/train.py                                  # CPU main job (Meta-World, 5 tasks)
+    python recipes/train.py env.tasks=[reach-v3] train.steps=200 out_dir=/tmp/run
+    python recipes/train.py state_only=true                  # state-only variant
+    python recipes/train.py resume=true out_dir=outputs/main # continue an interrupted run
+
+Writes under ``out_dir``: ``checkpoints/ckpt_<step>.pt`` (atomic; model, EMA, optimizer,
+scheduler, normalization, config, RNG and sampler state), ``logs/`` (TorchRL logger),
+``results.json``, ``results.csv`` and PNG plots.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tqdm import tqdm
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import utils  # noqa: E402
+
+from sureflow_rl.training import CheckpointManager, make_ema  # noqa: E402
+from sureflow_rl.training.checkpoint import rng_state, set_rng_state  # noqa: E402
+
+log = logging.getLogger("sureflow_rl.train")
+
+
+def _sampler_state(rb) -> dict:
+    rng = getattr(rb, "_rng", None) or getattr(rb, "_init_generator", None)
+    return {
+        "rng": rng.get_state() if rng is not None else None,
+        "sampler": rb._sampler.state_dict(),
+    }
+
+
+def _load_sampler_state(rb, state: dict) -> None:
+    rng = getattr(rb, "_rng", None) or getattr(rb, "_init_generator", None)
+    if state.get("rng") is not None and rng is not None:
+        rng.set_state(state["rng"])
+    rb._sampler.load_state_dict(state["sampler"])
+
+
+class Trainer:
+    """Holds everything one training run needs; ``run()`` trains, checkpoints and evaluates."""
+
+    def __init__(self, cfg: DictConfig) -> None:
+        self.cfg = cfg
+        utils.set_threads(cfg)
+        torch.manual_seed(int(cfg.seed))
+        self.out_dir = Path(cfg.out_dir)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.device = utils.resolve_device(cfg.device)
+        self.tasks = utils.resolve_tasks(cfg)
+        self.dataset = utils.make_dataset(cfg, self.tasks)
+        self.actor, self.spec = utils.make_actor(cfg, self.dataset, self.device)
+        self.rb = utils.make_replay_buffer(cfg, self.dataset, self.spec)
+        self.loss = utils.make_loss(cfg, self.actor)
+        self.optim, self.sched = utils.make_optimizer(cfg, self.actor)
+        self.ema = make_ema(self.actor, float(cfg.train.ema_decay))
+        self.ckpt = CheckpointManager(self.out_dir / "checkpoints", keep=int(cfg.train.keep_checkpoints))
+        self.logger = utils.make_logger(cfg)
+        self.step = 0
+        self.history: list[dict] = []
+        self.update = self._update
+        if cfg.train.compile:
+            self.update = torch.compile(self._update)
+        if cfg.resume:
+            self._resume()
+
+    # ------------------------------------------------------------------ state
+    def state(self) -> dict:
+        return {
+            "actor": self.actor.state_dict(),
+            "ema": self.ema.state_dict(),
+            "optimizer": self.optim.state_dict(),
+            "scheduler": self.sched.state_dict(),
+            "loss": self.loss.state_dict(),
+            "loss_rng": self.loss.generator.get_state(),
+            "replay_buffer": _sampler_state(self.rb),
+            "rng": rng_state(),
+            "policy_spec": self.spec,
+            "config": OmegaConf.to_container(self.cfg, resolve=True),
+            "history": self.history,
+        }
+
+    def _resume(self) -> None:
+        payload = self.ckpt.load_latest(map_location=self.device)
+        if payload is None:
+            log.info("resume=true but no checkpoint in %s: starting from scratch", self.ckpt.directory)
+            return
+        self.actor.load_state_dict(payload["actor"])
+        self.ema.load_state_dict(payload["ema"])
+        self.optim.load_state_dict(payload["optimizer"])
+        self.sched.load_state_dict(payload["scheduler"])
+        self.loss.load_state_dict(payload["loss"])
+        self.loss.generator.set_state(payload["loss_rng"])
+        _load_sampler_state(self.rb, payload["replay_buffer"])
+        set_rng_state(payload["rng"])
+        self.history = list(payload.get("history", []))
+        self.step = int(payload["step"])
+        log.info("resumed from %s at step %d", payload["_path"], self.step)
+
+    # ------------------------------------------------------------------ training
+    def _update(self, batch):
+        cfg = self.cfg
+        amp = bool(cfg.train.amp) and self.device.type == "cuda"
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=amp):
+            losses = self.loss(batch)
+            total = losses["loss_flow_matching"] + losses["loss_uncertainty"]
+        self.optim.zero_grad(set_to_none=True)
+        total.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(
+            self.actor.parameters(), float(cfg.optim.grad_clip) if cfg.optim.grad_clip else float("inf")
+        )
+        self.optim.step()
+        return losses.detach(), grad_norm.detach()
+
+    def train(self) -> None:
+        cfg = self.cfg
+        total_steps = int(cfg.train.steps)
+        self.actor.train()
+        bar = tqdm(range(self.step, total_steps), initial=self.step, total=total_steps, desc="train",
+                   dynamic_ncols=True)
+        t_log, n_log = time.perf_counter(), 0
+        for _ in bar:
+            batch = self.rb.sample().to(self.device)
+            losses, grad_norm = self.update(batch)
+            self.sched.step()
+            self.ema.update_parameters(self.actor)
+            self.step += 1
+            n_log += batch.shape[0]
+            if self.step % int(cfg.train.log_every) == 0 or self.step == total_steps:
+                dt = time.perf_counter() - t_log
+                row = {k: float(v) for k, v in losses.items()}
+                row.update(step=self.step, grad_norm=float(grad_norm), lr=self.sched.get_last_lr()[0],
+                           samples_per_s=n_log / max(dt, 1e-9))
+                self.history.append(row)
+                if self.logger is not None:
+                    for k, v in row.items():
+                        if k != "step":
+                            self.logger.log_scalar(f"train/{k}", v, step=self.step)
+                bar.set_postfix(fm=f"{row['loss_flow_matching']:.3f}", s_max=f"{row['logvar_max']:.2f}",
+                                sps=f"{row['samples_per_s']:.0f}")
+                t_log, n_log = time.perf_counter(), 0
+            if cfg.train.ckpt_every and self.step % int(cfg.train.ckpt_every) == 0:
+                self.ckpt.save(self.step, self.state())
+            if cfg.train.eval_every and self.step % int(cfg.train.eval_every) == 0 and self.step < total_steps:
+                res = utils.evaluate_actor(self.ema.module, cfg, self.tasks, episodes=min(5, cfg.eval.episodes_per_task))
+                if self.logger is not None:
+                    self.logger.log_scalar("eval/success_rate", res.success_rate, step=self.step)
+                self.actor.train()
+        if not self.ckpt.checkpoints() or not self.ckpt.checkpoints()[-1].name.endswith(f"{self.step:09d}.pt"):
+            self.ckpt.save(self.step, self.state())
+
+    # ------------------------------------------------------------------ evaluation
+    def evaluate(self, train_time: float) -> dict:
+        cfg = self.cfg
+        policy = self.ema.module
+        t0 = time.perf_counter()
+        on = utils.evaluate_actor(policy, cfg, self.tasks, refine=True)
+        off = utils.evaluate_actor(policy, cfg, self.tasks, refine=False) if cfg.eval.compare_refinement else None
+        eval_time = time.perf_counter() - t0
+        tasks = {}
+        for name in self.tasks:
+            r_on = on.per_task[name]
+            entry = {"success_rate": r_on.success_rate, "episodes": len(r_on.successes),
+                     "mean_length": r_on.mean_length}
+            if off is not None:
+                entry["success_rate_no_refine"] = off.per_task[name].success_rate
+            tasks[name] = entry
+        results = {
+            "tasks": tasks,
+            "mean_success_rate": on.success_rate,
+            "groups": on.group_success_rates(),
+            "refinement": on.refinement,
+            "train_steps": self.step,
+            "train_time_s": train_time,
+            "eval_time_s": eval_time,
+            "policy": self.spec,
+        }
+        if off is not None:
+            results["mean_success_rate_no_refine"] = off.success_rate
+            results["groups_no_refine"] = off.group_success_rates()
+        return results
+
+
+def write_outputs(out_dir: Path, results: dict, history: list[dict]) -> None:
+    (out_dir / "results.json").write_text(json.dumps(results, indent=2))
+    with open(out_dir / "results.csv", "w") as f:
+        f.write("task,success_rate,success_rate_no_refine,episodes\n")
+        for name, r in results["tasks"].items():
+            f.write(f"{name},{r['success_rate']:.4f},{r.get('success_rate_no_refine', float('nan')):.4f},{r['episodes']}\n")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(results["tasks"])
+    fig, ax = plt.subplots(figsize=(max(6, 1.2 * len(names)), 3.5))
+    x = range(len(names))
+    on = [results["tasks"][n]["success_rate"] for n in names]
+    ax.bar([i - 0.2 for i in x], on, 0.4, label="URFlow refinement on")
+    if "mean_success_rate_no_refine" in results:
+        off = [results["tasks"][n]["success_rate_no_refine"] for n in names]
+        ax.bar([i + 0.2 for i in x], off, 0.4, label="refinement off")
+    ax.set_xticks(list(x), names, rotation=30, ha="right")
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("success rate")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out_dir / "success.png", dpi=120)
+    plt.close(fig)
+    if history:
+        fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
+        steps = [h["step"] for h in history]
+        axes[0].semilogy(steps, [h["loss_flow_matching"] for h in history])
+        axes[0].set_title("flow-matching loss")
+        axes[1].plot(steps, [h["logvar_min"] for h in history], label="s_min")
+        axes[1].plot(steps, [h["logvar_max"] for h in history], label="s_max")
+        axes[1].set_title("predicted log-variance")
+        axes[1].legend()
+        for a in axes:
+            a.set_xlabel("step")
+        fig.tight_layout()
+        fig.savefig(out_dir / "training.png", dpi=120)
+        plt.close(fig)
+
+
+def format_table(results: dict) -> str:
+    lines = [f"{'task':28s} {'SR (refine)':>12s} {'SR (no refine)':>15s} {'episodes':>9s}"]
+    for name, r in results["tasks"].items():
+        off = r.get("success_rate_no_refine")
+        lines.append(f"{name:28s} {r['success_rate']:12.2f} {'' if off is None else f'{off:.2f}':>15s} {r['episodes']:9d}")
+    off = results.get("mean_success_rate_no_refine")
+    lines.append(f"{'mean':28s} {results['mean_success_rate']:12.3f} {'' if off is None else f'{off:.3f}':>15s}")
+    return "\n".join(lines)
+
+
+@hydra.main(config_path=".", config_name="config", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    t_start = time.perf_counter()
+    trainer = Trainer(cfg)
+    t_train = time.perf_counter()
+    trainer.train()
+    train_time = time.perf_counter() - t_train
+    results = trainer.evaluate(train_time)
+    results["wall_time_s"] = time.perf_counter() - t_start
+    write_outputs(trainer.out_dir, results, trainer.history)
+    print(format_table(results))
+    print(f"wall time {results['wall_time_s']:.0f} s (training {train_time:.0f} s); results in {trainer.out_dir}")
+
+
+if __name__ == "__main__":
+    try:
+        main()
+    except utils.ConfigError as err:
+        print(f"config error: {err}", file=sys.stderr)
+        sys.exit(2)

@@ -1,0 +1,316 @@
+"""Builders for the SUREFlow training / evaluation recipes (TorchRL sota-implementations layout).
+
+``make_dataset``, ``make_replay_buffer``, ``make_actor``, ``make_loss``, ``make_optimizer``,
+``make_logger``, ``make_eval_policy`` and ``evaluate_actor`` take the hydra config; the policy
+spec (``policy_spec`` / ``actor_from_spec``) is what a checkpoint stores so that ``eval.py``
+rebuilds the exact policy, normalization included, without touching the training data.
+"""
+from __future__ import annotations
+
+import difflib
+import logging
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from sureflow_rl.data import DemonstrationDataset, compute_normalization_stats, make_demo_replay_buffer
+from sureflow_rl.modules import SUREFlowActor, SUREFlowConfig, make_task_encoder
+
+log = logging.getLogger("sureflow_rl.recipes")
+
+STATE_ONLY_KEY = ("observation", "env_obs")
+
+
+class ConfigError(ValueError):
+    """A bad value in the recipe configuration (the message names the config field)."""
+
+
+def _container(node: Any) -> dict[str, Any]:
+    if node is None:
+        return {}
+    if isinstance(node, DictConfig):
+        return dict(OmegaConf.to_container(node, resolve=True))
+    return dict(node)
+
+
+# ---------------------------------------------------------------------------- basics
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(name)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"device={name!r} requested but CUDA is not available.")
+    return device
+
+
+def resolve_tasks(cfg: DictConfig) -> list[str]:
+    """The task list of ``env.tasks`` / ``env.group``, validated against the simulator."""
+    from sureflow_rl.envs import list_tasks
+
+    simulator = cfg.env.simulator
+    group = cfg.env.get("group")
+    if group:
+        try:
+            return list(list_tasks(simulator, group=group))
+        except (ValueError, KeyError) as err:
+            raise ConfigError(f"env.group={group!r}: {err}") from err
+    tasks = list(cfg.env.tasks or [])
+    if not tasks:
+        raise ConfigError("env.tasks is empty (give env.tasks=[...] or env.group=...).")
+    if simulator in ("metaworld", "robosuite", "dm_control"):
+        known = list(list_tasks(simulator))
+        for task in tasks:
+            if task not in known:
+                close = difflib.get_close_matches(task, known, n=3)
+                raise ConfigError(
+                    f"env.tasks: unknown {simulator} task {task!r}"
+                    + (f"; did you mean {close}?" if close else f"; valid: {known[:8]}...")
+                )
+    return tasks
+
+
+def env_kwargs(cfg: DictConfig) -> dict[str, Any]:
+    kwargs = _container(cfg.env.get("kwargs"))
+    kwargs.setdefault("pixels", not cfg.state_only)
+    if not cfg.state_only:
+        kwargs.setdefault("image_size", int(cfg.env.image_size))
+    return kwargs
+
+
+# ---------------------------------------------------------------------------- data
+def make_dataset(cfg: DictConfig, tasks: Sequence[str]) -> DemonstrationDataset:
+    """Generates (or reuses) scripted demonstrations, imports HDF5 files, or loads a directory."""
+    source = cfg.dataset.source
+    if source == "scripted":
+        from sureflow_rl.collectors import collect_demonstrations
+
+        out = Path(cfg.dataset.dir)
+        summary = collect_demonstrations(
+            cfg.env.simulator,
+            list(tasks),
+            int(cfg.dataset.demos_per_task),
+            out,
+            pixels=not cfg.state_only,
+            image_size=int(cfg.env.image_size),
+            seed=int(cfg.seed),
+            num_envs=int(cfg.dataset.num_envs),
+            stop_after_success=cfg.dataset.stop_after_success,
+            max_episode_steps=cfg.env.max_episode_steps,
+            progress=True,
+        )
+        log.info("demonstrations: %s", summary)
+        return DemonstrationDataset.load(out)
+    if source == "hdf5":
+        from sureflow_rl.data.hdf5 import import_hdf5
+
+        src = cfg.dataset.hdf5_dir
+        if not src or not Path(src).is_dir():
+            raise ConfigError(f"dataset.hdf5_dir={src!r} is not a directory of HDF5 files.")
+        out = Path(cfg.dataset.dir)
+        if not (out / "metadata.json").exists():
+            import_hdf5(src, out)
+        return DemonstrationDataset.load(out)
+    if source == "dir":
+        path = Path(cfg.dataset.dir)
+        if not path.is_dir():
+            raise ConfigError(f"dataset.dir={str(path)!r} does not exist.")
+        return DemonstrationDataset.load(path)
+    raise ConfigError(f"dataset.source={source!r}; valid: scripted, hdf5, dir.")
+
+
+def _shortest_episode(dataset: DemonstrationDataset) -> int:
+    return min(s.stop - s.start for s in dataset.episode_slices())
+
+
+# ---------------------------------------------------------------------------- policy
+def policy_spec(cfg: DictConfig, dataset: DemonstrationDataset) -> dict[str, Any]:
+    """Everything needed to rebuild the actor: network config, task encoder, keys."""
+    overrides = _container(cfg.model.overrides)
+    data = dataset.data
+    action_dim = int(data.get("action").shape[-1])
+    if cfg.state_only:
+        if STATE_ONLY_KEY not in data.keys(True, True):
+            raise ConfigError(f"state_only=true needs {STATE_ONLY_KEY} in the dataset {dataset.path}.")
+        state_key = STATE_ONLY_KEY
+        cameras: list[str] = []
+    else:
+        state_key = ("observation", "state")
+        cameras = [c for c in ("image", "wrist_image") if ("observation", c) in data.keys(True, True)]
+        if not cameras:
+            raise ConfigError(f"No camera images in {dataset.path}; use state_only=true.")
+    state_dim = int(data.get(state_key).shape[-1])
+    fields = dict(action_dim=action_dim, state_dim=state_dim, cameras=tuple(cameras))
+    if cameras:
+        fields["image_size"] = int(data.get(("observation", cameras[0])).shape[-1])
+    fields.update(overrides)
+    net_cfg = SUREFlowConfig.preset(cfg.model.preset, **fields)
+    shortest = _shortest_episode(dataset)
+    if net_cfg.chunk > shortest:
+        raise ConfigError(
+            f"model chunk={net_cfg.chunk} is longer than the shortest demonstration ({shortest} "
+            f"steps) in {dataset.path}: every chunk of that episode would be mostly padding."
+        )
+    kind = cfg.model.task_encoder
+    enc_kwargs = _container(cfg.model.task_encoder_kwargs)
+    if kind == "learned":
+        enc_kwargs = {"vocabulary": list(dataset.instruction_list), "embedding_dim": net_cfg.task_embedding_dim}
+    return {
+        "config": net_cfg.to_dict(),
+        "task_encoder": {"kind": kind, "kwargs": enc_kwargs},
+        "state_key": list(state_key),
+        "image_keys": {c: ["observation", c] for c in cameras},
+    }
+
+
+def actor_from_spec(spec: Mapping[str, Any]) -> SUREFlowActor:
+    """Builds an (unfitted, untrained) actor from :func:`policy_spec`'s output."""
+    net_cfg = SUREFlowConfig.from_dict(dict(spec["config"]))
+    encoder = None
+    if net_cfg.use_language:
+        enc = spec["task_encoder"]
+        encoder = make_task_encoder(enc["kind"], **enc["kwargs"])
+        if encoder.embedding_dim != net_cfg.task_embedding_dim:
+            net_cfg = net_cfg.replace(task_embedding_dim=encoder.embedding_dim)
+    return SUREFlowActor(
+        net_cfg,
+        task_encoder=encoder,
+        image_keys={c: tuple(k) for c, k in spec["image_keys"].items()},
+        state_key=tuple(spec["state_key"]),
+    )
+
+
+def make_actor(cfg: DictConfig, dataset: DemonstrationDataset, device: torch.device):
+    """The actor, its normalization fitted on the dataset (stored in the actor's buffers)."""
+    spec = policy_spec(cfg, dataset)
+    actor = actor_from_spec(spec)
+    state_key = tuple(spec["state_key"])
+    stats = compute_normalization_stats(dataset, keys=(("action",), state_key))
+    actor.fit_normalization({"action": stats["action"], state_key: stats[".".join(state_key)]})
+    return actor.to(device), spec
+
+
+def make_replay_buffer(cfg: DictConfig, dataset: DemonstrationDataset, spec: Mapping[str, Any]):
+    keys = [tuple(k) for k in spec["image_keys"].values()] + [tuple(spec["state_key"])]
+    return make_demo_replay_buffer(
+        dataset,
+        batch_size=int(cfg.train.batch_size),
+        chunk=int(spec["config"]["chunk"]),
+        seed=int(cfg.seed),
+        observation_keys=keys,
+        in_memory=bool(cfg.dataset.in_memory),
+    )
+
+
+def make_loss(cfg: DictConfig, actor: SUREFlowActor):
+    from sureflow_rl.objectives import URFlowLoss
+
+    return URFlowLoss(
+        actor,
+        lambda_u=float(cfg.loss.lambda_u),
+        warmup_steps=int(cfg.loss.warmup_steps),
+        ramp_steps=int(cfg.loss.ramp_steps),
+        generator=torch.Generator(device=next(actor.parameters()).device).manual_seed(int(cfg.seed) + 1),
+    )
+
+
+def _no_decay(name: str, param: torch.nn.Parameter) -> bool:
+    return (
+        param.ndim < 2
+        or getattr(param, "_no_weight_decay", False)
+        or name.endswith(("position_embedding", "queries"))
+        or "task_encoder" in name
+    )
+
+
+def make_optimizer(cfg: DictConfig, actor: SUREFlowActor):
+    """AdamW (no weight decay on norms, biases, SSM A/D, embeddings) + LR schedule."""
+    from sureflow_rl.training import make_lr_scheduler
+
+    decay, no_decay = [], []
+    for name, p in actor.named_parameters():
+        if p.requires_grad:
+            (no_decay if _no_decay(name, p) else decay).append(p)
+    optim = torch.optim.AdamW(
+        [
+            {"params": decay, "weight_decay": float(cfg.optim.weight_decay)},
+            {"params": no_decay, "weight_decay": 0.0},
+        ],
+        lr=float(cfg.optim.lr),
+        betas=tuple(cfg.optim.betas),
+    )
+    sched = make_lr_scheduler(
+        optim, int(cfg.train.steps), cfg.optim.schedule, warmup_steps=int(cfg.optim.warmup_steps)
+    )
+    return optim, sched
+
+
+def make_logger(cfg: DictConfig):
+    from torchrl.record.loggers import get_logger
+
+    backend = cfg.logger.backend
+    if not backend:
+        return None
+    kwargs = {}
+    if backend == "wandb":
+        kwargs["project"] = cfg.logger.project
+    return get_logger(backend, logger_name=str(Path(cfg.out_dir) / "logs"), experiment_name="train", **kwargs)
+
+
+# ---------------------------------------------------------------------------- evaluation
+def make_eval_policy(actor: SUREFlowActor, replan_interval: int | None = None):
+    from torchrl.modules import MultiStepActorWrapper
+
+    return MultiStepActorWrapper(
+        actor, n_steps=actor.config.chunk, replan_interval=replan_interval
+    )
+
+
+def evaluate_actor(
+    actor: SUREFlowActor,
+    cfg: DictConfig,
+    tasks: Sequence[str],
+    *,
+    refine: bool = True,
+    seed: int | None = None,
+    episodes: int | None = None,
+    max_steps: int | None = None,
+    replan_interval: int | None = None,
+):
+    """Runs the evaluation harness on ``tasks`` with refinement on or off (same seeds)."""
+    from sureflow_rl.collectors.evaluation import evaluate
+
+    seed = int(cfg.seed) if seed is None else int(seed)
+    actor.eval()
+    saved = actor.refine_steps
+    if not refine:
+        actor.set_sampling(refine_steps=0)
+    actor.generator = torch.Generator(device=next(actor.parameters()).device).manual_seed(seed)
+    actor.reset_refinement_summary()
+    try:
+        result = evaluate(
+            make_eval_policy(actor, replan_interval if replan_interval is not None else cfg.eval.replan_interval),
+            cfg.env.simulator,
+            list(tasks),
+            int(cfg.eval.episodes_per_task if episodes is None else episodes),
+            seed=seed + 10_000,
+            num_envs=int(cfg.eval.num_envs),
+            parallel=bool(cfg.eval.parallel),
+            max_steps=int(cfg.eval.max_steps if max_steps is None else max_steps),
+            env_kwargs=env_kwargs(cfg),
+            video_dir=str(Path(cfg.out_dir) / "videos") if cfg.eval.video else None,
+        )
+    finally:
+        actor.refine_steps = saved
+    result.refinement = actor.refinement_summary()
+    return result
+
+
+def set_threads(cfg: DictConfig) -> None:
+    n = int(cfg.train.get("num_threads", 0) or 0)
+    if n > 0:
+        torch.set_num_threads(n)
+    os.environ.setdefault("MUJOCO_GL", "egl")

@@ -1,0 +1,397 @@
+"""Mamba-1 selective scan (S6) with mamba_ssm's ``selective_scan_fn`` interface.
+
+On CUDA, when ``mamba_ssm`` is installed, :func:`selective_scan_fn` dispatches to its fused kernel.
+Everywhere else it runs :class:`SelectiveScanCPU`, a pure-PyTorch ``torch.autograd.Function``.
+
+Why hand-written: no well-kept CPU library provides a fused Mamba-1 scan with a backward.
+``mamba_ssm`` / ``causal_conv1d`` are CUDA-only; ``mambapy.pscan`` materializes several
+``[B, L, D, N]`` tensors and a Blelloch tree (padded to a power of two), and a per-step loop under
+autograd records ~10 autograd nodes per time step. Here the forward runs the recurrence in place on
+preallocated buffers (two ``[B, D, N]``-sized kernels per step), does every reduction over ``N`` or
+``D`` as one batched matmul after the loop, and the backward runs the adjoint recurrence
+``g_t = exp(dt_{t+1} A) g_{t+1} + dy_t C_t`` in reverse time, again with two in-place kernels per
+step, followed by batched matmul contractions for ``dA, dB, dC, d(dt), du``.
+"""
+from __future__ import annotations
+
+import importlib.util
+import logging
+import math
+import os
+import threading
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+__all__ = [
+    "selective_scan_fn",
+    "selective_scan_cpu",
+    "SelectiveScanCPU",
+    "set_scan_workspace_limit",
+]
+
+logger = logging.getLogger(__name__)
+
+_has_mamba_ssm = importlib.util.find_spec("mamba_ssm") is not None
+_MAMBA_SSM_FN = None
+
+
+def _mamba_ssm_selective_scan_fn():
+    """Lazily import mamba_ssm's CUDA ``selective_scan_fn``."""
+    global _MAMBA_SSM_FN
+    if _MAMBA_SSM_FN is None:
+        if not _has_mamba_ssm:
+            raise ImportError(
+                "mamba_ssm is not installed; install it on a CUDA machine with "
+                "`pip install mamba-ssm causal-conv1d`"
+            )
+        from mamba_ssm.ops.selective_scan_interface import selective_scan_fn as _fn
+
+        _MAMBA_SSM_FN = _fn
+    return _MAMBA_SSM_FN
+
+
+class _Workspace:
+    """Pool of large flat buffers reused across calls (for the [L, B, D, N] scan buffers).
+
+    Why: first-touch page faults of a freshly ``mmap``-ed buffer (glibc serves every allocation
+    above 32 MB that way) cost several times one pass over it on the CPUs this was measured on, and
+    the scan allocates three such buffers per call. A buffer is handed out again only when no
+    tensor other than the pool references its storage (so tensors saved for a ``retain_graph``
+    backward are never overwritten). At most ``max_bytes`` are kept; beyond that buffers are plain
+    allocations freed as usual.
+    """
+
+    def __init__(self, max_bytes: int):
+        self.max_bytes = max_bytes
+        self._bufs: list[Tensor] = []
+        self._lock = threading.Lock()
+
+    @staticmethod
+    def _is_free(buf: Tensor) -> bool:
+        # the pool's own reference + the temporary storage object created by this call
+        return torch._C._storage_Use_Count(buf.untyped_storage()._cdata) <= 2
+
+    def empty(self, shape, dtype: torch.dtype, device: torch.device) -> Tensor:
+        numel = math.prod(shape)
+        if self.max_bytes <= 0 or numel * dtype.itemsize < (1 << 20):
+            return torch.empty(shape, dtype=dtype, device=device)
+        with self._lock:
+            for i, buf in enumerate(self._bufs):
+                if (
+                    buf.dtype == dtype
+                    and buf.device == device
+                    and numel <= buf.numel() <= 2 * numel
+                    and self._is_free(buf)
+                ):
+                    self._bufs.append(self._bufs.pop(i))  # most recently used last
+                    return buf[:numel].view(shape)
+            buf = torch.empty(numel, dtype=dtype, device=device)
+            self._bufs.append(buf)
+            total = sum(b.numel() * b.dtype.itemsize for b in self._bufs)
+            while total > self.max_bytes and len(self._bufs) > 1:
+                # drop the least recently used (if still in use, its users keep it alive)
+                old = self._bufs.pop(0)
+                total -= old.numel() * old.dtype.itemsize
+            return buf.view(shape)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._bufs.clear()
+
+
+_WORKSPACE = _Workspace(int(os.environ.get("SUREFLOW_SCAN_WORKSPACE_BYTES", 4 << 30)))
+
+
+def set_scan_workspace_limit(max_bytes: int) -> None:
+    """Set how many bytes of scan buffers are kept for reuse (0 disables the pool).
+
+    Examples:
+        >>> set_scan_workspace_limit(1 << 30)
+    """
+    _WORKSPACE.max_bytes = int(max_bytes)
+    if max_bytes <= 0:
+        _WORKSPACE.clear()
+
+
+def _check_shapes(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, D, z, delta_bias):
+    if u.dim() != 3:
+        raise ValueError(f"u must be [batch, dim, seqlen], got shape {tuple(u.shape)}")
+    batch, dim, seqlen = u.shape
+    if delta.shape != u.shape:
+        raise ValueError(f"delta shape {tuple(delta.shape)} must equal u shape {tuple(u.shape)}")
+    if A.dim() != 2 or A.shape[0] != dim:
+        raise ValueError(f"A must be [dim={dim}, dstate], got shape {tuple(A.shape)}")
+    if A.is_complex():
+        raise ValueError("complex A is not supported by the CPU selective scan")
+    dstate = A.shape[1]
+    for name, t in (("B", B), ("C", C)):
+        if t.dim() == 3:
+            ok = t.shape == (batch, dstate, seqlen)
+        elif t.dim() == 4:
+            ok = (
+                t.shape[0] == batch
+                and t.shape[2:] == (dstate, seqlen)
+                and t.shape[1] > 0
+                and dim % t.shape[1] == 0
+            )
+        else:
+            ok = False
+        if not ok:
+            raise ValueError(
+                f"{name} must be input-dependent [batch={batch}, dstate={dstate}, seqlen={seqlen}] "
+                f"or [batch, groups, dstate, seqlen] with dim % groups == 0, "
+                f"got shape {tuple(t.shape)}"
+            )
+    if D is not None and D.shape != (dim,):
+        raise ValueError(f"D must be [dim={dim}], got shape {tuple(D.shape)}")
+    if delta_bias is not None and delta_bias.shape != (dim,):
+        raise ValueError(f"delta_bias must be [dim={dim}], got shape {tuple(delta_bias.shape)}")
+    if z is not None and z.shape != u.shape:
+        raise ValueError(f"z shape {tuple(z.shape)} must equal u shape {tuple(u.shape)}")
+
+
+def _to_lbgn(X: Tensor, groups: int) -> Tensor:
+    """[B, N, L] or [B, G, N, L] -> contiguous [L, B, G, N] (G broadcast to ``groups``)."""
+    if X.dim() == 3:
+        X = X.unsqueeze(1)
+    if X.shape[1] != groups:
+        X = X.repeat_interleave(groups // X.shape[1], dim=1)
+    return X.permute(3, 0, 1, 2).contiguous()
+
+
+class SelectiveScanCPU(torch.autograd.Function):
+    """Selective scan with a hand-written backward (see module docstring for the why).
+
+    Shapes inside: K = L * B "time-batch" rows, channels D viewed as [G, H] for B/C groups.
+    Saved for backward (when any input needs a gradient): ``dA = exp(dt A)`` and
+    ``w_t = dA_t * h_{t-1}`` as [L, B, D, N] (``h_t = w_t + dt_t u_t B_t`` is never stored).
+    """
+
+    @staticmethod
+    def forward(ctx, u, delta, A, B, C, D, z, delta_bias, delta_softplus, groups):
+        batch, dim, seqlen = u.shape
+        dstate = A.shape[1]
+        G = groups
+        H = dim // G
+        cdtype = torch.float64 if u.dtype == torch.float64 else torch.float32
+        u_ = u.to(cdtype)
+        dt_raw = delta.to(cdtype)
+        if delta_bias is not None:
+            dt_raw = dt_raw + delta_bias.to(cdtype)[:, None]
+        dt = F.softplus(dt_raw) if delta_softplus else dt_raw
+        A_ = A.to(cdtype)
+        # time-major layouts so each step reads contiguous memory
+        dtL = dt.permute(2, 0, 1).contiguous()  # [L, B, D]
+        uL = u_.permute(2, 0, 1)
+        dtuL = dtL * uL  # [L, B, D]
+        BL = _to_lbgn(B.to(cdtype), G)  # [L, B, G, N]
+        CL = _to_lbgn(C.to(cdtype), G)
+        needs_grad = any(ctx.needs_input_grad[:8])
+        ctx.set_materialize_grads(False)
+
+        dtL4 = dtL.view(seqlen, batch, G, H, 1)
+        dtuL4 = dtuL.view(seqlen, batch, G, H, 1)
+        BL5 = BL.view(seqlen, batch, G, 1, dstate)
+        A4 = A_.view(G, H, dstate)
+        h = u_.new_zeros(batch, G, H, dstate)
+        if needs_grad or seqlen > 1:
+            # dA for all steps in two big kernels (fewer Python ops than per step)
+            dA = _WORKSPACE.empty((seqlen, batch, G, H, dstate), cdtype, u.device)
+            torch.mul(dtL4, A4, out=dA)  # [L, B, G, H, N]
+            dA.exp_()
+        if needs_grad:
+            W = _WORKSPACE.empty(dA.shape, cdtype, u.device)
+            for t in range(seqlen):
+                torch.mul(dA[t], h, out=W[t])
+                torch.addcmul(W[t], dtuL4[t], BL5[t], out=h)
+            # y_t = <h_t, C_t> = <w_t, C_t> + dtu_t * <B_t, C_t>
+            K = seqlen * batch * G
+            Wk = W.view(K, H, dstate)
+            y = torch.bmm(CL.view(K, 1, dstate), Wk.transpose(1, 2)).view(seqlen, batch, G, H)
+            BC = (BL * CL).sum(-1, keepdim=True)  # [L, B, G, 1]
+            y.addcmul_(dtuL.view(seqlen, batch, G, H), BC)
+        else:
+            y = u_.new_empty(seqlen, batch, G, H)
+            CL5 = CL.view(seqlen, batch, G, dstate, 1)
+            for t in range(seqlen):
+                if t == 0:
+                    torch.mul(dtuL4[0], BL5[0], out=h)
+                else:
+                    h.mul_(dA[t]).addcmul_(dtuL4[t], BL5[t])
+                torch.matmul(h, CL5[t], out=y[t].unsqueeze(-1))
+        y = y.view(seqlen, batch, dim).permute(1, 2, 0)  # [B, D, L]
+        out = y if D is None else torch.addcmul(y, u_, D.to(cdtype)[:, None])
+        out_z = out * F.silu(z.to(cdtype)) if z is not None else out
+        last_state = h.view(batch, dim, dstate)
+        if needs_grad:
+            ctx.save_for_backward(u, delta, A, B, C, D, z, delta_bias, dt_raw, dA, W, out)
+            ctx.delta_softplus = delta_softplus
+            ctx.groups = G
+        return out_z.to(u.dtype), last_state
+
+    @staticmethod
+    def backward(ctx, dout, dlast):
+        u, delta, A, B, C, D, z, delta_bias, dt_raw, dA, W, out = ctx.saved_tensors
+        batch, dim, seqlen = u.shape
+        dstate = A.shape[1]
+        G = ctx.groups
+        H = dim // G
+        K = seqlen * batch * G
+        cdtype = dA.dtype
+        dout = torch.zeros_like(out) if dout is None else dout.to(cdtype)
+        u_ = u.to(cdtype)
+        dt = F.softplus(dt_raw) if ctx.delta_softplus else dt_raw
+
+        dz = None
+        if z is not None:
+            z_ = z.to(cdtype)
+            sz = torch.sigmoid(z_)
+            silu_z = z_ * sz
+            # d silu(z)/dz = sigmoid(z) * (1 + z * (1 - sigmoid(z)))
+            dz = dout * out * sz * (1 + z_ * (1 - sz))
+            dout = dout * silu_z  # grad of (y + D u)
+        dD = (dout * u_).sum((0, 2)) if D is not None else None
+        du = dout * D.to(cdtype)[:, None] if D is not None else torch.zeros_like(u_)
+
+        dtL = dt.permute(2, 0, 1).contiguous()  # [L, B, D]
+        uL = u_.permute(2, 0, 1)
+        dtuL = dtL * uL
+        BL = _to_lbgn(B.to(cdtype), G)  # [L, B, G, N]
+        CL = _to_lbgn(C.to(cdtype), G)
+        dyL = dout.permute(2, 0, 1).contiguous()  # [L, B, D]
+        dyL4 = dyL.view(seqlen, batch, G, H, 1)
+        CL5 = CL.view(seqlen, batch, G, 1, dstate)
+
+        # adjoint recurrence in reverse time: g_t = dA_{t+1} g_{t+1} + dy_t C_t
+        Gs = _WORKSPACE.empty(dA.shape, cdtype, dA.device)
+        torch.mul(dyL4[-1], CL5[-1], out=Gs[-1])
+        for t in range(seqlen - 2, -1, -1):
+            torch.mul(dA[t + 1], Gs[t + 1], out=Gs[t])
+            Gs[t].addcmul_(dyL4[t], CL5[t])
+        if dlast is not None:
+            # last_state = h_{L-1}; propagate its gradient along the same recurrence
+            gl = dlast.to(cdtype).view(batch, G, H, dstate)
+            for t in range(seqlen - 1, -1, -1):
+                Gs[t].add_(gl)
+                if t > 0:
+                    gl = gl * dA[t]
+
+        Gk = Gs.view(K, H, dstate)
+        Wk = W.view(K, H, dstate)
+        dtuK = dtuL.view(K, 1, H)
+        # dB_t = sum_d g_t dtu_t ; d(dtu)_t = sum_n g_t B_t ; dC_t = sum_d h_t dy_t
+        dB = torch.bmm(dtuK, Gk).view(seqlen, batch, G, dstate)
+        # row-vector x transposed matrix: MKL runs this much faster than matrix x column-vector
+        ddtu = torch.bmm(BL.view(K, 1, dstate), Gk.transpose(1, 2)).view(seqlen, batch, dim)
+        dyK = dyL.view(K, 1, H)
+        dC = torch.bmm(dyK, Wk).view(seqlen, batch, G, dstate)
+        dydtu = (dyL * dtuL).view(seqlen, batch, G, H).sum(-1, keepdim=True)
+        dC.addcmul_(BL, dydtu)
+        # X = dL/d(dt A) = g_t * dA_t * h_{t-1} = g_t * w_t   (in place in Gs)
+        X = Gs.mul_(W).view(seqlen * batch, dim, dstate)
+        A_ = A.to(cdtype)
+        Xd = X.transpose(0, 1)  # [D, K', N] strided view (BLAS-compatible, no copy)
+        # d(dt)_k,d = sum_n X A ; dA_d,n = sum_k X dt  (both batched over d)
+        ddt = torch.bmm(A_.unsqueeze(1), Xd.transpose(1, 2)).squeeze(1).t()  # [K', D]
+        dtT = dtL.view(seqlen * batch, dim).t().contiguous().unsqueeze(1)  # [D, 1, K']
+        dA_param = torch.bmm(dtT, Xd).squeeze(1)  # [D, N]
+        ddt = ddt.view(seqlen, batch, dim).addcmul_(ddtu, uL)  # + d(dtu) * u
+        du = du + (ddtu * dtL).permute(1, 2, 0)
+        ddelta = ddt.permute(1, 2, 0)  # [B, D, L]
+        if ctx.delta_softplus:
+            ddelta = ddelta * torch.sigmoid(dt_raw)
+        ddelta_bias = ddelta.sum((0, 2)) if delta_bias is not None else None
+
+        def _back_bc(dX, X):
+            dX = dX.permute(1, 2, 3, 0)  # [B, G, N, L]
+            if X.dim() == 3:
+                dX = dX.sum(1)
+            elif X.shape[1] != G:
+                dX = dX.view(batch, X.shape[1], G // X.shape[1], dstate, seqlen).sum(2)
+            return dX.to(X.dtype)
+
+        return (
+            du.to(u.dtype),
+            ddelta.to(delta.dtype),
+            dA_param.to(A.dtype),
+            _back_bc(dB, B),
+            _back_bc(dC, C),
+            dD.to(D.dtype) if dD is not None else None,
+            dz.to(z.dtype) if dz is not None else None,
+            ddelta_bias.to(delta_bias.dtype) if ddelta_bias is not None else None,
+            None,
+            None,
+        )
+
+
+def selective_scan_cpu(
+    u: Tensor,
+    delta: Tensor,
+    A: Tensor,
+    B: Tensor,
+    C: Tensor,
+    D: Tensor | None = None,
+    z: Tensor | None = None,
+    delta_bias: Tensor | None = None,
+    delta_softplus: bool = False,
+    return_last_state: bool = False,
+):
+    """Pure-PyTorch selective scan (any device), same semantics as :func:`selective_scan_fn`."""
+    _check_shapes(u, delta, A, B, C, D, z, delta_bias)
+    groups = max(B.shape[1] if B.dim() == 4 else 1, C.shape[1] if C.dim() == 4 else 1)
+    out, last_state = SelectiveScanCPU.apply(
+        u, delta, A, B, C, D, z, delta_bias, bool(delta_softplus), groups
+    )
+    return (out, last_state) if return_last_state else out
+
+
+def selective_scan_fn(
+    u: Tensor,
+    delta: Tensor,
+    A: Tensor,
+    B: Tensor,
+    C: Tensor,
+    D: Tensor | None = None,
+    z: Tensor | None = None,
+    delta_bias: Tensor | None = None,
+    delta_softplus: bool = False,
+    return_last_state: bool = False,
+):
+    """Selective scan with mamba_ssm's ``selective_scan_ref`` semantics.
+
+    ``h_t = exp(dt_t A) h_{t-1} + dt_t u_t B_t``, ``y_t = <h_t, C_t> + D u_t``, ``out = y * silu(z)``
+    with ``dt = softplus(delta + delta_bias)`` (softplus only if ``delta_softplus``).
+
+    Args:
+        u: input, [B, D, L].
+        delta: time step (before bias / softplus), [B, D, L].
+        A: state matrix (diagonal per channel), [D, N], real.
+        B: input-dependent input matrix, [B, N, L] or [B, G, N, L] (D % G == 0).
+        C: input-dependent output matrix, [B, N, L] or [B, G, N, L].
+        D: skip connection, [D].
+        z: gate, [B, D, L].
+        delta_bias: added to ``delta``, [D].
+        delta_softplus: apply softplus to ``delta + delta_bias``.
+        return_last_state: also return the final state [B, D, N] (as in mamba_ssm, its
+            gradient is propagated on CPU but not by the mamba_ssm CUDA kernel).
+
+    Returns:
+        ``out`` [B, D, L] (in ``u``'s dtype), or ``(out, last_state)``.
+
+    Examples:
+        >>> import torch
+        >>> u, dt = torch.randn(2, 8, 5), torch.randn(2, 8, 5)
+        >>> A = -torch.rand(8, 4)
+        >>> Bm, Cm = torch.randn(2, 4, 5), torch.randn(2, 4, 5)
+        >>> selective_scan_fn(u, dt, A, Bm, Cm, delta_softplus=True).shape
+        torch.Size([2, 8, 5])
+    """
+    if u.is_cuda and _has_mamba_ssm:
+        return _mamba_ssm_selective_scan_fn()(
+            u, delta, A, B, C, D, z, delta_bias, delta_softplus, return_last_state
+        )
+    return selective_scan_cpu(
+        u, delta, A, B, C, D, z, delta_bias, delta_softplus, return_last_state
+    )
