@@ -314,3 +314,36 @@ def set_threads(cfg: DictConfig) -> None:
     if n > 0:
         torch.set_num_threads(n)
     os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+# ---------------------------------------------------------------------------- checkpoints
+def load_policy(
+    checkpoint: str | os.PathLike, *, use_ema: bool = True, device: str | torch.device = "cpu"
+) -> tuple[SUREFlowActor, dict[str, Any]]:
+    """Rebuilds the trained actor from a checkpoint (its normalization statistics included).
+
+    Args:
+        checkpoint: a ``ckpt_<step>.pt`` file, or a run/checkpoint directory (newest valid one).
+        use_ema: load the EMA weights (what the training recipe evaluates) instead of the raw ones.
+        device: where to put the actor.
+
+    Returns:
+        ``(actor in eval mode, checkpoint payload)``.
+    """
+    from sureflow_rl.training import CheckpointManager, load_checkpoint
+
+    path = Path(checkpoint)
+    if path.is_dir():
+        directory = path / "checkpoints" if (path / "checkpoints").is_dir() else path
+        payload = CheckpointManager(directory).load_latest(map_location=device)
+        if payload is None:
+            raise FileNotFoundError(f"No readable checkpoint in {directory}.")
+    else:
+        payload = load_checkpoint(path, map_location=device)
+    actor = actor_from_spec(payload["policy_spec"])
+    if use_ema:
+        state = {k[len("module."):]: v for k, v in payload["ema"].items() if k.startswith("module.")}
+    else:
+        state = payload["actor"]
+    actor.load_state_dict(state)
+    return actor.to(device).eval(), payload

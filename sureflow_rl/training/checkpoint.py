@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import os
+import pickle
 import random
 import re
 import tempfile
@@ -76,7 +77,7 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
         raise FileNotFoundError(f"No checkpoint at {path}.")
     try:
         payload = torch.load(path, map_location=map_location, weights_only=False)
-    except (RuntimeError, EOFError, OSError, ValueError, KeyError) as err:
+    except (RuntimeError, EOFError, OSError, ValueError, KeyError, pickle.UnpicklingError) as err:
         raise RuntimeError(f"Checkpoint {path} is corrupt or unreadable: {err}") from err
     if not isinstance(payload, dict) or "step" not in payload:
         raise RuntimeError(f"Checkpoint {path} does not hold a sureflow_rl checkpoint dict.")

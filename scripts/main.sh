@@ -1,0 +1,7 @@
+#!/usr/bin/env bash
+# README command 1: set up (if needed) and run the main job (recipes/train.py on its defaults).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/bootstrap.sh
+export MUJOCO_GL=${MUJOCO_GL:-egl}
+exec .venv/bin/python recipes/train.py "$@"
