@@ -121,6 +121,31 @@ def test_scan_no_grad_path_and_long_sequence():
     _close(last, ref_last)
 
 
+def test_scan_workspace_reuse_safe_with_retain_graph():
+    # buffers here are > 1 MB, so they go through the reuse pool
+    ins = _inputs(b=16, d=64, seqlen=20, n=16, seed=1)
+    other = _inputs(b=16, d=64, seqlen=20, n=16, seed=2)
+    keys = ("u", "delta", "A", "B", "C", "D", "z", "delta_bias")
+    out = selective_scan_fn(*[ins[k] for k in keys], delta_softplus=True)
+    (g1,) = torch.autograd.grad(out.square().sum(), [ins["u"]], retain_graph=True)
+    for _ in range(2):  # same-shape calls in between reuse the free buffers
+        selective_scan_fn(*[other[k] for k in keys], delta_softplus=True).sum().backward()
+    (g2,) = torch.autograd.grad(out.square().sum(), [ins["u"]])
+    torch.testing.assert_close(g1, g2, rtol=0, atol=0)
+    ref = ref_scan(*[ins[k] for k in keys], delta_softplus=True)
+    (g_ref,) = torch.autograd.grad(ref.square().sum(), [ins["u"]])
+    _close(g1, g_ref)
+
+
+def test_scan_non_contiguous_inputs_and_batch_one():
+    ins = {k: v.detach() for k, v in _inputs(b=1, d=6, seqlen=15, n=4).items()}
+    A_nc = ins["A"].t().contiguous().t()  # same values, transposed strides
+    u_nc = ins["u"].transpose(1, 2).contiguous().transpose(1, 2)
+    args = dict(D=ins["D"], z=ins["z"], delta_bias=ins["delta_bias"], delta_softplus=True)
+    out = selective_scan_fn(u_nc, ins["delta"], A_nc, ins["B"], ins["C"], **args)
+    _close(out, ref_scan(ins["u"], ins["delta"], ins["A"], ins["B"], ins["C"], **args))
+
+
 def test_scan_bad_shapes_raise():
     ins = {k: v.detach() for k, v in _inputs().items()}
     with pytest.raises(ValueError, match="delta shape"):

@@ -6,11 +6,17 @@ Everywhere else it runs :class:`SelectiveScanCPU`, a pure-PyTorch ``torch.autogr
 Why hand-written: no well-kept CPU library provides a fused Mamba-1 scan with a backward.
 ``mamba_ssm`` / ``causal_conv1d`` are CUDA-only; ``mambapy.pscan`` materializes several
 ``[B, L, D, N]`` tensors and a Blelloch tree (padded to a power of two), and a per-step loop under
-autograd records ~10 autograd nodes per time step. Here the forward runs the recurrence in place on
-preallocated buffers (two ``[B, D, N]``-sized kernels per step), does every reduction over ``N`` or
-``D`` as one batched matmul after the loop, and the backward runs the adjoint recurrence
-``g_t = exp(dt_{t+1} A) g_{t+1} + dy_t C_t`` in reverse time, again with two in-place kernels per
-step, followed by batched matmul contractions for ``dA, dB, dC, d(dt), du``.
+autograd records ~10 autograd nodes (and as many fresh ``[B, D, N]`` tensors) per time step.
+
+Here (the scan is memory-bound, so the design minimizes full passes over [L, B, D, N] data and the
+number of Python-level ops):
+
+* forward: ``exp(dt A)`` for all steps in two kernels, then the recurrence with two kernels per
+  step writing into preallocated, reused buffers; ``y_t = <h_t, C_t>`` for all steps as one
+  batched matmul after the loop (from ``w_t = dA_t h_{t-1}``, the only state that is stored);
+* backward: the adjoint recurrence ``g_t = exp(dt_{t+1} A) g_{t+1} + dy_t C_t`` in reverse time
+  with one in-place kernel per step, then ``dB, dC, d(dt u)`` and ``d(dt), dA`` (through
+  ``X_t = g_t * w_t``) as batched matmuls (BLAS-strided views, no copies).
 """
 from __future__ import annotations
 
@@ -68,6 +74,8 @@ class _Workspace:
         self._bufs: list[Tensor] = []
         self._lock = threading.Lock()
 
+    _can_pool = hasattr(torch._C, "_storage_Use_Count")
+
     @staticmethod
     def _is_free(buf: Tensor) -> bool:
         # the pool's own reference + the temporary storage object created by this call
@@ -75,7 +83,7 @@ class _Workspace:
 
     def empty(self, shape, dtype: torch.dtype, device: torch.device) -> Tensor:
         numel = math.prod(shape)
-        if self.max_bytes <= 0 or numel * dtype.itemsize < (1 << 20):
+        if not self._can_pool or self.max_bytes <= 0 or numel * dtype.itemsize < (1 << 20):
             return torch.empty(shape, dtype=dtype, device=device)
         with self._lock:
             for i, buf in enumerate(self._bufs):
@@ -108,7 +116,7 @@ def set_scan_workspace_limit(max_bytes: int) -> None:
     """Set how many bytes of scan buffers are kept for reuse (0 disables the pool).
 
     Examples:
-        >>> set_scan_workspace_limit(1 << 30)
+        >>> set_scan_workspace_limit(4 << 30)  # the default
     """
     _WORKSPACE.max_bytes = int(max_bytes)
     if max_bytes <= 0:
@@ -185,7 +193,7 @@ class SelectiveScanCPU(torch.autograd.Function):
         # time-major layouts so each step reads contiguous memory
         dtL = dt.permute(2, 0, 1).contiguous()  # [L, B, D]
         uL = u_.permute(2, 0, 1)
-        dtuL = dtL * uL  # [L, B, D]
+        dtuL = (dtL * uL).contiguous()  # [L, B, D]
         BL = _to_lbgn(B.to(cdtype), G)  # [L, B, G, N]
         CL = _to_lbgn(C.to(cdtype), G)
         needs_grad = any(ctx.needs_input_grad[:8])
@@ -194,33 +202,23 @@ class SelectiveScanCPU(torch.autograd.Function):
         dtL4 = dtL.view(seqlen, batch, G, H, 1)
         dtuL4 = dtuL.view(seqlen, batch, G, H, 1)
         BL5 = BL.view(seqlen, batch, G, 1, dstate)
-        A4 = A_.view(G, H, dstate)
+        A4 = A_.reshape(G, H, dstate)
         h = u_.new_zeros(batch, G, H, dstate)
-        if needs_grad or seqlen > 1:
-            # dA for all steps in two big kernels (fewer Python ops than per step)
-            dA = _WORKSPACE.empty((seqlen, batch, G, H, dstate), cdtype, u.device)
-            torch.mul(dtL4, A4, out=dA)  # [L, B, G, H, N]
-            dA.exp_()
-        if needs_grad:
-            W = _WORKSPACE.empty(dA.shape, cdtype, u.device)
-            for t in range(seqlen):
-                torch.mul(dA[t], h, out=W[t])
-                torch.addcmul(W[t], dtuL4[t], BL5[t], out=h)
-            # y_t = <h_t, C_t> = <w_t, C_t> + dtu_t * <B_t, C_t>
-            K = seqlen * batch * G
-            Wk = W.view(K, H, dstate)
-            y = torch.bmm(CL.view(K, 1, dstate), Wk.transpose(1, 2)).view(seqlen, batch, G, H)
-            BC = (BL * CL).sum(-1, keepdim=True)  # [L, B, G, 1]
-            y.addcmul_(dtuL.view(seqlen, batch, G, H), BC)
-        else:
-            y = u_.new_empty(seqlen, batch, G, H)
-            CL5 = CL.view(seqlen, batch, G, dstate, 1)
-            for t in range(seqlen):
-                if t == 0:
-                    torch.mul(dtuL4[0], BL5[0], out=h)
-                else:
-                    h.mul_(dA[t]).addcmul_(dtuL4[t], BL5[t])
-                torch.matmul(h, CL5[t], out=y[t].unsqueeze(-1))
+        # dA for all steps in two big kernels (fewer Python ops than per step)
+        dA = _WORKSPACE.empty((seqlen, batch, G, H, dstate), cdtype, u.device)
+        torch.mul(dtL4, A4, out=dA)  # [L, B, G, H, N]
+        dA.exp_()
+        # recurrence, two in-place kernels per step: w_t = dA_t h_{t-1}; h_t = w_t + dtu_t B_t
+        W = _WORKSPACE.empty(dA.shape, cdtype, u.device)
+        for t in range(seqlen):
+            torch.mul(dA[t], h, out=W[t])
+            torch.addcmul(W[t], dtuL4[t], BL5[t], out=h)
+        # y_t = <h_t, C_t> = <w_t, C_t> + dtu_t <B_t, C_t>, one batched matmul for all steps
+        K = seqlen * batch * G
+        Wk = W.view(K, H, dstate)
+        y = torch.bmm(CL.view(K, 1, dstate), Wk.transpose(1, 2)).view(seqlen, batch, G, H)
+        BC = (BL * CL).sum(-1, keepdim=True)  # [L, B, G, 1]
+        y.addcmul_(dtuL.view(seqlen, batch, G, H), BC)
         y = y.view(seqlen, batch, dim).permute(1, 2, 0)  # [B, D, L]
         out = y if D is None else torch.addcmul(y, u_, D.to(cdtype)[:, None])
         out_z = out * F.silu(z.to(cdtype)) if z is not None else out
@@ -257,7 +255,7 @@ class SelectiveScanCPU(torch.autograd.Function):
 
         dtL = dt.permute(2, 0, 1).contiguous()  # [L, B, D]
         uL = u_.permute(2, 0, 1)
-        dtuL = dtL * uL
+        dtuL = (dtL * uL).contiguous()
         BL = _to_lbgn(B.to(cdtype), G)  # [L, B, G, N]
         CL = _to_lbgn(C.to(cdtype), G)
         dyL = dout.permute(2, 0, 1).contiguous()  # [L, B, D]
@@ -265,25 +263,20 @@ class SelectiveScanCPU(torch.autograd.Function):
         CL5 = CL.view(seqlen, batch, G, 1, dstate)
 
         # adjoint recurrence in reverse time: g_t = dA_{t+1} g_{t+1} + dy_t C_t
+        # (all dy_t C_t in one kernel, then one in-place kernel per step)
         Gs = _WORKSPACE.empty(dA.shape, cdtype, dA.device)
-        torch.mul(dyL4[-1], CL5[-1], out=Gs[-1])
+        torch.mul(dyL4, CL5, out=Gs)
+        if dlast is not None:  # last_state = h_{L-1}: its gradient enters the recurrence there
+            Gs[-1].add_(dlast.to(cdtype).view(batch, G, H, dstate))
         for t in range(seqlen - 2, -1, -1):
-            torch.mul(dA[t + 1], Gs[t + 1], out=Gs[t])
-            Gs[t].addcmul_(dyL4[t], CL5[t])
-        if dlast is not None:
-            # last_state = h_{L-1}; propagate its gradient along the same recurrence
-            gl = dlast.to(cdtype).view(batch, G, H, dstate)
-            for t in range(seqlen - 1, -1, -1):
-                Gs[t].add_(gl)
-                if t > 0:
-                    gl = gl * dA[t]
+            Gs[t].addcmul_(dA[t + 1], Gs[t + 1])
 
         Gk = Gs.view(K, H, dstate)
         Wk = W.view(K, H, dstate)
         dtuK = dtuL.view(K, 1, H)
         # dB_t = sum_d g_t dtu_t ; d(dtu)_t = sum_n g_t B_t ; dC_t = sum_d h_t dy_t
         dB = torch.bmm(dtuK, Gk).view(seqlen, batch, G, dstate)
-        # row-vector x transposed matrix: MKL runs this much faster than matrix x column-vector
+        # row-vector x transposed matrix (measured faster here than matrix x column-vector)
         ddtu = torch.bmm(BL.view(K, 1, dstate), Gk.transpose(1, 2)).view(seqlen, batch, dim)
         dyK = dyL.view(K, 1, H)
         dC = torch.bmm(dyK, Wk).view(seqlen, batch, G, dstate)

@@ -1,0 +1,216 @@
+"""Benchmark: Mamba-1 selective scan on CPU (ours vs per-step loop vs mambapy.pscan) and backbone.
+
+Measures fwd+bwd time (median over repeats after warm-up) of one Mamba mixer (d_model 256,
+d_state 64, expand 2, batch 64, L in {16, 64}) with three scan implementations, run side by side:
+
+* ``ours``: :func:`sureflow_rl.modules.selective_scan.selective_scan_fn` (hand-written backward),
+* ``loop``: a plain eager per-step autograd loop (``exp(dt_t A)`` per step, no [B, L, D, N]),
+* ``mambapy``: ``mambapy.pscan`` (Blelloch parallel scan over materialized [B, L, D, N] tensors),
+
+plus a training step of a paper-size :class:`MambaBackbone` (d 256, 5 layers, d_state 64,
+d_intermediate 256) vs an ``nn.TransformerEncoder`` of equal width/depth (8 heads,
+dim_feedforward 256 = d_intermediate, pre-norm, GELU, dropout 0) on a [64, 15, 256] sequence,
+and B=1 inference latency of both (the rollout case).
+
+Usage::
+
+    python benchmarks/bench_scan.py [--quick] [--json PATH]
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import importlib.util
+import json
+import statistics
+import time
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from sureflow_rl.modules import mamba as mamba_mod
+from sureflow_rl.modules.mamba import Mamba, MambaBackbone
+from sureflow_rl.modules.selective_scan import selective_scan_fn
+
+_has_mambapy = importlib.util.find_spec("mambapy") is not None
+
+
+def loop_scan(u, delta, A, B, C, D=None, z=None, delta_bias=None, delta_softplus=False):
+    """Plain eager per-step selective scan (autograd records every step)."""
+    if delta_bias is not None:
+        delta = delta + delta_bias[:, None]
+    if delta_softplus:
+        delta = F.softplus(delta)
+    batch, dim, seqlen = u.shape
+    x = u.new_zeros(batch, dim, A.shape[1])
+    ys = []
+    for t in range(seqlen):
+        dt = delta[:, :, t]
+        x = torch.exp(dt[:, :, None] * A) * x + (dt * u[:, :, t])[:, :, None] * B[:, None, :, t]
+        ys.append(torch.bmm(x, C[:, :, t, None]).squeeze(-1))
+    y = torch.stack(ys, dim=2)
+    if D is not None:
+        y = y + u * D[:, None]
+    if z is not None:
+        y = y * F.silu(z)
+    return y
+
+
+def mambapy_scan(u, delta, A, B, C, D=None, z=None, delta_bias=None, delta_softplus=False):
+    """mambapy's pscan-based selective scan (as in ``mambapy.mamba.MambaBlock.selective_scan``)."""
+    from mambapy.pscan import pscan
+
+    if delta_bias is not None:
+        delta = delta + delta_bias[:, None]
+    if delta_softplus:
+        delta = F.softplus(delta)
+    delta = delta.transpose(1, 2)  # (B, L, D)
+    ut = u.transpose(1, 2)
+    Bt, Ct = B.transpose(1, 2), C.transpose(1, 2)  # (B, L, N)
+    deltaA = torch.exp(delta.unsqueeze(-1) * A)  # (B, L, D, N)
+    BX = (delta.unsqueeze(-1) * Bt.unsqueeze(2)) * ut.unsqueeze(-1)  # (B, L, D, N)
+    hs = pscan(deltaA, BX)
+    y = (hs @ Ct.unsqueeze(-1)).squeeze(3).transpose(1, 2)  # (B, D, L)
+    if D is not None:
+        y = y + u * D[:, None]
+    if z is not None:
+        y = y * F.silu(z)
+    return y
+
+
+@contextlib.contextmanager
+def _use_scan(fn):
+    old = mamba_mod.selective_scan_fn
+    mamba_mod.selective_scan_fn = fn
+    try:
+        yield
+    finally:
+        mamba_mod.selective_scan_fn = old
+
+
+def _time_ms(fn, warmup: int, repeats: int) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times)
+
+
+def _train_step(model, x):
+    def step():
+        model.zero_grad(set_to_none=True)
+        model(x).square().mean().backward()
+
+    return step
+
+
+def run(quick: bool = False) -> dict:
+    """Run the benchmark; returns a JSON-serializable dict of results."""
+    torch.manual_seed(0)
+    warmup, repeats = (1, 3) if quick else (2, 7)
+    d_model, d_state, batch = 256, 64, 64
+    results = {
+        "config": {
+            "d_model": d_model,
+            "d_state": d_state,
+            "expand": 2,
+            "batch": batch,
+            "threads": torch.get_num_threads(),
+            "quick": quick,
+            "torch": torch.__version__,
+        },
+        "scan": [],
+    }
+    mixer = Mamba(d_model, d_state=d_state, expand=2)
+    impls = [("ours", selective_scan_fn), ("loop", loop_scan)]
+    if _has_mambapy:
+        impls.append(("mambapy", mambapy_scan))
+    else:
+        results["note"] = "mambapy not installed (pip install sureflow_rl[bench]): mambapy_ms skipped"
+    for seqlen in (16, 64):
+        x = torch.randn(batch, seqlen, d_model)
+        row = {"L": seqlen}
+        outs = {}
+        for name, fn in impls:
+            with _use_scan(fn):
+                row[f"{name}_ms"] = _time_ms(_train_step(mixer, x), warmup, repeats)
+                with torch.no_grad():
+                    outs[name] = mixer(x)
+        row["max_abs_err_vs_loop"] = (outs["ours"] - outs["loop"]).abs().max().item()
+        row["loop_over_ours"] = row["loop_ms"] / row["ours_ms"]
+        if "mambapy" in outs:
+            row["mambapy_over_ours"] = row["mambapy_ms"] / row["ours_ms"]
+        results["scan"].append(row)
+
+    # backbone vs transformer, training step on a [64, 15, 256] token sequence
+    n_layer, d_inter, seqlen = 5, 256, 15
+    x = torch.randn(batch, seqlen, d_model)
+    backbone = MambaBackbone(
+        d_model, n_layer, d_intermediate=d_inter, ssm_cfg={"d_state": d_state}
+    )
+    layer = nn.TransformerEncoderLayer(
+        d_model, nhead=8, dim_feedforward=d_inter, dropout=0.0, activation="gelu",
+        batch_first=True, norm_first=True,
+    )
+    transformer = nn.TransformerEncoder(layer, n_layer, enable_nested_tensor=False)
+    bb = {
+        "batch": batch,
+        "L": seqlen,
+        "n_layer": n_layer,
+        "d_intermediate": d_inter,
+        "transformer": "nn.TransformerEncoder(nhead=8, dim_feedforward=256, norm_first, gelu)",
+        "mamba_params": sum(p.numel() for p in backbone.parameters()),
+        "transformer_params": sum(p.numel() for p in transformer.parameters()),
+    }
+    bb["mamba_ms"] = _time_ms(_train_step(backbone, x), warmup, repeats)
+    bb["transformer_ms"] = _time_ms(_train_step(transformer, x), warmup, repeats)
+    bb["mamba_over_transformer"] = bb["mamba_ms"] / bb["transformer_ms"]
+    x1 = torch.randn(1, seqlen, d_model)
+    with torch.no_grad():
+        bb["mamba_b1_infer_ms"] = _time_ms(lambda: backbone(x1), warmup + 2, repeats * 3)
+        bb["transformer_b1_infer_ms"] = _time_ms(lambda: transformer(x1), warmup + 2, repeats * 3)
+    results["backbone"] = bb
+    return results
+
+
+def _print_table(res: dict) -> None:
+    print(f"config: {res['config']}")
+    if "note" in res:
+        print(res["note"])
+    hdr = f"{'L':>4} {'ours_ms':>9} {'loop_ms':>9} {'mambapy_ms':>11} {'loop/ours':>10} "
+    hdr += f"{'mambapy/ours':>13} {'max|ours-loop|':>15}"
+    print(hdr)
+    for r in res["scan"]:
+        mp = r.get("mambapy_ms", float("nan"))
+        mr = r.get("mambapy_over_ours", float("nan"))
+        print(
+            f"{r['L']:>4} {r['ours_ms']:>9.1f} {r['loop_ms']:>9.1f} {mp:>11.1f} "
+            f"{r['loop_over_ours']:>10.2f} {mr:>13.2f} {r['max_abs_err_vs_loop']:>15.2e}"
+        )
+    bb = res["backbone"]
+    print(
+        f"backbone [{bb['batch']}, {bb['L']}, 256] x{bb['n_layer']} train step: "
+        f"mamba {bb['mamba_ms']:.1f} ms ({bb['mamba_params']} params), "
+        f"transformer {bb['transformer_ms']:.1f} ms ({bb['transformer_params']} params), "
+        f"ratio {bb['mamba_over_transformer']:.2f}; B=1 inference: mamba "
+        f"{bb['mamba_b1_infer_ms']:.2f} ms, transformer {bb['transformer_b1_infer_ms']:.2f} ms"
+    )
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer repeats (~60 s)")
+    parser.add_argument("--json", type=str, default=None, help="write results to this path")
+    parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    res = run(quick=args.quick)
+    _print_table(res)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(res, f, indent=2)
