@@ -55,6 +55,7 @@ train:
   compile: false        # torch.compile the update step (CUDA recommended)
   amp: false            # bf16 autocast on CUDA
   num_threads: 0        # 0: torch default
+  distributed: auto     # auto: DDP when launched with torchrun (WORLD_SIZE > 1); true | false
 
 eval:
   episodes_per_task: 20

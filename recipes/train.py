@@ -4,6 +4,9 @@
     python recipes/train.py env.tasks=[reach-v3] train.steps=200 out_dir=/tmp/run
     python recipes/train.py state_only=true                  # state-only variant
     python recipes/train.py resume=true out_dir=outputs/main # continue an interrupted run
+    torchrun --nproc_per_node=2 recipes/train.py ...         # DDP (train.batch_size is per rank)
+    torchrun --nnodes=2 --node_rank=0 --nproc_per_node=8 --rdzv_backend=c10d \
+        --rdzv_endpoint=HOST:29500 recipes/train.py ...      # multi-node (docs/scale_out.md)
 
 Writes under ``out_dir``: ``checkpoints/ckpt_<step>.pt`` (atomic; model, EMA, optimizer,
 scheduler, normalization, config, RNG and sampler state), ``logs/`` (TorchRL logger),
@@ -11,6 +14,7 @@ scheduler, normalization, config, RNG and sampler state), ``logs/`` (TorchRL log
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import sys
@@ -27,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import utils  # noqa: E402
 
 from sureflow_rl.training import CheckpointManager, make_ema  # noqa: E402
+from sureflow_rl.training import distributed as dist_utils  # noqa: E402
 from sureflow_rl.training.checkpoint import rng_state, set_rng_state  # noqa: E402
 
 log = logging.getLogger("sureflow_rl.train")
@@ -57,15 +62,23 @@ class Trainer:
         self.out_dir = Path(cfg.out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.device = utils.resolve_device(cfg.device)
+        # DDP (train.distributed, auto = on under torchrun): one process per GPU (cuda:LOCAL_RANK,
+        # NCCL) or per CPU process (Gloo); rank 0 alone logs, checkpoints and evaluates
+        self.distributed = utils.resolve_distributed(cfg)
+        if self.distributed:
+            self.device = dist_utils.init_distributed(device=self.device)
+        self.is_main = dist_utils.is_main_process()
         self.tasks = utils.resolve_tasks(cfg)
-        self.dataset = utils.make_dataset(cfg, self.tasks)
+        with dist_utils.main_process_first():  # rank 0 collects / imports the demos first
+            self.dataset = utils.make_dataset(cfg, self.tasks)
         self.actor, self.spec = utils.make_actor(cfg, self.dataset, self.device)
+        dist_utils.broadcast_parameters(self.actor)  # same seed already; made explicit as DDP does
         self.rb = utils.make_replay_buffer(cfg, self.dataset, self.spec)
         self.loss = utils.make_loss(cfg, self.actor)
         self.optim, self.sched = utils.make_optimizer(cfg, self.actor)
         self.ema = make_ema(self.actor, float(cfg.train.ema_decay))
         self.ckpt = CheckpointManager(self.out_dir / "checkpoints", keep=int(cfg.train.keep_checkpoints))
-        self.logger = utils.make_logger(cfg)
+        self.logger = utils.make_logger(cfg) if self.is_main else None
         self.step = 0
         self.history: list[dict] = []
         self.update = self._update
@@ -73,6 +86,7 @@ class Trainer:
             self.update = torch.compile(self._update)
         if cfg.resume:
             self._resume()
+            dist_utils.assert_same_on_all_ranks(self.step, "resumed step")
 
     # ------------------------------------------------------------------ state
     def state(self) -> dict:
@@ -111,11 +125,25 @@ class Trainer:
     def _update(self, batch):
         cfg = self.cfg
         amp = bool(cfg.train.amp) and self.device.type == "cuda"
-        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=amp):
+        # DDP: the loss's t / z draws are the global batch's draws, sliced for this rank
+        noise = (dist_utils.shard_random(self.loss.generator) if self.distributed
+                 else contextlib.nullcontext())
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=amp), noise:
             losses = self.loss(batch)
             total = losses["loss_flow_matching"] + losses["loss_uncertainty"]
+        if self.distributed:
+            # the losses are means over this rank's valid (non-padded) chunk entries: reweight so
+            # that the rank-averaged gradient is the gradient of the global-batch mean
+            pad = batch.get(self.loss.tensor_keys.action_is_pad, None)
+            n_valid = (~pad).sum() if pad is not None else batch.numel() * self.actor.config.chunk
+            total = total * dist_utils.shard_loss_weight(n_valid).to(total.device)
         self.optim.zero_grad(set_to_none=True)
         total.backward()
+        if self.distributed:
+            # gradient all-reduce by hand, not DistributedDataParallel: the loss calls the actor
+            # through actor.encode / actor.velocity (TensorDictModule submodules), never through
+            # forward(), where DDP arms its reducer (see sureflow_rl/training/distributed.py)
+            dist_utils.all_reduce_gradients(self.actor.parameters())
         grad_norm = torch.nn.utils.clip_grad_norm_(
             self.actor.parameters(), float(cfg.optim.grad_clip) if cfg.optim.grad_clip else float("inf")
         )
@@ -127,7 +155,7 @@ class Trainer:
         total_steps = int(cfg.train.steps)
         self.actor.train()
         bar = tqdm(range(self.step, total_steps), initial=self.step, total=total_steps, desc="train",
-                   dynamic_ncols=True)
+                   dynamic_ncols=True, disable=not self.is_main)
         t_log, n_log = time.perf_counter(), 0
         for _ in bar:
             batch = self.rb.sample().to(self.device)
@@ -135,7 +163,7 @@ class Trainer:
             self.sched.step()
             self.ema.update_parameters(self.actor)
             self.step += 1
-            n_log += batch.shape[0]
+            n_log += batch.shape[0] * dist_utils.world_size()  # global samples; losses: rank 0's
             if self.step % int(cfg.train.log_every) == 0 or self.step == total_steps:
                 dt = time.perf_counter() - t_log
                 row = {k: float(v) for k, v in losses.items()}
@@ -149,14 +177,16 @@ class Trainer:
                 bar.set_postfix(fm=f"{row['loss_flow_matching']:.3f}", s_max=f"{row['logvar_max']:.2f}",
                                 sps=f"{row['samples_per_s']:.0f}")
                 t_log, n_log = time.perf_counter(), 0
-            if cfg.train.ckpt_every and self.step % int(cfg.train.ckpt_every) == 0:
+            if self.is_main and cfg.train.ckpt_every and self.step % int(cfg.train.ckpt_every) == 0:
                 self.ckpt.save(self.step, self.state())
-            if cfg.train.eval_every and self.step % int(cfg.train.eval_every) == 0 and self.step < total_steps:
+            if (self.is_main and cfg.train.eval_every and self.step % int(cfg.train.eval_every) == 0
+                    and self.step < total_steps):
                 res = utils.evaluate_actor(self.ema.module, cfg, self.tasks, episodes=min(5, cfg.eval.episodes_per_task))
                 if self.logger is not None:
                     self.logger.log_scalar("eval/success_rate", res.success_rate, step=self.step)
                 self.actor.train()
-        if not self.ckpt.checkpoints() or not self.ckpt.checkpoints()[-1].name.endswith(f"{self.step:09d}.pt"):
+        if self.is_main and (not self.ckpt.checkpoints()
+                             or not self.ckpt.checkpoints()[-1].name.endswith(f"{self.step:09d}.pt")):
             self.ckpt.save(self.step, self.state())
 
     # ------------------------------------------------------------------ evaluation
@@ -250,11 +280,15 @@ def main(cfg: DictConfig) -> None:
     t_train = time.perf_counter()
     trainer.train()
     train_time = time.perf_counter() - t_train
+    if not trainer.is_main:  # DDP: rank 0 evaluates and writes the results
+        dist_utils.cleanup()
+        return
     results = trainer.evaluate(train_time)
     results["wall_time_s"] = time.perf_counter() - t_start
     write_outputs(trainer.out_dir, results, trainer.history)
     print(format_table(results))
     print(f"wall time {results['wall_time_s']:.0f} s (training {train_time:.0f} s); results in {trainer.out_dir}")
+    dist_utils.cleanup()
 
 
 if __name__ == "__main__":

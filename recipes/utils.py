@@ -75,7 +75,8 @@ def resolve_tasks(cfg: DictConfig) -> list[str]:
 
 def env_kwargs(cfg: DictConfig) -> dict[str, Any]:
     kwargs = _container(cfg.env.get("kwargs"))
-    kwargs.setdefault("pixels", not cfg.state_only)
+    if cfg.env.simulator != "libero":  # LIBERO always renders both cameras
+        kwargs.setdefault("pixels", not cfg.state_only)
     if not cfg.state_only:
         kwargs.setdefault("image_size", int(cfg.env.image_size))
     return kwargs
@@ -195,7 +196,7 @@ def make_actor(cfg: DictConfig, dataset: DemonstrationDataset, device: torch.dev
 
 def make_replay_buffer(cfg: DictConfig, dataset: DemonstrationDataset, spec: Mapping[str, Any]):
     keys = [tuple(k) for k in spec["image_keys"].values()] + [tuple(spec["state_key"])]
-    return make_demo_replay_buffer(
+    rb = make_demo_replay_buffer(
         dataset,
         batch_size=int(cfg.train.batch_size),
         chunk=int(spec["config"]["chunk"]),
@@ -203,6 +204,11 @@ def make_replay_buffer(cfg: DictConfig, dataset: DemonstrationDataset, spec: Map
         observation_keys=keys,
         in_memory=bool(cfg.dataset.in_memory),
     )
+    # DDP (a no-op in a single process): train.batch_size is the per-rank batch; every rank draws
+    # the global batch of world_size * batch_size with the same seeded generator and keeps its slice
+    from sureflow_rl.training.distributed import shard_replay_buffer
+
+    return shard_replay_buffer(rb)
 
 
 def make_loss(cfg: DictConfig, actor: SUREFlowActor):
@@ -307,6 +313,32 @@ def evaluate_actor(
         actor.refine_steps = saved
     result.refinement = actor.refinement_summary()
     return result
+
+
+def resolve_distributed(cfg: DictConfig) -> bool:
+    """``train.distributed``: ``auto`` (DDP under torchrun with WORLD_SIZE > 1), true or false."""
+    from sureflow_rl.training.distributed import launched_with_torchrun
+
+    value = cfg.train.get("distributed", "auto")
+    under_torchrun = launched_with_torchrun()
+    if value is None or value == "auto":
+        return under_torchrun
+    if value is True or value == "true":
+        if "RANK" not in os.environ:
+            raise ConfigError(
+                "train.distributed=true but RANK/WORLD_SIZE are not set: launch with "
+                "`torchrun --nproc_per_node=N recipes/train.py ...`."
+            )
+        return True
+    if value is False or value == "false":
+        if under_torchrun:
+            raise ConfigError(
+                f"train.distributed=false under torchrun (WORLD_SIZE={os.environ['WORLD_SIZE']}): "
+                "every rank would train its own copy into the same out_dir; use "
+                "train.distributed=auto."
+            )
+        return False
+    raise ConfigError(f"train.distributed={value!r}; valid: auto, true, false.")
 
 
 def set_threads(cfg: DictConfig) -> None:

@@ -16,6 +16,6 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
   # torch first, pinned: a CPU wheel of 2.13.0 is on local disk; an unpinned torch would pull a
   # multi-GB CUDA build.
   .venv/bin/python -m pip install -q -c constraints.txt torch==2.13.0
-  .venv/bin/python -m pip install -q -c constraints.txt -e ".[sim,language,bench,test]"
+  .venv/bin/python -m pip install -q -c constraints.txt -e ".[sim,language,bench,ray,test]"
   echo "$want" > "$stamp"
 fi

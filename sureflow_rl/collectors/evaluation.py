@@ -356,10 +356,9 @@ def _build_env(
         functools.partial(_make_worker_env, factory, task, k, worker_kwargs, stop_on_success)
         for k in range(num_envs)
     ]
-    if num_envs == 1:
-        env = fns[0]()
-        return env
-    if parallel:
+    # A single copy still runs inside a (in-process) SerialEnv: batched execution is what
+    # chunk-executing policies such as MultiStepActorWrapper need.
+    if parallel and num_envs > 1:
         env = ParallelEnv(
             num_envs, fns, mp_start_method=mp_start_method,
             shutdown_timeout=min(10.0, float(step_timeout)),

@@ -1,0 +1,73 @@
+"""evaluate_on_ray: a local Ray cluster gives the same per-task outcomes as evaluate()."""
+from __future__ import annotations
+
+import pytest
+
+from sureflow_rl.collectors import ray_evaluation
+from sureflow_rl.collectors.evaluation import EvaluationResult, episode_seed, evaluate
+from sureflow_rl.collectors.ray_evaluation import evaluate_on_ray
+
+TASKS = ["reach-v3", "push-v3"]
+KWARGS = {"pixels": False}
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    yield
+    ray.shutdown()
+
+
+def test_ray_matches_local_evaluation(local_ray):
+    pytest.importorskip("metaworld")
+    on_ray = evaluate_on_ray("expert", "metaworld", TASKS, 2, seed=3, num_workers=2, max_steps=150,
+                             env_kwargs=KWARGS)
+    assert isinstance(on_ray, EvaluationResult) and list(on_ray.per_task) == TASKS
+    local = evaluate("expert", "metaworld", TASKS, 2, seed=3, num_envs=1, max_steps=150,
+                     env_kwargs=KWARGS)
+    for j, task in enumerate(TASKS):
+        r, ref = on_ray.per_task[task], local.per_task[task]
+        assert r.seeds == [episode_seed(3, j, i) for i in range(2)] == ref.seeds
+        assert r.successes == ref.successes and r.lengths == ref.lengths
+    assert on_ray.success_rate == local.success_rate > 0  # the expert solves these tasks
+    assert on_ray.group_success_rates() == local.group_success_rates()
+
+
+def test_ray_evaluation_bad_arguments(local_ray):
+    with pytest.raises(ValueError, match="num_workers"):
+        evaluate_on_ray("expert", "metaworld", TASKS, 1, num_workers=0)
+    with pytest.raises(TypeError, match="policy"):
+        evaluate_on_ray(42, "metaworld", TASKS, 1)
+
+
+def test_ray_custom_env_and_policy_factory(local_ray):
+    """ToyVLAEnv (tracking mode) with an oracle for one task and a useless policy for the other."""
+    import torch
+    from tensordict.nn import TensorDictModule
+    from torchrl.envs import StepCounter, TransformedEnv
+    from torchrl.envs.custom import ToyVLAEnv
+
+    def env_factory(task, seed):  # a closure: Ray pickles it by value
+        return TransformedEnv(ToyVLAEnv(action_dim=2, state_dim=4, success_steps=2, seed=seed),
+                              StepCounter(max_steps=8))
+
+    def policy_factory(task, env):
+        if task == "oracle":  # reads the target back from the state
+            fn = lambda s: s[..., 2:4]  # noqa: E731
+        else:  # constant action far from any target (targets lie in [-1, 1])
+            fn = lambda s: torch.full_like(s[..., :2], 5.0)  # noqa: E731
+        return TensorDictModule(fn, in_keys=[("observation", "state")], out_keys=["action"])
+
+    res = evaluate_on_ray(policy_factory, "toy", ["oracle", "constant"], 2, seed=0, num_workers=1,
+                          max_steps=8, env_factory=env_factory)
+    assert res.per_task["oracle"].successes == [True, True]
+    assert res.per_task["oracle"].lengths == [2, 2]  # success_steps=2: on target for 2 steps
+    assert res.per_task["constant"].successes == [False, False]
+    assert res.per_task["constant"].lengths == [8, 8]
+
+
+def test_missing_ray_raises_importerror(monkeypatch):
+    monkeypatch.setattr(ray_evaluation, "_has_ray", False)
+    with pytest.raises(ImportError, match="pip install ray"):
+        evaluate_on_ray("expert", "metaworld", TASKS, 1)
