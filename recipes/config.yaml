@@ -45,7 +45,7 @@ optim:
   grad_clip: 1.0
 
 train:
-  steps: 3000
+  steps: 1500
   batch_size: 64
   ema_decay: 0.995
   log_every: 50
@@ -59,8 +59,8 @@ train:
 
 eval:
   episodes_per_task: 20
-  num_envs: 2
-  parallel: true
+  num_envs: 4           # env copies stepped together; the policy runs batched over them
+  parallel: false       # SerialEnv (in-process): on 2 cores worker processes cost more than they save
   max_steps: ${env.max_episode_steps}
   replan_interval: null # null: execute whole chunks open loop
   compare_refinement: true

@@ -184,7 +184,8 @@ def test_paper_configs_compose():
     mw = _compose("configs/metaworld_dp3", ["env.group=hard"])
     assert utils.resolve_tasks(mw) == list(METAWORLD_GROUPS["hard"])
     assert mw.dataset.demos_per_task == 10 and mw.eval.episodes_per_task == 20
-    assert mw.out_dir == "outputs/metaworld_dp3_hard" and mw.train.steps == 3000  # rest from config.yaml
+    assert mw.out_dir == "outputs/metaworld_dp3_hard" and mw.train.steps == 20000
+    assert mw.train.batch_size == 64  # the rest comes from config.yaml
 
     lib = _compose("configs/libero", ["libero.suite=libero_object"])
     assert lib.env.simulator == "libero" and lib.dataset.source == "hdf5"

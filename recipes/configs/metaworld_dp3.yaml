@@ -23,3 +23,5 @@ dataset:
 eval:
   episodes_per_task: 20
   compare_refinement: true
+train:
+  steps: 20000          # more tasks than the main job (5 tasks, 1500 steps): train longer

@@ -1,0 +1,109 @@
+"""Shared timing helpers for the benchmarks (median of repeats after warm-up, side by side).
+
+Every figure the benchmarks report is a median over ``repeats`` timed calls after ``warmup``
+untimed ones. Comparisons go through :func:`compare_ms`, which *interleaves* the candidates
+(A B C, A B C, ...) so that all of them see the same machine load; the ratio it reports is the
+median of the per-round ratios, which is much more stable on a shared machine than the ratio of
+two medians taken at different moments.
+"""
+from __future__ import annotations
+
+import os
+import platform
+import statistics
+import time
+from collections.abc import Callable, Mapping
+
+import torch
+
+__all__ = ["time_ms", "compare_ms", "machine_info", "is_noisy"]
+
+
+def _sync() -> None:
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        torch.cuda.synchronize()
+
+
+def time_ms(fn: Callable[[], object], warmup: int = 1, repeats: int = 5) -> float:
+    """Median wall time of ``fn()`` in milliseconds over ``repeats`` calls after ``warmup``."""
+    if repeats < 1:
+        raise ValueError(f"repeats must be >= 1, got {repeats}.")
+    for _ in range(warmup):
+        fn()
+    _sync()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        _sync()
+        times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times)
+
+
+def compare_ms(
+    fns: Mapping[str, Callable[[], object]], warmup: int = 1, repeats: int = 5
+) -> tuple[dict[str, float], dict[str, float]]:
+    """Times several callables side by side, interleaved round by round.
+
+    Args:
+        fns: name -> zero-argument callable; the first one is the reference.
+        warmup: untimed rounds.
+        repeats: timed rounds (each round calls every candidate once, in order).
+
+    Returns:
+        ``(medians_ms, ratios)``: per-candidate median milliseconds, and for every candidate
+        but the reference the median over rounds of ``time(candidate) / time(reference)``.
+    """
+    if not fns:
+        raise ValueError("compare_ms needs at least one callable.")
+    names = list(fns)
+    for _ in range(warmup):
+        for name in names:
+            fns[name]()
+    _sync()
+    times: dict[str, list[float]] = {name: [] for name in names}
+    for _ in range(repeats):
+        for name in names:
+            t0 = time.perf_counter()
+            fns[name]()
+            _sync()
+            times[name].append(time.perf_counter() - t0)
+    medians = {name: 1e3 * statistics.median(ts) for name, ts in times.items()}
+    ref = times[names[0]]
+    ratios = {
+        name: statistics.median(t / r for t, r in zip(times[name], ref)) for name in names[1:]
+    }
+    return medians, ratios
+
+
+def is_noisy(load_average: float, cores: int) -> bool:
+    """A run is flagged noisy when the 1-minute load average exceeds the core count."""
+    return load_average > cores
+
+
+def machine_info() -> dict:
+    """Cores, torch version/threads, device name and load average (taken now)."""
+    cores = os.cpu_count() or 1
+    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
+    if torch.cuda.is_available():
+        device = torch.cuda.get_device_name(0)
+    else:
+        device = platform.processor() or platform.machine() or "cpu"
+        try:  # the CPU model name is only in /proc/cpuinfo on Linux
+            with open("/proc/cpuinfo") as f:
+                for line in f:
+                    if line.startswith("model name"):
+                        device = line.split(":", 1)[1].strip()
+                        break
+        except OSError:
+            pass
+    return {
+        "cores": cores,
+        "torch": torch.__version__,
+        "torch_threads": torch.get_num_threads(),
+        "device": device,
+        "cuda": torch.cuda.is_available(),
+        "python": platform.python_version(),
+        "load_average": [float(x) for x in load],
+        "noisy": is_noisy(float(load[0]), cores),
+    }

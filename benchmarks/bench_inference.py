@@ -1,0 +1,317 @@
+"""Benchmark: time to produce one action chunk with the SUREFlow actor (paper preset, CPU).
+
+Measures, for ``SUREFlowConfig.preset("paper")`` in eval mode (70 Euler steps + K=3 URFlow
+refinement; fewer flow steps in ``--quick`` mode, reported as ``flow_steps``):
+
+* ``chunk_ms_b1`` / ``chunk_ms_b16``: one full ``actor(td)`` call at batch 1 / 16, split into
+  ``encode_ms`` (``actor.encode``), ``flow_ms`` (:func:`euler_sample` over ``actor.velocity``)
+  and ``refine_ms`` (:func:`urflow_refine`) (suffix ``_b16`` for batch 16);
+* ``naive_chunk_ms_b1`` vs ``cached_chunk_ms_b1``: the same sampler with the observation
+  encoding recomputed inside every velocity call vs computed once, side by side;
+* ``flow_step_ms`` (one ``actor.velocity`` call through the TensorDict composition) vs
+  ``network_forward_ms`` (one bare ``actor.network(x_t, t, ctx)``) at batch 1, side by side,
+  with two prototypes of a cheaper sampler step (``reused_td``: one TensorDict kept across
+  steps; ``direct``: the velocity field's modules called on plain tensors).
+
+Usage::
+
+    python benchmarks/bench_inference.py [--quick] [--json PATH]
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import inspect
+import json
+import time
+
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+
+from sureflow_rl.modules import LearnedTaskEncoder, SUREFlowActor, SUREFlowConfig
+from sureflow_rl.modules.sampling import euler_sample, urflow_refine
+
+try:
+    from ._timing import compare_ms, time_ms
+except ImportError:  # run as a script from benchmarks/
+    from _timing import compare_ms, time_ms
+
+_P = "_sureflow"
+X_KEY, T_KEY, CTX_KEY = (_P, "x_t"), (_P, "t"), (_P, "context")
+V_KEY, LV_KEY = (_P, "velocity"), (_P, "log_variance")
+INSTRUCTION = "push the puck to the goal"
+
+
+def make_observation(cfg: SUREFlowConfig, batch: int, seed: int = 0) -> TensorDict:
+    """Synthetic observation tensordict (uint8 images, proprio, instruction) for ``cfg``."""
+    g = torch.Generator().manual_seed(seed)
+    size = cfg.image_size
+    data = {
+        ("observation", cam): torch.randint(
+            0, 256, (batch, 3, size, size), dtype=torch.uint8, generator=g
+        )
+        for cam in cfg.cameras
+    }
+    if cfg.use_proprio:
+        data[("observation", "state")] = torch.randn(batch, cfg.state_dim, generator=g)
+    if cfg.use_language:
+        data["language_instruction"] = [INSTRUCTION] * batch
+    return TensorDict(data, batch_size=[batch])
+
+
+def make_actor(cfg: SUREFlowConfig) -> SUREFlowActor:
+    enc = LearnedTaskEncoder([INSTRUCTION], cfg.task_embedding_dim) if cfg.use_language else None
+    return SUREFlowActor(cfg, task_encoder=enc).eval()
+
+
+class ReusedTDVelocity:
+    """Prototype sampler step: one TensorDict (holding the context) reused across steps.
+
+    Saves the per-step ``TensorDict(...)`` construction of ``SUREFlowActor.velocity``; the
+    ``TensorDictSequential`` dispatch is unchanged.
+    """
+
+    def __init__(self, actor: SUREFlowActor) -> None:
+        self.actor = actor
+        self.td: TensorDict | None = None
+        self.context: torch.Tensor | None = None
+
+    def __call__(self, x_t, t, context):
+        batch = x_t.shape[0]
+        if t.ndim == 0:
+            t = t.expand(batch)
+        if self.td is None or context is not self.context:
+            self.td = TensorDict({CTX_KEY: context}, batch_size=[batch], device=x_t.device)
+            self.context = context
+        td = self.td
+        td.set(X_KEY, x_t)
+        td.set(T_KEY, t)
+        td = self.actor.velocity_field(td)
+        return td.get(V_KEY), td.get(LV_KEY, None)
+
+
+def make_direct_velocity(actor: SUREFlowActor):
+    """Prototype sampler step: the velocity field's ``TensorDictModule``s called on tensors.
+
+    Walks ``actor.velocity_field`` once (reading each module's ``in_keys``/``out_keys``) and
+    then calls the wrapped ``nn.Module``s with a dict of tensors: no TensorDict is built and
+    ``TensorDictModule._write_to_tensordict`` (which runs ``TensorDict.from_any`` on every
+    output) is skipped. Returns ``None`` when a stage is not a plain ``TensorDictModule``.
+    """
+    mods = list(actor.velocity_field.module)
+    if not all(type(m) is TensorDictModule for m in mods):
+        return None
+    plan = [(m.module, list(m.in_keys), list(m.out_keys)) for m in mods]
+
+    def velocity(x_t, t, context):
+        if t.ndim == 0:
+            t = t.expand(x_t.shape[0])
+        vals = {X_KEY: x_t, T_KEY: t, CTX_KEY: context}
+        for module, in_keys, out_keys in plan:
+            out = module(*(vals[k] for k in in_keys))
+            if not isinstance(out, tuple):
+                out = (out,)
+            vals.update(zip(out_keys, out))
+        return vals[V_KEY], vals.get(LV_KEY)
+
+    return velocity
+
+
+@contextlib.contextmanager
+def _tensors_skip_from_any():
+    """Prototype of a tensordict fix: ``TensorDict.from_any`` returns plain tensors at once.
+
+    In tensordict 0.14 ``TensorDictModule._write_to_tensordict`` calls ``TensorDict.from_any``
+    on every output; for a ``torch.Tensor`` that falls through every ``isinstance`` check to
+    ``importlib.util.find_spec("pandas")`` (a ``sys.path`` scan when pandas is not installed).
+    """
+    own = TensorDict.__dict__.get("from_any")  # from_any lives on TensorDictBase in 0.14
+    func = inspect.getattr_static(TensorDict, "from_any").__func__
+
+    def from_any(cls, obj, **kwargs):
+        if isinstance(obj, torch.Tensor):
+            return obj
+        return func(cls, obj, **kwargs)
+
+    TensorDict.from_any = classmethod(from_any)
+    try:
+        yield
+    finally:
+        if own is None:
+            del TensorDict.from_any
+        else:
+            TensorDict.from_any = own
+
+
+def _eta(actor: SUREFlowActor) -> float:
+    k = actor.refine_steps
+    return actor.refine_eta if actor.refine_eta is not None else 0.5 / max(k, 1)
+
+
+def _from_any_ms(actor: SUREFlowActor, x: torch.Tensor, repeats: int) -> tuple[int, float]:
+    """Outputs written per velocity call and the time of that many ``TensorDict.from_any``."""
+    n_out = sum(len([k for k in m.out_keys if k != "_"]) for m in actor.velocity_field.module)
+
+    def write():
+        for _ in range(n_out):
+            TensorDict.from_any(x)
+
+    return n_out, time_ms(write, 2, repeats)
+
+
+def run(quick: bool = False, tiny: bool = False) -> dict:
+    """Runs the inference benchmark; returns a JSON-serializable dict.
+
+    Args:
+        quick: fewer repeats and 10 flow steps for the full-chunk figures.
+        tiny: the ``"tiny"`` preset, batch 2 instead of 16 and 2 flow steps (for tests).
+    """
+    torch.manual_seed(0)
+    cfg = SUREFlowConfig.preset("tiny" if tiny else "paper")
+    actor = make_actor(cfg)
+    if tiny:
+        steps, big, (warmup, repeats), step_repeats = 1, 2, (0, 1), 3
+        actor.set_sampling(refine_steps=1)
+    elif quick:
+        steps, big, (warmup, repeats), step_repeats = 10, 16, (1, 3), 20
+    else:
+        steps, big, (warmup, repeats), step_repeats = cfg.flow_steps, 16, (1, 5), 60
+    actor.set_sampling(flow_steps=steps)
+    k, tau, eta = actor.refine_steps, actor.refine_tau, _eta(actor)
+    res: dict = {
+        "preset": "tiny" if tiny else "paper",
+        "flow_steps": steps,
+        "paper_flow_steps": cfg.flow_steps,
+        "refine_steps": k,
+        "batch_large": big,
+        "warmup": warmup,
+        "repeats": repeats,
+        "step_repeats": step_repeats,
+    }
+    t_start = time.perf_counter()
+    with torch.no_grad():
+        for batch, suffix in ((1, "_b1"), (big, "_b16")):
+            td = make_observation(cfg, batch)
+            noise = torch.randn(batch, cfg.chunk, cfg.action_dim)
+            ctx = actor.encode(td)
+            chunk = euler_sample(actor.velocity, noise, ctx, steps)
+            res[f"chunk_ms{suffix}"] = time_ms(lambda: actor(td.clone()), warmup, repeats)
+            split = "" if batch == 1 else suffix
+            res[f"encode_ms{split}"] = time_ms(lambda: actor.encode(td), warmup, repeats)
+            res[f"flow_ms{split}"] = time_ms(
+                lambda: euler_sample(actor.velocity, noise, ctx, steps), warmup, repeats
+            )
+            res[f"refine_ms{split}"] = time_ms(
+                lambda: urflow_refine(actor.velocity, chunk, ctx, k, tau, eta), warmup, repeats
+            )
+
+        # caching the observation encoding vs recomputing it every velocity call (batch 1)
+        td = make_observation(cfg, 1)
+        noise = torch.randn(1, cfg.chunk, cfg.action_dim)
+
+        def cached():
+            c = actor.encode(td)
+            a = euler_sample(actor.velocity, noise, c, steps)
+            return urflow_refine(actor.velocity, a, c, k, tau, eta)
+
+        def naive_velocity(x_t, t, _context):
+            return actor.velocity(x_t, t, actor.encode(td))
+
+        def naive():
+            c = actor.encode(td)  # same call count as `cached` outside the loop
+            a = euler_sample(naive_velocity, noise, c, steps)
+            return urflow_refine(naive_velocity, a, c, k, tau, eta)
+
+        med, ratio = compare_ms({"cached": cached, "naive": naive}, warmup, repeats)
+        res["cached_chunk_ms_b1"] = med["cached"]
+        res["naive_chunk_ms_b1"] = med["naive"]
+        res["naive_over_cached"] = ratio["naive"]
+
+        # one sampler step vs one bare network forward (batch 1), plus two faster prototypes
+        ctx = actor.encode(td)
+        x = torch.randn(1, cfg.chunk, cfg.action_dim)
+        t = torch.full((1,), 0.5)
+        reused = ReusedTDVelocity(actor)
+        direct = make_direct_velocity(actor)
+        fns = {
+            "network": lambda: actor.network(x, t, ctx),
+            "velocity": lambda: actor.velocity(x, t, ctx),
+            "reused_td": lambda: reused(x, t, ctx),
+        }
+        if direct is not None:
+            fns["direct"] = lambda: direct(x, t, ctx)
+            v_ref, s_ref = actor.velocity(x, t, ctx)
+            v_dir, s_dir = direct(x, t, ctx)
+            res["direct_matches"] = bool(torch.equal(v_ref, v_dir) and torch.equal(s_ref, s_dir))
+
+
+        def no_from_any():
+            with _tensors_skip_from_any():
+                return actor.velocity(x, t, ctx)
+
+        fns["no_from_any"] = no_from_any
+        med, ratio = compare_ms(fns, 3, step_repeats)
+        res["flow_step_no_from_any_ms"] = med["no_from_any"]
+        res["no_from_any_over_network"] = ratio["no_from_any"]
+        res["network_forward_ms"] = med["network"]
+        res["flow_step_ms"] = med["velocity"]
+        res["flow_step_over_network"] = ratio["velocity"]
+        res["flow_step_overhead_ms"] = med["velocity"] - med["network"]
+        res["flow_step_reused_td_ms"] = med["reused_td"]
+        res["reused_td_over_network"] = ratio["reused_td"]
+        if direct is not None:
+            res["flow_step_direct_ms"] = med["direct"]
+            res["direct_over_network"] = ratio["direct"]
+        # where the overhead goes: building the TensorDict, TensorDict.from_any on every
+        # output (tensordict 0.14 runs importlib.util.find_spec("pandas") there), the rest is
+        # the TensorDictSequential / TensorDictModule dispatch
+        n_out, from_any = _from_any_ms(actor, x, step_repeats)
+        res["td_outputs_per_step"] = n_out
+        res["from_any_ms_per_step"] = from_any
+        res["td_build_ms_per_step"] = time_ms(
+            lambda: TensorDict({X_KEY: x, T_KEY: t, CTX_KEY: ctx}, batch_size=[1]), 2, step_repeats
+        )
+    res["seconds"] = time.perf_counter() - t_start
+    return res
+
+
+def print_table(res: dict) -> None:
+    """Prints the inference figures."""
+    b, preset_steps = res["batch_large"], res["paper_flow_steps"]
+    print(
+        f"inference ({res['preset']} preset, {res['flow_steps']} flow steps"
+        f"{'' if res['flow_steps'] == res['paper_flow_steps'] else ' [preset: %d]' % preset_steps}"
+        f" + K={res['refine_steps']})"
+    )
+    print(f"  chunk b1 {res['chunk_ms_b1']:9.1f} ms = encode {res['encode_ms']:.1f} + flow "
+          f"{res['flow_ms']:.1f} + refine {res['refine_ms']:.1f}")
+    print(f"  chunk b{b} {res['chunk_ms_b16']:8.1f} ms = encode {res['encode_ms_b16']:.1f} + flow "
+          f"{res['flow_ms_b16']:.1f} + refine {res['refine_ms_b16']:.1f}")
+    print(f"  naive (encode every step) b1 {res['naive_chunk_ms_b1']:.1f} ms vs cached "
+          f"{res['cached_chunk_ms_b1']:.1f} ms: x{res['naive_over_cached']:.2f}")
+    line = (f"  flow step {res['flow_step_ms']:.2f} ms vs network "
+            f"{res['network_forward_ms']:.2f} ms:"
+            f" x{res['flow_step_over_network']:.3f} (target <= 1.3); reused TD "
+            f"x{res['reused_td_over_network']:.3f}")
+    if "direct_over_network" in res:
+        line += f", direct x{res['direct_over_network']:.3f}"
+    line += f", from_any skipped x{res['no_from_any_over_network']:.3f}"
+    print(line)
+    print(f"  step overhead {res['flow_step_overhead_ms']:.3f} ms: TensorDict build "
+          f"{res['td_build_ms_per_step']:.3f} ms, TensorDict.from_any on "
+          f"{res['td_outputs_per_step']} "
+          f"outputs {res['from_any_ms_per_step']:.3f} ms, rest = TensorDictSequential dispatch")
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--tiny", action="store_true", help="tiny preset (smoke test)")
+    parser.add_argument("--json", type=str, default=None)
+    args = parser.parse_args()
+    out = run(quick=args.quick, tiny=args.tiny)
+    print_table(out)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=2)

@@ -1,0 +1,166 @@
+"""Runs every SUREFlow benchmark, prints one table and writes one JSON file.
+
+Sections (see ``docs/benchmarks.md`` for what each figure means):
+
+* ``scan``, ``backbone``: :mod:`bench_scan` (selective scan implementations, Mamba vs Transformer);
+* ``inference``: :mod:`bench_inference` (paper-preset action chunk latency, encode / flow /
+  refine split, cached vs naive encoding, sampler-step overhead);
+* ``train``: :mod:`bench_train` (training-step samples/s, paper and CPU presets);
+* ``env``: :mod:`bench_env` (Meta-World steps/s, single / Serial / Parallel, policy in the loop);
+* ``machine``: cores, torch version and threads, device, load average (``noisy`` when the
+  1-minute load average exceeds the core count).
+
+Every figure is a median over repeats after warm-up; comparisons are measured side by side in
+the same run and reported as ratios.
+
+Usage::
+
+    python benchmarks/run.py [--quick] [--json PATH] [--sections inference train] [--threads N]
+"""
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+_HERE = Path(__file__).resolve().parent
+if str(_HERE) not in sys.path:  # the bench_* modules and _timing live next to this file
+    sys.path.insert(0, str(_HERE))
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import torch  # noqa: E402
+
+from _timing import machine_info  # noqa: E402
+
+_has_metaworld = importlib.util.find_spec("metaworld") is not None
+SECTIONS = ("scan", "inference", "train", "env")
+
+
+def run_all(
+    quick: bool = False, sections=SECTIONS, tiny: bool = False, env_parallel: bool = True
+) -> dict:
+    """Runs the selected sections; returns the JSON-serializable results.
+
+    Args:
+        quick: the ``--quick`` sizes of every section.
+        sections: any of ``"scan"`` (gives both ``scan`` and ``backbone``), ``"inference"``,
+            ``"train"``, ``"env"``.
+        tiny: tiny sizes for the inference/train/env sections (for tests; ``scan`` has none).
+        env_parallel: include ``ParallelEnv(2)`` in the ``env`` section.
+    """
+    unknown = sorted(set(sections) - set(SECTIONS))
+    if unknown:
+        raise ValueError(f"Unknown benchmark sections {unknown}; valid: {list(SECTIONS)}.")
+    results: dict = {"machine": machine_info(), "quick": quick, "tiny": tiny, "seconds": {}}
+    t_all = time.perf_counter()
+    for name in SECTIONS:
+        if name not in sections:
+            continue
+        print(f"[benchmarks] {name} ...", file=sys.stderr, flush=True)  # progress (entry point)
+        t0 = time.perf_counter()
+        if name == "scan":
+            import bench_scan
+
+            raw = bench_scan.run(quick)
+            results["scan"] = raw["scan"]
+            results["backbone"] = raw["backbone"]
+            results["scan_config"] = raw.get("config", {})
+            if "note" in raw:
+                results["scan_note"] = raw["note"]
+        elif name == "inference":
+            import bench_inference
+
+            results["inference"] = bench_inference.run(quick, tiny=tiny)
+        elif name == "train":
+            import bench_train
+
+            results["train"] = bench_train.run(quick, tiny=tiny)
+        elif name == "env":
+            if not _has_metaworld:
+                results["env"] = {
+                    "skipped": "metaworld not installed (pip install sureflow_rl[sim])"
+                }
+            else:
+                import bench_env
+
+                results["env"] = bench_env.run(quick, tiny=tiny, parallel=env_parallel)
+        results["seconds"][name] = time.perf_counter() - t0
+    results["seconds"]["total"] = time.perf_counter() - t_all
+    results["machine"]["load_average_end"] = [float(x) for x in os.getloadavg()]
+    return results
+
+
+def print_table(res: dict) -> None:
+    """Prints every section present in ``res``."""
+    m = res["machine"]
+    load = m["load_average"]
+    flag = "  ** NOISY: load average > cores **" if m["noisy"] else ""
+    print(
+        f"machine: {m['device']}, {m['cores']} cores, torch {m['torch']} "
+        f"({m['torch_threads']} threads), load average {load[0]:.2f}/{load[1]:.2f}/{load[2]:.2f} "
+        f"at start, {m.get('load_average_end', [float('nan')])[0]:.2f} at end{flag}"
+    )
+    print(f"mode: {'quick' if res['quick'] else 'full'}{' (tiny)' if res.get('tiny') else ''}; "
+          f"seconds: " + ", ".join(f"{k} {v:.0f}" for k, v in res["seconds"].items()))
+    if "scan" in res:
+        print("scan (Mamba mixer fwd+bwd, d256 N64 batch 64)")
+        for r in res["scan"]:
+            line = (f"  L={r['L']:<3} ours {r['ours_ms']:8.1f} ms  loop {r['loop_ms']:8.1f} ms "
+                    f"(x{r['loop_over_ours']:.2f})")
+            if "mambapy_ms" in r:
+                line += f"  mambapy {r['mambapy_ms']:8.1f} ms (x{r['mambapy_over_ours']:.2f})"
+            print(line)
+        bb = res["backbone"]
+        print(
+            f"backbone train step [{bb['batch']}, {bb['L']}, 256] x{bb['n_layer']}: mamba "
+            f"{bb['mamba_ms']:.1f} ms vs transformer {bb['transformer_ms']:.1f} ms "
+            f"(x{bb['mamba_over_transformer']:.2f}); B=1 inference mamba "
+            f"{bb['mamba_b1_infer_ms']:.2f} ms, transformer {bb['transformer_b1_infer_ms']:.2f} ms"
+        )
+    if "inference" in res:
+        import bench_inference
+
+        bench_inference.print_table(res["inference"])
+    if "train" in res:
+        import bench_train
+
+        bench_train.print_table(res["train"])
+    if "env" in res:
+        if "skipped" in res["env"]:
+            print(f"env: skipped: {res['env']['skipped']}")
+        else:
+            import bench_env
+
+            bench_env.print_table(res["env"])
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--quick", action="store_true", help="small sizes (< 3 min on 2 idle cores)"
+    )
+    parser.add_argument("--json", type=str, default="benchmark_results.json",
+                        help="write the results here (default: ./benchmark_results.json)")
+    parser.add_argument("--sections", nargs="+", default=list(SECTIONS), choices=SECTIONS)
+    parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
+    parser.add_argument("--tiny", action="store_true", help="tiny sizes (smoke test)")
+    args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    res = run_all(quick=args.quick, sections=args.sections, tiny=args.tiny)
+    print_table(res)
+    if args.json:
+        path = Path(args.json)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(res, indent=2))
+        print(f"wrote {path}")
+    return res
+
+
+if __name__ == "__main__":
+    main()
