@@ -224,8 +224,5 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    try:
-        main()
-    except utils.ConfigError as err:
-        print(f"config error: {err}", file=sys.stderr)
-        sys.exit(2)
+    # A utils.ConfigError is reported by hydra as one "Error executing job" message (exit code 1).
+    main()

@@ -20,12 +20,13 @@ import pytest
 import torch
 import torch.distributed as dist
 from hydra import compose, initialize_config_dir
-from tensordict import TensorDict
 
-from sureflow_rl.data import DemonstrationWriter
 from sureflow_rl.training import distributed as dist_utils
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+from _synthetic import write_synthetic_dataset  # noqa: E402
+
 RECIPES = ROOT / "recipes"
 
 pytestmark = pytest.mark.skipif(
@@ -38,23 +39,8 @@ BATCH = 3  # per rank
 STEPS = 2
 
 
-def _write_dataset(path: Path, steps: int = 15, episodes: int = 2) -> Path:
-    g = torch.Generator().manual_seed(0)
-    tasks = ["reach-v3", "push-v3"]
-    with DemonstrationWriter(path, {"simulator": "metaworld", "tasks": tasks, "instructions": {
-            "reach-v3": "reach the goal", "push-v3": "push the puck"}}) as w:
-        for task in tasks:
-            for _ in range(episodes):
-                ep = TensorDict({
-                    "observation": {
-                        "image": torch.randint(0, 256, (steps, 3, 32, 32), dtype=torch.uint8, generator=g),
-                        "wrist_image": torch.randint(0, 256, (steps, 3, 32, 32), dtype=torch.uint8, generator=g),
-                        "state": torch.randn(steps, 4, generator=g),
-                    },
-                    "action": torch.rand(steps, 4, generator=g) * 2 - 1,
-                }, batch_size=[steps])
-                w.add_episode(ep, task=task)
-    return path
+def _write_dataset(path: Path) -> Path:
+    return write_synthetic_dataset(path, episodes=2)
 
 
 def _cfg(tmp: Path, out: str, batch: int):
