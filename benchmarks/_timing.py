@@ -107,3 +107,20 @@ def machine_info() -> dict:
         "load_average": [float(x) for x in load],
         "noisy": is_noisy(float(load[0]), cores),
     }
+
+
+def section_main(doc: str, run: Callable[..., dict], print_table: Callable[[dict], None]) -> None:
+    """Command line of a benchmark section module: ``--quick``, ``--tiny``, ``--json PATH``."""
+    import argparse
+    import json
+
+    parser = argparse.ArgumentParser(description=doc.splitlines()[0])
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--tiny", action="store_true", help="tiny preset (smoke test)")
+    parser.add_argument("--json", type=str, default=None)
+    args = parser.parse_args()
+    out = run(quick=args.quick, tiny=args.tiny)
+    print_table(out)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=2)

@@ -19,10 +19,8 @@ Usage::
 """
 from __future__ import annotations
 
-import argparse
 import contextlib
 import inspect
-import json
 import time
 
 import torch
@@ -33,9 +31,9 @@ from sureflow_rl.modules import LearnedTaskEncoder, SUREFlowActor, SUREFlowConfi
 from sureflow_rl.modules.sampling import euler_sample, urflow_refine
 
 try:
-    from ._timing import compare_ms, time_ms
+    from ._timing import compare_ms, section_main, time_ms
 except ImportError:  # run as a script from benchmarks/
-    from _timing import compare_ms, time_ms
+    from _timing import compare_ms, section_main, time_ms
 
 _P = "_sureflow"
 X_KEY, T_KEY, CTX_KEY = (_P, "x_t"), (_P, "t"), (_P, "context")
@@ -305,13 +303,4 @@ def print_table(res: dict) -> None:
 
 
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--tiny", action="store_true", help="tiny preset (smoke test)")
-    parser.add_argument("--json", type=str, default=None)
-    args = parser.parse_args()
-    out = run(quick=args.quick, tiny=args.tiny)
-    print_table(out)
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=2)
+    section_main(__doc__, run, print_table)

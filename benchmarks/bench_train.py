@@ -16,8 +16,6 @@ Usage::
 """
 from __future__ import annotations
 
-import argparse
-import json
 import statistics
 import time
 
@@ -28,9 +26,9 @@ from sureflow_rl.modules import LearnedTaskEncoder, SUREFlowActor, SUREFlowConfi
 from sureflow_rl.objectives import URFlowLoss
 
 try:
-    from ._timing import time_ms
+    from ._timing import section_main, time_ms
 except ImportError:  # run as a script from benchmarks/
-    from _timing import time_ms
+    from _timing import section_main, time_ms
 
 _TASKS = ["a", "b"]
 
@@ -141,13 +139,4 @@ def print_table(res: dict) -> None:
 
 
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--tiny", action="store_true", help="tiny preset (smoke test)")
-    parser.add_argument("--json", type=str, default=None)
-    args = parser.parse_args()
-    out = run(quick=args.quick, tiny=args.tiny)
-    print_table(out)
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=2)
+    section_main(__doc__, run, print_table)
