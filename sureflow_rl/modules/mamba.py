@@ -9,7 +9,8 @@ Written by hand because ``mamba_ssm`` only installs with CUDA (its modules impor
 import time), while SUREFlow trains and runs on CPU as well; on CUDA with ``mamba_ssm`` installed the
 scan dispatches to its kernel (see :mod:`sureflow_rl.modules.selective_scan`). The non-fused path of
 ``mamba_ssm`` is reproduced (``nn.LayerNorm``/``nn.RMSNorm`` instead of the Triton fused add+norm,
-``nn.Conv1d`` instead of ``causal_conv1d``), which is numerically the same model.
+and :func:`~sureflow_rl.modules.causal_conv1d.causal_conv1d_fn`, which uses ``causal_conv1d`` on CUDA
+and a fused kernel on CPU), which is numerically the same model.
 """
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from sureflow_rl.modules.causal_conv1d import causal_conv1d_fn
 from sureflow_rl.modules.selective_scan import selective_scan_fn
 
 __all__ = ["Mamba", "GatedMLP", "Block", "MambaBackbone"]
@@ -150,7 +152,10 @@ class Mamba(nn.Module):
         xz = self.in_proj(hidden_states).transpose(1, 2)  # (B, 2*d_inner, L)
         A = -torch.exp(self.A_log.float())  # (d_inner, d_state)
         x, z = xz.chunk(2, dim=1)
-        x = self.act(self.conv1d(x)[..., :seqlen])  # (B, d_inner, L)
+        # depthwise causal conv + SiLU (fused kernel on CPU / causal_conv1d on CUDA)
+        x = causal_conv1d_fn(
+            x, self.conv1d.weight.squeeze(1), self.conv1d.bias, activation="silu"
+        )  # (B, d_inner, L)
         x_dbl = self.x_proj(x.transpose(1, 2))  # (B, L, dt_rank + 2 N)
         dt, B, C = torch.split(x_dbl, [self.dt_rank, self.d_state, self.d_state], dim=-1)
         dt = F.linear(dt, self.dt_proj.weight).transpose(1, 2)  # (B, d_inner, L), bias in scan

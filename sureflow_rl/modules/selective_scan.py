@@ -1,7 +1,11 @@
 """Mamba-1 selective scan (S6) with mamba_ssm's ``selective_scan_fn`` interface.
 
 On CUDA, when ``mamba_ssm`` is installed, :func:`selective_scan_fn` dispatches to its fused kernel.
-Everywhere else it runs :class:`SelectiveScanCPU`, a pure-PyTorch ``torch.autograd.Function``.
+On the CPU it runs :class:`SelectiveScanFused`, a fused C++ kernel with its own backward
+(``sureflow_rl/csrc/selective_scan_cpu.cpp``, built on first use, see
+:mod:`sureflow_rl.modules._cpu_ext`). Where that cannot be built (no C++ compiler), or on other
+devices, or with ``SUREFLOW_SCAN_BACKEND=torch``, it runs :class:`SelectiveScanCPU`, a
+pure-PyTorch ``torch.autograd.Function`` (the reference the fused kernel is tested against).
 
 Why hand-written: no well-kept CPU library provides a fused Mamba-1 scan with a backward.
 ``mamba_ssm`` / ``causal_conv1d`` are CUDA-only; ``mambapy.pscan`` materializes several
@@ -30,10 +34,15 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from . import _cpu_ext
+
 __all__ = [
     "selective_scan_fn",
     "selective_scan_cpu",
+    "selective_scan_fused",
+    "fused_scan_available",
     "SelectiveScanCPU",
+    "SelectiveScanFused",
     "set_scan_workspace_limit",
 ]
 
@@ -319,6 +328,194 @@ class SelectiveScanCPU(torch.autograd.Function):
         )
 
 
+def _to_bgln(X: Tensor, groups: int, dtype: torch.dtype) -> Tensor:
+    """[B, N, L] or [B, G', N, L] -> contiguous [B, G, L, N] (G' broadcast to ``groups``)."""
+    if X.dim() == 3:
+        X = X.unsqueeze(1)
+    if X.shape[1] != groups:
+        X = X.repeat_interleave(groups // X.shape[1], dim=1)
+    return X.to(dtype).transpose(2, 3).contiguous()
+
+
+def _from_bgln(dX: Tensor, X: Tensor) -> Tensor:
+    """Gradient [B, G, L, N] back to the layout/groups of the input ``X``."""
+    batch, G, seqlen, dstate = dX.shape
+    dX = dX.transpose(2, 3)  # [B, G, N, L]
+    if X.dim() == 3:
+        dX = dX.sum(1)
+    elif X.shape[1] != G:
+        dX = dX.reshape(batch, X.shape[1], G // X.shape[1], dstate, seqlen).sum(2)
+    return dX.to(X.dtype)
+
+
+def _ptr(t: Tensor | None) -> int | None:
+    return None if t is None else t.data_ptr()
+
+
+def _strides(t: Tensor | None) -> _cpu_ext.Strides:
+    return _cpu_ext.Strides(0, 0, 0) if t is None else _cpu_ext.Strides(*t.stride())
+
+
+def _dense(t: Tensor, dtype: torch.dtype) -> Tensor:
+    """``t`` in ``dtype``, copied only if needed: the kernel takes any strides, but no overlap."""
+    t = t.to(dtype)
+    # a permutation of a contiguous layout is fine; broadcast (stride 0) or sliced views are not
+    dims = sorted((st, sz) for st, sz in zip(t.stride(), t.shape) if sz != 1)
+    expected = 1
+    for st, sz in dims:
+        if st != expected:
+            return t.contiguous()
+        expected *= sz
+    return t
+
+
+def _empty_bld(batch: int, dim: int, seqlen: int, dtype: torch.dtype) -> Tensor:
+    """A [B, D, L] tensor stored as [B, L, D] (the layout ``out_proj`` reads without a copy)."""
+    return torch.empty(batch, seqlen, dim, dtype=dtype).transpose(1, 2)
+
+
+# below this many state updates (B * D * L * N) one thread is faster than starting more
+_FUSED_PARALLEL_MIN_WORK = 1 << 18
+
+
+def _scan_args(u, dt, A_t, Bm, Cm, D, z, groups) -> _cpu_ext.ScanArgs:
+    batch, dim, seqlen = u.shape
+    dstate = A_t.shape[0]
+    work = batch * dim * seqlen * dstate
+    nthreads = torch.get_num_threads() if work >= _FUSED_PARALLEL_MIN_WORK else 1
+    return _cpu_ext.ScanArgs(
+        batch=batch, dim=dim, seqlen=seqlen, dstate=dstate, groups=groups, nthreads=nthreads,
+        u=_ptr(u), su=_strides(u), dt=_ptr(dt), sdt=_strides(dt), z=_ptr(z), sz=_strides(z),
+        A_t=_ptr(A_t), Bm=_ptr(Bm), Cm=_ptr(Cm), Dv=_ptr(D),
+    )
+
+
+class SelectiveScanFused(torch.autograd.Function):
+    """Selective scan through the fused C++ kernel (forward and backward), CPU tensors only.
+
+    ``dt = softplus(delta + delta_bias)`` and its backward stay in PyTorch (vectorized there,
+    and torch's exact softplus semantics); the recurrence, ``D`` and the ``silu(z)`` gate run in
+    the kernel. Nothing of size [B, L, D, N] is stored: the backward recomputes the states of a
+    block of channels at a time, so saved memory is that of the inputs. Computes in float64 for
+    float64 inputs, in float32 otherwise (like the PyTorch scan).
+    """
+
+    @staticmethod
+    def forward(ctx, u, delta, A, B, C, D, z, delta_bias, delta_softplus, groups):
+        lib = _cpu_ext.load_fused_scan()
+        cdtype = torch.float64 if u.dtype == torch.float64 else torch.float32
+        batch, dim, seqlen = u.shape
+        u_ = _dense(u, cdtype)
+        x = delta.to(cdtype)
+        if delta_bias is not None:
+            x = x + delta_bias.to(cdtype)[:, None]
+        dt = _dense(F.softplus(x) if delta_softplus else x, cdtype)
+        A_t = A.to(cdtype).t().contiguous()  # [N, D]: lane loads over channels
+        B_ = _to_bgln(B, groups, cdtype)  # [B, G, L, N]
+        C_ = _to_bgln(C, groups, cdtype)
+        D_ = None if D is None else D.to(cdtype).contiguous()
+        z_ = None if z is None else _dense(z, cdtype)
+        out = _empty_bld(batch, dim, seqlen, cdtype)
+        last = torch.empty(batch, dim, A.shape[1], dtype=cdtype)
+        needs_grad = any(ctx.needs_input_grad[:8])
+        # y before the z gate, for dz in the backward
+        y_pre = _empty_bld(batch, dim, seqlen, cdtype) if needs_grad and z is not None else None
+        args = _scan_args(u_, dt, A_t, B_, C_, D_, z_, groups)
+        args.out, args.so, args.last_state = out.data_ptr(), _strides(out), last.data_ptr()
+        args.y_pre, args.syp = _ptr(y_pre), _strides(y_pre)
+        lib.sureflow_scan_fwd(args, int(cdtype == torch.float64))
+        ctx.set_materialize_grads(False)
+        if needs_grad:
+            # x (pre-softplus) only when the softplus backward needs it
+            ctx.save_for_backward(u_, dt, A_t, B_, C_, D_, z_, y_pre,
+                                  x if delta_softplus else None, delta, A, B, C, D, z, delta_bias)
+            ctx.groups = groups
+            ctx.u_dtype = u.dtype
+        return out.to(u.dtype), last
+
+    @staticmethod
+    def backward(ctx, dout, dlast):
+        (u_, dt, A_t, B_, C_, D_, z_, y_pre, x, delta, A, B, C, D, z,
+         delta_bias) = ctx.saved_tensors
+        lib = _cpu_ext.load_fused_scan()
+        cdtype = u_.dtype
+        batch, dim, seqlen = u_.shape
+        dout = torch.zeros_like(u_) if dout is None else _dense(dout, cdtype)
+        dlast = None if dlast is None else dlast.to(cdtype).contiguous()
+        du = _empty_bld(batch, dim, seqlen, cdtype)
+        ddt = _empty_bld(batch, dim, seqlen, cdtype)
+        dz = None if z_ is None else _empty_bld(batch, dim, seqlen, cdtype)
+        dA_t = torch.empty_like(A_t)
+        dB, dC = torch.empty_like(B_), torch.empty_like(C_)
+        dD = None if D_ is None else torch.empty_like(D_)
+        args = _scan_args(u_, dt, A_t, B_, C_, D_, z_, ctx.groups)
+        args.dout, args.sdo, args.dlast = dout.data_ptr(), _strides(dout), _ptr(dlast)
+        args.du, args.sdu, args.ddt, args.sddt = du.data_ptr(), _strides(du), ddt.data_ptr(), \
+            _strides(ddt)
+        args.dz, args.sdz = _ptr(dz), _strides(dz)
+        args.y_pre, args.syp = _ptr(y_pre), _strides(y_pre)
+        args.dA_t, args.dB, args.dC, args.dD = dA_t.data_ptr(), dB.data_ptr(), dC.data_ptr(), \
+            _ptr(dD)
+        lib.sureflow_scan_bwd(args, int(cdtype == torch.float64))
+        # softplus backward with torch's own semantics (threshold 20)
+        ddelta = ddt if x is None else torch.ops.aten.softplus_backward(ddt, x, 1.0, 20.0)
+        return (
+            du.to(ctx.u_dtype),
+            ddelta.to(delta.dtype),
+            dA_t.t().to(A.dtype),
+            _from_bgln(dB, B),
+            _from_bgln(dC, C),
+            None if dD is None else dD.to(D.dtype),
+            None if dz is None else dz.to(z.dtype),
+            None if delta_bias is None else ddelta.sum((0, 2)).to(delta_bias.dtype),
+            None,
+            None,
+        )
+
+
+def _groups(B: Tensor, C: Tensor) -> int:
+    return max(B.shape[1] if B.dim() == 4 else 1, C.shape[1] if C.dim() == 4 else 1)
+
+
+def selective_scan_fused(
+    u: Tensor,
+    delta: Tensor,
+    A: Tensor,
+    B: Tensor,
+    C: Tensor,
+    D: Tensor | None = None,
+    z: Tensor | None = None,
+    delta_bias: Tensor | None = None,
+    delta_softplus: bool = False,
+    return_last_state: bool = False,
+):
+    """Fused C++ selective scan (CPU tensors), same semantics as :func:`selective_scan_fn`.
+
+    Raises:
+        ValueError: tensors not on the CPU, or bad shapes.
+        sureflow_rl.modules._cpu_ext.FusedScanUnavailable: the kernel cannot be built here.
+    """
+    _check_shapes(u, delta, A, B, C, D, z, delta_bias)
+    tensors = {"u": u, "delta": delta, "A": A, "B": B, "C": C, "D": D, "z": z,
+               "delta_bias": delta_bias}
+    not_cpu = [k for k, t in tensors.items() if t is not None and t.device.type != "cpu"]
+    if not_cpu:
+        raise ValueError(f"the fused CPU scan needs CPU tensors; {not_cpu} are not on the CPU")
+    out, last_state = SelectiveScanFused.apply(
+        u, delta, A, B, C, D, z, delta_bias, bool(delta_softplus), _groups(B, C)
+    )
+    return (out, last_state) if return_last_state else out
+
+
+def fused_scan_available() -> bool:
+    """Whether CPU scans run the fused kernel (builds it on the first call).
+
+    ``False`` when ``SUREFLOW_SCAN_BACKEND=torch``, or (with ``auto``) when the kernel cannot be
+    built; the reason is logged once as a warning. With ``fused`` a failed build raises.
+    """
+    return _cpu_ext.fused_kernels_available()
+
+
 def selective_scan_cpu(
     u: Tensor,
     delta: Tensor,
@@ -331,11 +528,13 @@ def selective_scan_cpu(
     delta_softplus: bool = False,
     return_last_state: bool = False,
 ):
-    """Pure-PyTorch selective scan (any device), same semantics as :func:`selective_scan_fn`."""
+    """Pure-PyTorch selective scan (any device), same semantics as :func:`selective_scan_fn`.
+
+    The reference the fused kernel is tested against, and the path on devices without one.
+    """
     _check_shapes(u, delta, A, B, C, D, z, delta_bias)
-    groups = max(B.shape[1] if B.dim() == 4 else 1, C.shape[1] if C.dim() == 4 else 1)
     out, last_state = SelectiveScanCPU.apply(
-        u, delta, A, B, C, D, z, delta_bias, bool(delta_softplus), groups
+        u, delta, A, B, C, D, z, delta_bias, bool(delta_softplus), _groups(B, C)
     )
     return (out, last_state) if return_last_state else out
 
@@ -383,6 +582,10 @@ def selective_scan_fn(
     """
     if u.is_cuda and _has_mamba_ssm:
         return _mamba_ssm_selective_scan_fn()(
+            u, delta, A, B, C, D, z, delta_bias, delta_softplus, return_last_state
+        )
+    if u.device.type == "cpu" and fused_scan_available():
+        return selective_scan_fused(
             u, delta, A, B, C, D, z, delta_bias, delta_softplus, return_last_state
         )
     return selective_scan_cpu(

@@ -1,0 +1,214 @@
+// Fused depthwise causal conv1d (+ optional SiLU) for the CPU: forward and backward, float32 and
+// float64. The CPU counterpart of the CUDA-only `causal_conv1d` package used by Mamba:
+//   pre[b, d, t] = bias[d] + sum_k w[d, k] * x[b, d, t - (K - 1) + k]   (x = 0 before t = 0)
+//   out = silu(pre) if silu else pre
+//
+// Why hand-written: PyTorch runs this as a grouped nn.Conv1d (oneDNN), whose backward alone cost
+// ~7 ms per Mamba layer at [64, 512, 15] here, plus separate SiLU kernels; the work itself is
+// 4 multiply-adds per element.
+//
+// Layouts: x and dout are [B, D, L] with a channel stride of 1 (any batch / time strides: the
+// in_proj output transposed is such a view); out and dx are written as [B, L, D] contiguous
+// memory; w / dw are [D, K] contiguous, bias / dbias [D]. Inner loops run over channels.
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <vector>
+
+#include "cpu_simd.h"
+
+namespace {
+
+using namespace sureflow_simd;
+
+struct ConvArgs {
+  int64_t batch, dim, seqlen, width, silu, nthreads;
+  const void* x;
+  int64_t sxb, sxl;  // x strides (batch, time); channel stride is 1
+  const void* w;     // [D, K]
+  const void* bias;  // [D] or null
+  void* out;         // [B, L, D]
+  const void* dout;
+  int64_t sdb, sdl;  // dout strides (batch, time); channel stride is 1
+  void* dx;          // [B, L, D]
+  void* dw;          // [D, K]
+  void* dbias;       // [D] or null
+};
+
+template <typename T>
+struct Vec;
+template <>
+struct Vec<float> {
+  using type = v16f;
+};
+template <>
+struct Vec<double> {
+  using type = v8d;
+};
+
+// o[d] = silu(p[d]) (in place when o == p)
+template <typename T>
+inline void silu_row(const T* p, T* o, int64_t D) {
+  using V = typename Vec<T>::type;
+  constexpr int W = lanes<T, V>();
+  int64_t d = 0;
+  for (; d + W <= D; d += W) {
+    const V v = load<V>(p + d);
+    store(o + d, v * sigmoid(v));
+  }
+  for (; d < D; ++d) o[d] = p[d] * sigmoid(p[d]);
+}
+
+// g[d] = dout[d] * silu'(p[d]), silu'(p) = s (1 + p (1 - s)) with s = sigmoid(p) (in place: g == p)
+template <typename T>
+inline void silu_grad_row(const T* p, const T* dout, T* g, int64_t D) {
+  using V = typename Vec<T>::type;
+  constexpr int W = lanes<T, V>();
+  int64_t d = 0;
+  for (; d + W <= D; d += W) {
+    const V v = load<V>(p + d), s = sigmoid(v);
+    store(g + d, load<V>(dout + d) * s * (1.0f + v * (1.0f - s)));
+  }
+  for (; d < D; ++d) {
+    const T s = sigmoid(p[d]);
+    g[d] = dout[d] * s * (T(1) + p[d] * (T(1) - s));
+  }
+}
+
+// pre-activation of one (b, t) row into pre[0 .. D)
+template <typename T>
+inline void conv_row(const T* x_b, int64_t sxl, int64_t t, int64_t D, int64_t K, const T* wT,
+                     const T* bias, T* pre) {
+  if (bias) {
+    std::memcpy(pre, bias, D * sizeof(T));
+  } else {
+    std::fill(pre, pre + D, T(0));
+  }
+  for (int64_t k = 0; k < K; ++k) {
+    const int64_t ts = t - (K - 1) + k;
+    if (ts < 0) continue;
+    const T* xr = x_b + ts * sxl;
+    const T* wk = wT + k * D;
+#pragma omp simd
+    for (int64_t d = 0; d < D; ++d) pre[d] += wk[d] * xr[d];
+  }
+}
+
+template <typename T>
+void conv_fwd(const ConvArgs& a) {
+  const int64_t B = a.batch, D = a.dim, L = a.seqlen, K = a.width;
+  const T* x = static_cast<const T*>(a.x);
+  const T* w = static_cast<const T*>(a.w);
+  const T* bias = static_cast<const T*>(a.bias);
+  T* out = static_cast<T*>(a.out);
+  std::vector<T> wT(K * D);  // [K, D]: channel-contiguous taps
+  for (int64_t d = 0; d < D; ++d)
+    for (int64_t k = 0; k < K; ++k) wT[k * D + d] = w[d * K + k];
+  const int64_t rows = B * L;
+  parallel_ranges(rows, std::max<int64_t>(1, std::min(a.nthreads, rows)), [&](int64_t, int64_t begin, int64_t end) {
+    for (int64_t r = begin; r < end; ++r) {
+      const int64_t b = r / L, t = r % L;
+      T* o = out + r * D;
+      conv_row(x + b * a.sxb, a.sxl, t, D, K, wT.data(), bias, o);
+      if (a.silu) silu_row(o, o, D);
+    }
+  });
+}
+
+template <typename T>
+void conv_bwd(const ConvArgs& a) {
+  const int64_t B = a.batch, D = a.dim, L = a.seqlen, K = a.width;
+  const T* x = static_cast<const T*>(a.x);
+  const T* w = static_cast<const T*>(a.w);
+  const T* bias = static_cast<const T*>(a.bias);
+  const T* dout = static_cast<const T*>(a.dout);
+  T* dx = static_cast<T*>(a.dx);
+  std::vector<T> wT(K * D);
+  for (int64_t d = 0; d < D; ++d)
+    for (int64_t k = 0; k < K; ++k) wT[k * D + d] = w[d * K + k];
+  const int64_t nthreads = std::max<int64_t>(1, std::min(a.nthreads, B));
+  // per-thread accumulators [dwT (K * D) | dbias (D)]
+  const int64_t acc_size = (K + 1) * D;
+  std::vector<T> acc(nthreads * acc_size, T(0));
+  parallel_ranges(B, nthreads, [&](int64_t tid, int64_t begin, int64_t end) {
+    T* dwT = acc.data() + tid * acc_size;
+    T* db = dwT + K * D;
+    std::vector<T> g(L * D);  // dLoss/dpre of one batch row, [L, D]
+    for (int64_t b = begin; b < end; ++b) {
+      const T* x_b = x + b * a.sxb;
+      for (int64_t t = 0; t < L; ++t) {
+        T* gt = g.data() + t * D;
+        const T* dot = dout + b * a.sdb + t * a.sdl;
+        if (a.silu) {
+          conv_row(x_b, a.sxl, t, D, K, wT.data(), bias, gt);  // recompute pre
+          silu_grad_row(gt, dot, gt, D);
+        } else {
+          std::memcpy(gt, dot, D * sizeof(T));
+        }
+#pragma omp simd
+        for (int64_t d = 0; d < D; ++d) db[d] += gt[d];
+        for (int64_t k = 0; k < K; ++k) {
+          const int64_t ts = t - (K - 1) + k;
+          if (ts < 0) continue;
+          const T* xr = x_b + ts * a.sxl;
+          T* dwk = dwT + k * D;
+#pragma omp simd
+          for (int64_t d = 0; d < D; ++d) dwk[d] += gt[d] * xr[d];
+        }
+      }
+      // dx[ts] = sum_k w[k] * g[ts + (K - 1) - k]
+      for (int64_t ts = 0; ts < L; ++ts) {
+        T* dxr = dx + (b * L + ts) * D;
+        std::fill(dxr, dxr + D, T(0));
+        for (int64_t k = 0; k < K; ++k) {
+          const int64_t t = ts + (K - 1) - k;
+          if (t >= L) continue;
+          const T* gt = g.data() + t * D;
+          const T* wk = wT.data() + k * D;
+#pragma omp simd
+          for (int64_t d = 0; d < D; ++d) dxr[d] += wk[d] * gt[d];
+        }
+      }
+    }
+  });
+  T* dw = static_cast<T*>(a.dw);
+  T* dbias = static_cast<T*>(a.dbias);
+  for (int64_t d = 0; d < D; ++d) {
+    for (int64_t k = 0; k < K; ++k) {
+      T s = T(0);
+      for (int64_t t = 0; t < nthreads; ++t) s += acc[t * acc_size + k * D + d];
+      dw[d * K + k] = s;
+    }
+    if (dbias) {
+      T s = T(0);
+      for (int64_t t = 0; t < nthreads; ++t) s += acc[t * acc_size + K * D + d];
+      dbias[d] = s;
+    }
+  }
+}
+
+}  // namespace
+
+extern "C" {
+
+int64_t sureflow_conv_fwd(const ConvArgs* args, int64_t is_double) {
+  if (is_double) {
+    conv_fwd<double>(*args);
+  } else {
+    conv_fwd<float>(*args);
+  }
+  return 0;
+}
+
+int64_t sureflow_conv_bwd(const ConvArgs* args, int64_t is_double) {
+  if (is_double) {
+    conv_bwd<double>(*args);
+  } else {
+    conv_bwd<float>(*args);
+  }
+  return 0;
+}
+
+}  // extern "C"

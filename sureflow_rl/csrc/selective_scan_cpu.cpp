@@ -1,0 +1,465 @@
+// Fused Mamba-1 selective scan (S6) for the CPU: forward and backward, float32 and float64.
+//
+// Why hand-written: no maintained library ships a CPU selective scan with a backward
+// (mamba_ssm / causal_conv1d are CUDA-only), and the eager PyTorch formulations are either
+// memory-bound ([B, L, D, N] tensors) or Python-overhead-bound (ops per time step).
+//
+// The kernel computes, per batch b and channel d (mamba_ssm's selective_scan_ref semantics, with
+// dt already through delta_bias / softplus, done by the caller):
+//   h_t = exp(dt_t A_d) * h_{t-1} + dt_t u_t B_t        (h_{-1} = 0; h_t, A_d, B_t, C_t: [N])
+//   y_t = <h_t, C_t> + D_d u_t ;  out_t = y_t * silu(z_t)   (z optional)
+//
+// Layouts. u, dt, z, out, dout, du, ddt, dz are [B, D, L] with arbitrary element strides (so
+// transposed views need no copy); A_t and dA_t are A / dA transposed to [N, D]; Bm, Cm, dB, dC
+// are [B, G, L, N] contiguous (channel d reads group d / (D / G)); last_state, dlast [B, D, N].
+//
+// Vectorization: W = 16 consecutive channels of one (batch, group) form a block, and every inner
+// loop runs over those W lanes (`#pragma omp simd`, compiled with -fopenmp-simd: no OpenMP
+// runtime, so no second thread pool next to torch's). The state of a block is h[N][W] (4 KB in
+// L1 for N = 64); y_t accumulates lane-wise, so the forward has no horizontal reductions. The
+// backward recomputes a block's states h_t and exp(dt_t A) into a per-thread [L][N][W] scratch
+// (L2-resident; nothing of size [B, L, D, N] ever goes to memory) and runs the adjoint recurrence
+// in reverse time. Sums over channels (dB, dC) accumulate lane-wise in an [L][N][W] buffer that is
+// reduced over lanes once per (batch, group); sums over the batch (dA, dD) go to per-thread
+// accumulators added up at the end (no atomics; each thread always gets the same item range, so
+// results do not depend on scheduling). Channels left over when D / G is not a multiple of W run
+// the same code with one lane.
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <vector>
+
+#include "cpu_simd.h"
+
+namespace {
+
+using namespace sureflow_simd;
+
+struct Strides {
+  int64_t b, d, l;
+};
+
+struct ScanArgs {
+  int64_t batch, dim, seqlen, dstate, groups, nthreads;
+  const void* u;
+  Strides su;
+  const void* dt;
+  Strides sdt;
+  const void* z;  // or null
+  Strides sz;
+  const void* A_t;  // [N, D]
+  const void* Bm;   // [B, G, L, N]
+  const void* Cm;
+  const void* Dv;  // [D] or null
+  void* out;
+  Strides so;
+  void* last_state;  // [B, D, N] or null
+  void* y_pre;       // [B, D, L] or null: y before the z gate (forward output, backward input)
+  Strides syp;
+  const void* dout;
+  Strides sdo;
+  const void* dlast;  // [B, D, N] or null
+  void* du;
+  Strides sdu;
+  void* ddt;
+  Strides sddt;
+  void* dz;  // or null
+  Strides sdz;
+  void* dA_t;  // [N, D]
+  void* dB;    // [B, G, L, N]
+  void* dC;
+  void* dD;  // [D] or null
+};
+
+// Work items: (batch, group, block of up to `width` channels), batch-major.
+struct Items {
+  int64_t G, H, width, nblk;
+  Items(int64_t groups, int64_t dim, int64_t w)
+      : G(groups), H(dim / groups), width(w), nblk((dim / groups + w - 1) / w) {}
+  int64_t count(int64_t batch) const { return batch * G * nblk; }
+  void decode(int64_t i, int64_t& b, int64_t& g, int64_t& d0, int64_t& n_ch) const {
+    b = i / (G * nblk);
+    g = (i / nblk) % G;
+    const int64_t blk = i % nblk;
+    d0 = g * H + blk * width;
+    n_ch = std::min<int64_t>(width, H - blk * width);
+  }
+};
+
+// Gathers x[b, d0 + w, t] (w < W) into dst[t * W + w].
+template <typename T, int W>
+inline void gather(const T* x, Strides s, int64_t b, int64_t d0, int64_t L, T* dst) {
+  const T* base = x + b * s.b + d0 * s.d;
+  if (s.d == 1) {  // channel-contiguous ([B, L, D] memory, as inside the Mamba mixer)
+    for (int64_t t = 0; t < L; ++t) std::memcpy(dst + t * W, base + t * s.l, W * sizeof(T));
+    return;
+  }
+  for (int w = 0; w < W; ++w)
+    for (int64_t t = 0; t < L; ++t) dst[t * W + w] = base[w * s.d + t * s.l];
+}
+
+template <typename T, int W>
+inline void scatter(const T* src, T* x, Strides s, int64_t b, int64_t d0, int64_t L) {
+  T* base = x + b * s.b + d0 * s.d;
+  if (s.d == 1) {
+    for (int64_t t = 0; t < L; ++t) std::memcpy(base + t * s.l, src + t * W, W * sizeof(T));
+    return;
+  }
+  for (int w = 0; w < W; ++w)
+    for (int64_t t = 0; t < L; ++t) base[w * s.d + t * s.l] = src[t * W + w];
+}
+
+constexpr int kMaxLanes = 16;
+constexpr int kNB = 4;  // state entries n processed together (shares the per-t loads and stores)
+
+// Copies the block's columns of A_t [N, D] into a contiguous [N][W] buffer. Why: rows of A_t are
+// D * 4 bytes apart (2 KB at D = 512), which maps all N rows onto two L1 sets; reading them in
+// place made every state update an L2 access.
+template <typename T, int W>
+inline const T* copy_A_block(const T* A_t, int64_t D, int64_t N, int64_t d0, T* dst) {
+  for (int64_t n = 0; n < N; ++n) std::memcpy(dst + n * W, A_t + n * D + d0, W * sizeof(T));
+  return dst;
+}
+
+// Per-thread scratch, sized for kMaxLanes lanes.
+template <typename T>
+struct Scratch {
+  std::vector<T> Ab, dAb, u, dt, z, y, dy, dtu, ddtu, ddta, hs, es, dBp, dCp;
+  Scratch(int64_t L, int64_t N, bool backward)
+      : Ab(N * kMaxLanes), dAb(backward ? N * kMaxLanes : 0), u(L * kMaxLanes),
+        dt(L * kMaxLanes), z(L * kMaxLanes), y(L * kMaxLanes), dy(backward ? L * kMaxLanes : 0),
+        dtu(L * kMaxLanes), ddtu(backward ? L * kMaxLanes : 0),
+        ddta(backward ? L * kMaxLanes : 0), hs(backward ? kNB * L * kMaxLanes : 0),
+        es(backward ? kNB * L * kMaxLanes : 0), dBp(backward ? N * L * kMaxLanes : 0),
+        dCp(backward ? N * L * kMaxLanes : 0) {}
+};
+
+// Forward of one block of W = lanes<T, V>() channels d0 .. d0 + W - 1 of batch b, group g.
+// Loop order: groups of NB state entries n (outer), time (inner). The NB states and A entries
+// stay in registers; y_t (in an [L][W] buffer) is loaded and stored once per group and step.
+template <typename T, typename V, int NB>
+inline void fwd_states(int64_t n0, int64_t L, int64_t N, const T* Ab, const T* B_, const T* C_,
+                       const T* dt, const T* dtu, T* y, T* last) {
+  constexpr int W = lanes<T, V>();
+  V Ak[NB], hk[NB];
+  for (int k = 0; k < NB; ++k) {
+    Ak[k] = load<V>(Ab + (n0 + k) * W);
+    hk[k] = splat<V>(T(0));
+  }
+  for (int64_t t = 0; t < L; ++t) {
+    const V dtv = load<V>(dt + t * W), dtut = load<V>(dtu + t * W);
+    const T* Bt = B_ + t * N + n0;
+    const T* Ct = C_ + t * N + n0;
+    V acc = load<V>(y + t * W);
+    V e[NB];
+    for (int k = 0; k < NB; ++k) e[k] = dtv * Ak[k];
+    exp_many<NB>(e);
+    for (int k = 0; k < NB; ++k) {
+      hk[k] = e[k] * hk[k] + dtut * Bt[k];
+      acc += hk[k] * Ct[k];
+    }
+    store(y + t * W, acc);
+  }
+  if (last) {
+    for (int k = 0; k < NB; ++k)
+      for (int w = 0; w < W; ++w) last[w * N + n0 + k] = reinterpret_cast<const T*>(&hk[k])[w];
+  }
+}
+
+template <typename T, typename V>
+void fwd_block(const ScanArgs& a, int64_t b, int64_t g, int64_t d0, Scratch<T>& s) {
+  constexpr int W = lanes<T, V>();
+  const int64_t D = a.dim, L = a.seqlen, N = a.dstate, G = a.groups;
+  const T* Ab = copy_A_block<T, W>(static_cast<const T*>(a.A_t), D, N, d0, s.Ab.data());
+  const T* B_ = static_cast<const T*>(a.Bm) + (b * G + g) * L * N;
+  const T* C_ = static_cast<const T*>(a.Cm) + (b * G + g) * L * N;
+  const V Dd = a.Dv ? load<V>(static_cast<const T*>(a.Dv) + d0) : splat<V>(T(0));
+  T* u = s.u.data();
+  T* dt = s.dt.data();
+  T* dtu = s.dtu.data();
+  T* y = s.y.data();
+  gather<T, W>(static_cast<const T*>(a.u), a.su, b, d0, L, u);
+  gather<T, W>(static_cast<const T*>(a.dt), a.sdt, b, d0, L, dt);
+  for (int64_t t = 0; t < L; ++t) {
+    const V ut = load<V>(u + t * W);
+    store(dtu + t * W, load<V>(dt + t * W) * ut);
+    store(y + t * W, Dd * ut);
+  }
+  T* last = a.last_state ? static_cast<T*>(a.last_state) + (b * D + d0) * N : nullptr;
+  int64_t n0 = 0;
+  for (; n0 + kNB <= N; n0 += kNB) fwd_states<T, V, kNB>(n0, L, N, Ab, B_, C_, dt, dtu, y, last);
+  for (; n0 < N; ++n0) fwd_states<T, V, 1>(n0, L, N, Ab, B_, C_, dt, dtu, y, last);
+  if (a.y_pre) scatter<T, W>(y, static_cast<T*>(a.y_pre), a.syp, b, d0, L);
+  if (a.z) {
+    T* z = s.z.data();
+    gather<T, W>(static_cast<const T*>(a.z), a.sz, b, d0, L, z);
+    for (int64_t t = 0; t < L; ++t) {
+      const V zt = load<V>(z + t * W);
+      store(y + t * W, load<V>(y + t * W) * zt * sigmoid(zt));
+    }
+  }
+  scatter<T, W>(y, static_cast<T*>(a.out), a.so, b, d0, L);
+}
+
+// Backward of NB state entries n0 .. n0 + NB - 1 of one block: recomputes h_t[n] and
+// exp(dt_t A_n) for all t into [NB][L][W] buffers (L1), then runs the adjoint recurrence
+// g = dLoss/dh_t in reverse time with g and dA_n in registers. The per-t sums over n, d(dt u)
+// and d(dt) through A, are loaded and stored once per group and step.
+template <typename T, typename V, int NB>
+inline void bwd_states(int64_t n0, int64_t L, int64_t N, const T* Ab, const T* B_, const T* C_,
+                       const T* dt, const T* dtu, const T* dy, const T* dlast, T* hs, T* es,
+                       T* ddtu, T* ddta, T* dBp, T* dCp, T* dA_out) {
+  constexpr int W = lanes<T, V>();
+  V Ak[NB], hk[NB];
+  for (int k = 0; k < NB; ++k) {
+    Ak[k] = load<V>(Ab + (n0 + k) * W);
+    hk[k] = splat<V>(T(0));
+  }
+  for (int64_t t = 0; t < L; ++t) {
+    const V dtv = load<V>(dt + t * W), dtut = load<V>(dtu + t * W);
+    const T* Bt = B_ + t * N + n0;
+    V e[NB];
+    for (int k = 0; k < NB; ++k) e[k] = dtv * Ak[k];
+    exp_many<NB>(e);
+    for (int k = 0; k < NB; ++k) {
+      hk[k] = e[k] * hk[k] + dtut * Bt[k];
+      store(es + (k * L + t) * W, e[k]);
+      store(hs + (k * L + t) * W, hk[k]);
+    }
+  }
+  V gk[NB], dAk[NB];
+  for (int k = 0; k < NB; ++k) {
+    gk[k] = splat<V>(T(0));
+    if (dlast) {
+      for (int w = 0; w < W; ++w) reinterpret_cast<T*>(&gk[k])[w] = dlast[w * N + n0 + k];
+    }
+    dAk[k] = splat<V>(T(0));
+  }
+  for (int64_t t = L - 1; t >= 0; --t) {
+    const V dyt = load<V>(dy + t * W), dtut = load<V>(dtu + t * W), dtv = load<V>(dt + t * W);
+    const T* Bt = B_ + t * N + n0;
+    const T* Ct = C_ + t * N + n0;
+    V gu = load<V>(ddtu + t * W), ga = load<V>(ddta + t * W);
+    for (int k = 0; k < NB; ++k) {
+      const V ht = load<V>(hs + (k * L + t) * W);
+      const V e = load<V>(es + (k * L + t) * W);
+      const V gg = gk[k] + dyt * Ct[k];
+      T* pc = dCp + ((n0 + k) * L + t) * kMaxLanes;
+      T* pb = dBp + ((n0 + k) * L + t) * kMaxLanes;
+      store(pc, load<V>(pc) + dyt * ht);
+      store(pb, load<V>(pb) + gg * dtut);
+      gu += gg * Bt[k];
+      if (t > 0) {  // h_{-1} = 0: no gradient through exp(dt A) at t = 0
+        const V X = gg * e * load<V>(hs + (k * L + t - 1) * W);  // dLoss/d(dt A)
+        ga += X * Ak[k];
+        dAk[k] += X * dtv;
+      }
+      gk[k] = gg * e;
+    }
+    store(ddtu + t * W, gu);
+    store(ddta + t * W, ga);
+  }
+  for (int k = 0; k < NB; ++k) {
+    T* row = dA_out + (n0 + k) * W;
+    store(row, load<V>(row) + dAk[k]);
+  }
+}
+
+template <typename T, typename V>
+void bwd_block(const ScanArgs& a, int64_t b, int64_t g, int64_t d0, Scratch<T>& s, T* accA,
+               T* accD) {
+  constexpr int W = lanes<T, V>();
+  const int64_t D = a.dim, L = a.seqlen, N = a.dstate, G = a.groups;
+  const T* Ab = copy_A_block<T, W>(static_cast<const T*>(a.A_t), D, N, d0, s.Ab.data());
+  const T* B_ = static_cast<const T*>(a.Bm) + (b * G + g) * L * N;
+  const T* C_ = static_cast<const T*>(a.Cm) + (b * G + g) * L * N;
+  const V Dd = a.Dv ? load<V>(static_cast<const T*>(a.Dv) + d0) : splat<V>(T(0));
+  T* u = s.u.data();
+  T* dt = s.dt.data();
+  T* dy = s.dy.data();
+  T* dtu = s.dtu.data();
+  T* ddtu = s.ddtu.data();
+  T* ddta = s.ddta.data();
+  T* dAb = s.dAb.data();
+  gather<T, W>(static_cast<const T*>(a.u), a.su, b, d0, L, u);
+  gather<T, W>(static_cast<const T*>(a.dt), a.sdt, b, d0, L, dt);
+  gather<T, W>(static_cast<const T*>(a.dout), a.sdo, b, d0, L, dy);
+  if (a.z) {
+    // out = y * silu(z): dz = dout * y * silu'(z) with silu'(z) = s (1 + z (1 - s)), s =
+    // sigmoid(z), from the forward's pre-gate y; the gradient reaching y is dout * silu(z)
+    T* z = s.z.data();
+    T* yp = s.y.data();
+    gather<T, W>(static_cast<const T*>(a.z), a.sz, b, d0, L, z);
+    gather<T, W>(static_cast<const T*>(a.y_pre), a.syp, b, d0, L, yp);
+    for (int64_t t = 0; t < L; ++t) {
+      const V zt = load<V>(z + t * W), sg = sigmoid(zt), dot = load<V>(dy + t * W);
+      store(yp + t * W, dot * load<V>(yp + t * W) * sg * (1.0f + zt * (1.0f - sg)));  // dz
+      store(dy + t * W, dot * zt * sg);
+    }
+    scatter<T, W>(yp, static_cast<T*>(a.dz), a.sdz, b, d0, L);
+  }
+  for (int64_t t = 0; t < L; ++t) {
+    store(dtu + t * W, load<V>(dt + t * W) * load<V>(u + t * W));
+    store(ddtu + t * W, splat<V>(T(0)));
+    store(ddta + t * W, splat<V>(T(0)));
+  }
+  std::fill(dAb, dAb + N * W, T(0));
+  const T* dlast = a.dlast ? static_cast<const T*>(a.dlast) + (b * D + d0) * N : nullptr;
+  T* hs = s.hs.data();
+  T* es = s.es.data();
+  T* dBp = s.dBp.data();
+  T* dCp = s.dCp.data();
+  int64_t n0 = 0;
+  for (; n0 + kNB <= N; n0 += kNB)
+    bwd_states<T, V, kNB>(n0, L, N, Ab, B_, C_, dt, dtu, dy, dlast, hs, es, ddtu, ddta, dBp, dCp,
+                          dAb);
+  for (; n0 < N; ++n0)
+    bwd_states<T, V, 1>(n0, L, N, Ab, B_, C_, dt, dtu, dy, dlast, hs, es, ddtu, ddta, dBp, dCp,
+                        dAb);
+  for (int64_t n = 0; n < N; ++n)
+    for (int w = 0; w < W; ++w) accA[n * D + d0 + w] += dAb[n * W + w];
+  V dDv = splat<V>(T(0));
+  T* du = s.u.data();    // u_t is read before du_t is written at the same t
+  T* ddt = s.dt.data();  // likewise dt_t
+  for (int64_t t = 0; t < L; ++t) {
+    const V ut = load<V>(u + t * W), dtv = load<V>(dt + t * W), dyt = load<V>(dy + t * W);
+    const V gu = load<V>(ddtu + t * W);
+    dDv += dyt * ut;
+    store(du + t * W, dyt * Dd + gu * dtv);
+    store(ddt + t * W, load<V>(ddta + t * W) + gu * ut);
+  }
+  store(accD + d0, load<V>(accD + d0) + dDv);
+  scatter<T, W>(du, static_cast<T*>(a.du), a.sdu, b, d0, L);
+  scatter<T, W>(ddt, static_cast<T*>(a.ddt), a.sddt, b, d0, L);
+}
+
+template <typename T>
+struct VecOf;
+template <>
+struct VecOf<float> {
+  using type = v16f;
+};
+template <>
+struct VecOf<double> {
+  using type = v8d;
+};
+
+template <typename T>
+void scan_fwd(const ScanArgs& a) {
+  using V = typename VecOf<T>::type;
+  const Items it(a.groups, a.dim, lanes<T, V>());
+  const int64_t n_items = it.count(a.batch);
+  const int64_t nthreads = std::max<int64_t>(1, std::min(a.nthreads, n_items));
+  parallel_ranges(n_items, nthreads, [&](int64_t, int64_t begin, int64_t end) {
+    Scratch<T> s(a.seqlen, a.dstate, false);
+    for (int64_t i = begin; i < end; ++i) {
+      int64_t b, g, d0, n_ch;
+      it.decode(i, b, g, d0, n_ch);
+      if (n_ch == it.width) {
+        fwd_block<T, V>(a, b, g, d0, s);
+      } else {
+        for (int64_t w = 0; w < n_ch; ++w) fwd_block<T, T>(a, b, g, d0 + w, s);
+      }
+    }
+  });
+}
+
+template <typename T>
+void scan_bwd(const ScanArgs& a) {
+  using V = typename VecOf<T>::type;
+  const int64_t D = a.dim, L = a.seqlen, N = a.dstate, G = a.groups;
+  const Items it(G, D, lanes<T, V>());
+  const int64_t n_items = it.count(a.batch);
+  const int64_t nthreads = std::max<int64_t>(1, std::min(a.nthreads, n_items));
+  const int64_t bc_size = a.batch * G * L * N;
+  // per-thread accumulators: [dA_t (N*D) | dB | dC | dD (D)]
+  const int64_t acc_size = N * D + 2 * bc_size + D;
+  std::vector<T> acc(static_cast<size_t>(nthreads * acc_size), T(0));
+
+  parallel_ranges(n_items, nthreads, [&](int64_t tid, int64_t begin, int64_t end) {
+    T* accA = acc.data() + tid * acc_size;
+    T* accB = accA + N * D;
+    T* accC = accB + bc_size;
+    T* accD = accC + bc_size;
+    Scratch<T> s(L, N, true);
+    int64_t cur = -1;  // (b * G + g) whose lane partials dBp / dCp hold
+    auto flush = [&]() {
+      if (cur < 0) return;
+      T* dB = accB + cur * L * N;
+      T* dC = accC + cur * L * N;
+      for (int64_t n = 0; n < N; ++n) {
+        for (int64_t t = 0; t < L; ++t) {
+          const T* pb = s.dBp.data() + (n * L + t) * kMaxLanes;
+          const T* pc = s.dCp.data() + (n * L + t) * kMaxLanes;
+          T sb = T(0), sc = T(0);
+          for (int w = 0; w < kMaxLanes; ++w) {
+            sb += pb[w];
+            sc += pc[w];
+          }
+          dB[t * N + n] += sb;
+          dC[t * N + n] += sc;
+        }
+      }
+      std::fill(s.dBp.begin(), s.dBp.end(), T(0));
+      std::fill(s.dCp.begin(), s.dCp.end(), T(0));
+    };
+    for (int64_t i = begin; i < end; ++i) {
+      int64_t b, g, d0, n_ch;
+      it.decode(i, b, g, d0, n_ch);
+      if (b * G + g != cur) {
+        flush();
+        cur = b * G + g;
+      }
+      if (n_ch == it.width) {
+        bwd_block<T, V>(a, b, g, d0, s, accA, accD);
+      } else {
+        for (int64_t w = 0; w < n_ch; ++w) bwd_block<T, T>(a, b, g, d0 + w, s, accA, accD);
+      }
+    }
+    flush();
+  });
+
+  // reduce the per-thread accumulators into the outputs
+  T* outs[4] = {static_cast<T*>(a.dA_t), static_cast<T*>(a.dB), static_cast<T*>(a.dC),
+                static_cast<T*>(a.dD)};
+  const int64_t offs[4] = {0, N * D, N * D + bc_size, N * D + 2 * bc_size};
+  const int64_t sizes[4] = {N * D, bc_size, bc_size, D};
+  for (int k = 0; k < 4; ++k) {
+    if (!outs[k]) continue;
+    T* o = outs[k];
+    std::memcpy(o, acc.data() + offs[k], sizes[k] * sizeof(T));
+    for (int64_t t = 1; t < nthreads; ++t) {
+      const T* src = acc.data() + t * acc_size + offs[k];
+      for (int64_t i = 0; i < sizes[k]; ++i) o[i] += src[i];
+    }
+  }
+}
+
+}  // namespace
+
+extern "C" {
+
+// ABI version: bump when ScanArgs changes (checked by the Python loader).
+int64_t sureflow_scan_abi_version() { return 3; }
+
+int64_t sureflow_scan_fwd(const ScanArgs* args, int64_t is_double) {
+  if (is_double) {
+    scan_fwd<double>(*args);
+  } else {
+    scan_fwd<float>(*args);
+  }
+  return 0;
+}
+
+int64_t sureflow_scan_bwd(const ScanArgs* args, int64_t is_double) {
+  if (is_double) {
+    scan_bwd<double>(*args);
+  } else {
+    scan_bwd<float>(*args);
+  }
+  return 0;
+}
+
+}  // extern "C"

@@ -1,0 +1,265 @@
+"""Builds and loads the fused CPU kernels of ``sureflow_rl/csrc``: the Mamba selective scan
+(``selective_scan_cpu.cpp``) and the depthwise causal conv1d (``causal_conv1d_cpu.cpp``).
+
+The kernels are dependency-free C++ files (no torch headers), compiled with the system C++
+compiler on first use into a per-machine cache (one shared library) and called through
+:mod:`ctypes` with the tensors' data pointers. They parallelize with OpenMP: loaded into a process
+that already imported torch, the library's ``libgomp.so.1`` resolves to torch's, so they share
+torch's thread pool and follow ``torch.set_num_threads``. Why not ``torch.utils.cpp_extension``: including the torch headers makes one build
+take about a minute on a 2-core machine (and needs ninja), against ~2 s here; and building at
+``pip install`` time would need torch inside pip's isolated build environment (a multi-GB CUDA
+download). ctypes releases the GIL during the call, and the kernel runs its own threads.
+
+The cache key covers the source, the compiler's version line, the flags and the CPU's feature
+flags (the build uses ``-march=native``), so a cache shared between machines never loads a binary
+built for another CPU. Builds are atomic (compile to a temporary name, then rename).
+
+Environment variables:
+    ``SUREFLOW_SCAN_BACKEND``: ``auto`` (default: the fused kernels when they build, else the
+        PyTorch implementations with a logged warning), ``fused`` (fail if they cannot be built)
+        or ``torch`` (never build them).
+    ``SUREFLOW_CACHE_DIR``: cache root (default ``$XDG_CACHE_HOME/sureflow_rl`` or
+        ``~/.cache/sureflow_rl``).
+    ``CXX``: the C++ compiler (default ``c++``, then ``g++``, ``clang++``).
+"""
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import logging
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import threading
+from pathlib import Path
+
+__all__ = [
+    "fused_kernels_available",
+    "scan_backend",
+    "load_fused_scan",
+    "FusedScanUnavailable",
+    "ScanArgs",
+    "ConvArgs",
+    "Strides",
+]
+
+logger = logging.getLogger(__name__)
+
+_CSRC = Path(__file__).resolve().parent.parent / "csrc"
+_SOURCES = ("selective_scan_cpu.cpp", "causal_conv1d_cpu.cpp")
+_HEADERS = ("cpu_simd.h",)
+_ABI_VERSION = 3
+_FLAGS = [
+    "-O3",
+    "-march=native",
+    "-mprefer-vector-width=512",
+    "-std=c++17",
+    "-shared",
+    "-fPIC",
+    "-fopenmp",
+    "-fno-math-errno",
+]
+_BACKENDS = ("auto", "fused", "torch")
+
+
+class FusedScanUnavailable(RuntimeError):
+    """The fused CPU scan could not be built or loaded (the message says why)."""
+
+
+class Strides(ctypes.Structure):
+    """Element strides of a ``[B, D, L]`` tensor."""
+
+    _fields_ = [("b", ctypes.c_int64), ("d", ctypes.c_int64), ("l", ctypes.c_int64)]
+
+
+class ScanArgs(ctypes.Structure):
+    """Mirror of ``ScanArgs`` in ``selective_scan_cpu.cpp`` (keep in sync with ``_ABI_VERSION``)."""
+
+    _fields_ = [
+        (name, ctypes.c_int64)
+        for name in ("batch", "dim", "seqlen", "dstate", "groups", "nthreads")
+    ] + [
+        ("u", ctypes.c_void_p), ("su", Strides),
+        ("dt", ctypes.c_void_p), ("sdt", Strides),
+        ("z", ctypes.c_void_p), ("sz", Strides),
+        ("A_t", ctypes.c_void_p), ("Bm", ctypes.c_void_p), ("Cm", ctypes.c_void_p),
+        ("Dv", ctypes.c_void_p),
+        ("out", ctypes.c_void_p), ("so", Strides),
+        ("last_state", ctypes.c_void_p),
+        ("y_pre", ctypes.c_void_p), ("syp", Strides),
+        ("dout", ctypes.c_void_p), ("sdo", Strides),
+        ("dlast", ctypes.c_void_p),
+        ("du", ctypes.c_void_p), ("sdu", Strides),
+        ("ddt", ctypes.c_void_p), ("sddt", Strides),
+        ("dz", ctypes.c_void_p), ("sdz", Strides),
+        ("dA_t", ctypes.c_void_p), ("dB", ctypes.c_void_p), ("dC", ctypes.c_void_p),
+        ("dD", ctypes.c_void_p),
+    ]
+
+
+class ConvArgs(ctypes.Structure):
+    """Mirror of ``ConvArgs`` in ``causal_conv1d_cpu.cpp``."""
+
+    _fields_ = [
+        (name, ctypes.c_int64)
+        for name in ("batch", "dim", "seqlen", "width", "silu", "nthreads")
+    ] + [
+        ("x", ctypes.c_void_p), ("sxb", ctypes.c_int64), ("sxl", ctypes.c_int64),
+        ("w", ctypes.c_void_p), ("bias", ctypes.c_void_p), ("out", ctypes.c_void_p),
+        ("dout", ctypes.c_void_p), ("sdb", ctypes.c_int64), ("sdl", ctypes.c_int64),
+        ("dx", ctypes.c_void_p), ("dw", ctypes.c_void_p), ("dbias", ctypes.c_void_p),
+    ]
+
+
+def scan_backend() -> str:
+    """The requested CPU scan backend (``SUREFLOW_SCAN_BACKEND``), validated."""
+    value = os.environ.get("SUREFLOW_SCAN_BACKEND", "auto").strip().lower()
+    if value not in _BACKENDS:
+        raise ValueError(f"SUREFLOW_SCAN_BACKEND must be one of {_BACKENDS}, got {value!r}")
+    return value
+
+
+def _cache_root() -> Path:
+    if os.environ.get("SUREFLOW_CACHE_DIR"):
+        return Path(os.environ["SUREFLOW_CACHE_DIR"])
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "sureflow_rl"
+
+
+def _compiler() -> str:
+    candidates = [os.environ["CXX"]] if os.environ.get("CXX") else ["c++", "g++", "clang++"]
+    for cxx in candidates:
+        path = shutil.which(cxx)
+        if path:
+            return path
+    raise FusedScanUnavailable(
+        f"no C++ compiler found (tried {candidates}); install g++ or set CXX, or set "
+        "SUREFLOW_SCAN_BACKEND=torch"
+    )
+
+
+def _cpu_flags() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith(("flags", "Features")):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _build(cxx: str) -> Path:
+    files = [_CSRC / name for name in (*_SOURCES, *_HEADERS)]
+    missing = [str(f) for f in files if not f.is_file()]
+    if missing:
+        raise FusedScanUnavailable(f"kernel sources {missing} are missing from the installation")
+    version = subprocess.run(
+        [cxx, "--version"], capture_output=True, text=True, check=False
+    ).stdout.splitlines()[:1]
+    key = hashlib.sha256(
+        b"\0".join(
+            [f.read_bytes() for f in files]
+            + [" ".join(_FLAGS).encode(), "".join(version).encode(), _cpu_flags().encode(),
+               platform.machine().encode()]
+        )
+    ).hexdigest()[:16]
+    out_dir = _cache_root() / "cpu_kernels"
+    lib = out_dir / f"sureflow_cpu_kernels_{key}.so"
+    if lib.is_file():
+        return lib
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=lib.stem + ".", suffix=".tmp.so", dir=out_dir)
+    os.close(fd)
+    cmd = [cxx, *_FLAGS, *(str(_CSRC / name) for name in _SOURCES), "-o", tmp]
+    logger.info("building the fused CPU kernels: %s", " ".join(cmd))
+    proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    if proc.returncode != 0:
+        os.unlink(tmp)
+        raise FusedScanUnavailable(
+            f"compiling {list(_SOURCES)} in {_CSRC} failed (exit {proc.returncode}):\n"
+            f"{proc.stderr[-4000:]}"
+        )
+    os.replace(tmp, lib)  # atomic: concurrent builders each install a complete file
+    return lib
+
+
+_LOCK = threading.Lock()
+_LIB: ctypes.CDLL | None = None
+_ERROR: FusedScanUnavailable | None = None
+
+
+def load_fused_scan() -> ctypes.CDLL:
+    """Builds (once per machine) and loads the fused kernel library.
+
+    Returns:
+        The loaded library, with ``sureflow_scan_{fwd,bwd}`` / ``sureflow_conv_{fwd,bwd}`` typed.
+
+    Raises:
+        FusedScanUnavailable: no compiler, a failed build, or an ABI mismatch (the reason is in
+            the message; the failure is remembered for the process).
+
+    Examples:
+        >>> lib = load_fused_scan()
+        >>> lib.sureflow_scan_abi_version()
+        3
+    """
+    global _LIB, _ERROR
+    if _LIB is not None:
+        return _LIB
+    if _ERROR is not None:
+        raise _ERROR
+    with _LOCK:
+        if _LIB is not None:
+            return _LIB
+        try:
+            path = _build(_compiler())
+            lib = ctypes.CDLL(str(path))
+        except FusedScanUnavailable as err:
+            _ERROR = err
+            raise
+        except OSError as err:  # dlopen failure of a built file
+            _ERROR = FusedScanUnavailable(f"loading the fused kernel library failed: {err}")
+            raise _ERROR from err
+        lib.sureflow_scan_abi_version.restype = ctypes.c_int64
+        if lib.sureflow_scan_abi_version() != _ABI_VERSION:
+            _ERROR = FusedScanUnavailable(
+                f"{path} has ABI {lib.sureflow_scan_abi_version()}, expected {_ABI_VERSION}"
+            )
+            raise _ERROR
+        for name, struct in (
+            ("sureflow_scan_fwd", ScanArgs), ("sureflow_scan_bwd", ScanArgs),
+            ("sureflow_conv_fwd", ConvArgs), ("sureflow_conv_bwd", ConvArgs),
+        ):
+            fn = getattr(lib, name)
+            fn.restype = ctypes.c_int64
+            fn.argtypes = [ctypes.POINTER(struct), ctypes.c_int64]
+        _LIB = lib
+        return lib
+
+
+_WARNED_FALLBACK = False
+
+
+def fused_kernels_available() -> bool:
+    """Whether CPU tensors go through the fused kernels (builds them on the first call).
+
+    ``False`` when ``SUREFLOW_SCAN_BACKEND=torch``, or (with ``auto``) when they cannot be built;
+    the reason is logged once as a warning. With ``fused`` a failed build raises.
+    """
+    global _WARNED_FALLBACK
+    backend = scan_backend()
+    if backend == "torch":
+        return False
+    try:
+        load_fused_scan()
+    except FusedScanUnavailable as err:
+        if backend == "fused":
+            raise
+        if not _WARNED_FALLBACK:
+            logger.warning("fused CPU kernels unavailable, using the PyTorch versions: %s", err)
+            _WARNED_FALLBACK = True
+        return False
+    return True

@@ -1,0 +1,146 @@
+"""Depthwise causal conv1d (Mamba's short convolution) with ``causal_conv1d``'s interface.
+
+:func:`causal_conv1d_fn` dispatches to the ``causal_conv1d`` CUDA kernel for CUDA tensors when
+that package is installed, to a fused C++ kernel with its own backward for CPU tensors
+(``sureflow_rl/csrc/causal_conv1d_cpu.cpp``, built with the fused selective scan, see
+:mod:`sureflow_rl.modules._cpu_ext`), and to :func:`causal_conv1d_ref` (a grouped ``F.conv1d``)
+everywhere else or with ``SUREFLOW_SCAN_BACKEND=torch``.
+"""
+from __future__ import annotations
+
+import importlib.util
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from . import _cpu_ext
+
+__all__ = ["causal_conv1d_fn", "causal_conv1d_ref", "CausalConv1dFused"]
+
+_has_causal_conv1d = importlib.util.find_spec("causal_conv1d") is not None
+_ACTIVATIONS = (None, "silu", "swish")
+
+
+def _check(x: Tensor, weight: Tensor, bias: Tensor | None, activation: str | None) -> None:
+    if activation not in _ACTIVATIONS:
+        raise ValueError(f"activation must be one of {_ACTIVATIONS}, got {activation!r}")
+    if x.dim() != 3:
+        raise ValueError(f"x must be [batch, dim, seqlen], got shape {tuple(x.shape)}")
+    if weight.dim() != 2 or weight.shape[0] != x.shape[1]:
+        raise ValueError(
+            f"weight must be [dim={x.shape[1]}, width], got shape {tuple(weight.shape)}"
+        )
+    if bias is not None and bias.shape != (x.shape[1],):
+        raise ValueError(f"bias must be [dim={x.shape[1]}], got shape {tuple(bias.shape)}")
+
+
+def causal_conv1d_ref(
+    x: Tensor, weight: Tensor, bias: Tensor | None = None, activation: str | None = None
+) -> Tensor:
+    """Reference: ``silu(conv1d(x, weight, bias, padding=width - 1, groups=dim)[..., :seqlen])``."""
+    _check(x, weight, bias, activation)
+    seqlen, width = x.shape[-1], weight.shape[1]
+    out = F.conv1d(x, weight.unsqueeze(1), bias, padding=width - 1, groups=x.shape[1])
+    out = out[..., :seqlen]
+    return F.silu(out) if activation in ("silu", "swish") else out
+
+
+def _channel_contiguous(x: Tensor, dtype: torch.dtype) -> Tensor:
+    """``x`` [B, D, L] in ``dtype`` with channel stride 1 (copies only when needed)."""
+    x = x.to(dtype)
+    if x.stride(1) != 1 or x.stride(2) < x.shape[1]:
+        x = x.transpose(1, 2).contiguous().transpose(1, 2)
+    return x
+
+
+class CausalConv1dFused(torch.autograd.Function):
+    """Depthwise causal conv1d + optional SiLU through the fused C++ kernel (CPU tensors).
+
+    Outputs are [B, D, L] views of [B, L, D] memory (what the following ``x_proj`` reads without
+    a copy). Computes in float64 for float64 inputs, in float32 otherwise.
+    """
+
+    @staticmethod
+    def forward(ctx, x, weight, bias, silu):
+        lib = _cpu_ext.load_fused_scan()
+        cdtype = torch.float64 if x.dtype == torch.float64 else torch.float32
+        batch, dim, seqlen = x.shape
+        x_ = _channel_contiguous(x, cdtype)
+        w_ = weight.to(cdtype).contiguous()
+        b_ = None if bias is None else bias.to(cdtype).contiguous()
+        out = torch.empty(batch, seqlen, dim, dtype=cdtype)
+        args = _conv_args(x_, w_, b_, silu)
+        args.out = out.data_ptr()
+        lib.sureflow_conv_fwd(args, int(cdtype == torch.float64))
+        if any(ctx.needs_input_grad[:3]):
+            ctx.save_for_backward(x_, w_, b_)
+            ctx.silu = silu
+            ctx.dtypes = (x.dtype, weight.dtype, None if bias is None else bias.dtype)
+        return out.transpose(1, 2).to(x.dtype)
+
+    @staticmethod
+    def backward(ctx, dout):
+        x_, w_, b_ = ctx.saved_tensors
+        lib = _cpu_ext.load_fused_scan()
+        cdtype = x_.dtype
+        batch, dim, seqlen = x_.shape
+        dout = _channel_contiguous(dout, cdtype)
+        dx = torch.empty(batch, seqlen, dim, dtype=cdtype)
+        dw = torch.empty_like(w_)
+        db = None if b_ is None else torch.empty_like(b_)
+        args = _conv_args(x_, w_, b_, ctx.silu)
+        args.dout, args.sdb, args.sdl = dout.data_ptr(), dout.stride(0), dout.stride(2)
+        args.dx, args.dw = dx.data_ptr(), dw.data_ptr()
+        args.dbias = None if db is None else db.data_ptr()
+        lib.sureflow_conv_bwd(args, int(cdtype == torch.float64))
+        x_dtype, w_dtype, b_dtype = ctx.dtypes
+        return (
+            dx.transpose(1, 2).to(x_dtype),
+            dw.to(w_dtype),
+            None if db is None else db.to(b_dtype),
+            None,
+        )
+
+
+def _conv_args(x: Tensor, w: Tensor, b: Tensor | None, silu: bool) -> _cpu_ext.ConvArgs:
+    batch, dim, seqlen = x.shape
+    # below ~64K outputs one thread is faster than starting more
+    nthreads = torch.get_num_threads() if batch * dim * seqlen >= (1 << 16) else 1
+    return _cpu_ext.ConvArgs(
+        batch=batch, dim=dim, seqlen=seqlen, width=w.shape[1], silu=int(silu),
+        nthreads=nthreads, x=x.data_ptr(), sxb=x.stride(0), sxl=x.stride(2), w=w.data_ptr(),
+        bias=None if b is None else b.data_ptr(),
+    )
+
+
+def causal_conv1d_fn(
+    x: Tensor, weight: Tensor, bias: Tensor | None = None, activation: str | None = None
+) -> Tensor:
+    """Depthwise causal conv1d, ``causal_conv1d.causal_conv1d_fn`` semantics.
+
+    Args:
+        x: [B, D, L].
+        weight: [D, width] (``conv1d.weight`` of shape [D, 1, width] squeezed).
+        bias: [D] or ``None``.
+        activation: ``None`` or ``"silu"`` / ``"swish"``.
+
+    Returns:
+        [B, D, L], ``x``'s dtype.
+
+    Examples:
+        >>> import torch
+        >>> x, w = torch.randn(2, 8, 5), torch.randn(8, 4)
+        >>> out = causal_conv1d_fn(x, w, torch.zeros(8), activation="silu")
+        >>> torch.allclose(out, causal_conv1d_ref(x, w, torch.zeros(8), "silu"), atol=1e-5)
+        True
+    """
+    _check(x, weight, bias, activation)
+    if x.is_cuda and _has_causal_conv1d:
+        from causal_conv1d import causal_conv1d_fn as _cuda_fn
+
+        return _cuda_fn(x, weight, bias, activation=activation)
+    tensors = (x, weight) if bias is None else (x, weight, bias)
+    if all(t.device.type == "cpu" for t in tensors) and _cpu_ext.fused_kernels_available():
+        return CausalConv1dFused.apply(x, weight, bias, activation in ("silu", "swish"))
+    return causal_conv1d_ref(x, weight, bias, activation)
