@@ -7,11 +7,12 @@ refinement; fewer flow steps in ``--quick`` mode, reported as ``flow_steps``):
   ``encode_ms`` (``actor.encode``), ``flow_ms`` (:func:`euler_sample` over ``actor.velocity``)
   and ``refine_ms`` (:func:`urflow_refine`) (suffix ``_b16`` for batch 16);
 * ``naive_chunk_ms_b1`` vs ``cached_chunk_ms_b1``: the same sampler with the observation
-  encoding recomputed inside every velocity call vs computed once, side by side;
-* ``flow_step_ms`` (one ``actor.velocity`` call through the TensorDict composition) vs
-  ``network_forward_ms`` (one bare ``actor.network(x_t, t, ctx)``) at batch 1, side by side,
-  with two prototypes of a cheaper sampler step (``reused_td``: one TensorDict kept across
-  steps; ``direct``: the velocity field's modules called on plain tensors).
+  encoding recomputed inside every velocity call vs computed once, side by side, always at the
+  preset's flow steps (70 for the paper preset, also in ``--quick``: the target is defined there);
+* ``flow_step_ms`` (one ``actor.velocity`` call, which runs the velocity field's modules on
+  tensors) vs ``network_forward_ms`` (one bare ``actor.network(x_t, t, ctx)``) at batch 1, side
+  by side with ``flow_step_tensordict_ms`` (the same stages through the ``TensorDictSequential``,
+  what ``actor.velocity`` did before; the before/after figure of that change).
 
 Usage::
 
@@ -19,13 +20,10 @@ Usage::
 """
 from __future__ import annotations
 
-import contextlib
-import inspect
 import time
 
 import torch
 from tensordict import TensorDict
-from tensordict.nn import TensorDictModule
 
 from sureflow_rl.modules import LearnedTaskEncoder, SUREFlowActor, SUREFlowConfig
 from sureflow_rl.modules.sampling import euler_sample, urflow_refine
@@ -61,85 +59,6 @@ def make_observation(cfg: SUREFlowConfig, batch: int, seed: int = 0) -> TensorDi
 def make_actor(cfg: SUREFlowConfig) -> SUREFlowActor:
     enc = LearnedTaskEncoder([INSTRUCTION], cfg.task_embedding_dim) if cfg.use_language else None
     return SUREFlowActor(cfg, task_encoder=enc).eval()
-
-
-class ReusedTDVelocity:
-    """Prototype sampler step: one TensorDict (holding the context) reused across steps.
-
-    Saves the per-step ``TensorDict(...)`` construction of ``SUREFlowActor.velocity``; the
-    ``TensorDictSequential`` dispatch is unchanged.
-    """
-
-    def __init__(self, actor: SUREFlowActor) -> None:
-        self.actor = actor
-        self.td: TensorDict | None = None
-        self.context: torch.Tensor | None = None
-
-    def __call__(self, x_t, t, context):
-        batch = x_t.shape[0]
-        if t.ndim == 0:
-            t = t.expand(batch)
-        if self.td is None or context is not self.context:
-            self.td = TensorDict({CTX_KEY: context}, batch_size=[batch], device=x_t.device)
-            self.context = context
-        td = self.td
-        td.set(X_KEY, x_t)
-        td.set(T_KEY, t)
-        td = self.actor.velocity_field(td)
-        return td.get(V_KEY), td.get(LV_KEY, None)
-
-
-def make_direct_velocity(actor: SUREFlowActor):
-    """Prototype sampler step: the velocity field's ``TensorDictModule``s called on tensors.
-
-    Walks ``actor.velocity_field`` once (reading each module's ``in_keys``/``out_keys``) and
-    then calls the wrapped ``nn.Module``s with a dict of tensors: no TensorDict is built and
-    ``TensorDictModule._write_to_tensordict`` (which runs ``TensorDict.from_any`` on every
-    output) is skipped. Returns ``None`` when a stage is not a plain ``TensorDictModule``.
-    """
-    mods = list(actor.velocity_field.module)
-    if not all(type(m) is TensorDictModule for m in mods):
-        return None
-    plan = [(m.module, list(m.in_keys), list(m.out_keys)) for m in mods]
-
-    def velocity(x_t, t, context):
-        if t.ndim == 0:
-            t = t.expand(x_t.shape[0])
-        vals = {X_KEY: x_t, T_KEY: t, CTX_KEY: context}
-        for module, in_keys, out_keys in plan:
-            out = module(*(vals[k] for k in in_keys))
-            if not isinstance(out, tuple):
-                out = (out,)
-            vals.update(zip(out_keys, out))
-        return vals[V_KEY], vals.get(LV_KEY)
-
-    return velocity
-
-
-@contextlib.contextmanager
-def _tensors_skip_from_any():
-    """Prototype of a tensordict fix: ``TensorDict.from_any`` returns plain tensors at once.
-
-    In tensordict 0.14 ``TensorDictModule._write_to_tensordict`` calls ``TensorDict.from_any``
-    on every output; for a ``torch.Tensor`` that falls through every ``isinstance`` check to
-    ``importlib.util.find_spec("pandas")`` (a ``sys.path`` scan when pandas is not installed).
-    """
-    own = TensorDict.__dict__.get("from_any")  # from_any lives on TensorDictBase in 0.14
-    func = inspect.getattr_static(TensorDict, "from_any").__func__
-
-    def from_any(cls, obj, **kwargs):
-        if isinstance(obj, torch.Tensor):
-            return obj
-        return func(cls, obj, **kwargs)
-
-    TensorDict.from_any = classmethod(from_any)
-    try:
-        yield
-    finally:
-        if own is None:
-            del TensorDict.from_any
-        else:
-            TensorDict.from_any = own
 
 
 def _eta(actor: SUREFlowActor) -> float:
@@ -204,13 +123,15 @@ def run(quick: bool = False, tiny: bool = False) -> dict:
                 lambda: urflow_refine(actor.velocity, chunk, ctx, k, tau, eta), warmup, repeats
             )
 
-        # caching the observation encoding vs recomputing it every velocity call (batch 1)
+        # caching the observation encoding vs recomputing it every velocity call (batch 1), at
+        # the preset's flow steps
         td = make_observation(cfg, 1)
         noise = torch.randn(1, cfg.chunk, cfg.action_dim)
+        cache_steps = 2 if tiny else cfg.flow_steps
 
         def cached():
             c = actor.encode(td)
-            a = euler_sample(actor.velocity, noise, c, steps)
+            a = euler_sample(actor.velocity, noise, c, cache_steps)
             return urflow_refine(actor.velocity, a, c, k, tau, eta)
 
         def naive_velocity(x_t, t, _context):
@@ -218,52 +139,44 @@ def run(quick: bool = False, tiny: bool = False) -> dict:
 
         def naive():
             c = actor.encode(td)  # same call count as `cached` outside the loop
-            a = euler_sample(naive_velocity, noise, c, steps)
+            a = euler_sample(naive_velocity, noise, c, cache_steps)
             return urflow_refine(naive_velocity, a, c, k, tau, eta)
 
-        med, ratio = compare_ms({"cached": cached, "naive": naive}, warmup, repeats)
+        med, ratio = compare_ms({"cached": cached, "naive": naive}, min(warmup, 1), repeats)
+        res["caching_flow_steps"] = cache_steps
         res["cached_chunk_ms_b1"] = med["cached"]
         res["naive_chunk_ms_b1"] = med["naive"]
         res["naive_over_cached"] = ratio["naive"]
 
-        # one sampler step vs one bare network forward (batch 1), plus two faster prototypes
+        # one sampler step vs one bare network forward (batch 1), and the TensorDict path
         ctx = actor.encode(td)
         x = torch.randn(1, cfg.chunk, cfg.action_dim)
         t = torch.full((1,), 0.5)
-        reused = ReusedTDVelocity(actor)
-        direct = make_direct_velocity(actor)
+
+        def tensordict_step():
+            out = actor.velocity_field(
+                TensorDict({X_KEY: x, T_KEY: t, CTX_KEY: ctx}, batch_size=[1])
+            )
+            return out.get(V_KEY), out.get(LV_KEY, None)
+
+        v_ref, s_ref = tensordict_step()
+        v_new, s_new = actor.velocity(x, t, ctx)
+        res["tensor_path_matches"] = bool(torch.equal(v_ref, v_new) and torch.equal(s_ref, s_new))
         fns = {
             "network": lambda: actor.network(x, t, ctx),
             "velocity": lambda: actor.velocity(x, t, ctx),
-            "reused_td": lambda: reused(x, t, ctx),
+            "tensordict": tensordict_step,
         }
-        if direct is not None:
-            fns["direct"] = lambda: direct(x, t, ctx)
-            v_ref, s_ref = actor.velocity(x, t, ctx)
-            v_dir, s_dir = direct(x, t, ctx)
-            res["direct_matches"] = bool(torch.equal(v_ref, v_dir) and torch.equal(s_ref, s_dir))
-
-
-        def no_from_any():
-            with _tensors_skip_from_any():
-                return actor.velocity(x, t, ctx)
-
-        fns["no_from_any"] = no_from_any
         med, ratio = compare_ms(fns, 3, step_repeats)
-        res["flow_step_no_from_any_ms"] = med["no_from_any"]
-        res["no_from_any_over_network"] = ratio["no_from_any"]
         res["network_forward_ms"] = med["network"]
         res["flow_step_ms"] = med["velocity"]
         res["flow_step_over_network"] = ratio["velocity"]
         res["flow_step_overhead_ms"] = med["velocity"] - med["network"]
-        res["flow_step_reused_td_ms"] = med["reused_td"]
-        res["reused_td_over_network"] = ratio["reused_td"]
-        if direct is not None:
-            res["flow_step_direct_ms"] = med["direct"]
-            res["direct_over_network"] = ratio["direct"]
-        # where the overhead goes: building the TensorDict, TensorDict.from_any on every
-        # output (tensordict 0.14 runs importlib.util.find_spec("pandas") there), the rest is
-        # the TensorDictSequential / TensorDictModule dispatch
+        res["flow_step_tensordict_ms"] = med["tensordict"]
+        res["tensordict_over_network"] = ratio["tensordict"]
+        # where the TensorDict path's overhead goes: building the TensorDict, TensorDict.from_any
+        # on every output (tensordict 0.14 runs importlib.util.find_spec("pandas") there), the
+        # rest is the TensorDictSequential / TensorDictModule dispatch
         n_out, from_any = _from_any_ms(actor, x, step_repeats)
         res["td_outputs_per_step"] = n_out
         res["from_any_ms_per_step"] = from_any
@@ -287,19 +200,15 @@ def print_table(res: dict) -> None:
     print(f"  chunk b{b} {res['chunk_ms_b16']:8.1f} ms = encode {res['encode_ms_b16']:.1f} + flow "
           f"{res['flow_ms_b16']:.1f} + refine {res['refine_ms_b16']:.1f}")
     print(f"  naive (encode every step) b1 {res['naive_chunk_ms_b1']:.1f} ms vs cached "
-          f"{res['cached_chunk_ms_b1']:.1f} ms: x{res['naive_over_cached']:.2f}")
-    line = (f"  flow step {res['flow_step_ms']:.2f} ms vs network "
-            f"{res['network_forward_ms']:.2f} ms:"
-            f" x{res['flow_step_over_network']:.3f} (target <= 1.3); reused TD "
-            f"x{res['reused_td_over_network']:.3f}")
-    if "direct_over_network" in res:
-        line += f", direct x{res['direct_over_network']:.3f}"
-    line += f", from_any skipped x{res['no_from_any_over_network']:.3f}"
-    print(line)
-    print(f"  step overhead {res['flow_step_overhead_ms']:.3f} ms: TensorDict build "
-          f"{res['td_build_ms_per_step']:.3f} ms, TensorDict.from_any on "
-          f"{res['td_outputs_per_step']} "
-          f"outputs {res['from_any_ms_per_step']:.3f} ms, rest = TensorDictSequential dispatch")
+          f"{res['cached_chunk_ms_b1']:.1f} ms at {res['caching_flow_steps']} flow steps: "
+          f"x{res['naive_over_cached']:.2f} (target >= 5)")
+    print(f"  flow step {res['flow_step_ms']:.2f} ms vs network "
+          f"{res['network_forward_ms']:.2f} ms: x{res['flow_step_over_network']:.3f} "
+          f"(target <= 1.3); TensorDict path {res['flow_step_tensordict_ms']:.2f} ms "
+          f"x{res['tensordict_over_network']:.3f} (identical output: {res['tensor_path_matches']})")
+    print(f"  TensorDict path overhead: build {res['td_build_ms_per_step']:.3f} ms, "
+          f"TensorDict.from_any on {res['td_outputs_per_step']} outputs "
+          f"{res['from_any_ms_per_step']:.3f} ms, rest = TensorDictSequential dispatch")
 
 
 if __name__ == "__main__":

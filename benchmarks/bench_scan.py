@@ -3,14 +3,20 @@
 Measures fwd+bwd time (median over repeats after warm-up) of one Mamba mixer (d_model 256,
 d_state 64, expand 2, batch 64, L in {16, 64}) with three scan implementations, run side by side:
 
-* ``ours``: :func:`sureflow_rl.modules.selective_scan.selective_scan_fn` (hand-written backward),
+* ``ours``: :func:`sureflow_rl.modules.selective_scan.selective_scan_fn`, i.e. the fused C++
+  kernel with its own backward (``sureflow_rl/csrc``) when it builds,
+* ``ours_torch``: the same function with ``SUREFLOW_SCAN_BACKEND=torch`` (the pure-PyTorch
+  scan with a hand-written backward; the implementation before the fused kernel),
 * ``loop``: a plain eager per-step autograd loop (``exp(dt_t A)`` per step, no [B, L, D, N]),
 * ``mambapy``: ``mambapy.pscan`` (Blelloch parallel scan over materialized [B, L, D, N] tensors),
 
 plus a training step of a paper-size :class:`MambaBackbone` (d 256, 5 layers, d_state 64,
 d_intermediate 256) vs an ``nn.TransformerEncoder`` of equal width/depth (8 heads,
-dim_feedforward 256 = d_intermediate, pre-norm, GELU, dropout 0) on a [64, 15, 256] sequence,
-and B=1 inference latency of both (the rollout case).
+dim_feedforward 256 = d_intermediate, pre-norm, GELU, dropout 0) on a [64, 15, 256] sequence:
+``mamba_ms`` (fused kernels), ``mamba_torch_ms`` (PyTorch scan and ``nn.Conv1d``, before),
+``mamba_noscan_ms`` (a lower bound: the scan replaced by ``u * silu(z)``, so only the
+projections, convolution, norms and MLPs remain), and B=1 inference latency of both backbones
+(the rollout case).
 
 Usage::
 
@@ -22,6 +28,7 @@ import argparse
 import contextlib
 import importlib.util
 import json
+import os
 import statistics
 import time
 
@@ -29,6 +36,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from sureflow_rl.modules import _cpu_ext
 from sureflow_rl.modules import mamba as mamba_mod
 from sureflow_rl.modules.mamba import Mamba, MambaBackbone
 from sureflow_rl.modules.selective_scan import selective_scan_fn
@@ -79,6 +87,25 @@ def mambapy_scan(u, delta, A, B, C, D=None, z=None, delta_bias=None, delta_softp
     return y
 
 
+def noscan(u, delta, A, B, C, D=None, z=None, delta_bias=None, delta_softplus=False):
+    """Stand-in for the scan that costs nothing (``u * silu(z)``): bounds the rest of Mamba."""
+    return u * F.silu(z) if z is not None else u
+
+
+@contextlib.contextmanager
+def _backend(name: str):
+    """Sets ``SUREFLOW_SCAN_BACKEND`` (read on every call) for the duration."""
+    old = os.environ.get("SUREFLOW_SCAN_BACKEND")
+    os.environ["SUREFLOW_SCAN_BACKEND"] = name
+    try:
+        yield
+    finally:
+        if old is None:
+            del os.environ["SUREFLOW_SCAN_BACKEND"]
+        else:
+            os.environ["SUREFLOW_SCAN_BACKEND"] = old
+
+
 @contextlib.contextmanager
 def _use_scan(fn):
     old = mamba_mod.selective_scan_fn
@@ -126,22 +153,25 @@ def run(quick: bool = False) -> dict:
         "scan": [],
     }
     mixer = Mamba(d_model, d_state=d_state, expand=2)
-    impls = [("ours", selective_scan_fn), ("loop", loop_scan)]
+    impls = [("ours", selective_scan_fn, "auto"), ("ours_torch", selective_scan_fn, "torch"),
+             ("loop", loop_scan, "auto")]
     if _has_mambapy:
-        impls.append(("mambapy", mambapy_scan))
+        impls.append(("mambapy", mambapy_scan, "auto"))
     else:
         results["note"] = "mambapy not installed (pip install sureflow_rl[bench]): mambapy_ms skipped"
+    results["fused_kernels"] = _cpu_ext.fused_kernels_available()
     for seqlen in (16, 64):
         x = torch.randn(batch, seqlen, d_model)
         row = {"L": seqlen}
         outs = {}
-        for name, fn in impls:
-            with _use_scan(fn):
+        for name, fn, backend in impls:
+            with _use_scan(fn), _backend(backend):
                 row[f"{name}_ms"] = _time_ms(_train_step(mixer, x), warmup, repeats)
                 with torch.no_grad():
                     outs[name] = mixer(x)
         row["max_abs_err_vs_loop"] = (outs["ours"] - outs["loop"]).abs().max().item()
         row["loop_over_ours"] = row["loop_ms"] / row["ours_ms"]
+        row["torch_over_ours"] = row["ours_torch_ms"] / row["ours_ms"]
         if "mambapy" in outs:
             row["mambapy_over_ours"] = row["mambapy_ms"] / row["ours_ms"]
         results["scan"].append(row)
@@ -168,7 +198,13 @@ def run(quick: bool = False) -> dict:
     }
     bb["mamba_ms"] = _time_ms(_train_step(backbone, x), warmup, repeats)
     bb["transformer_ms"] = _time_ms(_train_step(transformer, x), warmup, repeats)
+    with _backend("torch"):
+        bb["mamba_torch_ms"] = _time_ms(_train_step(backbone, x), warmup, repeats)
+    with _use_scan(noscan):
+        bb["mamba_noscan_ms"] = _time_ms(_train_step(backbone, x), warmup, repeats)
     bb["mamba_over_transformer"] = bb["mamba_ms"] / bb["transformer_ms"]
+    bb["mamba_torch_over_transformer"] = bb["mamba_torch_ms"] / bb["transformer_ms"]
+    bb["mamba_noscan_over_transformer"] = bb["mamba_noscan_ms"] / bb["transformer_ms"]
     x1 = torch.randn(1, seqlen, d_model)
     with torch.no_grad():
         bb["mamba_b1_infer_ms"] = _time_ms(lambda: backbone(x1), warmup + 2, repeats * 3)
@@ -178,25 +214,29 @@ def run(quick: bool = False) -> dict:
 
 
 def _print_table(res: dict) -> None:
-    print(f"config: {res['config']}")
+    print(f"config: {res['config']}; fused CPU kernels: {res.get('fused_kernels')}")
     if "note" in res:
         print(res["note"])
-    hdr = f"{'L':>4} {'ours_ms':>9} {'loop_ms':>9} {'mambapy_ms':>11} {'loop/ours':>10} "
-    hdr += f"{'mambapy/ours':>13} {'max|ours-loop|':>15}"
+    hdr = f"{'L':>4} {'ours_ms':>9} {'torch_ms':>9} {'loop_ms':>9} {'mambapy_ms':>11} "
+    hdr += f"{'loop/ours':>10} {'torch/ours':>11} {'mambapy/ours':>13} {'max|ours-loop|':>15}"
     print(hdr)
     for r in res["scan"]:
         mp = r.get("mambapy_ms", float("nan"))
         mr = r.get("mambapy_over_ours", float("nan"))
         print(
-            f"{r['L']:>4} {r['ours_ms']:>9.1f} {r['loop_ms']:>9.1f} {mp:>11.1f} "
-            f"{r['loop_over_ours']:>10.2f} {mr:>13.2f} {r['max_abs_err_vs_loop']:>15.2e}"
+            f"{r['L']:>4} {r['ours_ms']:>9.1f} {r['ours_torch_ms']:>9.1f} {r['loop_ms']:>9.1f} "
+            f"{mp:>11.1f} {r['loop_over_ours']:>10.2f} {r['torch_over_ours']:>11.2f} {mr:>13.2f} "
+            f"{r['max_abs_err_vs_loop']:>15.2e}"
         )
     bb = res["backbone"]
     print(
         f"backbone [{bb['batch']}, {bb['L']}, 256] x{bb['n_layer']} train step: "
         f"mamba {bb['mamba_ms']:.1f} ms ({bb['mamba_params']} params), "
         f"transformer {bb['transformer_ms']:.1f} ms ({bb['transformer_params']} params), "
-        f"ratio {bb['mamba_over_transformer']:.2f}; B=1 inference: mamba "
+        f"ratio {bb['mamba_over_transformer']:.2f} (target <= 2); PyTorch scan "
+        f"{bb['mamba_torch_ms']:.1f} ms (x{bb['mamba_torch_over_transformer']:.2f}); "
+        f"without the scan {bb['mamba_noscan_ms']:.1f} ms "
+        f"(x{bb['mamba_noscan_over_transformer']:.2f}); B=1 inference: mamba "
         f"{bb['mamba_b1_infer_ms']:.2f} ms, transformer {bb['transformer_b1_infer_ms']:.2f} ms"
     )
 

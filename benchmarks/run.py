@@ -70,6 +70,7 @@ def run_all(
             results["scan"] = raw["scan"]
             results["backbone"] = raw["backbone"]
             results["scan_config"] = raw.get("config", {})
+            results["scan_fused_kernels"] = raw.get("fused_kernels")
             if "note" in raw:
                 results["scan_note"] = raw["note"]
         elif name == "inference":
@@ -108,20 +109,12 @@ def print_table(res: dict) -> None:
     print(f"mode: {'quick' if res['quick'] else 'full'}{' (tiny)' if res.get('tiny') else ''}; "
           f"seconds: " + ", ".join(f"{k} {v:.0f}" for k, v in res["seconds"].items()))
     if "scan" in res:
-        print("scan (Mamba mixer fwd+bwd, d256 N64 batch 64)")
-        for r in res["scan"]:
-            line = (f"  L={r['L']:<3} ours {r['ours_ms']:8.1f} ms  loop {r['loop_ms']:8.1f} ms "
-                    f"(x{r['loop_over_ours']:.2f})")
-            if "mambapy_ms" in r:
-                line += f"  mambapy {r['mambapy_ms']:8.1f} ms (x{r['mambapy_over_ours']:.2f})"
-            print(line)
-        bb = res["backbone"]
-        print(
-            f"backbone train step [{bb['batch']}, {bb['L']}, 256] x{bb['n_layer']}: mamba "
-            f"{bb['mamba_ms']:.1f} ms vs transformer {bb['transformer_ms']:.1f} ms "
-            f"(x{bb['mamba_over_transformer']:.2f}); B=1 inference mamba "
-            f"{bb['mamba_b1_infer_ms']:.2f} ms, transformer {bb['transformer_b1_infer_ms']:.2f} ms"
-        )
+        import bench_scan
+
+        bench_scan._print_table({"config": res.get("scan_config", {}), "scan": res["scan"],
+                                 "backbone": res["backbone"],
+                                 "fused_kernels": res.get("scan_fused_kernels"),
+                                 **({"note": res["scan_note"]} if "scan_note" in res else {})})
     if "inference" in res:
         import bench_inference
 

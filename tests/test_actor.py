@@ -221,3 +221,29 @@ def test_actor_in_multistep_wrapper_and_collector():
     # the cached chunk advances one action per step
     chunk = batch["vla_action", "chunk"]
     assert torch.allclose(batch["action"][:, 1], chunk[:, 1, 1])
+
+
+@pytest.mark.parametrize("use_urflow", [True, False])
+def test_velocity_tensor_path_equals_tensordict_path(use_urflow):
+    actor = make_actor(use_urflow=use_urflow)
+    assert actor._tensor_plan() is not None  # the default composition takes the tensor path
+    ctx = actor.encode(make_obs(actor.config))
+    x, t = torch.randn(2, actor.config.chunk, actor.config.action_dim), torch.rand(2)
+    with torch.no_grad():
+        v, s = actor.velocity(x, t, ctx)
+        td = actor.velocity_field(
+            TensorDict({("_sureflow", "x_t"): x, ("_sureflow", "t"): t,
+                        ("_sureflow", "context"): ctx}, batch_size=[2])
+        )
+    assert torch.equal(v, td["_sureflow", "velocity"])
+    if use_urflow:
+        assert torch.equal(s, td["_sureflow", "log_variance"])
+    else:
+        assert s is None
+    # a hook on a stage must be honoured: the TensorDict path is taken instead
+    calls = []
+    actor.velocity_field.module[2].register_forward_hook(lambda *a: calls.append(1))
+    assert actor._tensor_plan() is None
+    with torch.no_grad():
+        v2, _ = actor.velocity(x, t, ctx)
+    assert calls and torch.equal(v2, v)

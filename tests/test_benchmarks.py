@@ -63,12 +63,11 @@ def test_inference_tiny(tmp_path):
         "encode_ms_b16", "flow_ms_b16", "refine_ms_b16",
         "naive_chunk_ms_b1", "cached_chunk_ms_b1", "naive_over_cached",
         "flow_step_ms", "network_forward_ms", "flow_step_over_network",
-        "flow_step_reused_td_ms", "reused_td_over_network",
-        "flow_step_direct_ms", "direct_over_network",
+        "flow_step_tensordict_ms", "tensordict_over_network",
         "from_any_ms_per_step", "td_build_ms_per_step",
-        "flow_step_no_from_any_ms", "no_from_any_over_network",
     ])
-    assert inf["flow_steps"] >= 1 and inf["direct_matches"] is True
+    assert inf["flow_steps"] >= 1 and inf["tensor_path_matches"] is True
+    assert inf["caching_flow_steps"] >= 1
     assert "machine" in res and res["seconds"]["inference"] > 0
 
 

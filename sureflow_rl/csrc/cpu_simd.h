@@ -105,6 +105,12 @@ inline void exp_many(V* x) {
 template <int K>
 inline void exp_many(v16f* x) {
   v16f k[K], r[K], p[K];
+  // Clamp so that the range reduction stays exact (beyond |x| ~ 1e13 it loses r, and inf * 0
+  // states gave NaN); vscalefps turns the clamped ends into 0 / inf. max_ps(lo, x) / min_ps(hi, x)
+  // return x when x is NaN (the second operand), so NaN still propagates.
+  for (int j = 0; j < K; ++j)
+    x[j] = (v16f)_mm512_min_ps(_mm512_set1_ps(89.0f),
+                               _mm512_max_ps(_mm512_set1_ps(-104.0f), (__m512)x[j]));
   for (int j = 0; j < K; ++j) k[j] = x[j] * 1.44269504088896341f + 12582912.0f;
   for (int j = 0; j < K; ++j) k[j] -= 12582912.0f;  // round to nearest (magic number)
   for (int j = 0; j < K; ++j) r[j] = x[j] - k[j] * 0.693359375f;
@@ -116,12 +122,10 @@ inline void exp_many(v16f* x) {
   for (int j = 0; j < K; ++j) p[j] = p[j] * r[j] + 5.0000001201e-1f;
   for (int j = 0; j < K; ++j) p[j] = p[j] * r[j] + 1.0f;
   for (int j = 0; j < K; ++j) p[j] = p[j] * r[j] + 1.0f;
-  // vscalefps saturates to 0 / inf by itself: no clamping of x needed
   for (int j = 0; j < K; ++j) x[j] = (v16f)_mm512_scalef_ps((__m512)p[j], (__m512)k[j]);
 }
 
-// AVX-512 exp: magic-number rounding and vscalefps for the 2^k scaling, which saturates to
-// 0 / inf by itself (no clamping; NaN propagates).
+// AVX-512 exp: magic-number rounding and vscalefps for the 2^k scaling (see exp_many).
 inline v16f exp_v(v16f x) {
   exp_many<1>(&x);
   return x;

@@ -147,11 +147,12 @@ class Mamba(nn.Module):
                 f"hidden_states must be [batch, seqlen, d_model={self.d_model}], "
                 f"got shape {tuple(hidden_states.shape)}"
             )
-        seqlen = hidden_states.shape[1]
-        # in_proj on the token rows, then to the scan layout [B, D, L]
-        xz = self.in_proj(hidden_states).transpose(1, 2)  # (B, 2*d_inner, L)
+        # in_proj on the token rows; x, z as [B, D, L] views of the [B, L, 2 D] output. Chunking
+        # before transposing keeps the backward's concatenation of dx, dz in [B, L, 2 D], which
+        # in_proj's weight gradient reads without a copy.
+        x, z = self.in_proj(hidden_states).chunk(2, dim=-1)  # (B, L, d_inner) each
+        x, z = x.transpose(1, 2), z.transpose(1, 2)  # (B, d_inner, L)
         A = -torch.exp(self.A_log.float())  # (d_inner, d_state)
-        x, z = xz.chunk(2, dim=1)
         # depthwise causal conv + SiLU (fused kernel on CPU / causal_conv1d on CUDA)
         x = causal_conv1d_fn(
             x, self.conv1d.weight.squeeze(1), self.conv1d.bias, activation="silu"
