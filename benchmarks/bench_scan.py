@@ -1,6 +1,7 @@
 """Benchmark: Mamba-1 selective scan on CPU (ours vs per-step loop vs mambapy.pscan) and backbone.
 
-Measures fwd+bwd time (median over repeats after warm-up) of one Mamba mixer (d_model 256,
+Measures fwd+bwd time (median over interleaved rounds after warm-up, ratios as the median of
+per-round ratios: ``_timing.compare_ms``) of one Mamba mixer (d_model 256,
 d_state 64, expand 2, batch 64, L in {16, 64}) with three scan implementations, run side by side:
 
 * ``ours``: :func:`sureflow_rl.modules.selective_scan.selective_scan_fn`, i.e. the fused C++
@@ -40,6 +41,11 @@ from sureflow_rl.modules import _cpu_ext
 from sureflow_rl.modules import mamba as mamba_mod
 from sureflow_rl.modules.mamba import Mamba, MambaBackbone
 from sureflow_rl.modules.selective_scan import selective_scan_fn
+
+try:
+    from ._timing import compare_ms
+except ImportError:  # run as a script from benchmarks/
+    from _timing import compare_ms
 
 _has_mambapy = importlib.util.find_spec("mambapy") is not None
 
@@ -106,6 +112,16 @@ def _backend(name: str):
             os.environ["SUREFLOW_SCAN_BACKEND"] = old
 
 
+def _in_context(step, scan_fn, backend: str):
+    """``step`` run with ``scan_fn`` as the mixer's scan and ``SUREFLOW_SCAN_BACKEND=backend``."""
+
+    def run():
+        with _use_scan(scan_fn), _backend(backend):
+            step()
+
+    return run
+
+
 @contextlib.contextmanager
 def _use_scan(fn):
     old = mamba_mod.selective_scan_fn
@@ -164,16 +180,19 @@ def run(quick: bool = False) -> dict:
         x = torch.randn(batch, seqlen, d_model)
         row = {"L": seqlen}
         outs = {}
+        fns = {}
         for name, fn, backend in impls:
-            with _use_scan(fn), _backend(backend):
-                row[f"{name}_ms"] = _time_ms(_train_step(mixer, x), warmup, repeats)
-                with torch.no_grad():
-                    outs[name] = mixer(x)
+            fns[name] = _in_context(_train_step(mixer, x), fn, backend)
+            with _use_scan(fn), _backend(backend), torch.no_grad():
+                outs[name] = mixer(x)
+        med, ratio = compare_ms(fns, warmup, repeats)  # interleaved rounds, "ours" first
+        for name in fns:
+            row[f"{name}_ms"] = med[name]
         row["max_abs_err_vs_loop"] = (outs["ours"] - outs["loop"]).abs().max().item()
-        row["loop_over_ours"] = row["loop_ms"] / row["ours_ms"]
-        row["torch_over_ours"] = row["ours_torch_ms"] / row["ours_ms"]
+        row["loop_over_ours"] = ratio["loop"]
+        row["torch_over_ours"] = ratio["ours_torch"]
         if "mambapy" in outs:
-            row["mambapy_over_ours"] = row["mambapy_ms"] / row["ours_ms"]
+            row["mambapy_over_ours"] = ratio["mambapy"]
         results["scan"].append(row)
 
     # backbone vs transformer, training step on a [64, 15, 256] token sequence
@@ -196,15 +215,31 @@ def run(quick: bool = False) -> dict:
         "mamba_params": sum(p.numel() for p in backbone.parameters()),
         "transformer_params": sum(p.numel() for p in transformer.parameters()),
     }
-    bb["mamba_ms"] = _time_ms(_train_step(backbone, x), warmup, repeats)
-    bb["transformer_ms"] = _time_ms(_train_step(transformer, x), warmup, repeats)
-    with _backend("torch"):
-        bb["mamba_torch_ms"] = _time_ms(_train_step(backbone, x), warmup, repeats)
-    with _use_scan(noscan):
-        bb["mamba_noscan_ms"] = _time_ms(_train_step(backbone, x), warmup, repeats)
-    bb["mamba_over_transformer"] = bb["mamba_ms"] / bb["transformer_ms"]
-    bb["mamba_torch_over_transformer"] = bb["mamba_torch_ms"] / bb["transformer_ms"]
-    bb["mamba_noscan_over_transformer"] = bb["mamba_noscan_ms"] / bb["transformer_ms"]
+    # the fused path and the lower bound interleaved with the Transformer; the PyTorch scan (its
+    # multi-GB workspace evicts every cache) in a comparison of its own
+    med, ratio = compare_ms(
+        {
+            "transformer": _train_step(transformer, x),
+            "mamba": _train_step(backbone, x),
+            "mamba_noscan": _in_context(_train_step(backbone, x), noscan, "auto"),
+        },
+        warmup + 1,
+        repeats * 2,
+    )
+    for name in ("transformer", "mamba", "mamba_noscan"):
+        bb[f"{name}_ms"] = med[name]
+    bb["mamba_over_transformer"] = ratio["mamba"]
+    bb["mamba_noscan_over_transformer"] = ratio["mamba_noscan"]
+    med, ratio = compare_ms(
+        {
+            "transformer": _train_step(transformer, x),
+            "mamba_torch": _in_context(_train_step(backbone, x), selective_scan_fn, "torch"),
+        },
+        warmup,
+        repeats,
+    )
+    bb["mamba_torch_ms"] = med["mamba_torch"]
+    bb["mamba_torch_over_transformer"] = ratio["mamba_torch"]
     x1 = torch.randn(1, seqlen, d_model)
     with torch.no_grad():
         bb["mamba_b1_infer_ms"] = _time_ms(lambda: backbone(x1), warmup + 2, repeats * 3)

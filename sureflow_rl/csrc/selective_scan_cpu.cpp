@@ -29,6 +29,7 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <type_traits>
 #include <vector>
 
 #include "cpu_simd.h"
@@ -203,22 +204,36 @@ void fwd_block(const ScanArgs& a, int64_t b, int64_t g, int64_t d0, Scratch<T>& 
   scatter<T, W>(y, static_cast<T*>(a.out), a.so, b, d0, L);
 }
 
-// Backward of NB state entries n0 .. n0 + NB - 1 of one block: recomputes h_t[n] and
-// exp(dt_t A_n) for all t into [NB][L][W] buffers (L1), then runs the adjoint recurrence
-// g = dLoss/dh_t in reverse time with g and dA_n in registers. The per-t sums over n, d(dt u)
-// and d(dt) through A, are loaded and stored once per group and step.
+// Backward. Work items are (batch, group) pairs, which own their slice of dB / dC. Within one,
+// the loop order is: state groups of NB entries n (outer), channel blocks (middle), time
+// (inner). Per (group, block) the forward states h_t[n] and exp(dt_t A_n) are recomputed into
+// [NB][L][W] buffers (L1) and the adjoint recurrence g = dLoss/dh_t runs right after in reverse
+// time, with g and dA_n in registers. The per-t sums over n (d(dt u), and d(dt) through A) live
+// in per-block [L][W] buffers, loaded and stored once per group of NB; the sums over channels
+// (dB, dC) accumulate lane-wise in an [NB][L][kMaxLanes] buffer that stays in L1 across the
+// blocks and is reduced over lanes once per state group.
+
+// Per-(batch, group) inputs of one channel block, kMaxLanes lanes per time step.
+template <typename T>
+struct BlockData {
+  int64_t d0, width;
+  T *u, *dt, *dy, *dtu, *ddtu, *ddta;
+};
+
 template <typename T, typename V, int NB>
-inline void bwd_states(int64_t n0, int64_t L, int64_t N, const T* Ab, const T* B_, const T* C_,
-                       const T* dt, const T* dtu, const T* dy, const T* dlast, T* hs, T* es,
-                       T* ddtu, T* ddta, T* dBp, T* dCp, T* dA_out) {
+inline void bwd_states(int64_t n0, int64_t L, int64_t N, int64_t D, const BlockData<T>& blk,
+                       const T* A_t, const T* B_, const T* C_, const T* dlast, T* hs, T* es,
+                       T* dBp, T* dCp, T* accA) {
   constexpr int W = lanes<T, V>();
+  constexpr int S = kMaxLanes;  // per-t stride of the block buffers
+  const int64_t d0 = blk.d0;
   V Ak[NB], hk[NB];
   for (int k = 0; k < NB; ++k) {
-    Ak[k] = load<V>(Ab + (n0 + k) * W);
+    Ak[k] = load<V>(A_t + (n0 + k) * D + d0);
     hk[k] = splat<V>(T(0));
   }
   for (int64_t t = 0; t < L; ++t) {
-    const V dtv = load<V>(dt + t * W), dtut = load<V>(dtu + t * W);
+    const V dtv = load<V>(blk.dt + t * S), dtut = load<V>(blk.dtu + t * S);
     const T* Bt = B_ + t * N + n0;
     V e[NB];
     for (int k = 0; k < NB; ++k) e[k] = dtv * Ak[k];
@@ -233,21 +248,23 @@ inline void bwd_states(int64_t n0, int64_t L, int64_t N, const T* Ab, const T* B
   for (int k = 0; k < NB; ++k) {
     gk[k] = splat<V>(T(0));
     if (dlast) {
-      for (int w = 0; w < W; ++w) reinterpret_cast<T*>(&gk[k])[w] = dlast[w * N + n0 + k];
+      const T* dl = dlast + d0 * N;
+      for (int w = 0; w < W; ++w) reinterpret_cast<T*>(&gk[k])[w] = dl[w * N + n0 + k];
     }
     dAk[k] = splat<V>(T(0));
   }
   for (int64_t t = L - 1; t >= 0; --t) {
-    const V dyt = load<V>(dy + t * W), dtut = load<V>(dtu + t * W), dtv = load<V>(dt + t * W);
+    const V dyt = load<V>(blk.dy + t * S), dtut = load<V>(blk.dtu + t * S);
+    const V dtv = load<V>(blk.dt + t * S);
     const T* Bt = B_ + t * N + n0;
     const T* Ct = C_ + t * N + n0;
-    V gu = load<V>(ddtu + t * W), ga = load<V>(ddta + t * W);
+    V gu = load<V>(blk.ddtu + t * S), ga = load<V>(blk.ddta + t * S);
     for (int k = 0; k < NB; ++k) {
       const V ht = load<V>(hs + (k * L + t) * W);
       const V e = load<V>(es + (k * L + t) * W);
       const V gg = gk[k] + dyt * Ct[k];
-      T* pc = dCp + ((n0 + k) * L + t) * kMaxLanes;
-      T* pb = dBp + ((n0 + k) * L + t) * kMaxLanes;
+      T* pc = dCp + (k * L + t) * S;
+      T* pb = dBp + (k * L + t) * S;
       store(pc, load<V>(pc) + dyt * ht);
       store(pb, load<V>(pb) + gg * dtut);
       gu += gg * Bt[k];
@@ -258,77 +275,70 @@ inline void bwd_states(int64_t n0, int64_t L, int64_t N, const T* Ab, const T* B
       }
       gk[k] = gg * e;
     }
-    store(ddtu + t * W, gu);
-    store(ddta + t * W, ga);
+    store(blk.ddtu + t * S, gu);
+    store(blk.ddta + t * S, ga);
   }
   for (int k = 0; k < NB; ++k) {
-    T* row = dA_out + (n0 + k) * W;
+    T* row = accA + (n0 + k) * D + d0;
     store(row, load<V>(row) + dAk[k]);
   }
 }
 
+// Gathers one block's inputs (and applies the z gate: writes dz, turns dout into dy).
 template <typename T, typename V>
-void bwd_block(const ScanArgs& a, int64_t b, int64_t g, int64_t d0, Scratch<T>& s, T* accA,
-               T* accD) {
+void bwd_prepare(const ScanArgs& a, int64_t b, BlockData<T>& blk, T* zbuf, T* ybuf) {
   constexpr int W = lanes<T, V>();
-  const int64_t D = a.dim, L = a.seqlen, N = a.dstate, G = a.groups;
-  const T* Ab = copy_A_block<T, W>(static_cast<const T*>(a.A_t), D, N, d0, s.Ab.data());
-  const T* B_ = static_cast<const T*>(a.Bm) + (b * G + g) * L * N;
-  const T* C_ = static_cast<const T*>(a.Cm) + (b * G + g) * L * N;
-  const V Dd = a.Dv ? load<V>(static_cast<const T*>(a.Dv) + d0) : splat<V>(T(0));
-  T* u = s.u.data();
-  T* dt = s.dt.data();
-  T* dy = s.dy.data();
-  T* dtu = s.dtu.data();
-  T* ddtu = s.ddtu.data();
-  T* ddta = s.ddta.data();
-  T* dAb = s.dAb.data();
-  gather<T, W>(static_cast<const T*>(a.u), a.su, b, d0, L, u);
-  gather<T, W>(static_cast<const T*>(a.dt), a.sdt, b, d0, L, dt);
-  gather<T, W>(static_cast<const T*>(a.dout), a.sdo, b, d0, L, dy);
+  constexpr int S = kMaxLanes;
+  const int64_t L = a.seqlen, d0 = blk.d0;
+  // gather into [L][W] scratch, then spread to the [L][kMaxLanes] block layout
+  T tmp[3][1];  // silence unused warnings for W == S (no spreading needed)
+  (void)tmp;
+  auto get = [&](const void* src, Strides st, T* dst) {
+    if (W == S) {
+      gather<T, W>(static_cast<const T*>(src), st, b, d0, L, dst);
+    } else {
+      gather<T, W>(static_cast<const T*>(src), st, b, d0, L, ybuf);
+      for (int64_t t = 0; t < L; ++t) std::memcpy(dst + t * S, ybuf + t * W, W * sizeof(T));
+    }
+  };
+  get(a.u, a.su, blk.u);
+  get(a.dt, a.sdt, blk.dt);
+  get(a.dout, a.sdo, blk.dy);
   if (a.z) {
     // out = y * silu(z): dz = dout * y * silu'(z) with silu'(z) = s (1 + z (1 - s)), s =
     // sigmoid(z), from the forward's pre-gate y; the gradient reaching y is dout * silu(z)
-    T* z = s.z.data();
-    T* yp = s.y.data();
-    gather<T, W>(static_cast<const T*>(a.z), a.sz, b, d0, L, z);
-    gather<T, W>(static_cast<const T*>(a.y_pre), a.syp, b, d0, L, yp);
+    gather<T, W>(static_cast<const T*>(a.z), a.sz, b, d0, L, zbuf);
+    gather<T, W>(static_cast<const T*>(a.y_pre), a.syp, b, d0, L, ybuf);
     for (int64_t t = 0; t < L; ++t) {
-      const V zt = load<V>(z + t * W), sg = sigmoid(zt), dot = load<V>(dy + t * W);
-      store(yp + t * W, dot * load<V>(yp + t * W) * sg * (1.0f + zt * (1.0f - sg)));  // dz
-      store(dy + t * W, dot * zt * sg);
+      const V zt = load<V>(zbuf + t * W), sg = sigmoid(zt), dot = load<V>(blk.dy + t * S);
+      store(ybuf + t * W, dot * load<V>(ybuf + t * W) * sg * (1.0f + zt * (1.0f - sg)));  // dz
+      store(blk.dy + t * S, dot * zt * sg);
     }
-    scatter<T, W>(yp, static_cast<T*>(a.dz), a.sdz, b, d0, L);
+    scatter<T, W>(ybuf, static_cast<T*>(a.dz), a.sdz, b, d0, L);
   }
   for (int64_t t = 0; t < L; ++t) {
-    store(dtu + t * W, load<V>(dt + t * W) * load<V>(u + t * W));
-    store(ddtu + t * W, splat<V>(T(0)));
-    store(ddta + t * W, splat<V>(T(0)));
+    store(blk.dtu + t * S, load<V>(blk.dt + t * S) * load<V>(blk.u + t * S));
+    store(blk.ddtu + t * S, splat<V>(T(0)));
+    store(blk.ddta + t * S, splat<V>(T(0)));
   }
-  std::fill(dAb, dAb + N * W, T(0));
-  const T* dlast = a.dlast ? static_cast<const T*>(a.dlast) + (b * D + d0) * N : nullptr;
-  T* hs = s.hs.data();
-  T* es = s.es.data();
-  T* dBp = s.dBp.data();
-  T* dCp = s.dCp.data();
-  int64_t n0 = 0;
-  for (; n0 + kNB <= N; n0 += kNB)
-    bwd_states<T, V, kNB>(n0, L, N, Ab, B_, C_, dt, dtu, dy, dlast, hs, es, ddtu, ddta, dBp, dCp,
-                          dAb);
-  for (; n0 < N; ++n0)
-    bwd_states<T, V, 1>(n0, L, N, Ab, B_, C_, dt, dtu, dy, dlast, hs, es, ddtu, ddta, dBp, dCp,
-                        dAb);
-  for (int64_t n = 0; n < N; ++n)
-    for (int w = 0; w < W; ++w) accA[n * D + d0 + w] += dAb[n * W + w];
+}
+
+// du, d(dt) and dD of one block from the accumulated per-t sums.
+template <typename T, typename V>
+void bwd_finish(const ScanArgs& a, int64_t b, const BlockData<T>& blk, T* accD, T* buf) {
+  constexpr int W = lanes<T, V>();
+  constexpr int S = kMaxLanes;
+  const int64_t L = a.seqlen, d0 = blk.d0;
+  const V Dd = a.Dv ? load<V>(static_cast<const T*>(a.Dv) + d0) : splat<V>(T(0));
   V dDv = splat<V>(T(0));
-  T* du = s.u.data();    // u_t is read before du_t is written at the same t
-  T* ddt = s.dt.data();  // likewise dt_t
+  T* du = buf;
+  T* ddt = buf + L * W;
   for (int64_t t = 0; t < L; ++t) {
-    const V ut = load<V>(u + t * W), dtv = load<V>(dt + t * W), dyt = load<V>(dy + t * W);
-    const V gu = load<V>(ddtu + t * W);
+    const V ut = load<V>(blk.u + t * S), dtv = load<V>(blk.dt + t * S);
+    const V dyt = load<V>(blk.dy + t * S), gu = load<V>(blk.ddtu + t * S);
     dDv += dyt * ut;
     store(du + t * W, dyt * Dd + gu * dtv);
-    store(ddt + t * W, load<V>(ddta + t * W) + gu * ut);
+    store(ddt + t * W, load<V>(blk.ddta + t * S) + gu * ut);
   }
   store(accD + d0, load<V>(accD + d0) + dDv);
   scatter<T, W>(du, static_cast<T*>(a.du), a.sdu, b, d0, L);
@@ -369,64 +379,89 @@ void scan_fwd(const ScanArgs& a) {
 template <typename T>
 void scan_bwd(const ScanArgs& a) {
   using V = typename VecOf<T>::type;
-  const int64_t D = a.dim, L = a.seqlen, N = a.dstate, G = a.groups;
-  const Items it(G, D, lanes<T, V>());
-  const int64_t n_items = it.count(a.batch);
+  constexpr int Wv = lanes<T, V>();
+  constexpr int S = kMaxLanes;
+  const int64_t D = a.dim, L = a.seqlen, N = a.dstate, G = a.groups, H = D / G;
+  const int64_t n_items = a.batch * G;
   const int64_t nthreads = std::max<int64_t>(1, std::min(a.nthreads, n_items));
-  const int64_t bc_size = a.batch * G * L * N;
-  // per-thread accumulators: [dA_t (N*D) | dB | dC | dD (D)]
-  const int64_t acc_size = N * D + 2 * bc_size + D;
+  // blocks of one group: full vector blocks, then one single-lane block per leftover channel
+  const int64_t full = H / Wv, n_blocks = full + H % Wv;
+  // per-thread accumulators: [dA_t (N*D) | dD (D)]
+  const int64_t acc_size = N * D + D;
   std::vector<T> acc(static_cast<size_t>(nthreads * acc_size), T(0));
 
   parallel_ranges(n_items, nthreads, [&](int64_t tid, int64_t begin, int64_t end) {
     T* accA = acc.data() + tid * acc_size;
-    T* accB = accA + N * D;
-    T* accC = accB + bc_size;
-    T* accD = accC + bc_size;
-    Scratch<T> s(L, N, true);
-    int64_t cur = -1;  // (b * G + g) whose lane partials dBp / dCp hold
-    auto flush = [&]() {
-      if (cur < 0) return;
-      T* dB = accB + cur * L * N;
-      T* dC = accC + cur * L * N;
-      for (int64_t n = 0; n < N; ++n) {
-        for (int64_t t = 0; t < L; ++t) {
-          const T* pb = s.dBp.data() + (n * L + t) * kMaxLanes;
-          const T* pc = s.dCp.data() + (n * L + t) * kMaxLanes;
-          T sb = T(0), sc = T(0);
-          for (int w = 0; w < kMaxLanes; ++w) {
-            sb += pb[w];
-            sc += pc[w];
-          }
-          dB[t * N + n] += sb;
-          dC[t * N + n] += sc;
+    T* accD = accA + N * D;
+    // per-block buffers (6 arrays of [L][kMaxLanes] per block) and shared scratch
+    std::vector<T> blockbuf(static_cast<size_t>(n_blocks * 6 * L * S));
+    std::vector<T> hs(kNB * L * S), es(kNB * L * S), dBp(kNB * L * S), dCp(kNB * L * S);
+    std::vector<T> zbuf(L * S), ybuf(2 * L * S);
+    std::vector<BlockData<T>> blocks(n_blocks);
+    for (int64_t i = begin; i < end; ++i) {
+      const int64_t b = i / G, g = i % G;
+      const T* B_ = static_cast<const T*>(a.Bm) + (b * G + g) * L * N;
+      const T* C_ = static_cast<const T*>(a.Cm) + (b * G + g) * L * N;
+      T* dB = static_cast<T*>(a.dB) + (b * G + g) * L * N;
+      T* dC = static_cast<T*>(a.dC) + (b * G + g) * L * N;
+      const T* dlast = a.dlast ? static_cast<const T*>(a.dlast) + b * D * N : nullptr;
+      for (int64_t k = 0; k < n_blocks; ++k) {
+        BlockData<T>& blk = blocks[k];
+        T* base = blockbuf.data() + k * 6 * L * S;
+        blk = {g * H + (k < full ? k * Wv : full * Wv + (k - full)), k < full ? Wv : 1,
+               base, base + L * S, base + 2 * L * S, base + 3 * L * S, base + 4 * L * S,
+               base + 5 * L * S};
+        if (blk.width == Wv) {
+          bwd_prepare<T, V>(a, b, blk, zbuf.data(), ybuf.data());
+        } else {
+          bwd_prepare<T, T>(a, b, blk, zbuf.data(), ybuf.data());
         }
       }
-      std::fill(s.dBp.begin(), s.dBp.end(), T(0));
-      std::fill(s.dCp.begin(), s.dCp.end(), T(0));
-    };
-    for (int64_t i = begin; i < end; ++i) {
-      int64_t b, g, d0, n_ch;
-      it.decode(i, b, g, d0, n_ch);
-      if (b * G + g != cur) {
-        flush();
-        cur = b * G + g;
-      }
-      if (n_ch == it.width) {
-        bwd_block<T, V>(a, b, g, d0, s, accA, accD);
-      } else {
-        for (int64_t w = 0; w < n_ch; ++w) bwd_block<T, T>(a, b, g, d0 + w, s, accA, accD);
+      auto run_group = [&](auto nb_tag, int64_t n0) {
+        constexpr int NB = decltype(nb_tag)::value;
+        std::fill(dBp.begin(), dBp.begin() + NB * L * S, T(0));
+        std::fill(dCp.begin(), dCp.begin() + NB * L * S, T(0));
+        for (const BlockData<T>& blk : blocks) {
+          if (blk.width == Wv) {
+            bwd_states<T, V, NB>(n0, L, N, D, blk, static_cast<const T*>(a.A_t), B_, C_, dlast,
+                                 hs.data(), es.data(), dBp.data(), dCp.data(), accA);
+          } else {
+            bwd_states<T, T, NB>(n0, L, N, D, blk, static_cast<const T*>(a.A_t), B_, C_, dlast,
+                                 hs.data(), es.data(), dBp.data(), dCp.data(), accA);
+          }
+        }
+        for (int k = 0; k < NB; ++k) {
+          for (int64_t t = 0; t < L; ++t) {
+            const T* pb = dBp.data() + (k * L + t) * S;
+            const T* pc = dCp.data() + (k * L + t) * S;
+            T sb = T(0), sc = T(0);
+            for (int w = 0; w < S; ++w) {
+              sb += pb[w];
+              sc += pc[w];
+            }
+            dB[t * N + n0 + k] = sb;
+            dC[t * N + n0 + k] = sc;
+          }
+        }
+      };
+      int64_t n0 = 0;
+      for (; n0 + kNB <= N; n0 += kNB) run_group(std::integral_constant<int, kNB>{}, n0);
+      for (; n0 < N; ++n0) run_group(std::integral_constant<int, 1>{}, n0);
+      for (const BlockData<T>& blk : blocks) {
+        if (blk.width == Wv) {
+          bwd_finish<T, V>(a, b, blk, accD, ybuf.data());
+        } else {
+          bwd_finish<T, T>(a, b, blk, accD, ybuf.data());
+        }
       }
     }
-    flush();
   });
 
   // reduce the per-thread accumulators into the outputs
-  T* outs[4] = {static_cast<T*>(a.dA_t), static_cast<T*>(a.dB), static_cast<T*>(a.dC),
-                static_cast<T*>(a.dD)};
-  const int64_t offs[4] = {0, N * D, N * D + bc_size, N * D + 2 * bc_size};
-  const int64_t sizes[4] = {N * D, bc_size, bc_size, D};
-  for (int k = 0; k < 4; ++k) {
+  T* outs[2] = {static_cast<T*>(a.dA_t), static_cast<T*>(a.dD)};
+  const int64_t offs[2] = {0, N * D};
+  const int64_t sizes[2] = {N * D, D};
+  for (int k = 0; k < 2; ++k) {
     if (!outs[k]) continue;
     T* o = outs[k];
     std::memcpy(o, acc.data() + offs[k], sizes[k] * sizeof(T));
