@@ -37,21 +37,10 @@ struct ConvArgs {
   void* dbias;       // [D] or null
 };
 
-template <typename T>
-struct Vec;
-template <>
-struct Vec<float> {
-  using type = v16f;
-};
-template <>
-struct Vec<double> {
-  using type = v8d;
-};
-
 // o[d] = silu(p[d]) (in place when o == p)
 template <typename T>
 inline void silu_row(const T* p, T* o, int64_t D) {
-  using V = typename Vec<T>::type;
+  using V = typename VecOf<T>::type;
   constexpr int W = lanes<T, V>();
   int64_t d = 0;
   for (; d + W <= D; d += W) {
@@ -64,7 +53,7 @@ inline void silu_row(const T* p, T* o, int64_t D) {
 // g[d] = dout[d] * silu'(p[d]), silu'(p) = s (1 + p (1 - s)) with s = sigmoid(p) (in place: g == p)
 template <typename T>
 inline void silu_grad_row(const T* p, const T* dout, T* g, int64_t D) {
-  using V = typename Vec<T>::type;
+  using V = typename VecOf<T>::type;
   constexpr int W = lanes<T, V>();
   int64_t d = 0;
   for (; d + W <= D; d += W) {
@@ -75,6 +64,15 @@ inline void silu_grad_row(const T* p, const T* dout, T* g, int64_t D) {
     const T s = sigmoid(p[d]);
     g[d] = dout[d] * s * (T(1) + p[d] * (T(1) - s));
   }
+}
+
+// w [D, K] -> [K, D]: channel-contiguous taps
+template <typename T>
+std::vector<T> taps(const T* w, int64_t D, int64_t K) {
+  std::vector<T> wT(K * D);
+  for (int64_t d = 0; d < D; ++d)
+    for (int64_t k = 0; k < K; ++k) wT[k * D + d] = w[d * K + k];
+  return wT;
 }
 
 // pre-activation of one (b, t) row into pre[0 .. D)
@@ -103,11 +101,10 @@ void conv_fwd(const ConvArgs& a) {
   const T* w = static_cast<const T*>(a.w);
   const T* bias = static_cast<const T*>(a.bias);
   T* out = static_cast<T*>(a.out);
-  std::vector<T> wT(K * D);  // [K, D]: channel-contiguous taps
-  for (int64_t d = 0; d < D; ++d)
-    for (int64_t k = 0; k < K; ++k) wT[k * D + d] = w[d * K + k];
+  const std::vector<T> wT = taps(w, D, K);
   const int64_t rows = B * L;
-  parallel_ranges(rows, std::max<int64_t>(1, std::min(a.nthreads, rows)), [&](int64_t, int64_t begin, int64_t end) {
+  const int64_t nthreads = std::max<int64_t>(1, std::min(a.nthreads, rows));
+  parallel_ranges(rows, nthreads, [&](int64_t, int64_t begin, int64_t end) {
     for (int64_t r = begin; r < end; ++r) {
       const int64_t b = r / L, t = r % L;
       T* o = out + r * D;
@@ -125,9 +122,7 @@ void conv_bwd(const ConvArgs& a) {
   const T* bias = static_cast<const T*>(a.bias);
   const T* dout = static_cast<const T*>(a.dout);
   T* dx = static_cast<T*>(a.dx);
-  std::vector<T> wT(K * D);
-  for (int64_t d = 0; d < D; ++d)
-    for (int64_t k = 0; k < K; ++k) wT[k * D + d] = w[d * K + k];
+  const std::vector<T> wT = taps(w, D, K);
   const int64_t nthreads = std::max<int64_t>(1, std::min(a.nthreads, B));
   // per-thread accumulators [dwT (K * D) | dbias (D)]
   const int64_t acc_size = (K + 1) * D;
@@ -191,24 +186,5 @@ void conv_bwd(const ConvArgs& a) {
 
 }  // namespace
 
-extern "C" {
-
-int64_t sureflow_conv_fwd(const ConvArgs* args, int64_t is_double) {
-  if (is_double) {
-    conv_fwd<double>(*args);
-  } else {
-    conv_fwd<float>(*args);
-  }
-  return 0;
-}
-
-int64_t sureflow_conv_bwd(const ConvArgs* args, int64_t is_double) {
-  if (is_double) {
-    conv_bwd<double>(*args);
-  } else {
-    conv_bwd<float>(*args);
-  }
-  return 0;
-}
-
-}  // extern "C"
+SUREFLOW_DTYPE_ENTRY(sureflow_conv_fwd, conv_fwd, ConvArgs)
+SUREFLOW_DTYPE_ENTRY(sureflow_conv_bwd, conv_bwd, ConvArgs)

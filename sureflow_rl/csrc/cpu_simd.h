@@ -137,6 +137,17 @@ inline V sigmoid(V x) {
   return 1.0f / (1.0f + exp_v(-x));
 }
 
+template <typename T>
+struct VecOf;
+template <>
+struct VecOf<float> {
+  using type = v16f;
+};
+template <>
+struct VecOf<double> {
+  using type = v8d;
+};
+
 // Runs fn(thread_index, begin, end) over [0, n) split into contiguous ranges, one per thread.
 // OpenMP, so that inside a PyTorch process the kernels run on torch's own (already warm) OpenMP
 // threads: the library's libgomp.so.1 resolves to the one torch loaded. Starting std::threads
@@ -156,3 +167,15 @@ void parallel_ranges(int64_t n, int64_t nthreads, F fn) {
 }
 
 }  // namespace sureflow_simd
+
+// Defines `extern "C" int64_t name(const Args*, int64_t is_double)`, which runs fn<double> or
+// fn<float> (the dtype flag comes from the Python side).
+#define SUREFLOW_DTYPE_ENTRY(name, fn, Args)              \
+  extern "C" int64_t name(const Args* args, int64_t is_double) { \
+    if (is_double) {                                      \
+      fn<double>(*args);                                  \
+    } else {                                              \
+      fn<float>(*args);                                   \
+    }                                                     \
+    return 0;                                             \
+  }

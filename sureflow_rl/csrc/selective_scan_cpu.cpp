@@ -346,17 +346,6 @@ void bwd_finish(const ScanArgs& a, int64_t b, const BlockData<T>& blk, T* accD, 
 }
 
 template <typename T>
-struct VecOf;
-template <>
-struct VecOf<float> {
-  using type = v16f;
-};
-template <>
-struct VecOf<double> {
-  using type = v8d;
-};
-
-template <typename T>
 void scan_fwd(const ScanArgs& a) {
   using V = typename VecOf<T>::type;
   const Items it(a.groups, a.dim, lanes<T, V>());
@@ -474,27 +463,8 @@ void scan_bwd(const ScanArgs& a) {
 
 }  // namespace
 
-extern "C" {
+// ABI version: bump when ScanArgs / ConvArgs change (checked by the Python loader).
+extern "C" int64_t sureflow_scan_abi_version() { return 3; }
 
-// ABI version: bump when ScanArgs changes (checked by the Python loader).
-int64_t sureflow_scan_abi_version() { return 3; }
-
-int64_t sureflow_scan_fwd(const ScanArgs* args, int64_t is_double) {
-  if (is_double) {
-    scan_fwd<double>(*args);
-  } else {
-    scan_fwd<float>(*args);
-  }
-  return 0;
-}
-
-int64_t sureflow_scan_bwd(const ScanArgs* args, int64_t is_double) {
-  if (is_double) {
-    scan_bwd<double>(*args);
-  } else {
-    scan_bwd<float>(*args);
-  }
-  return 0;
-}
-
-}  // extern "C"
+SUREFLOW_DTYPE_ENTRY(sureflow_scan_fwd, scan_fwd, ScanArgs)
+SUREFLOW_DTYPE_ENTRY(sureflow_scan_bwd, scan_bwd, ScanArgs)

@@ -55,6 +55,7 @@ _FLAGS = [
     "-O3",
     "-march=native",
     "-mprefer-vector-width=512",
+    "-funroll-loops",
     "-std=c++17",
     "-shared",
     "-fPIC",
