@@ -628,6 +628,29 @@ def test_build_cache(fresh_ext):
     _close(out, ref_scan(*args, **kwargs))
 
 
+@pytest.mark.skipif("avx512f" not in _cpu_ext._cpu_flags(), reason="the default build is portable")
+def test_portable_vector_path_without_avx512(monkeypatch, fresh_ext):
+    """The generic vector code (other ISAs) computes the same as the reference here too."""
+    monkeypatch.setenv("SUREFLOW_CXXFLAGS", "-mno-avx512f")
+    lib = _cpu_ext.load_fused_scan()
+    assert lib.sureflow_scan_abi_version() == _cpu_ext._ABI_VERSION
+    for d, n in ((37, 6), (64, 16)):
+        ins = _inputs(b=2, d=d, n=n, seqlen=9)
+        keys = ["u", "delta", "A", "B", "C", "D", "z", "delta_bias"]
+        args = [ins[k] for k in keys]
+        out = selective_scan_fused(*args, delta_softplus=True)
+        ref = selective_scan_cpu(*args, delta_softplus=True)
+        _close(out, ref)
+        w = torch.randn(out.shape)
+        g = torch.autograd.grad((out * w).sum(), args)
+        g_ref = torch.autograd.grad((ref * w).sum(), args)
+        for name, a, b in zip(keys, g, g_ref):
+            assert a.shape == b.shape, name
+            _close(a, b)
+    x, wgt = torch.randn(2, 37, 7), torch.randn(37, 4)
+    _close(causal_conv1d_fn(x, wgt, None, "silu"), causal_conv1d_ref(x, wgt, None, "silu"))
+
+
 # --- Mamba mixer ---------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("d_model,d_state", [(32, 8), (20, 6)], ids=["Di64-N8", "Di40-N6"])

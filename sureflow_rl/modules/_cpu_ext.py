@@ -21,6 +21,8 @@ Environment variables:
     ``SUREFLOW_CACHE_DIR``: cache root (default ``$XDG_CACHE_HOME/sureflow_rl`` or
         ``~/.cache/sureflow_rl``).
     ``CXX``: the C++ compiler (default ``c++``, then ``g++``, ``clang++``).
+    ``SUREFLOW_CXXFLAGS``: extra compiler flags, appended (e.g. ``-mno-avx512f`` builds the
+        portable vector path; part of the cache key).
 """
 from __future__ import annotations
 
@@ -152,6 +154,10 @@ def _cpu_flags() -> str:
     return platform.processor() or platform.machine()
 
 
+def _flags() -> list[str]:
+    return [*_FLAGS, *os.environ.get("SUREFLOW_CXXFLAGS", "").split()]
+
+
 def _build(cxx: str) -> Path:
     files = [_CSRC / name for name in (*_SOURCES, *_HEADERS)]
     missing = [str(f) for f in files if not f.is_file()]
@@ -163,7 +169,7 @@ def _build(cxx: str) -> Path:
     key = hashlib.sha256(
         b"\0".join(
             [f.read_bytes() for f in files]
-            + [" ".join(_FLAGS).encode(), "".join(version).encode(), _cpu_flags().encode(),
+            + [" ".join(_flags()).encode(), "".join(version).encode(), _cpu_flags().encode(),
                platform.machine().encode()]
         )
     ).hexdigest()[:16]
@@ -174,7 +180,7 @@ def _build(cxx: str) -> Path:
     out_dir.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=lib.stem + ".", suffix=".tmp.so", dir=out_dir)
     os.close(fd)
-    cmd = [cxx, *_FLAGS, *(str(_CSRC / name) for name in _SOURCES), "-o", tmp]
+    cmd = [cxx, *_flags(), *(str(_CSRC / name) for name in _SOURCES), "-o", tmp]
     logger.info("building the fused CPU kernels: %s", " ".join(cmd))
     proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if proc.returncode != 0:
