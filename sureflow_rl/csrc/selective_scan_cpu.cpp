@@ -13,17 +13,21 @@
 // transposed views need no copy); A_t and dA_t are A / dA transposed to [N, D]; Bm, Cm, dB, dC
 // are [B, G, L, N] contiguous (channel d reads group d / (D / G)); last_state, dlast [B, D, N].
 //
-// Vectorization: W = 16 consecutive channels of one (batch, group) form a block, and every inner
-// loop runs over those W lanes (`#pragma omp simd`, compiled with -fopenmp-simd: no OpenMP
-// runtime, so no second thread pool next to torch's). The state of a block is h[N][W] (4 KB in
-// L1 for N = 64); y_t accumulates lane-wise, so the forward has no horizontal reductions. The
-// backward recomputes a block's states h_t and exp(dt_t A) into a per-thread [L][N][W] scratch
-// (L2-resident; nothing of size [B, L, D, N] ever goes to memory) and runs the adjoint recurrence
-// in reverse time. Sums over channels (dB, dC) accumulate lane-wise in an [L][N][W] buffer that is
-// reduced over lanes once per (batch, group); sums over the batch (dA, dD) go to per-thread
-// accumulators added up at the end (no atomics; each thread always gets the same item range, so
-// results do not depend on scheduling). Channels left over when D / G is not a multiple of W run
+// Vectorization: W consecutive channels of one (batch, group) form a block (W = 16 floats / 8
+// doubles: one 64-byte vector, a GCC/Clang vector extension type, so the same code compiles for
+// any ISA; AVX-512 gets a dedicated exp). Channels left over when D / G is not a multiple of W run
 // the same code with one lane.
+//
+// Forward: items are blocks; groups of kNB state entries n outer, time inner: the kNB states
+// stay in registers, y_t accumulates in an [L][W] buffer. Nothing of size [B, L, D, N] is stored.
+//
+// Backward: items are (batch, group) pairs, which own their slice of dB / dC. Per state group and
+// block, the forward states and exp(dt A) are recomputed into an L1 buffer and the adjoint
+// recurrence runs right after in reverse time (see bwd_states). Sums over the batch (dA, dD) go to
+// per-thread accumulators added up at the end: no atomics, and each thread always gets the same
+// item range, so results do not depend on scheduling.
+//
+// Threads: OpenMP (parallel_ranges in cpu_simd.h), which inside a PyTorch process is torch's pool.
 
 #include <algorithm>
 #include <cmath>
@@ -290,9 +294,7 @@ void bwd_prepare(const ScanArgs& a, int64_t b, BlockData<T>& blk, T* zbuf, T* yb
   constexpr int W = lanes<T, V>();
   constexpr int S = kMaxLanes;
   const int64_t L = a.seqlen, d0 = blk.d0;
-  // gather into [L][W] scratch, then spread to the [L][kMaxLanes] block layout
-  T tmp[3][1];  // silence unused warnings for W == S (no spreading needed)
-  (void)tmp;
+  // gather into [L][W] scratch, then spread to the [L][kMaxLanes] block layout (one-lane blocks)
   auto get = [&](const void* src, Strides st, T* dst) {
     if (W == S) {
       gather<T, W>(static_cast<const T*>(src), st, b, d0, L, dst);

@@ -12,8 +12,9 @@ Why hand-written: no well-kept CPU library provides a fused Mamba-1 scan with a 
 ``[B, L, D, N]`` tensors and a Blelloch tree (padded to a power of two), and a per-step loop under
 autograd records ~10 autograd nodes (and as many fresh ``[B, D, N]`` tensors) per time step.
 
-Here (the scan is memory-bound, so the design minimizes full passes over [L, B, D, N] data and the
-number of Python-level ops):
+The fused kernel never stores anything of size ``[B, L, D, N]`` (see the design notes at the top of
+the C++ file and ``docs/benchmarks.md``). The PyTorch scan (memory-bound, so it minimizes full
+passes over ``[L, B, D, N]`` data and the number of Python-level ops):
 
 * forward: ``exp(dt A)`` for all steps in two kernels, then the recurrence with two kernels per
   step writing into preallocated, reused buffers; ``y_t = <h_t, C_t>`` for all steps as one
