@@ -309,8 +309,8 @@ def _mt_run(nthreads, seed=10):
     torch.set_num_threads(nthreads)
     ins = _inputs(**MT, seed=seed)
     u = ins["u"]
-    args = ss._scan_args(u.detach(), u.detach(), ins["A"].detach().t().contiguous(), None, None,
-                         None, None, 1)
+    args = ss._scan_args(u.detach(), u.detach(), None, True, ins["A"].detach().t().contiguous(),
+                         None, None, None, None, 1)
     assert args.nthreads == nthreads  # the size is above the parallel threshold
     return _run(selective_scan_fused, ins, "all", last_state=True), ins
 
@@ -377,6 +377,22 @@ def test_fused_exp_saturation(magnitude):
             continue  # dL/dA = sum dt X with X ~ exp(-1e4): both ~0, compared loosely
         _close(g, gr)
     assert grads[2].abs().max() <= 1e-6
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_fused_softplus_over_its_whole_range(dtype):
+    """dt = softplus(delta + bias) in the kernel: very negative, around 0, both sides of torch's
+    threshold 20 and far above it, in vector lanes and the scalar tail (D = 20)."""
+    ins = _inputs(b=2, d=20, seqlen=12, n=4, dtype=dtype)
+    grid = torch.tensor([-40.0, -17.0, -3.0, -1e-4, 0.0, 1e-4, 0.7, 5.0, 19.99, 20.0, 20.01, 35.0],
+                        dtype=dtype)
+    with torch.no_grad():
+        ins["delta"].copy_(grid.expand(2, 20, 12))
+        ins["delta_bias"].zero_()
+        ins["A"].mul_(0.05)  # keep exp(dt A) away from 0 at dt ~ 35 so every path is exercised
+    _compare(_run(selective_scan_fused, ins, "all", last_state=True),
+             _run(selective_scan_cpu, ins, "all", last_state=True),
+             1e-5 if dtype == torch.float32 else 1e-10)
 
 
 def test_fused_nan_propagates():

@@ -137,6 +137,59 @@ inline V sigmoid(V x) {
   return 1.0f / (1.0f + exp_v(-x));
 }
 
+// softplus with torch's semantics (beta 1, threshold 20) and its derivative, lane by lane; the
+// float vector overloads below are vectorized.
+template <typename T, typename V>
+inline V softplus_v(V x) {
+  for (int i = 0; i < lanes<T, V>(); ++i) {
+    T& v = reinterpret_cast<T*>(&x)[i];
+    v = v > T(20) ? v : std::log1p(std::exp(v));
+  }
+  return x;
+}
+
+template <typename T, typename V>
+inline V softplus_grad_v(V x) {
+  for (int i = 0; i < lanes<T, V>(); ++i) {
+    T& v = reinterpret_cast<T*>(&x)[i];
+    v = v > T(20) ? T(1) : T(1) / (T(1) + std::exp(-v));
+  }
+  return x;
+}
+
+// log(1 + y) for y in [0, 1]: m = 1 + y = 2^e f with f in [sqrt(1/2), sqrt(2)], log f = 2 atanh(s)
+// with s = (f - 1) / (f + 1), |s| <= 0.172, by its series to s^9 (truncation < 1e-9); Kahan's
+// correction y / (m - 1) restores the bits of y lost in 1 + y.
+inline v16f log1p_01(v16f y) {
+  const v16f m = 1.0f + y;
+  const v16f half = m * 0.5f;
+  const v16f f = m > 1.41421356f ? half : m;
+  const v16f e = m > 1.41421356f ? splat<v16f>(0.693147180559945f) : splat<v16f>(0.0f);
+  const v16f s = (f - 1.0f) / (f + 1.0f);
+  const v16f s2 = s * s;
+  v16f p = s2 * (1.0f / 9.0f) + (1.0f / 7.0f);
+  p = p * s2 + (1.0f / 5.0f);
+  p = p * s2 + (1.0f / 3.0f);
+  p = p * s2 + 1.0f;
+  const v16f logm = e + 2.0f * s * p;
+  const v16f den = m - 1.0f;
+  return den == 0.0f ? y : logm * (y / den);
+}
+
+template <>
+inline v16f softplus_v<float, v16f>(v16f x) {
+  // max(x, 0) + log1p(exp(-|x|)): the same function, with the log1p argument in [0, 1]
+  const v16f ax = x < 0.0f ? -x : x;
+  const v16f pos = x < 0.0f ? splat<v16f>(0.0f) : x;
+  const v16f sp = pos + log1p_01(exp_v(-ax));
+  return x > 20.0f ? x : sp;
+}
+
+template <>
+inline v16f softplus_grad_v<float, v16f>(v16f x) {
+  return x > 20.0f ? splat<v16f>(1.0f) : sigmoid(x);
+}
+
 template <typename T>
 struct VecOf;
 template <>

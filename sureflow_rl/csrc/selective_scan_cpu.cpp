@@ -4,12 +4,12 @@
 // (mamba_ssm / causal_conv1d are CUDA-only), and the eager PyTorch formulations are either
 // memory-bound ([B, L, D, N] tensors) or Python-overhead-bound (ops per time step).
 //
-// The kernel computes, per batch b and channel d (mamba_ssm's selective_scan_ref semantics, with
-// dt already through delta_bias / softplus, done by the caller):
+// The kernel computes, per batch b and channel d (mamba_ssm's selective_scan_ref semantics):
+//   dt_t = softplus(delta_t + delta_bias_d)             (softplus optional, torch's threshold 20)
 //   h_t = exp(dt_t A_d) * h_{t-1} + dt_t u_t B_t        (h_{-1} = 0; h_t, A_d, B_t, C_t: [N])
 //   y_t = <h_t, C_t> + D_d u_t ;  out_t = y_t * silu(z_t)   (z optional)
 //
-// Layouts. u, dt, z, out, dout, du, ddt, dz are [B, D, L] with arbitrary element strides (so
+// Layouts. u, delta, z, out, dout, du, ddelta, dz are [B, D, L] with arbitrary element strides (so
 // transposed views need no copy); A_t and dA_t are A / dA transposed to [N, D]; Bm, Cm, dB, dC
 // are [B, G, L, N] contiguous (channel d reads group d / (D / G)); last_state, dlast [B, D, N].
 //
@@ -47,11 +47,12 @@ struct Strides {
 };
 
 struct ScanArgs {
-  int64_t batch, dim, seqlen, dstate, groups, nthreads;
+  int64_t batch, dim, seqlen, dstate, groups, nthreads, softplus;
   const void* u;
   Strides su;
-  const void* dt;
+  const void* delta;
   Strides sdt;
+  const void* delta_bias;  // [D] or null
   const void* z;  // or null
   Strides sz;
   const void* A_t;  // [N, D]
@@ -68,15 +69,29 @@ struct ScanArgs {
   const void* dlast;  // [B, D, N] or null
   void* du;
   Strides sdu;
-  void* ddt;
+  void* ddelta;
   Strides sddt;
   void* dz;  // or null
   Strides sdz;
   void* dA_t;  // [N, D]
   void* dB;    // [B, G, L, N]
   void* dC;
-  void* dD;  // [D] or null
+  void* dD;           // [D] or null
+  void* ddelta_bias;  // [D] or null
 };
+
+// dt = softplus(delta + bias) (or delta + bias) in place on an [L][stride] buffer of W lanes;
+// sg (optional) receives d dt / d delta.
+template <typename T, typename V>
+inline void make_dt(const ScanArgs& a, int64_t d0, int64_t L, int64_t stride, T* dt, T* sg) {
+  const V bias = a.delta_bias ? load<V>(static_cast<const T*>(a.delta_bias) + d0)
+                              : splat<V>(T(0));
+  for (int64_t t = 0; t < L; ++t) {
+    const V x = load<V>(dt + t * stride) + bias;
+    store(dt + t * stride, a.softplus ? softplus_v<T, V>(x) : x);
+    if (sg) store(sg + t * stride, a.softplus ? softplus_grad_v<T, V>(x) : splat<V>(T(1)));
+  }
+}
 
 // Work items: (batch, group, block of up to `width` channels), batch-major.
 struct Items {
@@ -186,7 +201,8 @@ void fwd_block(const ScanArgs& a, int64_t b, int64_t g, int64_t d0, Scratch<T>& 
   T* dtu = s.dtu.data();
   T* y = s.y.data();
   gather<T, W>(static_cast<const T*>(a.u), a.su, b, d0, L, u);
-  gather<T, W>(static_cast<const T*>(a.dt), a.sdt, b, d0, L, dt);
+  gather<T, W>(static_cast<const T*>(a.delta), a.sdt, b, d0, L, dt);
+  make_dt<T, V>(a, d0, L, W, dt, nullptr);
   for (int64_t t = 0; t < L; ++t) {
     const V ut = load<V>(u + t * W);
     store(dtu + t * W, load<V>(dt + t * W) * ut);
@@ -221,7 +237,7 @@ void fwd_block(const ScanArgs& a, int64_t b, int64_t g, int64_t d0, Scratch<T>& 
 template <typename T>
 struct BlockData {
   int64_t d0, width;
-  T *u, *dt, *dy, *dtu, *ddtu, *ddta;
+  T *u, *dt, *dy, *dtu, *ddtu, *ddta, *sg;
 };
 
 template <typename T, typename V, int NB>
@@ -304,7 +320,8 @@ void bwd_prepare(const ScanArgs& a, int64_t b, BlockData<T>& blk, T* zbuf, T* yb
     }
   };
   get(a.u, a.su, blk.u);
-  get(a.dt, a.sdt, blk.dt);
+  get(a.delta, a.sdt, blk.dt);
+  make_dt<T, V>(a, d0, L, S, blk.dt, blk.sg);
   get(a.dout, a.sdo, blk.dy);
   if (a.z) {
     // out = y * silu(z): dz = dout * y * silu'(z) with silu'(z) = s (1 + z (1 - s)), s =
@@ -325,26 +342,30 @@ void bwd_prepare(const ScanArgs& a, int64_t b, BlockData<T>& blk, T* zbuf, T* yb
   }
 }
 
-// du, d(dt) and dD of one block from the accumulated per-t sums.
+// du, d(delta), dD and d(delta_bias) of one block from the accumulated per-t sums.
 template <typename T, typename V>
-void bwd_finish(const ScanArgs& a, int64_t b, const BlockData<T>& blk, T* accD, T* buf) {
+void bwd_finish(const ScanArgs& a, int64_t b, const BlockData<T>& blk, T* accD, T* accBias,
+                T* buf) {
   constexpr int W = lanes<T, V>();
   constexpr int S = kMaxLanes;
   const int64_t L = a.seqlen, d0 = blk.d0;
   const V Dd = a.Dv ? load<V>(static_cast<const T*>(a.Dv) + d0) : splat<V>(T(0));
-  V dDv = splat<V>(T(0));
+  V dDv = splat<V>(T(0)), dbias = splat<V>(T(0));
   T* du = buf;
-  T* ddt = buf + L * W;
+  T* ddelta = buf + L * W;
   for (int64_t t = 0; t < L; ++t) {
     const V ut = load<V>(blk.u + t * S), dtv = load<V>(blk.dt + t * S);
     const V dyt = load<V>(blk.dy + t * S), gu = load<V>(blk.ddtu + t * S);
     dDv += dyt * ut;
     store(du + t * W, dyt * Dd + gu * dtv);
-    store(ddt + t * W, load<V>(blk.ddta + t * S) + gu * ut);
+    const V dd = (load<V>(blk.ddta + t * S) + gu * ut) * load<V>(blk.sg + t * S);
+    dbias += dd;
+    store(ddelta + t * W, dd);
   }
   store(accD + d0, load<V>(accD + d0) + dDv);
+  store(accBias + d0, load<V>(accBias + d0) + dbias);
   scatter<T, W>(du, static_cast<T*>(a.du), a.sdu, b, d0, L);
-  scatter<T, W>(ddt, static_cast<T*>(a.ddt), a.sddt, b, d0, L);
+  scatter<T, W>(ddelta, static_cast<T*>(a.ddelta), a.sddt, b, d0, L);
 }
 
 template <typename T>
@@ -377,15 +398,16 @@ void scan_bwd(const ScanArgs& a) {
   const int64_t nthreads = std::max<int64_t>(1, std::min(a.nthreads, n_items));
   // blocks of one group: full vector blocks, then one single-lane block per leftover channel
   const int64_t full = H / Wv, n_blocks = full + H % Wv;
-  // per-thread accumulators: [dA_t (N*D) | dD (D)]
-  const int64_t acc_size = N * D + D;
+  // per-thread accumulators: [dA_t (N*D) | dD (D) | d(delta_bias) (D)]
+  const int64_t acc_size = N * D + 2 * D;
   std::vector<T> acc(static_cast<size_t>(nthreads * acc_size), T(0));
 
   parallel_ranges(n_items, nthreads, [&](int64_t tid, int64_t begin, int64_t end) {
     T* accA = acc.data() + tid * acc_size;
     T* accD = accA + N * D;
-    // per-block buffers (6 arrays of [L][kMaxLanes] per block) and shared scratch
-    std::vector<T> blockbuf(static_cast<size_t>(n_blocks * 6 * L * S));
+    T* accBias = accD + D;
+    // per-block buffers (7 arrays of [L][kMaxLanes] per block) and shared scratch
+    std::vector<T> blockbuf(static_cast<size_t>(n_blocks * 7 * L * S));
     std::vector<T> hs(kNB * L * S), es(kNB * L * S), dBp(kNB * L * S), dCp(kNB * L * S);
     std::vector<T> zbuf(L * S), ybuf(2 * L * S);
     std::vector<BlockData<T>> blocks(n_blocks);
@@ -398,10 +420,10 @@ void scan_bwd(const ScanArgs& a) {
       const T* dlast = a.dlast ? static_cast<const T*>(a.dlast) + b * D * N : nullptr;
       for (int64_t k = 0; k < n_blocks; ++k) {
         BlockData<T>& blk = blocks[k];
-        T* base = blockbuf.data() + k * 6 * L * S;
+        T* base = blockbuf.data() + k * 7 * L * S;
         blk = {g * H + (k < full ? k * Wv : full * Wv + (k - full)), k < full ? Wv : 1,
                base, base + L * S, base + 2 * L * S, base + 3 * L * S, base + 4 * L * S,
-               base + 5 * L * S};
+               base + 5 * L * S, base + 6 * L * S};
         if (blk.width == Wv) {
           bwd_prepare<T, V>(a, b, blk, zbuf.data(), ybuf.data());
         } else {
@@ -440,19 +462,19 @@ void scan_bwd(const ScanArgs& a) {
       for (; n0 < N; ++n0) run_group(std::integral_constant<int, 1>{}, n0);
       for (const BlockData<T>& blk : blocks) {
         if (blk.width == Wv) {
-          bwd_finish<T, V>(a, b, blk, accD, ybuf.data());
+          bwd_finish<T, V>(a, b, blk, accD, accBias, ybuf.data());
         } else {
-          bwd_finish<T, T>(a, b, blk, accD, ybuf.data());
+          bwd_finish<T, T>(a, b, blk, accD, accBias, ybuf.data());
         }
       }
     }
   });
 
   // reduce the per-thread accumulators into the outputs
-  T* outs[2] = {static_cast<T*>(a.dA_t), static_cast<T*>(a.dD)};
-  const int64_t offs[2] = {0, N * D};
-  const int64_t sizes[2] = {N * D, D};
-  for (int k = 0; k < 2; ++k) {
+  T* outs[3] = {static_cast<T*>(a.dA_t), static_cast<T*>(a.dD), static_cast<T*>(a.ddelta_bias)};
+  const int64_t offs[3] = {0, N * D, N * D + D};
+  const int64_t sizes[3] = {N * D, D, D};
+  for (int k = 0; k < 3; ++k) {
     if (!outs[k]) continue;
     T* o = outs[k];
     std::memcpy(o, acc.data() + offs[k], sizes[k] * sizeof(T));
@@ -466,7 +488,7 @@ void scan_bwd(const ScanArgs& a) {
 }  // namespace
 
 // ABI version: bump when ScanArgs / ConvArgs change (checked by the Python loader).
-extern "C" int64_t sureflow_scan_abi_version() { return 3; }
+extern "C" int64_t sureflow_scan_abi_version() { return 4; }
 
 SUREFLOW_DTYPE_ENTRY(sureflow_scan_fwd, scan_fwd, ScanArgs)
 SUREFLOW_DTYPE_ENTRY(sureflow_scan_bwd, scan_bwd, ScanArgs)

@@ -52,7 +52,7 @@ logger = logging.getLogger(__name__)
 _CSRC = Path(__file__).resolve().parent.parent / "csrc"
 _SOURCES = ("selective_scan_cpu.cpp", "causal_conv1d_cpu.cpp")
 _HEADERS = ("cpu_simd.h",)
-_ABI_VERSION = 3
+_ABI_VERSION = 4
 _FLAGS = [
     "-O3",
     "-march=native",
@@ -82,10 +82,11 @@ class ScanArgs(ctypes.Structure):
 
     _fields_ = [
         (name, ctypes.c_int64)
-        for name in ("batch", "dim", "seqlen", "dstate", "groups", "nthreads")
+        for name in ("batch", "dim", "seqlen", "dstate", "groups", "nthreads", "softplus")
     ] + [
         ("u", ctypes.c_void_p), ("su", Strides),
-        ("dt", ctypes.c_void_p), ("sdt", Strides),
+        ("delta", ctypes.c_void_p), ("sdt", Strides),
+        ("delta_bias", ctypes.c_void_p),
         ("z", ctypes.c_void_p), ("sz", Strides),
         ("A_t", ctypes.c_void_p), ("Bm", ctypes.c_void_p), ("Cm", ctypes.c_void_p),
         ("Dv", ctypes.c_void_p),
@@ -95,10 +96,10 @@ class ScanArgs(ctypes.Structure):
         ("dout", ctypes.c_void_p), ("sdo", Strides),
         ("dlast", ctypes.c_void_p),
         ("du", ctypes.c_void_p), ("sdu", Strides),
-        ("ddt", ctypes.c_void_p), ("sddt", Strides),
+        ("ddelta", ctypes.c_void_p), ("sddt", Strides),
         ("dz", ctypes.c_void_p), ("sdz", Strides),
         ("dA_t", ctypes.c_void_p), ("dB", ctypes.c_void_p), ("dC", ctypes.c_void_p),
-        ("dD", ctypes.c_void_p),
+        ("dD", ctypes.c_void_p), ("ddelta_bias", ctypes.c_void_p),
     ]
 
 
@@ -211,7 +212,7 @@ def load_fused_scan() -> ctypes.CDLL:
     Examples:
         >>> lib = load_fused_scan()
         >>> lib.sureflow_scan_abi_version()
-        3
+        4
     """
     global _LIB, _ERROR
     if _LIB is not None:

@@ -303,8 +303,8 @@ class SelectiveScanCPU(torch.autograd.Function):
         ddt = ddt.view(seqlen, batch, dim).addcmul_(ddtu, uL)  # + d(dtu) * u
         du = du + (ddtu * dtL).permute(1, 2, 0)
         ddelta = ddt.permute(1, 2, 0)  # [B, D, L]
-        if ctx.delta_softplus:
-            ddelta = ddelta * torch.sigmoid(dt_raw)
+        if ctx.delta_softplus:  # F.softplus's own backward (gradient 1 above its threshold 20)
+            ddelta = torch.ops.aten.softplus_backward(ddelta, dt_raw, 1.0, 20.0)
         ddelta_bias = ddelta.sum((0, 2)) if delta_bias is not None else None
 
         def _back_bc(dX, X):
@@ -379,26 +379,27 @@ def _empty_bld(batch: int, dim: int, seqlen: int, dtype: torch.dtype) -> Tensor:
 _FUSED_PARALLEL_MIN_WORK = 1 << 18
 
 
-def _scan_args(u, dt, A_t, Bm, Cm, D, z, groups) -> _cpu_ext.ScanArgs:
+def _scan_args(u, delta, bias, softplus, A_t, Bm, Cm, D, z, groups) -> _cpu_ext.ScanArgs:
     batch, dim, seqlen = u.shape
     dstate = A_t.shape[0]
     work = batch * dim * seqlen * dstate
     nthreads = torch.get_num_threads() if work >= _FUSED_PARALLEL_MIN_WORK else 1
     return _cpu_ext.ScanArgs(
         batch=batch, dim=dim, seqlen=seqlen, dstate=dstate, groups=groups, nthreads=nthreads,
-        u=_ptr(u), su=_strides(u), dt=_ptr(dt), sdt=_strides(dt), z=_ptr(z), sz=_strides(z),
-        A_t=_ptr(A_t), Bm=_ptr(Bm), Cm=_ptr(Cm), Dv=_ptr(D),
+        softplus=int(softplus), u=_ptr(u), su=_strides(u), delta=_ptr(delta),
+        sdt=_strides(delta), delta_bias=_ptr(bias), z=_ptr(z), sz=_strides(z), A_t=_ptr(A_t),
+        Bm=_ptr(Bm), Cm=_ptr(Cm), Dv=_ptr(D),
     )
 
 
 class SelectiveScanFused(torch.autograd.Function):
     """Selective scan through the fused C++ kernel (forward and backward), CPU tensors only.
 
-    ``dt = softplus(delta + delta_bias)`` and its backward stay in PyTorch (vectorized there,
-    and torch's exact softplus semantics); the recurrence, ``D`` and the ``silu(z)`` gate run in
-    the kernel. Nothing of size [B, L, D, N] is stored: the backward recomputes the states of a
-    block of channels at a time, so saved memory is that of the inputs. Computes in float64 for
-    float64 inputs, in float32 otherwise (like the PyTorch scan).
+    Everything runs in the kernel: ``dt = softplus(delta + delta_bias)`` (torch's threshold-20
+    softplus), the recurrence, ``D`` and the ``silu(z)`` gate, and their gradients. Nothing of
+    size [B, L, D, N] is stored: the backward recomputes the states of a tile of channels at a
+    time, so saved memory is that of the inputs (plus the pre-gate output when ``z`` is given).
+    Computes in float64 for float64 inputs, in float32 otherwise (like the PyTorch scan).
     """
 
     @staticmethod
@@ -407,10 +408,8 @@ class SelectiveScanFused(torch.autograd.Function):
         cdtype = torch.float64 if u.dtype == torch.float64 else torch.float32
         batch, dim, seqlen = u.shape
         u_ = _dense(u, cdtype)
-        x = delta.to(cdtype)
-        if delta_bias is not None:
-            x = x + delta_bias.to(cdtype)[:, None]
-        dt = _dense(F.softplus(x) if delta_softplus else x, cdtype)
+        delta_ = _dense(delta, cdtype)
+        bias_ = None if delta_bias is None else delta_bias.to(cdtype).contiguous()
         A_t = A.to(cdtype).t().contiguous()  # [N, D]: lane loads over channels
         B_ = _to_bgln(B, groups, cdtype)  # [B, G, L, N]
         C_ = _to_bgln(C, groups, cdtype)
@@ -421,54 +420,52 @@ class SelectiveScanFused(torch.autograd.Function):
         needs_grad = any(ctx.needs_input_grad[:8])
         # y before the z gate, for dz in the backward
         y_pre = _empty_bld(batch, dim, seqlen, cdtype) if needs_grad and z is not None else None
-        args = _scan_args(u_, dt, A_t, B_, C_, D_, z_, groups)
+        args = _scan_args(u_, delta_, bias_, delta_softplus, A_t, B_, C_, D_, z_, groups)
         args.out, args.so, args.last_state = out.data_ptr(), _strides(out), last.data_ptr()
         args.y_pre, args.syp = _ptr(y_pre), _strides(y_pre)
         lib.sureflow_scan_fwd(args, int(cdtype == torch.float64))
         ctx.set_materialize_grads(False)
         if needs_grad:
-            # x (pre-softplus) only when the softplus backward needs it
-            ctx.save_for_backward(u_, dt, A_t, B_, C_, D_, z_, y_pre,
-                                  x if delta_softplus else None, delta, A, B, C, D, z, delta_bias)
+            ctx.save_for_backward(u_, delta_, bias_, A_t, B_, C_, D_, z_, y_pre, A, B, C, D, z)
             ctx.groups = groups
-            ctx.u_dtype = u.dtype
+            ctx.delta_softplus = delta_softplus
+            ctx.dtypes = (u.dtype, delta.dtype, None if delta_bias is None else delta_bias.dtype)
         return out.to(u.dtype), last
 
     @staticmethod
     def backward(ctx, dout, dlast):
-        (u_, dt, A_t, B_, C_, D_, z_, y_pre, x, delta, A, B, C, D, z,
-         delta_bias) = ctx.saved_tensors
+        u_, delta_, bias_, A_t, B_, C_, D_, z_, y_pre, A, B, C, D, z = ctx.saved_tensors
         lib = _cpu_ext.load_fused_scan()
         cdtype = u_.dtype
         batch, dim, seqlen = u_.shape
         dout = torch.zeros_like(u_) if dout is None else _dense(dout, cdtype)
         dlast = None if dlast is None else dlast.to(cdtype).contiguous()
         du = _empty_bld(batch, dim, seqlen, cdtype)
-        ddt = _empty_bld(batch, dim, seqlen, cdtype)
+        ddelta = _empty_bld(batch, dim, seqlen, cdtype)
         dz = None if z_ is None else _empty_bld(batch, dim, seqlen, cdtype)
         dA_t = torch.empty_like(A_t)
         dB, dC = torch.empty_like(B_), torch.empty_like(C_)
         dD = None if D_ is None else torch.empty_like(D_)
-        args = _scan_args(u_, dt, A_t, B_, C_, D_, z_, ctx.groups)
+        dbias = None if bias_ is None else torch.empty_like(bias_)
+        args = _scan_args(u_, delta_, bias_, ctx.delta_softplus, A_t, B_, C_, D_, z_, ctx.groups)
         args.dout, args.sdo, args.dlast = dout.data_ptr(), _strides(dout), _ptr(dlast)
-        args.du, args.sdu, args.ddt, args.sddt = du.data_ptr(), _strides(du), ddt.data_ptr(), \
-            _strides(ddt)
+        args.du, args.sdu = du.data_ptr(), _strides(du)
+        args.ddelta, args.sddt = ddelta.data_ptr(), _strides(ddelta)
         args.dz, args.sdz = _ptr(dz), _strides(dz)
         args.y_pre, args.syp = _ptr(y_pre), _strides(y_pre)
-        args.dA_t, args.dB, args.dC, args.dD = dA_t.data_ptr(), dB.data_ptr(), dC.data_ptr(), \
-            _ptr(dD)
+        args.dA_t, args.dB, args.dC = dA_t.data_ptr(), dB.data_ptr(), dC.data_ptr()
+        args.dD, args.ddelta_bias = _ptr(dD), _ptr(dbias)
         lib.sureflow_scan_bwd(args, int(cdtype == torch.float64))
-        # softplus backward with torch's own semantics (threshold 20)
-        ddelta = ddt if x is None else torch.ops.aten.softplus_backward(ddt, x, 1.0, 20.0)
+        u_dtype, delta_dtype, bias_dtype = ctx.dtypes
         return (
-            du.to(ctx.u_dtype),
-            ddelta.to(delta.dtype),
+            du.to(u_dtype),
+            ddelta.to(delta_dtype),
             dA_t.t().to(A.dtype),
             _from_bgln(dB, B),
             _from_bgln(dC, C),
             None if dD is None else dD.to(D.dtype),
             None if dz is None else dz.to(z.dtype),
-            None if delta_bias is None else ddelta.sum((0, 2)).to(delta_bias.dtype),
+            None if dbias is None else dbias.to(bias_dtype),
             None,
             None,
         )
