@@ -12,7 +12,12 @@ refinement; fewer flow steps in ``--quick`` mode, reported as ``flow_steps``):
 * ``flow_step_ms`` (one ``actor.velocity`` call, which runs the velocity field's modules on
   tensors) vs ``network_forward_ms`` (one bare ``actor.network(x_t, t, ctx)``) at batch 1, side
   by side with ``flow_step_tensordict_ms`` (the same stages through the ``TensorDictSequential``,
-  what ``actor.velocity`` did before; the before/after figure of that change).
+  what ``actor.velocity`` did before; the before/after figure of that change);
+* ``compile_s``, ``flow_step_compiled_ms``, ``compiled_over_network``, ``compiled_chunk_ms_b1``:
+  after ``actor.compile_velocity()`` (``torch.compile`` of the velocity field, one graph), the
+  first call's time (compilation; inductor's on-disk cache makes later processes faster), one
+  step vs the eager network side by side, and a batch-1 chunk at the caching comparison's steps
+  (not in ``--tiny`` mode).
 
 Usage::
 
@@ -174,6 +179,21 @@ def run(quick: bool = False, tiny: bool = False) -> dict:
         res["flow_step_overhead_ms"] = med["velocity"] - med["network"]
         res["flow_step_tensordict_ms"] = med["tensordict"]
         res["tensordict_over_network"] = ratio["tensordict"]
+        # torch.compile of the velocity field (one graph; the fused CPU kernels are custom ops)
+        if not tiny:
+            t0 = time.perf_counter()
+            actor.compile_velocity()
+            v_c, _ = actor.velocity(x, t, ctx)  # first call compiles
+            res["compile_s"] = time.perf_counter() - t0
+            res["compiled_max_abs_diff"] = (v_c - v_new).abs().max().item()
+            med, ratio = compare_ms(
+                {"network": lambda: actor.network(x, t, ctx),
+                 "compiled": lambda: actor.velocity(x, t, ctx)}, 3, step_repeats
+            )
+            res["flow_step_compiled_ms"] = med["compiled"]
+            res["compiled_over_network"] = ratio["compiled"]
+            res["compiled_chunk_ms_b1"] = time_ms(cached, min(warmup, 1), repeats)
+            res["compiled_chunk_flow_steps"] = cache_steps
         # where the TensorDict path's overhead goes: building the TensorDict, TensorDict.from_any
         # on every output (tensordict 0.14 runs importlib.util.find_spec("pandas") there), the
         # rest is the TensorDictSequential / TensorDictModule dispatch
@@ -206,6 +226,12 @@ def print_table(res: dict) -> None:
           f"{res['network_forward_ms']:.2f} ms: x{res['flow_step_over_network']:.3f} "
           f"(target <= 1.3); TensorDict path {res['flow_step_tensordict_ms']:.2f} ms "
           f"x{res['tensordict_over_network']:.3f} (identical output: {res['tensor_path_matches']})")
+    if "compile_s" in res:
+        print(f"  torch.compile(velocity field): first call {res['compile_s']:.1f} s; step "
+              f"{res['flow_step_compiled_ms']:.2f} ms, x{res['compiled_over_network']:.3f} the eager "
+              f"network; chunk at {res['compiled_chunk_flow_steps']} steps "
+              f"{res['compiled_chunk_ms_b1']:.1f} ms (eager {res['cached_chunk_ms_b1']:.1f} ms); "
+              f"max |compiled - eager| {res['compiled_max_abs_diff']:.1e}")
     print(f"  TensorDict path overhead: build {res['td_build_ms_per_step']:.3f} ms, "
           f"TensorDict.from_any on {res['td_outputs_per_step']} outputs "
           f"{res['from_any_ms_per_step']:.3f} ms, rest = TensorDictSequential dispatch")

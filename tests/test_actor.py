@@ -247,3 +247,24 @@ def test_velocity_tensor_path_equals_tensordict_path(use_urflow):
     with torch.no_grad():
         v2, _ = actor.velocity(x, t, ctx)
     assert calls and torch.equal(v2, v)
+
+
+def test_compile_velocity_matches_eager_and_falls_back():
+    """torch.compile of the velocity field (one graph, fused CPU kernels as custom ops)."""
+    actor = make_actor()
+    ctx = actor.encode(make_obs(actor.config))
+    x, t = torch.randn(2, actor.config.chunk, actor.config.action_dim), torch.rand(2)
+    with torch.no_grad():
+        v_ref, s_ref = actor.velocity(x, t, ctx)
+        actor.compile_velocity()
+        v, s = actor.velocity(x, t, ctx)
+    torch.testing.assert_close(v, v_ref, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(s, s_ref, rtol=1e-4, atol=1e-5)
+    # a TensorDict hook registered afterwards is honoured (eager TensorDict path)
+    calls = []
+    actor.velocity_field.module[3].register_forward_hook(lambda *a: calls.append(1))
+    with torch.no_grad():
+        actor.velocity(x, t, ctx)
+    assert calls
+    with pytest.raises(ValueError, match="plain TensorDictModule"):
+        actor.compile_velocity()

@@ -21,7 +21,7 @@ import torch.nn.functional as F
 from sureflow_rl.modules import _cpu_ext
 from sureflow_rl.modules import selective_scan as ss
 from sureflow_rl.modules.causal_conv1d import CausalConv1dFused, causal_conv1d_fn, causal_conv1d_ref
-from sureflow_rl.modules.mamba import Mamba
+from sureflow_rl.modules.mamba import Mamba, MambaBackbone
 from _scan_reference import ref_scan  # noqa: E402  (tests/ is on sys.path)
 from sureflow_rl.modules.selective_scan import (
     fused_scan_available,
@@ -693,3 +693,21 @@ def test_mixer_fused_equals_torch(monkeypatch, d_model, d_state):
             _close(a, b)
         except AssertionError as err:
             raise AssertionError(f"gradient of {name}: {err}") from None
+
+
+def test_backbone_compiles_fullgraph_forward_and_backward():
+    """The fused kernels are custom ops: torch.compile(fullgraph=True) traces a Mamba backbone
+    (forward and backward, no graph break) and matches eager."""
+    torch.manual_seed(0)
+    model = MambaBackbone(32, 2, d_intermediate=64, ssm_cfg={"d_state": 8})
+    x = torch.randn(2, 7, 32, requires_grad=True)
+    y_c = torch.compile(model, fullgraph=True)(x)
+    y_c.square().sum().backward()
+    grads_c = [p.grad.clone() for p in model.parameters()] + [x.grad.clone()]
+    model.zero_grad()
+    x.grad = None
+    y = model(x)
+    y.square().sum().backward()
+    _close(y_c, y)
+    for a, b in zip(grads_c, [p.grad for p in model.parameters()] + [x.grad]):
+        _close(a, b, 1e-4)  # inductor reorders the reductions around the kernels

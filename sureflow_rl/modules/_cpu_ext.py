@@ -37,6 +37,8 @@ import tempfile
 import threading
 from pathlib import Path
 
+import torch
+
 __all__ = [
     "fused_kernels_available",
     "scan_backend",
@@ -251,6 +253,9 @@ def load_fused_scan() -> ctypes.CDLL:
 _WARNED_FALLBACK = False
 
 
+# evaluated once when torch.compile traces a caller (the lock, environment and file system are
+# not traceable), and a constant in the compiled graph
+@torch.compiler.assume_constant_result
 def fused_kernels_available() -> bool:
     """Whether CPU tensors go through the fused kernels (builds them on the first call).
 

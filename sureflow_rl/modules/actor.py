@@ -21,6 +21,15 @@ __all__ = ["SUREFlowActor"]
 _PREFIX = "_sureflow"
 
 
+def _run_plan(plan, x_t: torch.Tensor, t: torch.Tensor, context: torch.Tensor):
+    """Runs ``[(module, in_keys, out_keys)]`` stages on tensors; ``(velocity, log_variance)``."""
+    vals = {_k("x_t"): x_t, _k("t"): t, _k("context"): context}
+    for module, in_keys, out_keys in plan:
+        out = module(*(vals[k] for k in in_keys))
+        vals.update(zip(out_keys, out if isinstance(out, tuple) else (out,)))
+    return vals[_k("velocity")], vals.get(_k("log_variance"))
+
+
 def _k(*names: str) -> tuple[str, ...]:
     return (_PREFIX, *names)
 
@@ -278,16 +287,46 @@ class SUREFlowActor(TensorDictModuleBase):
             t = t.expand(batch)
         plan = self._tensor_plan()
         if plan is not None:
-            vals = {_k("x_t"): x_t, _k("t"): t, _k("context"): context}
-            for module, in_keys, out_keys in plan:
-                out = module(*(vals[k] for k in in_keys))
-                vals.update(zip(out_keys, out if isinstance(out, tuple) else (out,)))
-            return vals[_k("velocity")], vals.get(_k("log_variance"))
+            compiled = self.__dict__.get("_compiled_velocity")
+            if compiled is not None and compiled[0] is plan:
+                return compiled[1](x_t, t, context)
+            return _run_plan(plan, x_t, t, context)
         td = TensorDict(
             {_k("x_t"): x_t, _k("t"): t, _k("context"): context}, batch_size=[batch], device=x_t.device
         )
         td = self.velocity_field(td)
         return td.get(_k("velocity")), td.get(_k("log_variance"), None)
+
+    def compile_velocity(self, **compile_kwargs) -> None:
+        """Compiles the velocity field's tensor path with ``torch.compile`` (in place).
+
+        The four stages (tokenizer, backbone, decoder, heads) become one graph; on CPU the fused
+        scan and convolution are custom ops inside it (``fullgraph=True`` works, the default).
+        The first call after this compiles (seconds to a minute; inductor caches the result on
+        disk for later processes). Replacing :attr:`velocity_field` or registering a TensorDict
+        hook afterwards falls back to the eager paths; the choice of scan backend is frozen into
+        the compiled graph.
+
+        Args:
+            **compile_kwargs: passed to ``torch.compile`` (e.g. ``mode="reduce-overhead"`` on
+                CUDA).
+
+        Raises:
+            ValueError: when a stage is not a plain ``TensorDictModule`` (nothing to compile
+                on tensors; compile the TensorDict modules yourself).
+        """
+        plan = self._tensor_plan()
+        if plan is None:
+            raise ValueError(
+                "compile_velocity needs every stage of velocity_field to be a plain "
+                "TensorDictModule without TensorDict hooks."
+            )
+        kwargs = {"fullgraph": True, **compile_kwargs}
+
+        def run(x_t, t, context):
+            return _run_plan(plan, x_t, t, context)
+
+        self.__dict__["_compiled_velocity"] = (plan, torch.compile(run, **kwargs))
 
     def _tensor_plan(self) -> list[tuple[nn.Module, list, list]] | None:
         """``[(module, in_keys, out_keys)]`` of :attr:`velocity_field`, or ``None`` (see velocity)."""

@@ -54,51 +54,78 @@ def _channel_contiguous(x: Tensor, dtype: torch.dtype) -> Tensor:
     return x
 
 
+@torch.library.custom_op("sureflow::causal_conv1d_fwd", mutates_args=())
+def _conv_fwd_op(x: Tensor, weight: Tensor, bias: Tensor | None, silu: bool) -> Tensor:
+    """Fused forward on prepared inputs: [B, D, L] output stored as [B, L, D]."""
+    batch, dim, seqlen = x.shape
+    out = torch.empty(batch, seqlen, dim, dtype=x.dtype)
+    args = _conv_args(x, weight, bias, silu)
+    args.out = out.data_ptr()
+    _cpu_ext.load_fused_scan().sureflow_conv_fwd(args, int(x.dtype == torch.float64))
+    return out.transpose(1, 2)
+
+
+@_conv_fwd_op.register_fake
+def _(x, weight, bias, silu):
+    batch, dim, seqlen = x.shape
+    return x.new_empty(batch, seqlen, dim).transpose(1, 2)
+
+
+@torch.library.custom_op("sureflow::causal_conv1d_bwd", mutates_args=())
+def _conv_bwd_op(
+    x: Tensor, weight: Tensor, bias: Tensor | None, dout: Tensor, silu: bool
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Fused backward: ``(dx, dweight, dbias)`` (``dbias`` empty without a bias)."""
+    batch, dim, seqlen = x.shape
+    dx = torch.empty(batch, seqlen, dim, dtype=x.dtype)
+    dw = torch.empty_like(weight)
+    db = x.new_empty(0) if bias is None else torch.empty_like(bias)
+    args = _conv_args(x, weight, bias, silu)
+    args.dout, args.sdb, args.sdl = dout.data_ptr(), dout.stride(0), dout.stride(2)
+    args.dx, args.dw = dx.data_ptr(), dw.data_ptr()
+    args.dbias = None if bias is None else db.data_ptr()
+    _cpu_ext.load_fused_scan().sureflow_conv_bwd(args, int(x.dtype == torch.float64))
+    return dx.transpose(1, 2), dw, db
+
+
+@_conv_bwd_op.register_fake
+def _(x, weight, bias, dout, silu):
+    batch, dim, seqlen = x.shape
+    db = x.new_empty(0) if bias is None else torch.empty_like(bias)
+    return x.new_empty(batch, seqlen, dim).transpose(1, 2), torch.empty_like(weight), db
+
+
 class CausalConv1dFused(torch.autograd.Function):
     """Depthwise causal conv1d + optional SiLU through the fused C++ kernel (CPU tensors).
 
     Outputs are [B, D, L] views of [B, L, D] memory (what the following ``x_proj`` reads without
-    a copy). Computes in float64 for float64 inputs, in float32 otherwise.
+    a copy). Computes in float64 for float64 inputs, in float32 otherwise. The kernel calls are
+    the custom ops ``torch.ops.sureflow.causal_conv1d_{fwd,bwd}`` (traceable by torch.compile).
     """
 
     @staticmethod
     def forward(ctx, x, weight, bias, silu):
-        lib = _cpu_ext.load_fused_scan()
         cdtype = torch.float64 if x.dtype == torch.float64 else torch.float32
-        batch, dim, seqlen = x.shape
         x_ = _channel_contiguous(x, cdtype)
         w_ = weight.to(cdtype).contiguous()
         b_ = None if bias is None else bias.to(cdtype).contiguous()
-        out = torch.empty(batch, seqlen, dim, dtype=cdtype)
-        args = _conv_args(x_, w_, b_, silu)
-        args.out = out.data_ptr()
-        lib.sureflow_conv_fwd(args, int(cdtype == torch.float64))
+        out = _conv_fwd_op(x_, w_, b_, bool(silu))
         if any(ctx.needs_input_grad[:3]):
             ctx.save_for_backward(x_, w_, b_)
             ctx.silu = silu
             ctx.dtypes = (x.dtype, weight.dtype, None if bias is None else bias.dtype)
-        return out.transpose(1, 2).to(x.dtype)
+        return out.to(x.dtype)
 
     @staticmethod
     def backward(ctx, dout):
         x_, w_, b_ = ctx.saved_tensors
-        lib = _cpu_ext.load_fused_scan()
-        cdtype = x_.dtype
-        batch, dim, seqlen = x_.shape
-        dout = _channel_contiguous(dout, cdtype)
-        dx = torch.empty(batch, seqlen, dim, dtype=cdtype)
-        dw = torch.empty_like(w_)
-        db = None if b_ is None else torch.empty_like(b_)
-        args = _conv_args(x_, w_, b_, ctx.silu)
-        args.dout, args.sdb, args.sdl = dout.data_ptr(), dout.stride(0), dout.stride(2)
-        args.dx, args.dw = dx.data_ptr(), dw.data_ptr()
-        args.dbias = None if db is None else db.data_ptr()
-        lib.sureflow_conv_bwd(args, int(cdtype == torch.float64))
+        dout = _channel_contiguous(dout, x_.dtype)
+        dx, dw, db = _conv_bwd_op(x_, w_, b_, dout, bool(ctx.silu))
         x_dtype, w_dtype, b_dtype = ctx.dtypes
         return (
-            dx.transpose(1, 2).to(x_dtype),
+            dx.to(x_dtype),
             dw.to(w_dtype),
-            None if db is None else db.to(b_dtype),
+            None if b_ is None else db.to(b_dtype),
             None,
         )
 

@@ -392,6 +392,77 @@ def _scan_args(u, delta, bias, softplus, A_t, Bm, Cm, D, z, groups) -> _cpu_ext.
     )
 
 
+# The kernel calls are torch custom ops: opaque to torch.compile (no graph break around the
+# ctypes call; fake implementations give the output shapes and strides), plain calls in eager.
+@torch.library.custom_op("sureflow::selective_scan_fwd", mutates_args=())
+def _scan_fwd_op(
+    u: Tensor, delta: Tensor, delta_bias: Tensor | None, A_t: Tensor, B: Tensor, C: Tensor,
+    D: Tensor | None, z: Tensor | None, softplus: bool, groups: int, save_y: bool,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Fused forward on prepared inputs: ``(out, last_state, y_pre)`` (``y_pre`` empty unless
+    ``save_y``)."""
+    batch, dim, seqlen = u.shape
+    out = _empty_bld(batch, dim, seqlen, u.dtype)
+    last = torch.empty(batch, dim, A_t.shape[0], dtype=u.dtype)
+    y_pre = _empty_bld(batch, dim, seqlen, u.dtype) if save_y else u.new_empty(0)
+    args = _scan_args(u, delta, delta_bias, softplus, A_t, B, C, D, z, groups)
+    args.out, args.so, args.last_state = out.data_ptr(), _strides(out), last.data_ptr()
+    if save_y:
+        args.y_pre, args.syp = y_pre.data_ptr(), _strides(y_pre)
+    _cpu_ext.load_fused_scan().sureflow_scan_fwd(args, int(u.dtype == torch.float64))
+    return out, last, y_pre
+
+
+@_scan_fwd_op.register_fake
+def _(u, delta, delta_bias, A_t, B, C, D, z, softplus, groups, save_y):
+    batch, dim, seqlen = u.shape
+    y_pre = u.new_empty(batch, seqlen, dim).transpose(1, 2) if save_y else u.new_empty(0)
+    return (u.new_empty(batch, seqlen, dim).transpose(1, 2), u.new_empty(batch, dim, A_t.shape[0]),
+            y_pre)
+
+
+@torch.library.custom_op("sureflow::selective_scan_bwd", mutates_args=())
+def _scan_bwd_op(
+    u: Tensor, delta: Tensor, delta_bias: Tensor | None, A_t: Tensor, B: Tensor, C: Tensor,
+    D: Tensor | None, z: Tensor | None, y_pre: Tensor | None, dout: Tensor, dlast: Tensor | None,
+    softplus: bool, groups: int,
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Fused backward: ``(du, ddelta, dA_t, dB, dC, dD, dz, ddelta_bias)``, the last three empty
+    when ``D`` / ``z`` / ``delta_bias`` are ``None``."""
+    batch, dim, seqlen = u.shape
+    du = _empty_bld(batch, dim, seqlen, u.dtype)
+    ddelta = _empty_bld(batch, dim, seqlen, u.dtype)
+    dz = u.new_empty(0) if z is None else _empty_bld(batch, dim, seqlen, u.dtype)
+    dA_t, dB, dC = torch.empty_like(A_t), torch.empty_like(B), torch.empty_like(C)
+    dD = u.new_empty(0) if D is None else torch.empty_like(D)
+    dbias = u.new_empty(0) if delta_bias is None else torch.empty_like(delta_bias)
+    args = _scan_args(u, delta, delta_bias, softplus, A_t, B, C, D, z, groups)
+    args.dout, args.sdo, args.dlast = dout.data_ptr(), _strides(dout), _ptr(dlast)
+    args.du, args.sdu = du.data_ptr(), _strides(du)
+    args.ddelta, args.sddt = ddelta.data_ptr(), _strides(ddelta)
+    if z is not None:
+        args.dz, args.sdz = dz.data_ptr(), _strides(dz)
+        args.y_pre, args.syp = y_pre.data_ptr(), _strides(y_pre)
+    args.dA_t, args.dB, args.dC = dA_t.data_ptr(), dB.data_ptr(), dC.data_ptr()
+    args.dD = None if D is None else dD.data_ptr()
+    args.ddelta_bias = None if delta_bias is None else dbias.data_ptr()
+    _cpu_ext.load_fused_scan().sureflow_scan_bwd(args, int(u.dtype == torch.float64))
+    return du, ddelta, dA_t, dB, dC, dD, dz, dbias
+
+
+@_scan_bwd_op.register_fake
+def _(u, delta, delta_bias, A_t, B, C, D, z, y_pre, dout, dlast, softplus, groups):
+    batch, dim, seqlen = u.shape
+
+    def bld():
+        return u.new_empty(batch, seqlen, dim).transpose(1, 2)
+
+    return (bld(), bld(), torch.empty_like(A_t), torch.empty_like(B), torch.empty_like(C),
+            u.new_empty(0) if D is None else torch.empty_like(D),
+            u.new_empty(0) if z is None else bld(),
+            u.new_empty(0) if delta_bias is None else torch.empty_like(delta_bias))
+
+
 class SelectiveScanFused(torch.autograd.Function):
     """Selective scan through the fused C++ kernel (forward and backward), CPU tensors only.
 
@@ -400,13 +471,13 @@ class SelectiveScanFused(torch.autograd.Function):
     size [B, L, D, N] is stored: the backward recomputes the states of a tile of channels at a
     time, so saved memory is that of the inputs (plus the pre-gate output when ``z`` is given).
     Computes in float64 for float64 inputs, in float32 otherwise (like the PyTorch scan).
+    The kernel calls are the custom ops ``torch.ops.sureflow.selective_scan_{fwd,bwd}``, so the
+    function traces under ``torch.compile(fullgraph=True)``.
     """
 
     @staticmethod
     def forward(ctx, u, delta, A, B, C, D, z, delta_bias, delta_softplus, groups):
-        lib = _cpu_ext.load_fused_scan()
         cdtype = torch.float64 if u.dtype == torch.float64 else torch.float32
-        batch, dim, seqlen = u.shape
         u_ = _dense(u, cdtype)
         delta_ = _dense(delta, cdtype)
         bias_ = None if delta_bias is None else delta_bias.to(cdtype).contiguous()
@@ -415,18 +486,16 @@ class SelectiveScanFused(torch.autograd.Function):
         C_ = _to_bgln(C, groups, cdtype)
         D_ = None if D is None else D.to(cdtype).contiguous()
         z_ = None if z is None else _dense(z, cdtype)
-        out = _empty_bld(batch, dim, seqlen, cdtype)
-        last = torch.empty(batch, dim, A.shape[1], dtype=cdtype)
         needs_grad = any(ctx.needs_input_grad[:8])
-        # y before the z gate, for dz in the backward
-        y_pre = _empty_bld(batch, dim, seqlen, cdtype) if needs_grad and z is not None else None
-        args = _scan_args(u_, delta_, bias_, delta_softplus, A_t, B_, C_, D_, z_, groups)
-        args.out, args.so, args.last_state = out.data_ptr(), _strides(out), last.data_ptr()
-        args.y_pre, args.syp = _ptr(y_pre), _strides(y_pre)
-        lib.sureflow_scan_fwd(args, int(cdtype == torch.float64))
+        # y before the z gate is kept for dz in the backward
+        out, last, y_pre = _scan_fwd_op(
+            u_, delta_, bias_, A_t, B_, C_, D_, z_, bool(delta_softplus), int(groups),
+            needs_grad and z is not None,
+        )
         ctx.set_materialize_grads(False)
         if needs_grad:
-            ctx.save_for_backward(u_, delta_, bias_, A_t, B_, C_, D_, z_, y_pre, A, B, C, D, z)
+            ctx.save_for_backward(u_, delta_, bias_, A_t, B_, C_, D_, z_,
+                                  y_pre if z is not None else None, A, B, C, D, z)
             ctx.groups = groups
             ctx.delta_softplus = delta_softplus
             ctx.dtypes = (u.dtype, delta.dtype, None if delta_bias is None else delta_bias.dtype)
@@ -435,27 +504,13 @@ class SelectiveScanFused(torch.autograd.Function):
     @staticmethod
     def backward(ctx, dout, dlast):
         u_, delta_, bias_, A_t, B_, C_, D_, z_, y_pre, A, B, C, D, z = ctx.saved_tensors
-        lib = _cpu_ext.load_fused_scan()
         cdtype = u_.dtype
-        batch, dim, seqlen = u_.shape
         dout = torch.zeros_like(u_) if dout is None else _dense(dout, cdtype)
         dlast = None if dlast is None else dlast.to(cdtype).contiguous()
-        du = _empty_bld(batch, dim, seqlen, cdtype)
-        ddelta = _empty_bld(batch, dim, seqlen, cdtype)
-        dz = None if z_ is None else _empty_bld(batch, dim, seqlen, cdtype)
-        dA_t = torch.empty_like(A_t)
-        dB, dC = torch.empty_like(B_), torch.empty_like(C_)
-        dD = None if D_ is None else torch.empty_like(D_)
-        dbias = None if bias_ is None else torch.empty_like(bias_)
-        args = _scan_args(u_, delta_, bias_, ctx.delta_softplus, A_t, B_, C_, D_, z_, ctx.groups)
-        args.dout, args.sdo, args.dlast = dout.data_ptr(), _strides(dout), _ptr(dlast)
-        args.du, args.sdu = du.data_ptr(), _strides(du)
-        args.ddelta, args.sddt = ddelta.data_ptr(), _strides(ddelta)
-        args.dz, args.sdz = _ptr(dz), _strides(dz)
-        args.y_pre, args.syp = _ptr(y_pre), _strides(y_pre)
-        args.dA_t, args.dB, args.dC = dA_t.data_ptr(), dB.data_ptr(), dC.data_ptr()
-        args.dD, args.ddelta_bias = _ptr(dD), _ptr(dbias)
-        lib.sureflow_scan_bwd(args, int(cdtype == torch.float64))
+        du, ddelta, dA_t, dB, dC, dD, dz, dbias = _scan_bwd_op(
+            u_, delta_, bias_, A_t, B_, C_, D_, z_, y_pre, dout, dlast,
+            bool(ctx.delta_softplus), int(ctx.groups),
+        )
         u_dtype, delta_dtype, bias_dtype = ctx.dtypes
         return (
             du.to(u_dtype),
@@ -463,9 +518,9 @@ class SelectiveScanFused(torch.autograd.Function):
             dA_t.t().to(A.dtype),
             _from_bgln(dB, B),
             _from_bgln(dC, C),
-            None if dD is None else dD.to(D.dtype),
-            None if dz is None else dz.to(z.dtype),
-            None if dbias is None else dbias.to(bias_dtype),
+            None if D is None else dD.to(D.dtype),
+            None if z is None else dz.to(z.dtype),
+            None if bias_ is None else dbias.to(bias_dtype),
             None,
             None,
         )
