@@ -16,8 +16,9 @@ refinement; fewer flow steps in ``--quick`` mode, reported as ``flow_steps``):
 * ``compile_s``, ``flow_step_compiled_ms``, ``compiled_over_network``, ``compiled_chunk_ms_b1``:
   after ``actor.compile_velocity()`` (``torch.compile`` of the velocity field, one graph), the
   first call's time (compilation; inductor's on-disk cache makes later processes faster), one
-  step vs the eager network side by side, and a batch-1 chunk at the caching comparison's steps
-  (not in ``--tiny`` mode).
+  step vs the eager network side by side, and the caching comparison again with the compiled
+  velocity field (``compiled_chunk_ms_b1``, ``compiled_naive_chunk_ms_b1``,
+  ``compiled_naive_over_cached``; not in ``--tiny`` mode).
 
 Usage::
 
@@ -192,7 +193,10 @@ def run(quick: bool = False, tiny: bool = False) -> dict:
             )
             res["flow_step_compiled_ms"] = med["compiled"]
             res["compiled_over_network"] = ratio["compiled"]
-            res["compiled_chunk_ms_b1"] = time_ms(cached, min(warmup, 1), repeats)
+            med, ratio = compare_ms({"cached": cached, "naive": naive}, min(warmup, 1), repeats)
+            res["compiled_chunk_ms_b1"] = med["cached"]
+            res["compiled_naive_chunk_ms_b1"] = med["naive"]
+            res["compiled_naive_over_cached"] = ratio["naive"]
             res["compiled_chunk_flow_steps"] = cache_steps
         # where the TensorDict path's overhead goes: building the TensorDict, TensorDict.from_any
         # on every output (tensordict 0.14 runs importlib.util.find_spec("pandas") there), the
@@ -230,7 +234,9 @@ def print_table(res: dict) -> None:
         print(f"  torch.compile(velocity field): first call {res['compile_s']:.1f} s; step "
               f"{res['flow_step_compiled_ms']:.2f} ms, x{res['compiled_over_network']:.3f} the eager "
               f"network; chunk at {res['compiled_chunk_flow_steps']} steps "
-              f"{res['compiled_chunk_ms_b1']:.1f} ms (eager {res['cached_chunk_ms_b1']:.1f} ms); "
+              f"{res['compiled_chunk_ms_b1']:.1f} ms (eager {res['cached_chunk_ms_b1']:.1f} ms), "
+              f"naive {res['compiled_naive_chunk_ms_b1']:.1f} ms: "
+              f"x{res['compiled_naive_over_cached']:.2f}; "
               f"max |compiled - eager| {res['compiled_max_abs_diff']:.1e}")
     print(f"  TensorDict path overhead: build {res['td_build_ms_per_step']:.3f} ms, "
           f"TensorDict.from_any on {res['td_outputs_per_step']} outputs "

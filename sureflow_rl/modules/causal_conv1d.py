@@ -15,6 +15,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from . import _cpu_ext
+from .selective_scan import _custom_op, _op
 
 __all__ = ["causal_conv1d_fn", "causal_conv1d_ref", "CausalConv1dFused"]
 
@@ -54,7 +55,7 @@ def _channel_contiguous(x: Tensor, dtype: torch.dtype) -> Tensor:
     return x
 
 
-@torch.library.custom_op("sureflow::causal_conv1d_fwd", mutates_args=())
+@_custom_op("sureflow::causal_conv1d_fwd")
 def _conv_fwd_op(x: Tensor, weight: Tensor, bias: Tensor | None, silu: bool) -> Tensor:
     """Fused forward on prepared inputs: [B, D, L] output stored as [B, L, D]."""
     batch, dim, seqlen = x.shape
@@ -71,7 +72,7 @@ def _(x, weight, bias, silu):
     return x.new_empty(batch, seqlen, dim).transpose(1, 2)
 
 
-@torch.library.custom_op("sureflow::causal_conv1d_bwd", mutates_args=())
+@_custom_op("sureflow::causal_conv1d_bwd")
 def _conv_bwd_op(
     x: Tensor, weight: Tensor, bias: Tensor | None, dout: Tensor, silu: bool
 ) -> tuple[Tensor, Tensor, Tensor]:
@@ -109,7 +110,7 @@ class CausalConv1dFused(torch.autograd.Function):
         x_ = _channel_contiguous(x, cdtype)
         w_ = weight.to(cdtype).contiguous()
         b_ = None if bias is None else bias.to(cdtype).contiguous()
-        out = _conv_fwd_op(x_, w_, b_, bool(silu))
+        out = _op(_conv_fwd_op)(x_, w_, b_, bool(silu))
         if any(ctx.needs_input_grad[:3]):
             ctx.save_for_backward(x_, w_, b_)
             ctx.silu = silu
@@ -120,7 +121,7 @@ class CausalConv1dFused(torch.autograd.Function):
     def backward(ctx, dout):
         x_, w_, b_ = ctx.saved_tensors
         dout = _channel_contiguous(dout, x_.dtype)
-        dx, dw, db = _conv_bwd_op(x_, w_, b_, dout, bool(ctx.silu))
+        dx, dw, db = _op(_conv_bwd_op)(x_, w_, b_, dout, bool(ctx.silu))
         x_dtype, w_dtype, b_dtype = ctx.dtypes
         return (
             dx.to(x_dtype),

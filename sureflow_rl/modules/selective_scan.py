@@ -393,8 +393,28 @@ def _scan_args(u, delta, bias, softplus, A_t, Bm, Cm, D, z, groups) -> _cpu_ext.
 
 
 # The kernel calls are torch custom ops: opaque to torch.compile (no graph break around the
-# ctypes call; fake implementations give the output shapes and strides), plain calls in eager.
-@torch.library.custom_op("sureflow::selective_scan_fwd", mutates_args=())
+# ctypes call; fake implementations give the output shapes and strides).
+_IMPLS: dict = {}
+
+
+def _custom_op(name: str):
+    """``torch.library.custom_op(name)``, remembering the plain function for eager calls."""
+
+    def wrap(fn):
+        op = torch.library.custom_op(name, mutates_args=())(fn)
+        _IMPLS[op] = fn
+        return op
+
+    return wrap
+
+
+def _op(op):
+    """The custom op while torch.compile traces, its plain function otherwise (eager calls skip
+    the dispatcher: ~10 us per call, 10 calls per network forward)."""
+    return op if torch.compiler.is_compiling() else _IMPLS[op]
+
+
+@_custom_op("sureflow::selective_scan_fwd")
 def _scan_fwd_op(
     u: Tensor, delta: Tensor, delta_bias: Tensor | None, A_t: Tensor, B: Tensor, C: Tensor,
     D: Tensor | None, z: Tensor | None, softplus: bool, groups: int, save_y: bool,
@@ -421,7 +441,7 @@ def _(u, delta, delta_bias, A_t, B, C, D, z, softplus, groups, save_y):
             y_pre)
 
 
-@torch.library.custom_op("sureflow::selective_scan_bwd", mutates_args=())
+@_custom_op("sureflow::selective_scan_bwd")
 def _scan_bwd_op(
     u: Tensor, delta: Tensor, delta_bias: Tensor | None, A_t: Tensor, B: Tensor, C: Tensor,
     D: Tensor | None, z: Tensor | None, y_pre: Tensor | None, dout: Tensor, dlast: Tensor | None,
@@ -488,7 +508,7 @@ class SelectiveScanFused(torch.autograd.Function):
         z_ = None if z is None else _dense(z, cdtype)
         needs_grad = any(ctx.needs_input_grad[:8])
         # y before the z gate is kept for dz in the backward
-        out, last, y_pre = _scan_fwd_op(
+        out, last, y_pre = _op(_scan_fwd_op)(
             u_, delta_, bias_, A_t, B_, C_, D_, z_, bool(delta_softplus), int(groups),
             needs_grad and z is not None,
         )
@@ -507,7 +527,7 @@ class SelectiveScanFused(torch.autograd.Function):
         cdtype = u_.dtype
         dout = torch.zeros_like(u_) if dout is None else _dense(dout, cdtype)
         dlast = None if dlast is None else dlast.to(cdtype).contiguous()
-        du, ddelta, dA_t, dB, dC, dD, dz, dbias = _scan_bwd_op(
+        du, ddelta, dA_t, dB, dC, dD, dz, dbias = _op(_scan_bwd_op)(
             u_, delta_, bias_, A_t, B_, C_, D_, z_, y_pre, dout, dlast,
             bool(ctx.delta_softplus), int(ctx.groups),
         )
