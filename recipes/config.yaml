@@ -65,6 +65,7 @@ eval:
   replan_interval: null # null: execute whole chunks open loop
   compare_refinement: true
   video: false
+  compile_velocity: false # torch.compile the velocity field for evaluation (SUREFlowActor.compile_velocity)
 
 logger:
   backend: csv          # csv | tensorboard | wandb | ""

@@ -84,6 +84,7 @@ def base_config(train_cfg: Mapping[str, Any], cfg: DictConfig, out_dir: Path) ->
     if cfg.parallel is not None:
         base.eval.parallel = bool(cfg.parallel)
     base.eval.video = bool(cfg.video)
+    base.eval.compile_velocity = bool(cfg.get("compile_velocity", False))
     base.out_dir = str(out_dir)
     extra = OmegaConf.to_container(cfg.env_kwargs, resolve=True) if cfg.env_kwargs else {}
     kwargs = dict(OmegaConf.to_container(base.env.kwargs, resolve=True) or {})

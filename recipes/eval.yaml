@@ -22,6 +22,7 @@ num_envs: null          # env copies per task; null: the checkpoint's eval.num_e
 parallel: null          # ParallelEnv (true) / SerialEnv (false); null: the checkpoint's
 env_kwargs: {}          # merged into the checkpoint's env.kwargs (e.g. {suite: libero_object})
 video: false
+compile_velocity: false # torch.compile the velocity field (one graph; ~10 s once, ~1.5x faster steps on CPU)
 
 sweep:                  # the evaluation grid: the product of all lists (null: the checkpoint's value)
   tau: null             # refinement threshold(s) on the log-variance, e.g. [0.6, 0.8, 0.9]

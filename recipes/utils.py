@@ -291,6 +291,8 @@ def evaluate_actor(
 
     seed = int(cfg.seed) if seed is None else int(seed)
     actor.eval()
+    if cfg.eval.get("compile_velocity", False) and not actor.velocity_compiled:
+        actor.compile_velocity()
     saved = actor.refine_steps
     if not refine:
         actor.set_sampling(refine_steps=0)

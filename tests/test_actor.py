@@ -256,7 +256,9 @@ def test_compile_velocity_matches_eager_and_falls_back():
     x, t = torch.randn(2, actor.config.chunk, actor.config.action_dim), torch.rand(2)
     with torch.no_grad():
         v_ref, s_ref = actor.velocity(x, t, ctx)
+        assert not actor.velocity_compiled
         actor.compile_velocity()
+        assert actor.velocity_compiled
         v, s = actor.velocity(x, t, ctx)
     torch.testing.assert_close(v, v_ref, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(s, s_ref, rtol=1e-4, atol=1e-5)
@@ -265,6 +267,6 @@ def test_compile_velocity_matches_eager_and_falls_back():
     actor.velocity_field.module[3].register_forward_hook(lambda *a: calls.append(1))
     with torch.no_grad():
         actor.velocity(x, t, ctx)
-    assert calls
+    assert calls and not actor.velocity_compiled
     with pytest.raises(ValueError, match="plain TensorDictModule"):
         actor.compile_velocity()

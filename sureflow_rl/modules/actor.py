@@ -297,6 +297,12 @@ class SUREFlowActor(TensorDictModuleBase):
         td = self.velocity_field(td)
         return td.get(_k("velocity")), td.get(_k("log_variance"), None)
 
+    @property
+    def velocity_compiled(self) -> bool:
+        """Whether :meth:`compile_velocity` was called (and its compiled path still applies)."""
+        compiled = self.__dict__.get("_compiled_velocity")
+        return compiled is not None and compiled[0] is self._tensor_plan()
+
     def compile_velocity(self, **compile_kwargs) -> None:
         """Compiles the velocity field's tensor path with ``torch.compile`` (in place).
 
