@@ -16,7 +16,6 @@ import stat
 
 import pytest
 import torch
-import torch.nn.functional as F
 
 from sureflow_rl.modules import _cpu_ext
 from sureflow_rl.modules import selective_scan as ss

@@ -170,13 +170,28 @@ def _check_shapes(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, D, 
         raise ValueError(f"z shape {tuple(z.shape)} must equal u shape {tuple(u.shape)}")
 
 
-def _to_lbgn(X: Tensor, groups: int) -> Tensor:
-    """[B, N, L] or [B, G, N, L] -> contiguous [L, B, G, N] (G broadcast to ``groups``)."""
+def _with_groups(X: Tensor, groups: int) -> Tensor:
+    """B or C, [B, N, L] or [B, G', N, L] -> [B, groups, N, L] (G' broadcast to ``groups``)."""
     if X.dim() == 3:
         X = X.unsqueeze(1)
     if X.shape[1] != groups:
         X = X.repeat_interleave(groups // X.shape[1], dim=1)
-    return X.permute(3, 0, 1, 2).contiguous()
+    return X
+
+
+def _sum_groups(dX: Tensor, X: Tensor) -> Tensor:
+    """Gradient [B, G, N, L] of ``_with_groups(X, G)`` -> gradient of ``X`` (layout and dtype)."""
+    batch, G, dstate, seqlen = dX.shape
+    if X.dim() == 3:
+        dX = dX.sum(1)
+    elif X.shape[1] != G:
+        dX = dX.reshape(batch, X.shape[1], G // X.shape[1], dstate, seqlen).sum(2)
+    return dX.to(X.dtype)
+
+
+def _to_lbgn(X: Tensor, groups: int) -> Tensor:
+    """[B, N, L] or [B, G, N, L] -> contiguous [L, B, G, N] (G broadcast to ``groups``)."""
+    return _with_groups(X, groups).permute(3, 0, 1, 2).contiguous()
 
 
 class SelectiveScanCPU(torch.autograd.Function):
@@ -307,20 +322,12 @@ class SelectiveScanCPU(torch.autograd.Function):
             ddelta = torch.ops.aten.softplus_backward(ddelta, dt_raw, 1.0, 20.0)
         ddelta_bias = ddelta.sum((0, 2)) if delta_bias is not None else None
 
-        def _back_bc(dX, X):
-            dX = dX.permute(1, 2, 3, 0)  # [B, G, N, L]
-            if X.dim() == 3:
-                dX = dX.sum(1)
-            elif X.shape[1] != G:
-                dX = dX.view(batch, X.shape[1], G // X.shape[1], dstate, seqlen).sum(2)
-            return dX.to(X.dtype)
-
         return (
             du.to(u.dtype),
             ddelta.to(delta.dtype),
             dA_param.to(A.dtype),
-            _back_bc(dB, B),
-            _back_bc(dC, C),
+            _sum_groups(dB.permute(1, 2, 3, 0), B),
+            _sum_groups(dC.permute(1, 2, 3, 0), C),
             dD.to(D.dtype) if dD is not None else None,
             dz.to(z.dtype) if dz is not None else None,
             ddelta_bias.to(delta_bias.dtype) if ddelta_bias is not None else None,
@@ -331,22 +338,7 @@ class SelectiveScanCPU(torch.autograd.Function):
 
 def _to_bgln(X: Tensor, groups: int, dtype: torch.dtype) -> Tensor:
     """[B, N, L] or [B, G', N, L] -> contiguous [B, G, L, N] (G' broadcast to ``groups``)."""
-    if X.dim() == 3:
-        X = X.unsqueeze(1)
-    if X.shape[1] != groups:
-        X = X.repeat_interleave(groups // X.shape[1], dim=1)
-    return X.to(dtype).transpose(2, 3).contiguous()
-
-
-def _from_bgln(dX: Tensor, X: Tensor) -> Tensor:
-    """Gradient [B, G, L, N] back to the layout/groups of the input ``X``."""
-    batch, G, seqlen, dstate = dX.shape
-    dX = dX.transpose(2, 3)  # [B, G, N, L]
-    if X.dim() == 3:
-        dX = dX.sum(1)
-    elif X.shape[1] != G:
-        dX = dX.reshape(batch, X.shape[1], G // X.shape[1], dstate, seqlen).sum(2)
-    return dX.to(X.dtype)
+    return _with_groups(X, groups).to(dtype).transpose(2, 3).contiguous()
 
 
 def _ptr(t: Tensor | None) -> int | None:
@@ -536,8 +528,8 @@ class SelectiveScanFused(torch.autograd.Function):
             du.to(u_dtype),
             ddelta.to(delta_dtype),
             dA_t.t().to(A.dtype),
-            _from_bgln(dB, B),
-            _from_bgln(dC, C),
+            _sum_groups(dB.transpose(2, 3), B),
+            _sum_groups(dC.transpose(2, 3), C),
             None if D is None else dD.to(D.dtype),
             None if z is None else dz.to(z.dtype),
             None if bias_ is None else dbias.to(bias_dtype),
