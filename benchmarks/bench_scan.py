@@ -30,8 +30,6 @@ import contextlib
 import importlib.util
 import json
 import os
-import statistics
-import time
 
 import torch
 import torch.nn.functional as F
@@ -43,9 +41,9 @@ from sureflow_rl.modules.mamba import Mamba, MambaBackbone
 from sureflow_rl.modules.selective_scan import selective_scan_fn
 
 try:
-    from ._timing import compare_ms
+    from ._timing import compare_ms, time_ms
 except ImportError:  # run as a script from benchmarks/
-    from _timing import compare_ms
+    from _timing import compare_ms, time_ms
 
 _has_mambapy = importlib.util.find_spec("mambapy") is not None
 
@@ -130,17 +128,6 @@ def _use_scan(fn):
         yield
     finally:
         mamba_mod.selective_scan_fn = old
-
-
-def _time_ms(fn, warmup: int, repeats: int) -> float:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(times)
 
 
 def _train_step(model, x):
@@ -242,8 +229,8 @@ def run(quick: bool = False) -> dict:
     bb["mamba_torch_over_transformer"] = ratio["mamba_torch"]
     x1 = torch.randn(1, seqlen, d_model)
     with torch.no_grad():
-        bb["mamba_b1_infer_ms"] = _time_ms(lambda: backbone(x1), warmup + 2, repeats * 3)
-        bb["transformer_b1_infer_ms"] = _time_ms(lambda: transformer(x1), warmup + 2, repeats * 3)
+        bb["mamba_b1_infer_ms"] = time_ms(lambda: backbone(x1), warmup + 2, repeats * 3)
+        bb["transformer_b1_infer_ms"] = time_ms(lambda: transformer(x1), warmup + 2, repeats * 3)
     results["backbone"] = bb
     return results
 

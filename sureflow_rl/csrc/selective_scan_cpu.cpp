@@ -143,17 +143,13 @@ inline const T* copy_A_block(const T* A_t, int64_t D, int64_t N, int64_t d0, T* 
   return dst;
 }
 
-// Per-thread scratch, sized for kMaxLanes lanes.
+// Per-thread scratch of the forward, sized for kMaxLanes lanes (the backward has its own buffers).
 template <typename T>
 struct Scratch {
-  std::vector<T> Ab, dAb, u, dt, z, y, dy, dtu, ddtu, ddta, hs, es, dBp, dCp;
-  Scratch(int64_t L, int64_t N, bool backward)
-      : Ab(N * kMaxLanes), dAb(backward ? N * kMaxLanes : 0), u(L * kMaxLanes),
-        dt(L * kMaxLanes), z(L * kMaxLanes), y(L * kMaxLanes), dy(backward ? L * kMaxLanes : 0),
-        dtu(L * kMaxLanes), ddtu(backward ? L * kMaxLanes : 0),
-        ddta(backward ? L * kMaxLanes : 0), hs(backward ? kNB * L * kMaxLanes : 0),
-        es(backward ? kNB * L * kMaxLanes : 0), dBp(backward ? N * L * kMaxLanes : 0),
-        dCp(backward ? N * L * kMaxLanes : 0) {}
+  std::vector<T> Ab, u, dt, z, y, dtu;
+  Scratch(int64_t L, int64_t N)
+      : Ab(N * kMaxLanes), u(L * kMaxLanes), dt(L * kMaxLanes), z(L * kMaxLanes),
+        y(L * kMaxLanes), dtu(L * kMaxLanes) {}
 };
 
 // Forward of one block of W = lanes<T, V>() channels d0 .. d0 + W - 1 of batch b, group g.
@@ -375,7 +371,7 @@ void scan_fwd(const ScanArgs& a) {
   const int64_t n_items = it.count(a.batch);
   const int64_t nthreads = std::max<int64_t>(1, std::min(a.nthreads, n_items));
   parallel_ranges(n_items, nthreads, [&](int64_t, int64_t begin, int64_t end) {
-    Scratch<T> s(a.seqlen, a.dstate, false);
+    Scratch<T> s(a.seqlen, a.dstate);
     for (int64_t i = begin; i < end; ++i) {
       int64_t b, g, d0, n_ch;
       it.decode(i, b, g, d0, n_ch);
