@@ -10,6 +10,7 @@ per-thread accumulators. Also: the causal conv1d kernel, backend selection
 from __future__ import annotations
 
 import logging
+import math
 import os
 import shutil
 import stat
@@ -376,6 +377,49 @@ def test_fused_exp_saturation(magnitude):
             continue  # dL/dA = sum dt X with X ~ exp(-1e4): both ~0, compared loosely
         _close(g, gr)
     assert grads[2].abs().max() <= 1e-6
+
+
+def test_fused_exp_accuracy():
+    """exp(dt A) inside the kernel against float64 exp, over the range a state decays through.
+
+    With u = B_0 = C = 1, B_1 = 0, dt = 1: h_1 = exp(A) h_0 = exp(A), read from the last state.
+    D = 4100 grid points cover the 16-lane path (its 2^x with the rounding of a log2(e)) and the
+    scalar tail (D % 16 = 4). Allowed: 3e-7 relative plus 1.3e-7 |A| (the rounding of a log2(e),
+    next to 6e-8 |A| from the rounding of dt A that any float32 exp(dt A) has). Below exp(-87)
+    results may be flushed (the kernels run with denormals flushed to zero): only that they are
+    in [0, exp(-87)] is checked there.
+    """
+    grid = torch.cat([torch.linspace(-104.0, 12.0, 4000), -torch.logspace(-9, 0, 100)])
+    d = grid.numel()
+    u = torch.ones(1, d, 2)
+    delta = torch.ones(1, d, 2)
+    Bm = torch.tensor([1.0, 0.0]).expand(1, 1, 2).contiguous()
+    Cm = torch.ones(1, 1, 2)
+    _, last = selective_scan_fused(u, delta, grid[:, None], Bm, Cm, return_last_state=True)
+    got = last[0, :, 0].double()
+    ref = grid.double().exp()
+    normal = grid > -87.0
+    rel = ((got - ref).abs() / ref)[normal]
+    allowed = 3e-7 + 1.3e-7 * grid.double().abs()[normal]
+    worst = (rel / allowed).argmax()
+    assert (rel <= allowed).all(), (
+        f"exp({grid[normal][worst].item()}) relative error {rel[worst].item():.3g}"
+    )
+    assert (got[~normal] <= math.exp(-87.0)).all() and (got[~normal] >= 0).all()
+
+
+def test_fused_kernels_restore_the_fp_environment(threads):
+    """The kernels flush denormals only while they run: afterwards torch's own arithmetic (main
+    thread and its OpenMP workers, which the kernels share) still produces denormals."""
+    torch.set_num_threads(2)
+    ins = _inputs(b=4, d=64, seqlen=16, n=16)
+    out = selective_scan_fused(ins["u"], ins["delta"], ins["A"], ins["B"], ins["C"], ins["D"],
+                               ins["z"], ins["delta_bias"], delta_softplus=True)
+    out.square().sum().backward()
+    causal_conv1d_fn(torch.randn(4, 64, 300), torch.randn(64, 4), None, "silu")
+    tiny = torch.full((1 << 21,), 1e-39)  # a denormal; large enough for torch to use its threads
+    assert (tiny * 0.5).min().item() > 0
+    assert torch.tensor([1e-39]).mul(0.5).item() > 0
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])

@@ -207,6 +207,36 @@ def test_mixer_matches_reference_forward_and_backward():
         _close(a, b)
 
 
+@pytest.mark.parametrize("bias", [False, True])
+def test_linear_chunk2_matches_linear_then_chunk(bias):
+    """in_proj's fused linear + chunk: same values and gradients as ``linear(x).chunk(2, -1)``
+    (float64 gradcheck, and only the gradients asked for)."""
+    from sureflow_rl.modules.mamba import _linear_chunk2, _LinearChunk2
+
+    torch.manual_seed(0)
+    lin = torch.nn.Linear(6, 10, bias=bias).double()
+    x = torch.randn(2, 3, 6, dtype=torch.float64, requires_grad=True)
+    a, b = _linear_chunk2(x, lin)
+    ra, rb = lin(x).chunk(2, dim=-1)
+    assert torch.equal(a, ra) and torch.equal(b, rb)
+    params = [x, lin.weight] + ([lin.bias] if bias else [])
+    loss = (a * torch.arange(5.0, dtype=x.dtype)).sum() + b.square().sum()
+    ref_loss = (ra * torch.arange(5.0, dtype=x.dtype)).sum() + rb.square().sum()
+    for g, r in zip(torch.autograd.grad(loss, params), torch.autograd.grad(ref_loss, params)):
+        _close(g, r, 1e-12)
+    assert torch.autograd.gradcheck(
+        lambda x, w, *bb: torch.cat(_LinearChunk2.apply(x, w, bb[0] if bb else None), dim=-1),
+        (x, lin.weight) + ((lin.bias,) if bias else ()),
+    )
+    # one output unused, the input frozen: only the weight gradient
+    x2 = x.detach()
+    a2, _ = _linear_chunk2(x2, lin)
+    (gw,) = torch.autograd.grad(a2.sum(), [lin.weight])
+    (rw,) = torch.autograd.grad(lin(x2).chunk(2, dim=-1)[0].sum(), [lin.weight])
+    _close(gw, rw, 1e-12)
+    assert gw[5:].abs().max() == 0
+
+
 def test_mixer_bad_input_raises():
     m = Mamba(16)
     with pytest.raises(ValueError, match="d_model=16"):

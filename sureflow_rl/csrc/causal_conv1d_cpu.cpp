@@ -68,8 +68,8 @@ inline void silu_grad_row(const T* p, const T* dout, T* g, int64_t D) {
 
 // w [D, K] -> [K, D]: channel-contiguous taps
 template <typename T>
-std::vector<T> taps(const T* w, int64_t D, int64_t K) {
-  std::vector<T> wT(K * D);
+AlignedBuffer<T> taps(const T* w, int64_t D, int64_t K) {
+  AlignedBuffer<T> wT(K * D);
   for (int64_t d = 0; d < D; ++d)
     for (int64_t k = 0; k < K; ++k) wT[k * D + d] = w[d * K + k];
   return wT;
@@ -101,7 +101,7 @@ void conv_fwd(const ConvArgs& a) {
   const T* w = static_cast<const T*>(a.w);
   const T* bias = static_cast<const T*>(a.bias);
   T* out = static_cast<T*>(a.out);
-  const std::vector<T> wT = taps(w, D, K);
+  const AlignedBuffer<T> wT = taps(w, D, K);
   const int64_t rows = B * L;
   const int64_t nthreads = std::max<int64_t>(1, std::min(a.nthreads, rows));
   parallel_ranges(rows, nthreads, [&](int64_t, int64_t begin, int64_t end) {
@@ -122,15 +122,15 @@ void conv_bwd(const ConvArgs& a) {
   const T* bias = static_cast<const T*>(a.bias);
   const T* dout = static_cast<const T*>(a.dout);
   T* dx = static_cast<T*>(a.dx);
-  const std::vector<T> wT = taps(w, D, K);
+  const AlignedBuffer<T> wT = taps(w, D, K);
   const int64_t nthreads = std::max<int64_t>(1, std::min(a.nthreads, B));
   // per-thread accumulators [dwT (K * D) | dbias (D)]
   const int64_t acc_size = (K + 1) * D;
-  std::vector<T> acc(nthreads * acc_size, T(0));
+  AlignedBuffer<T> acc(nthreads * acc_size);
   parallel_ranges(B, nthreads, [&](int64_t tid, int64_t begin, int64_t end) {
     T* dwT = acc.data() + tid * acc_size;
     T* db = dwT + K * D;
-    std::vector<T> g(L * D);  // dLoss/dpre of one batch row, [L, D]
+    AlignedBuffer<T> g(L * D);  // dLoss/dpre of one batch row, [L, D]
     for (int64_t b = begin; b < end; ++b) {
       const T* x_b = x + b * a.sxb;
       for (int64_t t = 0; t < L; ++t) {

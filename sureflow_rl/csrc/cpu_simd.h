@@ -5,10 +5,12 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <cstdlib>
 #include <cstring>
+#include <new>
 #include <omp.h>
 #include <vector>
-#if defined(__AVX512F__)
+#if defined(__SSE__) || defined(__x86_64__)
 #include <immintrin.h>
 #endif
 
@@ -28,6 +30,34 @@ template <typename T, typename V>
 constexpr int lanes() {
   return sizeof(V) / sizeof(T);
 }
+
+// Zero-initialized scratch of n elements, 64-byte aligned. Why not std::vector: its storage is
+// only 16-byte aligned, so every 64-byte vector access to it straddles two cache lines.
+template <typename T>
+class AlignedBuffer {
+ public:
+  explicit AlignedBuffer(size_t n) : n_(n) {
+    const size_t bytes = (std::max<size_t>(n, 1) * sizeof(T) + 63) / 64 * 64;
+    p_ = static_cast<T*>(std::aligned_alloc(64, bytes));
+    if (!p_) throw std::bad_alloc();
+    std::memset(p_, 0, bytes);
+  }
+  AlignedBuffer(AlignedBuffer&& o) noexcept : n_(o.n_), p_(o.p_) { o.p_ = nullptr; }
+  AlignedBuffer(const AlignedBuffer&) = delete;
+  AlignedBuffer& operator=(const AlignedBuffer&) = delete;
+  ~AlignedBuffer() { std::free(p_); }
+  T* data() { return p_; }
+  const T* data() const { return p_; }
+  T* begin() { return p_; }
+  T* end() { return p_ + n_; }
+  size_t size() const { return n_; }
+  T& operator[](size_t i) { return p_[i]; }
+  const T& operator[](size_t i) const { return p_[i]; }
+
+ private:
+  size_t n_;
+  T* p_;
+};
 
 template <typename V, typename T>
 inline V load(const T* p) {
@@ -125,9 +155,68 @@ inline void exp_many(v16f* x) {
   for (int j = 0; j < K; ++j) x[j] = (v16f)_mm512_scalef_ps((__m512)p[j], (__m512)k[j]);
 }
 
-// AVX-512 exp: magic-number rounding and vscalefps for the 2^k scaling (see exp_many).
+#endif
+
+// exp of K vectors whose arguments come pre-multiplied by ExpArg<V>::scale, so that a caller
+// with a constant factor in the argument (exp(dt A): A) folds the scale into it once. Generic
+// lanes: scale 1, plain exp_many.
+template <typename V>
+struct ExpArg {
+  static constexpr double scale = 1.0;
+};
+
+template <int K, typename V>
+inline void exp_scaled_many(V* x) {
+  exp_many<K>(x);
+}
+
+#if defined(__AVX512F__) && defined(__AVX512DQ__) && SUREFLOW_VEC_BYTES == 64
+// AVX-512 float: exp(a) = 2^x with x = a log2(e) given. f = x - round(x) in one vreduceps
+// (exact), 2^f by a degree-6 minimax polynomial on [-1/2, 1/2] (approximation error 2e-9),
+// vscalefps by round(x) = x - f. 10 operations against exp_many's 15 (its Cody-Waite reduction
+// and clamps), and no clamp is needed: vreduceps gives f = 0 for |x| >= 2^23 and for +-inf, so
+// vscalefps returns exactly 0 / inf there, and NaN stays NaN. The cost is the rounding of
+// x = a log2(e): relative |a| 1.2e-7 instead of |a| 6e-8 for exp(a) from a rounded a. For a <= 0
+// (exp(dt A), A < 0) that is an absolute error <= 5e-8, since |a| exp(a) <= 1/e.
+template <>
+struct ExpArg<v16f> {
+  static constexpr double scale = 1.44269504088896341;
+};
+
+template <int K>
+inline void exp_scaled_many(v16f* x) {
+  v16f f[K], p[K];
+  // imm 0x08: keep 0 fraction bits, round to nearest, suppress precision exceptions
+  for (int j = 0; j < K; ++j) f[j] = (v16f)_mm512_reduce_ps((__m512)x[j], 0x08);
+  for (int j = 0; j < K; ++j) x[j] = x[j] - f[j];  // round(x), exact
+  for (int j = 0; j < K; ++j) p[j] = f[j] * 1.535439638e-4f + 1.339892431e-3f;
+  for (int j = 0; j < K; ++j) p[j] = p[j] * f[j] + 9.618433621e-3f;
+  for (int j = 0; j < K; ++j) p[j] = p[j] * f[j] + 5.550332299e-2f;
+  for (int j = 0; j < K; ++j) p[j] = p[j] * f[j] + 2.402264794e-1f;
+  for (int j = 0; j < K; ++j) p[j] = p[j] * f[j] + 6.931472030e-1f;
+  for (int j = 0; j < K; ++j) p[j] = p[j] * f[j] + 1.0f;
+  for (int j = 0; j < K; ++j) x[j] = (v16f)_mm512_scalef_ps((__m512)p[j], (__m512)x[j]);
+}
+#endif
+
+// 1 / d for d in [1, 2] (the denominators below). Why not a division: vdivps on 16 floats has a
+// throughput of ~16 cycles, and the softplus / sigmoid / log1p of the scan's per-element
+// prologue ran three of them per element (measured: half of the backward's non-scan time).
+// AVX-512: vrcp14ps (relative error 2^-14) and one Newton step, error ~1 ulp.
+inline v16f recip_12(v16f d) {
+#if defined(__AVX512F__) && SUREFLOW_VEC_BYTES == 64
+  const v16f r = (v16f)_mm512_rcp14_ps((__m512)d);
+  return r + r * (1.0f - d * r);
+#else
+  return 1.0f / d;
+#endif
+}
+
+#if defined(__AVX512F__) && SUREFLOW_VEC_BYTES == 64
+// AVX-512 exp of one vector: exp_scaled_many's 2^x where it is built (AVX512DQ), else exp_many.
 inline v16f exp_v(v16f x) {
-  exp_many<1>(&x);
+  x *= float(ExpArg<v16f>::scale);
+  exp_scaled_many<1>(&x);
   return x;
 }
 #endif
@@ -135,6 +224,14 @@ inline v16f exp_v(v16f x) {
 template <typename V>
 inline V sigmoid(V x) {
   return 1.0f / (1.0f + exp_v(-x));
+}
+
+// sigmoid from e = exp(-|x|), so that the denominator 1 + e stays in [1, 2]
+template <>
+inline v16f sigmoid<v16f>(v16f x) {
+  const v16f e = exp_v(x < 0.0f ? x : -x);
+  const v16f r = recip_12(1.0f + e);
+  return x < 0.0f ? e * r : r;
 }
 
 // softplus with torch's semantics (beta 1, threshold 20) and its derivative, lane by lane; the
@@ -165,14 +262,14 @@ inline v16f log1p_01(v16f y) {
   const v16f half = m * 0.5f;
   const v16f f = m > 1.41421356f ? half : m;
   const v16f e = m > 1.41421356f ? splat<v16f>(0.693147180559945f) : splat<v16f>(0.0f);
-  const v16f s = (f - 1.0f) / (f + 1.0f);
+  const v16f s = (f - 1.0f) * recip_12(f + 1.0f);
   const v16f s2 = s * s;
   v16f p = s2 * (1.0f / 9.0f) + (1.0f / 7.0f);
   p = p * s2 + (1.0f / 5.0f);
   p = p * s2 + (1.0f / 3.0f);
   p = p * s2 + 1.0f;
   const v16f logm = e + 2.0f * s * p;
-  const v16f den = m - 1.0f;
+  const v16f den = m - 1.0f;  // in [0, 1]: a true division (taken for den != 0 only)
   return den == 0.0f ? y : logm * (y / den);
 }
 
@@ -188,6 +285,24 @@ inline v16f softplus_v<float, v16f>(v16f x) {
 template <>
 inline v16f softplus_grad_v<float, v16f>(v16f x) {
   return x > 20.0f ? splat<v16f>(1.0f) : sigmoid(x);
+}
+
+// softplus(x), and its derivative into *grad (as softplus_v / softplus_grad_v)
+template <typename T, typename V>
+inline V softplus_with_grad(V x, V* grad) {
+  *grad = softplus_grad_v<T, V>(x);
+  return softplus_v<T, V>(x);
+}
+
+// float vectors: one exp(-|x|) serves both (sigmoid(x) = 1 / (1 + e) or e / (1 + e))
+template <>
+inline v16f softplus_with_grad<float, v16f>(v16f x, v16f* grad) {
+  const v16f neg = x < 0.0f ? x : -x;
+  const v16f e = exp_v(neg);
+  const v16f r = recip_12(1.0f + e);
+  *grad = x > 20.0f ? splat<v16f>(1.0f) : (x < 0.0f ? e * r : r);
+  const v16f pos = x < 0.0f ? splat<v16f>(0.0f) : x;
+  return x > 20.0f ? x : pos + log1p_01(e);
 }
 
 template <typename T>
@@ -206,14 +321,32 @@ struct VecOf<double> {
 // threads: the library's libgomp.so.1 resolves to the one torch loaded. Starting std::threads
 // instead cost both the start-up and contention with torch's spinning workers (measured: 1.26x
 // instead of 1.9x from 1 to 2 threads at [64, 512, 15] x 64).
+//
+// Each range runs with denormals flushed to zero (MXCSR FTZ | DAZ, restored afterwards): states
+// decaying through exp(dt A) ~ 1e-40 otherwise turn every multiply into a microcode assist
+// (measured: the scan forward at [64, 512, 15] x 64 with N(0, 1) deltas took 72 ms instead of
+// 7.3 ms). Values below 1.2e-38 become 0, far below the kernels' tolerance.
+class FlushDenormals {
+ public:
+#if defined(__SSE__) || defined(__x86_64__)
+  FlushDenormals() : saved_(_mm_getcsr()) { _mm_setcsr(saved_ | 0x8040); }
+  ~FlushDenormals() { _mm_setcsr(saved_); }
+
+ private:
+  unsigned int saved_;
+#endif
+};
+
 template <typename F>
 void parallel_ranges(int64_t n, int64_t nthreads, F fn) {
   if (nthreads <= 1) {
+    FlushDenormals ftz;
     fn(0, 0, n);
     return;
   }
 #pragma omp parallel num_threads(static_cast<int>(nthreads))
   {
+    FlushDenormals ftz;
     const int64_t t = omp_get_thread_num(), nt = omp_get_num_threads();
     fn(t, n * t / nt, n * (t + 1) / nt);
   }

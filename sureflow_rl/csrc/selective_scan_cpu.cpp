@@ -88,8 +88,16 @@ inline void make_dt(const ScanArgs& a, int64_t d0, int64_t L, int64_t stride, T*
                               : splat<V>(T(0));
   for (int64_t t = 0; t < L; ++t) {
     const V x = load<V>(dt + t * stride) + bias;
-    store(dt + t * stride, a.softplus ? softplus_v<T, V>(x) : x);
-    if (sg) store(sg + t * stride, a.softplus ? softplus_grad_v<T, V>(x) : splat<V>(T(1)));
+    if (!a.softplus) {
+      store(dt + t * stride, x);
+      if (sg) store(sg + t * stride, splat<V>(T(1)));
+    } else if (sg) {
+      V grad;
+      store(dt + t * stride, softplus_with_grad<T, V>(x, &grad));
+      store(sg + t * stride, grad);
+    } else {
+      store(dt + t * stride, softplus_v<T, V>(x));
+    }
   }
 }
 
@@ -146,7 +154,7 @@ inline const T* copy_A_block(const T* A_t, int64_t D, int64_t N, int64_t d0, T* 
 // Per-thread scratch of the forward, sized for kMaxLanes lanes (the backward has its own buffers).
 template <typename T>
 struct Scratch {
-  std::vector<T> Ab, u, dt, z, y, dtu;
+  AlignedBuffer<T> Ab, u, dt, z, y, dtu;
   Scratch(int64_t L, int64_t N)
       : Ab(N * kMaxLanes), u(L * kMaxLanes), dt(L * kMaxLanes), z(L * kMaxLanes),
         y(L * kMaxLanes), dtu(L * kMaxLanes) {}
@@ -161,7 +169,7 @@ inline void fwd_states(int64_t n0, int64_t L, int64_t N, const T* Ab, const T* B
   constexpr int W = lanes<T, V>();
   V Ak[NB], hk[NB];
   for (int k = 0; k < NB; ++k) {
-    Ak[k] = load<V>(Ab + (n0 + k) * W);
+    Ak[k] = load<V>(Ab + (n0 + k) * W) * T(ExpArg<V>::scale);  // exp_scaled_many's argument
     hk[k] = splat<V>(T(0));
   }
   for (int64_t t = 0; t < L; ++t) {
@@ -171,7 +179,7 @@ inline void fwd_states(int64_t n0, int64_t L, int64_t N, const T* Ab, const T* B
     V acc = load<V>(y + t * W);
     V e[NB];
     for (int k = 0; k < NB; ++k) e[k] = dtv * Ak[k];
-    exp_many<NB>(e);
+    exp_scaled_many<NB>(e);
     for (int k = 0; k < NB; ++k) {
       hk[k] = e[k] * hk[k] + dtut * Bt[k];
       acc += hk[k] * Ct[k];
@@ -229,6 +237,18 @@ void fwd_block(const ScanArgs& a, int64_t b, int64_t g, int64_t d0, Scratch<T>& 
 // (dB, dC) accumulate lane-wise in an [NB][L][kMaxLanes] buffer that stays in L1 across the
 // blocks and is reduced over lanes once per state group.
 
+// Sum of the kMaxLanes values of one lane-partial row by a pairwise tree. Why: a running sum is
+// one 16-add dependency chain per row (~64 cycles), and there are 2 NB L rows per state group and
+// (batch, group) item: measured ~15 % of the whole backward at [64, 512, 15] x 64.
+template <typename T>
+inline T sum_lanes(const T* p) {
+  static_assert(kMaxLanes == 16, "sum_lanes is written for 16 lanes");
+  T a[8];
+  for (int i = 0; i < 8; ++i) a[i] = p[i] + p[i + 8];
+  for (int i = 0; i < 4; ++i) a[i] += a[i + 4];
+  return (a[0] + a[2]) + (a[1] + a[3]);
+}
+
 // Per-(batch, group) inputs of one channel block, kMaxLanes lanes per time step.
 template <typename T>
 struct BlockData {
@@ -243,17 +263,18 @@ inline void bwd_states(int64_t n0, int64_t L, int64_t N, int64_t D, const BlockD
   constexpr int W = lanes<T, V>();
   constexpr int S = kMaxLanes;  // per-t stride of the block buffers
   const int64_t d0 = blk.d0;
-  V Ak[NB], hk[NB];
+  V Ak[NB], Ae[NB], hk[NB];
   for (int k = 0; k < NB; ++k) {
     Ak[k] = load<V>(A_t + (n0 + k) * D + d0);
+    Ae[k] = Ak[k] * T(ExpArg<V>::scale);  // exp_scaled_many's argument
     hk[k] = splat<V>(T(0));
   }
   for (int64_t t = 0; t < L; ++t) {
     const V dtv = load<V>(blk.dt + t * S), dtut = load<V>(blk.dtu + t * S);
     const T* Bt = B_ + t * N + n0;
     V e[NB];
-    for (int k = 0; k < NB; ++k) e[k] = dtv * Ak[k];
-    exp_many<NB>(e);
+    for (int k = 0; k < NB; ++k) e[k] = dtv * Ae[k];
+    exp_scaled_many<NB>(e);
     for (int k = 0; k < NB; ++k) {
       hk[k] = e[k] * hk[k] + dtut * Bt[k];
       store(es + (k * L + t) * W, e[k]);
@@ -269,27 +290,43 @@ inline void bwd_states(int64_t n0, int64_t L, int64_t N, int64_t D, const BlockD
     }
     dAk[k] = splat<V>(T(0));
   }
+  // Reverse time. hc[k] = h_t stays in registers (h_{L-1} from the recompute loop above) and
+  // becomes h_{t-1} after step t, so each stored state is loaded once. t = 0 is peeled: h_{-1} = 0
+  // gives no gradient through exp(dt A) there.
+  V hc[NB];
+  for (int k = 0; k < NB; ++k) hc[k] = hk[k];
   for (int64_t t = L - 1; t >= 0; --t) {
     const V dyt = load<V>(blk.dy + t * S), dtut = load<V>(blk.dtu + t * S);
-    const V dtv = load<V>(blk.dt + t * S);
     const T* Bt = B_ + t * N + n0;
     const T* Ct = C_ + t * N + n0;
-    V gu = load<V>(blk.ddtu + t * S), ga = load<V>(blk.ddta + t * S);
+    V gu = load<V>(blk.ddtu + t * S);
+    if (t == 0) {
+      for (int k = 0; k < NB; ++k) {
+        const V gg = gk[k] + dyt * Ct[k];
+        T* pc = dCp + k * L * S;
+        T* pb = dBp + k * L * S;
+        store(pc, load<V>(pc) + dyt * hc[k]);
+        store(pb, load<V>(pb) + gg * dtut);
+        gu += gg * Bt[k];
+      }
+      store(blk.ddtu, gu);
+      break;
+    }
+    const V dtv = load<V>(blk.dt + t * S);
+    V ga = load<V>(blk.ddta + t * S);
     for (int k = 0; k < NB; ++k) {
-      const V ht = load<V>(hs + (k * L + t) * W);
-      const V e = load<V>(es + (k * L + t) * W);
-      const V gg = gk[k] + dyt * Ct[k];
+      const V hp = load<V>(hs + (k * L + t - 1) * W);  // h_{t-1}
+      const V gg = gk[k] + dyt * Ct[k];                // dLoss/dh_t
       T* pc = dCp + (k * L + t) * S;
       T* pb = dBp + (k * L + t) * S;
-      store(pc, load<V>(pc) + dyt * ht);
+      store(pc, load<V>(pc) + dyt * hc[k]);
       store(pb, load<V>(pb) + gg * dtut);
       gu += gg * Bt[k];
-      if (t > 0) {  // h_{-1} = 0: no gradient through exp(dt A) at t = 0
-        const V X = gg * e * load<V>(hs + (k * L + t - 1) * W);  // dLoss/d(dt A)
-        ga += X * Ak[k];
-        dAk[k] += X * dtv;
-      }
-      gk[k] = gg * e;
+      gk[k] = gg * load<V>(es + (k * L + t) * W);  // dLoss/dh_{t-1} through the recurrence
+      const V X = gk[k] * hp;                       // dLoss/d(dt A) = gg exp(dt A) h_{t-1}
+      ga += X * Ak[k];
+      dAk[k] += X * dtv;
+      hc[k] = hp;
     }
     store(blk.ddtu + t * S, gu);
     store(blk.ddta + t * S, ga);
@@ -396,16 +433,21 @@ void scan_bwd(const ScanArgs& a) {
   const int64_t full = H / Wv, n_blocks = full + H % Wv;
   // per-thread accumulators: [dA_t (N*D) | dD (D) | d(delta_bias) (D)]
   const int64_t acc_size = N * D + 2 * D;
-  std::vector<T> acc(static_cast<size_t>(nthreads * acc_size), T(0));
+  AlignedBuffer<T> acc(static_cast<size_t>(nthreads * acc_size));
 
   parallel_ranges(n_items, nthreads, [&](int64_t tid, int64_t begin, int64_t end) {
     T* accA = acc.data() + tid * acc_size;
     T* accD = accA + N * D;
     T* accBias = accD + D;
     // per-block buffers (7 arrays of [L][kMaxLanes] per block) and shared scratch
-    std::vector<T> blockbuf(static_cast<size_t>(n_blocks * 7 * L * S));
-    std::vector<T> hs(kNB * L * S), es(kNB * L * S), dBp(kNB * L * S), dCp(kNB * L * S);
-    std::vector<T> zbuf(L * S), ybuf(2 * L * S);
+    AlignedBuffer<T> blockbuf(static_cast<size_t>(n_blocks * 7 * L * S));
+    AlignedBuffer<T> hs_buf(kNB * L * S), es_buf(kNB * L * S), dBp_buf(kNB * L * S),
+        dCp_buf(kNB * L * S);
+    T* hs = hs_buf.data();
+    T* es = es_buf.data();
+    T* dBp = dBp_buf.data();
+    T* dCp = dCp_buf.data();
+    AlignedBuffer<T> zbuf(L * S), ybuf(2 * L * S);
     std::vector<BlockData<T>> blocks(n_blocks);
     for (int64_t i = begin; i < end; ++i) {
       const int64_t b = i / G, g = i % G;
@@ -428,28 +470,23 @@ void scan_bwd(const ScanArgs& a) {
       }
       auto run_group = [&](auto nb_tag, int64_t n0) {
         constexpr int NB = decltype(nb_tag)::value;
-        std::fill(dBp.begin(), dBp.begin() + NB * L * S, T(0));
-        std::fill(dCp.begin(), dCp.begin() + NB * L * S, T(0));
+        std::fill(dBp, dBp + NB * L * S, T(0));
+        std::fill(dCp, dCp + NB * L * S, T(0));
         for (const BlockData<T>& blk : blocks) {
           if (blk.width == Wv) {
             bwd_states<T, V, NB>(n0, L, N, D, blk, static_cast<const T*>(a.A_t), B_, C_, dlast,
-                                 hs.data(), es.data(), dBp.data(), dCp.data(), accA);
+                                 hs, es, dBp, dCp, accA);
           } else {
             bwd_states<T, T, NB>(n0, L, N, D, blk, static_cast<const T*>(a.A_t), B_, C_, dlast,
-                                 hs.data(), es.data(), dBp.data(), dCp.data(), accA);
+                                 hs, es, dBp, dCp, accA);
           }
         }
         for (int k = 0; k < NB; ++k) {
           for (int64_t t = 0; t < L; ++t) {
-            const T* pb = dBp.data() + (k * L + t) * S;
-            const T* pc = dCp.data() + (k * L + t) * S;
-            T sb = T(0), sc = T(0);
-            for (int w = 0; w < S; ++w) {
-              sb += pb[w];
-              sc += pc[w];
-            }
-            dB[t * N + n0 + k] = sb;
-            dC[t * N + n0 + k] = sc;
+            const T* pb = dBp + (k * L + t) * S;
+            const T* pc = dCp + (k * L + t) * S;
+            dB[t * N + n0 + k] = sum_lanes(pb);
+            dC[t * N + n0 + k] = sum_lanes(pc);
           }
         }
       };

@@ -27,6 +27,46 @@ from sureflow_rl.modules.selective_scan import selective_scan_fn
 __all__ = ["Mamba", "GatedMLP", "Block", "MambaBackbone"]
 
 
+class _LinearChunk2(torch.autograd.Function):
+    """``F.linear(x, weight, bias).chunk(2, dim=-1)`` whose backward concatenates nothing.
+
+    Why: the backward of ``chunk`` copies both output gradients into a fresh [..., 2 D] tensor
+    before ``linear``'s backward (at [64, 15, 1024] that copy was ~3 % of the backbone's training
+    step). Here the two halves of the weight gradient are two GEMMs into one buffer and the input
+    gradient is ``dx W_x + dz W_z``: the same products, summed in another order.
+    """
+
+    @staticmethod
+    def forward(ctx, x, weight, bias):
+        ctx.save_for_backward(x, weight)
+        ctx.has_bias = bias is not None
+        return tuple(F.linear(x, weight, bias).chunk(2, dim=-1))
+
+    @staticmethod
+    def backward(ctx, d1, d2):
+        x, weight = ctx.saved_tensors
+        half = weight.shape[0] // 2
+        x2 = x.reshape(-1, x.shape[-1])  # [K, d_in]
+        d1, d2 = d1.reshape(-1, half), d2.reshape(-1, half)  # [K, D] each
+        dx = dw = db = None
+        if ctx.needs_input_grad[0]:
+            dx = torch.mm(d1, weight[:half]).addmm_(d2, weight[half:]).view(x.shape)
+        if ctx.needs_input_grad[1]:
+            dw = torch.empty_like(weight)
+            torch.mm(d1.t(), x2, out=dw[:half])
+            torch.mm(d2.t(), x2, out=dw[half:])
+        if ctx.has_bias and ctx.needs_input_grad[2]:
+            db = torch.cat([d1.sum(0), d2.sum(0)])
+        return dx, dw, db
+
+
+def _linear_chunk2(x: Tensor, linear: nn.Linear) -> tuple[Tensor, Tensor]:
+    """``linear(x).chunk(2, dim=-1)``; on the CPU (no autocast) through :class:`_LinearChunk2`."""
+    if x.device.type == "cpu" and not torch.is_autocast_enabled("cpu"):
+        return _LinearChunk2.apply(x, linear.weight, linear.bias)
+    return linear(x).chunk(2, dim=-1)
+
+
 class Mamba(nn.Module):
     """One Mamba-1 mixer (selective SSM block), same signature and parameters as mamba_ssm's.
 
@@ -147,10 +187,9 @@ class Mamba(nn.Module):
                 f"hidden_states must be [batch, seqlen, d_model={self.d_model}], "
                 f"got shape {tuple(hidden_states.shape)}"
             )
-        # in_proj on the token rows; x, z as [B, D, L] views of the [B, L, 2 D] output. Chunking
-        # before transposing keeps the backward's concatenation of dx, dz in [B, L, 2 D], which
-        # in_proj's weight gradient reads without a copy.
-        x, z = self.in_proj(hidden_states).chunk(2, dim=-1)  # (B, L, d_inner) each
+        # in_proj on the token rows; x, z as [B, D, L] views of the [B, L, 2 D] output (the
+        # kernels read these strides as they are; the backward needs no [B, L, 2 D] concatenation)
+        x, z = _linear_chunk2(hidden_states, self.in_proj)  # (B, L, d_inner) each
         x, z = x.transpose(1, 2), z.transpose(1, 2)  # (B, d_inner, L)
         A = -torch.exp(self.A_log.float())  # (d_inner, d_state)
         # depthwise causal conv + SiLU (fused kernel on CPU / causal_conv1d on CUDA)

@@ -349,19 +349,6 @@ def _strides(t: Tensor | None) -> _cpu_ext.Strides:
     return _cpu_ext.Strides(0, 0, 0) if t is None else _cpu_ext.Strides(*t.stride())
 
 
-def _dense(t: Tensor, dtype: torch.dtype) -> Tensor:
-    """``t`` in ``dtype``, copied only if needed: the kernel takes any strides, but no overlap."""
-    t = t.to(dtype)
-    # a permutation of a contiguous layout is fine; broadcast (stride 0) or sliced views are not
-    dims = sorted((st, sz) for st, sz in zip(t.stride(), t.shape) if sz != 1)
-    expected = 1
-    for st, sz in dims:
-        if st != expected:
-            return t.contiguous()
-        expected *= sz
-    return t
-
-
 def _empty_bld(batch: int, dim: int, seqlen: int, dtype: torch.dtype) -> Tensor:
     """A [B, D, L] tensor stored as [B, L, D] (the layout ``out_proj`` reads without a copy)."""
     return torch.empty(batch, seqlen, dim, dtype=dtype).transpose(1, 2)
@@ -410,15 +397,19 @@ def _op(op):
 def _scan_fwd_op(
     u: Tensor, delta: Tensor, delta_bias: Tensor | None, A_t: Tensor, B: Tensor, C: Tensor,
     D: Tensor | None, z: Tensor | None, softplus: bool, groups: int, save_y: bool,
+    save_last: bool,
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """Fused forward on prepared inputs: ``(out, last_state, y_pre)`` (``y_pre`` empty unless
-    ``save_y``)."""
+    """Fused forward on prepared inputs: ``(out, last_state, y_pre)`` (``last_state`` empty unless
+    ``save_last``, ``y_pre`` unless ``save_y``)."""
     batch, dim, seqlen = u.shape
     out = _empty_bld(batch, dim, seqlen, u.dtype)
-    last = torch.empty(batch, dim, A_t.shape[0], dtype=u.dtype)
+    # the last state is written only when asked for: its [B, D, N] scatter (stride N per lane)
+    # cost ~20 % of the forward at [64, 512, 15] x 64
+    last = torch.empty(batch, dim, A_t.shape[0], dtype=u.dtype) if save_last else u.new_empty(0)
     y_pre = _empty_bld(batch, dim, seqlen, u.dtype) if save_y else u.new_empty(0)
     args = _scan_args(u, delta, delta_bias, softplus, A_t, B, C, D, z, groups)
-    args.out, args.so, args.last_state = out.data_ptr(), _strides(out), last.data_ptr()
+    args.out, args.so = out.data_ptr(), _strides(out)
+    args.last_state = last.data_ptr() if save_last else None
     if save_y:
         args.y_pre, args.syp = y_pre.data_ptr(), _strides(y_pre)
     _cpu_ext.load_fused_scan().sureflow_scan_fwd(args, int(u.dtype == torch.float64))
@@ -426,11 +417,11 @@ def _scan_fwd_op(
 
 
 @_scan_fwd_op.register_fake
-def _(u, delta, delta_bias, A_t, B, C, D, z, softplus, groups, save_y):
+def _(u, delta, delta_bias, A_t, B, C, D, z, softplus, groups, save_y, save_last):
     batch, dim, seqlen = u.shape
     y_pre = u.new_empty(batch, seqlen, dim).transpose(1, 2) if save_y else u.new_empty(0)
-    return (u.new_empty(batch, seqlen, dim).transpose(1, 2), u.new_empty(batch, dim, A_t.shape[0]),
-            y_pre)
+    last = u.new_empty(batch, dim, A_t.shape[0]) if save_last else u.new_empty(0)
+    return u.new_empty(batch, seqlen, dim).transpose(1, 2), last, y_pre
 
 
 @_custom_op("sureflow::selective_scan_bwd")
@@ -488,23 +479,27 @@ class SelectiveScanFused(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, u, delta, A, B, C, D, z, delta_bias, delta_softplus, groups):
+    def forward(ctx, u, delta, A, B, C, D, z, delta_bias, delta_softplus, groups,
+                return_last_state=True):
         cdtype = torch.float64 if u.dtype == torch.float64 else torch.float32
-        u_ = _dense(u, cdtype)
-        delta_ = _dense(delta, cdtype)
+        # the kernel reads any strides (sliced, chunked and broadcast views): no copies
+        u_ = u.to(cdtype)
+        delta_ = delta.to(cdtype)
         bias_ = None if delta_bias is None else delta_bias.to(cdtype).contiguous()
         A_t = A.to(cdtype).t().contiguous()  # [N, D]: lane loads over channels
         B_ = _to_bgln(B, groups, cdtype)  # [B, G, L, N]
         C_ = _to_bgln(C, groups, cdtype)
         D_ = None if D is None else D.to(cdtype).contiguous()
-        z_ = None if z is None else _dense(z, cdtype)
+        z_ = None if z is None else z.to(cdtype)
         needs_grad = any(ctx.needs_input_grad[:8])
         # y before the z gate is kept for dz in the backward
         out, last, y_pre = _op(_scan_fwd_op)(
             u_, delta_, bias_, A_t, B_, C_, D_, z_, bool(delta_softplus), int(groups),
-            needs_grad and z is not None,
+            needs_grad and z is not None, bool(return_last_state),
         )
         ctx.set_materialize_grads(False)
+        if not return_last_state:
+            ctx.mark_non_differentiable(last)  # an empty placeholder
         if needs_grad:
             ctx.save_for_backward(u_, delta_, bias_, A_t, B_, C_, D_, z_,
                                   y_pre if z is not None else None, A, B, C, D, z)
@@ -517,7 +512,7 @@ class SelectiveScanFused(torch.autograd.Function):
     def backward(ctx, dout, dlast):
         u_, delta_, bias_, A_t, B_, C_, D_, z_, y_pre, A, B, C, D, z = ctx.saved_tensors
         cdtype = u_.dtype
-        dout = torch.zeros_like(u_) if dout is None else _dense(dout, cdtype)
+        dout = torch.zeros_like(u_) if dout is None else dout.to(cdtype)
         dlast = None if dlast is None else dlast.to(cdtype).contiguous()
         du, ddelta, dA_t, dB, dC, dD, dz, dbias = _op(_scan_bwd_op)(
             u_, delta_, bias_, A_t, B_, C_, D_, z_, y_pre, dout, dlast,
@@ -533,6 +528,7 @@ class SelectiveScanFused(torch.autograd.Function):
             None if D is None else dD.to(D.dtype),
             None if z is None else dz.to(z.dtype),
             None if bias_ is None else dbias.to(bias_dtype),
+            None,
             None,
             None,
         )
@@ -567,7 +563,8 @@ def selective_scan_fused(
     if not_cpu:
         raise ValueError(f"the fused CPU scan needs CPU tensors; {not_cpu} are not on the CPU")
     out, last_state = SelectiveScanFused.apply(
-        u, delta, A, B, C, D, z, delta_bias, bool(delta_softplus), _groups(B, C)
+        u, delta, A, B, C, D, z, delta_bias, bool(delta_softplus), _groups(B, C),
+        bool(return_last_state),
     )
     return (out, last_state) if return_last_state else out
 
