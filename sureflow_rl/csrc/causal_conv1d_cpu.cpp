@@ -68,8 +68,8 @@ inline void silu_grad_row(const T* p, const T* dout, T* g, int64_t D) {
 
 // w [D, K] -> [K, D]: channel-contiguous taps
 template <typename T>
-AlignedBuffer<T> taps(const T* w, int64_t D, int64_t K) {
-  AlignedBuffer<T> wT(K * D);
+T* taps(ScratchArena& arena, const T* w, int64_t D, int64_t K) {
+  T* wT = arena.get<T>(0, K * D);
   for (int64_t d = 0; d < D; ++d)
     for (int64_t k = 0; k < K; ++k) wT[k * D + d] = w[d * K + k];
   return wT;
@@ -101,14 +101,15 @@ void conv_fwd(const ConvArgs& a) {
   const T* w = static_cast<const T*>(a.w);
   const T* bias = static_cast<const T*>(a.bias);
   T* out = static_cast<T*>(a.out);
-  const AlignedBuffer<T> wT = taps(w, D, K);
+  ScratchArena arena;  // of the calling thread: slots 0 (taps) and 1 (accumulators)
+  const T* wT = taps(arena, w, D, K);
   const int64_t rows = B * L;
   const int64_t nthreads = std::max<int64_t>(1, std::min(a.nthreads, rows));
   parallel_ranges(rows, nthreads, [&](int64_t, int64_t begin, int64_t end) {
     for (int64_t r = begin; r < end; ++r) {
       const int64_t b = r / L, t = r % L;
       T* o = out + r * D;
-      conv_row(x + b * a.sxb, a.sxl, t, D, K, wT.data(), bias, o);
+      conv_row(x + b * a.sxb, a.sxl, t, D, K, wT, bias, o);
       if (a.silu) silu_row(o, o, D);
     }
   });
@@ -122,22 +123,24 @@ void conv_bwd(const ConvArgs& a) {
   const T* bias = static_cast<const T*>(a.bias);
   const T* dout = static_cast<const T*>(a.dout);
   T* dx = static_cast<T*>(a.dx);
-  const AlignedBuffer<T> wT = taps(w, D, K);
+  ScratchArena arena;  // of the calling thread: slots 0 (taps) and 1 (accumulators)
+  const T* wT = taps(arena, w, D, K);
   const int64_t nthreads = std::max<int64_t>(1, std::min(a.nthreads, B));
   // per-thread accumulators [dwT (K * D) | dbias (D)]
   const int64_t acc_size = (K + 1) * D;
-  AlignedBuffer<T> acc(nthreads * acc_size);
+  T* acc = arena.get<T>(1, nthreads * acc_size);
   parallel_ranges(B, nthreads, [&](int64_t tid, int64_t begin, int64_t end) {
-    T* dwT = acc.data() + tid * acc_size;
+    T* dwT = acc + tid * acc_size;
     T* db = dwT + K * D;
-    AlignedBuffer<T> g(L * D);  // dLoss/dpre of one batch row, [L, D]
+    ScratchArena thread_arena;
+    T* g = thread_arena.get<T>(2, L * D);  // dLoss/dpre of one batch row, [L, D]
     for (int64_t b = begin; b < end; ++b) {
       const T* x_b = x + b * a.sxb;
       for (int64_t t = 0; t < L; ++t) {
-        T* gt = g.data() + t * D;
+        T* gt = g + t * D;
         const T* dot = dout + b * a.sdb + t * a.sdl;
         if (a.silu) {
-          conv_row(x_b, a.sxl, t, D, K, wT.data(), bias, gt);  // recompute pre
+          conv_row(x_b, a.sxl, t, D, K, wT, bias, gt);  // recompute pre
           silu_grad_row(gt, dot, gt, D);
         } else {
           std::memcpy(gt, dot, D * sizeof(T));
@@ -160,8 +163,8 @@ void conv_bwd(const ConvArgs& a) {
         for (int64_t k = 0; k < K; ++k) {
           const int64_t t = ts + (K - 1) - k;
           if (t >= L) continue;
-          const T* gt = g.data() + t * D;
-          const T* wk = wT.data() + k * D;
+          const T* gt = g + t * D;
+          const T* wk = wT + k * D;
 #pragma omp simd
           for (int64_t d = 0; d < D; ++d) dxr[d] += wk[d] * gt[d];
         }

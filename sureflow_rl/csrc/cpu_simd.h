@@ -31,32 +31,58 @@ constexpr int lanes() {
   return sizeof(V) / sizeof(T);
 }
 
-// Zero-initialized scratch of n elements, 64-byte aligned. Why not std::vector: its storage is
-// only 16-byte aligned, so every 64-byte vector access to it straddles two cache lines.
-template <typename T>
-class AlignedBuffer {
+// Zero-filled, 64-byte aligned scratch, kept per thread across kernel calls. Why not
+// std::vector: its storage is only 16-byte aligned, so every 64-byte vector access straddles two
+// cache lines (measured: the scan backward 11 % slower); and scratch freed after every call goes
+// back to the OS from the worker threads' malloc arenas, so the next call page-faults it in again
+// (~900 faults per scan backward at [64, 512, 15] x 64 with 2 threads). Each calling thread keeps
+// one buffer per slot (a kernel uses distinct slots for buffers alive at the same time), grown on
+// demand; requests above kMaxCachedScratch bytes are allocated for the call only.
+class ScratchArena {
  public:
-  explicit AlignedBuffer(size_t n) : n_(n) {
-    const size_t bytes = (std::max<size_t>(n, 1) * sizeof(T) + 63) / 64 * 64;
-    p_ = static_cast<T*>(std::aligned_alloc(64, bytes));
-    if (!p_) throw std::bad_alloc();
-    std::memset(p_, 0, bytes);
+  static constexpr size_t kSlots = 4;
+  static constexpr size_t kMaxCachedScratch = size_t(8) << 20;
+
+  ScratchArena() = default;
+  ScratchArena(const ScratchArena&) = delete;
+  ScratchArena& operator=(const ScratchArena&) = delete;
+  ~ScratchArena() {
+    for (void* p : owned_) std::free(p);
   }
-  AlignedBuffer(AlignedBuffer&& o) noexcept : n_(o.n_), p_(o.p_) { o.p_ = nullptr; }
-  AlignedBuffer(const AlignedBuffer&) = delete;
-  AlignedBuffer& operator=(const AlignedBuffer&) = delete;
-  ~AlignedBuffer() { std::free(p_); }
-  T* data() { return p_; }
-  const T* data() const { return p_; }
-  T* begin() { return p_; }
-  T* end() { return p_ + n_; }
-  size_t size() const { return n_; }
-  T& operator[](size_t i) { return p_[i]; }
-  const T& operator[](size_t i) const { return p_[i]; }
+
+  // n zeroed elements of T in `slot` of the calling thread, valid until this arena is destroyed
+  template <typename T>
+  T* get(size_t slot, size_t n) {
+    const size_t bytes = (std::max<size_t>(n, 1) * sizeof(T) + 63) / 64 * 64;
+    void* p = nullptr;
+    if (bytes <= kMaxCachedScratch && slot < kSlots) {
+      Slot& s = slots()[slot];
+      if (s.bytes < bytes) {
+        std::free(s.p);
+        s.p = std::aligned_alloc(64, bytes);
+        s.bytes = s.p ? bytes : 0;
+      }
+      p = s.p;
+    } else {
+      p = std::aligned_alloc(64, bytes);
+      if (p) owned_.push_back(p);
+    }
+    if (!p) throw std::bad_alloc();
+    std::memset(p, 0, bytes);
+    return static_cast<T*>(p);
+  }
 
  private:
-  size_t n_;
-  T* p_;
+  struct Slot {
+    void* p = nullptr;
+    size_t bytes = 0;
+    ~Slot() { std::free(p); }
+  };
+  static Slot* slots() {
+    static thread_local Slot s[kSlots];
+    return s;
+  }
+  std::vector<void*> owned_;
 };
 
 template <typename V, typename T>

@@ -154,10 +154,16 @@ inline const T* copy_A_block(const T* A_t, int64_t D, int64_t N, int64_t d0, T* 
 // Per-thread scratch of the forward, sized for kMaxLanes lanes (the backward has its own buffers).
 template <typename T>
 struct Scratch {
-  AlignedBuffer<T> Ab, u, dt, z, y, dtu;
-  Scratch(int64_t L, int64_t N)
-      : Ab(N * kMaxLanes), u(L * kMaxLanes), dt(L * kMaxLanes), z(L * kMaxLanes),
-        y(L * kMaxLanes), dtu(L * kMaxLanes) {}
+  T *Ab, *u, *dt, *z, *y, *dtu;
+  Scratch(ScratchArena& arena, int64_t L, int64_t N) {
+    constexpr int S = kMaxLanes;
+    Ab = arena.get<T>(1, (N + 5 * L) * S);
+    u = Ab + N * S;
+    dt = u + L * S;
+    z = dt + L * S;
+    y = z + L * S;
+    dtu = y + L * S;
+  }
 };
 
 // Forward of one block of W = lanes<T, V>() channels d0 .. d0 + W - 1 of batch b, group g.
@@ -196,14 +202,14 @@ template <typename T, typename V>
 void fwd_block(const ScanArgs& a, int64_t b, int64_t g, int64_t d0, Scratch<T>& s) {
   constexpr int W = lanes<T, V>();
   const int64_t D = a.dim, L = a.seqlen, N = a.dstate, G = a.groups;
-  const T* Ab = copy_A_block<T, W>(static_cast<const T*>(a.A_t), D, N, d0, s.Ab.data());
+  const T* Ab = copy_A_block<T, W>(static_cast<const T*>(a.A_t), D, N, d0, s.Ab);
   const T* B_ = static_cast<const T*>(a.Bm) + (b * G + g) * L * N;
   const T* C_ = static_cast<const T*>(a.Cm) + (b * G + g) * L * N;
   const V Dd = a.Dv ? load<V>(static_cast<const T*>(a.Dv) + d0) : splat<V>(T(0));
-  T* u = s.u.data();
-  T* dt = s.dt.data();
-  T* dtu = s.dtu.data();
-  T* y = s.y.data();
+  T* u = s.u;
+  T* dt = s.dt;
+  T* dtu = s.dtu;
+  T* y = s.y;
   gather<T, W>(static_cast<const T*>(a.u), a.su, b, d0, L, u);
   gather<T, W>(static_cast<const T*>(a.delta), a.sdt, b, d0, L, dt);
   make_dt<T, V>(a, d0, L, W, dt, nullptr);
@@ -218,7 +224,7 @@ void fwd_block(const ScanArgs& a, int64_t b, int64_t g, int64_t d0, Scratch<T>& 
   for (; n0 < N; ++n0) fwd_states<T, V, 1>(n0, L, N, Ab, B_, C_, dt, dtu, y, last);
   if (a.y_pre) scatter<T, W>(y, static_cast<T*>(a.y_pre), a.syp, b, d0, L);
   if (a.z) {
-    T* z = s.z.data();
+    T* z = s.z;
     gather<T, W>(static_cast<const T*>(a.z), a.sz, b, d0, L, z);
     for (int64_t t = 0; t < L; ++t) {
       const V zt = load<V>(z + t * W);
@@ -408,7 +414,8 @@ void scan_fwd(const ScanArgs& a) {
   const int64_t n_items = it.count(a.batch);
   const int64_t nthreads = std::max<int64_t>(1, std::min(a.nthreads, n_items));
   parallel_ranges(n_items, nthreads, [&](int64_t, int64_t begin, int64_t end) {
-    Scratch<T> s(a.seqlen, a.dstate);
+    ScratchArena arena;
+    Scratch<T> s(arena, a.seqlen, a.dstate);
     for (int64_t i = begin; i < end; ++i) {
       int64_t b, g, d0, n_ch;
       it.decode(i, b, g, d0, n_ch);
@@ -433,21 +440,24 @@ void scan_bwd(const ScanArgs& a) {
   const int64_t full = H / Wv, n_blocks = full + H % Wv;
   // per-thread accumulators: [dA_t (N*D) | dD (D) | d(delta_bias) (D)]
   const int64_t acc_size = N * D + 2 * D;
-  AlignedBuffer<T> acc(static_cast<size_t>(nthreads * acc_size));
+  ScratchArena arena;  // of the calling thread (slot 0); each thread's own buffers use slot 1
+  T* acc = arena.get<T>(0, static_cast<size_t>(nthreads * acc_size));
 
   parallel_ranges(n_items, nthreads, [&](int64_t tid, int64_t begin, int64_t end) {
-    T* accA = acc.data() + tid * acc_size;
+    T* accA = acc + tid * acc_size;
     T* accD = accA + N * D;
     T* accBias = accD + D;
-    // per-block buffers (7 arrays of [L][kMaxLanes] per block) and shared scratch
-    AlignedBuffer<T> blockbuf(static_cast<size_t>(n_blocks * 7 * L * S));
-    AlignedBuffer<T> hs_buf(kNB * L * S), es_buf(kNB * L * S), dBp_buf(kNB * L * S),
-        dCp_buf(kNB * L * S);
-    T* hs = hs_buf.data();
-    T* es = es_buf.data();
-    T* dBp = dBp_buf.data();
-    T* dCp = dCp_buf.data();
-    AlignedBuffer<T> zbuf(L * S), ybuf(2 * L * S);
+    // per-block buffers (7 arrays of [L][kMaxLanes] per block), the [NB][L][kMaxLanes] tiles of
+    // the states, exp(dt A) and the dB / dC lane partials, and the z-gate buffers
+    ScratchArena thread_arena;
+    const int64_t blk_size = n_blocks * 7 * L * S, tile = kNB * L * S;
+    T* blockbuf = thread_arena.get<T>(1, blk_size + 4 * tile + 3 * L * S);
+    T* hs = blockbuf + blk_size;
+    T* es = hs + tile;
+    T* dBp = es + tile;
+    T* dCp = dBp + tile;
+    T* zbuf = dCp + tile;
+    T* ybuf = zbuf + L * S;  // 2 L S
     std::vector<BlockData<T>> blocks(n_blocks);
     for (int64_t i = begin; i < end; ++i) {
       const int64_t b = i / G, g = i % G;
@@ -458,14 +468,14 @@ void scan_bwd(const ScanArgs& a) {
       const T* dlast = a.dlast ? static_cast<const T*>(a.dlast) + b * D * N : nullptr;
       for (int64_t k = 0; k < n_blocks; ++k) {
         BlockData<T>& blk = blocks[k];
-        T* base = blockbuf.data() + k * 7 * L * S;
+        T* base = blockbuf + k * 7 * L * S;
         blk = {g * H + (k < full ? k * Wv : full * Wv + (k - full)), k < full ? Wv : 1,
                base, base + L * S, base + 2 * L * S, base + 3 * L * S, base + 4 * L * S,
                base + 5 * L * S, base + 6 * L * S};
         if (blk.width == Wv) {
-          bwd_prepare<T, V>(a, b, blk, zbuf.data(), ybuf.data());
+          bwd_prepare<T, V>(a, b, blk, zbuf, ybuf);
         } else {
-          bwd_prepare<T, T>(a, b, blk, zbuf.data(), ybuf.data());
+          bwd_prepare<T, T>(a, b, blk, zbuf, ybuf);
         }
       }
       auto run_group = [&](auto nb_tag, int64_t n0) {
@@ -495,9 +505,9 @@ void scan_bwd(const ScanArgs& a) {
       for (; n0 < N; ++n0) run_group(std::integral_constant<int, 1>{}, n0);
       for (const BlockData<T>& blk : blocks) {
         if (blk.width == Wv) {
-          bwd_finish<T, V>(a, b, blk, accD, accBias, ybuf.data());
+          bwd_finish<T, V>(a, b, blk, accD, accBias, ybuf);
         } else {
-          bwd_finish<T, T>(a, b, blk, accD, accBias, ybuf.data());
+          bwd_finish<T, T>(a, b, blk, accD, accBias, ybuf);
         }
       }
     }
@@ -510,9 +520,9 @@ void scan_bwd(const ScanArgs& a) {
   for (int k = 0; k < 3; ++k) {
     if (!outs[k]) continue;
     T* o = outs[k];
-    std::memcpy(o, acc.data() + offs[k], sizes[k] * sizeof(T));
+    std::memcpy(o, acc + offs[k], sizes[k] * sizeof(T));
     for (int64_t t = 1; t < nthreads; ++t) {
-      const T* src = acc.data() + t * acc_size + offs[k];
+      const T* src = acc + t * acc_size + offs[k];
       for (int64_t i = 0; i < sizes[k]; ++i) o[i] += src[i];
     }
   }
