@@ -511,6 +511,31 @@ def test_conv_fused_gradcheck_float64():
                1e-12)
 
 
+@pytest.mark.parametrize("activation,bias", [("silu", True), (None, False)])
+def test_conv_pair_sums_both_gradients(activation, bias):
+    """causal_conv1d_fn_pair: two aliases of one output whose gradients the kernel sums; the
+    same as one output used twice, also with either consumer unused (float64 gradcheck)."""
+    from sureflow_rl.modules.causal_conv1d import causal_conv1d_fn_pair
+
+    x, w, bb = _conv_case(2, 20, 7, 4, "channel_last", bias, dtype=torch.float64, seed=3)
+    a, b = causal_conv1d_fn_pair(x, w, bb, activation)
+    assert a.data_ptr() == b.data_ptr() and "CausalConv1dFused" in type(a.grad_fn).__name__
+    params = [x, w] + ([bb] if bias else [])
+    ref = causal_conv1d_ref(x, w, bb, activation)
+    weights = torch.randn_like(ref)
+    for f in (lambda p, q: (p * weights).sum() + q.square().sum(),
+              lambda p, q: (p * weights).sum(), lambda p, q: q.square().sum()):
+        got = torch.autograd.grad(f(a, b), params, retain_graph=True)
+        exp = torch.autograd.grad(f(ref, ref), params, retain_graph=True)
+        for g, e in zip(got, exp):
+            _close(g, e, 1e-12)
+    silu = activation == "silu"
+    assert torch.autograd.gradcheck(
+        lambda *t: (lambda p, q: p * 2 + q.square())(*CausalConv1dFused.apply(*t, silu, True)),
+        params if bias else params + [None],
+    )
+
+
 def test_conv_fused_multithread(threads):
     """B * D * L >= 2**16: the parallel path (rows in forward, batch rows in backward)."""
     res = {}

@@ -31,7 +31,9 @@ struct ConvArgs {
   const void* bias;  // [D] or null
   void* out;         // [B, L, D]
   const void* dout;
-  int64_t sdb, sdl;  // dout strides (batch, time); channel stride is 1
+  int64_t sdb, sdl;    // dout strides (batch, time); channel stride is 1
+  const void* dout2;   // or null: a second output gradient, summed with dout while read
+  int64_t sd2b, sd2l;  // its strides
   void* dx;          // [B, L, D]
   void* dw;          // [D, K]
   void* dbias;       // [D] or null
@@ -50,19 +52,29 @@ inline void silu_row(const T* p, T* o, int64_t D) {
   for (; d < D; ++d) o[d] = p[d] * sigmoid(p[d]);
 }
 
-// g[d] = dout[d] * silu'(p[d]), silu'(p) = s (1 + p (1 - s)) with s = sigmoid(p) (in place: g == p)
+// g[d] = (dout[d] + dout2[d]) * silu'(p[d]) (dout2 optional), silu'(p) = s (1 + p (1 - s)) with
+// s = sigmoid(p); without silu (p null) g = dout + dout2. In place: g == p.
 template <typename T>
-inline void silu_grad_row(const T* p, const T* dout, T* g, int64_t D) {
+inline void grad_row(const T* p, const T* dout, const T* dout2, T* g, int64_t D) {
   using V = typename VecOf<T>::type;
   constexpr int W = lanes<T, V>();
   int64_t d = 0;
   for (; d + W <= D; d += W) {
-    const V v = load<V>(p + d), s = sigmoid(v);
-    store(g + d, load<V>(dout + d) * s * (1.0f + v * (1.0f - s)));
+    V go = load<V>(dout + d);
+    if (dout2) go += load<V>(dout2 + d);
+    if (p) {
+      const V v = load<V>(p + d), s = sigmoid(v);
+      go = go * s * (1.0f + v * (1.0f - s));
+    }
+    store(g + d, go);
   }
   for (; d < D; ++d) {
-    const T s = sigmoid(p[d]);
-    g[d] = dout[d] * s * (T(1) + p[d] * (T(1) - s));
+    T go = dout2 ? dout[d] + dout2[d] : dout[d];
+    if (p) {
+      const T s = sigmoid(p[d]);
+      go = go * s * (T(1) + p[d] * (T(1) - s));
+    }
+    g[d] = go;
   }
 }
 
@@ -122,6 +134,7 @@ void conv_bwd(const ConvArgs& a) {
   const T* w = static_cast<const T*>(a.w);
   const T* bias = static_cast<const T*>(a.bias);
   const T* dout = static_cast<const T*>(a.dout);
+  const T* dout2 = static_cast<const T*>(a.dout2);
   T* dx = static_cast<T*>(a.dx);
   ScratchArena arena;  // of the calling thread: slots 0 (taps) and 1 (accumulators)
   const T* wT = taps(arena, w, D, K);
@@ -139,11 +152,12 @@ void conv_bwd(const ConvArgs& a) {
       for (int64_t t = 0; t < L; ++t) {
         T* gt = g + t * D;
         const T* dot = dout + b * a.sdb + t * a.sdl;
+        const T* dot2 = dout2 ? dout2 + b * a.sd2b + t * a.sd2l : nullptr;
         if (a.silu) {
           conv_row(x_b, a.sxl, t, D, K, wT, bias, gt);  // recompute pre
-          silu_grad_row(gt, dot, gt, D);
+          grad_row(gt, dot, dot2, gt, D);
         } else {
-          std::memcpy(gt, dot, D * sizeof(T));
+          grad_row<T>(nullptr, dot, dot2, gt, D);
         }
 #pragma omp simd
         for (int64_t d = 0; d < D; ++d) db[d] += gt[d];

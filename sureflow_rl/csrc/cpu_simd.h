@@ -197,13 +197,14 @@ inline void exp_scaled_many(V* x) {
 }
 
 #if defined(__AVX512F__) && defined(__AVX512DQ__) && SUREFLOW_VEC_BYTES == 64
-// AVX-512 float: exp(a) = 2^x with x = a log2(e) given. f = x - round(x) in one vreduceps
-// (exact), 2^f by a degree-6 minimax polynomial on [-1/2, 1/2] (approximation error 2e-9),
-// vscalefps by round(x) = x - f. 10 operations against exp_many's 15 (its Cody-Waite reduction
-// and clamps), and no clamp is needed: vreduceps gives f = 0 for |x| >= 2^23 and for +-inf, so
-// vscalefps returns exactly 0 / inf there, and NaN stays NaN. The cost is the rounding of
-// x = a log2(e): relative |a| 1.2e-7 instead of |a| 6e-8 for exp(a) from a rounded a. For a <= 0
-// (exp(dt A), A < 0) that is an absolute error <= 5e-8, since |a| exp(a) <= 1/e.
+// AVX-512 float: exp(a) = 2^x with x = a log2(e) given. f = x - floor(x) in [0, 1] in one
+// vreduceps (rounded once: tiny negative x give f = 1), 2^f by a degree-6 minimax polynomial (approximation error 2e-9), and
+// vscalefps(p, x) multiplies by 2^floor(x) itself. 9 operations against exp_many's 15 (its
+// Cody-Waite reduction and clamps), and no clamp is needed: vreduceps gives f = 0 for
+// |x| >= 2^23 and for +-inf, so vscalefps returns exactly 0 / inf there, and NaN stays NaN. The
+// cost is the rounding of x = a log2(e): relative |a| 1.2e-7 instead of |a| 6e-8 for exp(a) from
+// a rounded a. For a <= 0 (exp(dt A), A < 0) that is an absolute error <= 5e-8, since
+// |a| exp(a) <= 1/e.
 template <>
 struct ExpArg<v16f> {
   static constexpr double scale = 1.44269504088896341;
@@ -212,14 +213,13 @@ struct ExpArg<v16f> {
 template <int K>
 inline void exp_scaled_many(v16f* x) {
   v16f f[K], p[K];
-  // imm 0x08: keep 0 fraction bits, round to nearest, suppress precision exceptions
-  for (int j = 0; j < K; ++j) f[j] = (v16f)_mm512_reduce_ps((__m512)x[j], 0x08);
-  for (int j = 0; j < K; ++j) x[j] = x[j] - f[j];  // round(x), exact
-  for (int j = 0; j < K; ++j) p[j] = f[j] * 1.535439638e-4f + 1.339892431e-3f;
-  for (int j = 0; j < K; ++j) p[j] = p[j] * f[j] + 9.618433621e-3f;
-  for (int j = 0; j < K; ++j) p[j] = p[j] * f[j] + 5.550332299e-2f;
-  for (int j = 0; j < K; ++j) p[j] = p[j] * f[j] + 2.402264794e-1f;
-  for (int j = 0; j < K; ++j) p[j] = p[j] * f[j] + 6.931472030e-1f;
+  // imm 0x09: keep 0 fraction bits, round toward -inf, suppress precision exceptions
+  for (int j = 0; j < K; ++j) f[j] = (v16f)_mm512_reduce_ps((__m512)x[j], 0x09);
+  for (int j = 0; j < K; ++j) p[j] = f[j] * 2.161300711e-4f + 1.246781565e-3f;
+  for (int j = 0; j < K; ++j) p[j] = p[j] * f[j] + 9.675455483e-3f;
+  for (int j = 0; j < K; ++j) p[j] = p[j] * f[j] + 5.548527829e-2f;
+  for (int j = 0; j < K; ++j) p[j] = p[j] * f[j] + 2.402293062e-1f;
+  for (int j = 0; j < K; ++j) p[j] = p[j] * f[j] + 6.931470444e-1f;
   for (int j = 0; j < K; ++j) p[j] = p[j] * f[j] + 1.0f;
   for (int j = 0; j < K; ++j) x[j] = (v16f)_mm512_scalef_ps((__m512)p[j], (__m512)x[j]);
 }

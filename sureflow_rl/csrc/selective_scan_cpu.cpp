@@ -531,7 +531,7 @@ void scan_bwd(const ScanArgs& a) {
 }  // namespace
 
 // ABI version: bump when ScanArgs / ConvArgs change (checked by the Python loader).
-extern "C" int64_t sureflow_scan_abi_version() { return 4; }
+extern "C" int64_t sureflow_scan_abi_version() { return 5; }
 
 SUREFLOW_DTYPE_ENTRY(sureflow_scan_fwd, scan_fwd, ScanArgs)
 SUREFLOW_DTYPE_ENTRY(sureflow_scan_bwd, scan_bwd, ScanArgs)

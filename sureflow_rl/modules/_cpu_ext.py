@@ -54,7 +54,7 @@ logger = logging.getLogger(__name__)
 _CSRC = Path(__file__).resolve().parent.parent / "csrc"
 _SOURCES = ("selective_scan_cpu.cpp", "causal_conv1d_cpu.cpp")
 _HEADERS = ("cpu_simd.h",)
-_ABI_VERSION = 4
+_ABI_VERSION = 5
 _FLAGS = [
     "-O3",
     "-march=native",
@@ -115,6 +115,7 @@ class ConvArgs(ctypes.Structure):
         ("x", ctypes.c_void_p), ("sxb", ctypes.c_int64), ("sxl", ctypes.c_int64),
         ("w", ctypes.c_void_p), ("bias", ctypes.c_void_p), ("out", ctypes.c_void_p),
         ("dout", ctypes.c_void_p), ("sdb", ctypes.c_int64), ("sdl", ctypes.c_int64),
+        ("dout2", ctypes.c_void_p), ("sd2b", ctypes.c_int64), ("sd2l", ctypes.c_int64),
         ("dx", ctypes.c_void_p), ("dw", ctypes.c_void_p), ("dbias", ctypes.c_void_p),
     ]
 

@@ -17,7 +17,7 @@ from torch import Tensor
 from . import _cpu_ext
 from .selective_scan import _custom_op, _op
 
-__all__ = ["causal_conv1d_fn", "causal_conv1d_ref", "CausalConv1dFused"]
+__all__ = ["causal_conv1d_fn", "causal_conv1d_fn_pair", "causal_conv1d_ref", "CausalConv1dFused"]
 
 _has_causal_conv1d = importlib.util.find_spec("causal_conv1d") is not None
 _ACTIVATIONS = (None, "silu", "swish")
@@ -74,15 +74,18 @@ def _(x, weight, bias, silu):
 
 @_custom_op("sureflow::causal_conv1d_bwd")
 def _conv_bwd_op(
-    x: Tensor, weight: Tensor, bias: Tensor | None, dout: Tensor, silu: bool
+    x: Tensor, weight: Tensor, bias: Tensor | None, dout: Tensor, dout2: Tensor | None, silu: bool
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """Fused backward: ``(dx, dweight, dbias)`` (``dbias`` empty without a bias)."""
+    """Fused backward: ``(dx, dweight, dbias)`` (``dbias`` empty without a bias) for the output
+    gradient ``dout`` (``+ dout2``, summed in the kernel, when given)."""
     batch, dim, seqlen = x.shape
     dx = torch.empty(batch, seqlen, dim, dtype=x.dtype)
     dw = torch.empty_like(weight)
     db = x.new_empty(0) if bias is None else torch.empty_like(bias)
     args = _conv_args(x, weight, bias, silu)
     args.dout, args.sdb, args.sdl = dout.data_ptr(), dout.stride(0), dout.stride(2)
+    if dout2 is not None:
+        args.dout2, args.sd2b, args.sd2l = dout2.data_ptr(), dout2.stride(0), dout2.stride(2)
     args.dx, args.dw = dx.data_ptr(), dw.data_ptr()
     args.dbias = None if bias is None else db.data_ptr()
     _cpu_ext.load_fused_scan().sureflow_conv_bwd(args, int(x.dtype == torch.float64))
@@ -90,7 +93,7 @@ def _conv_bwd_op(
 
 
 @_conv_bwd_op.register_fake
-def _(x, weight, bias, dout, silu):
+def _(x, weight, bias, dout, dout2, silu):
     batch, dim, seqlen = x.shape
     db = x.new_empty(0) if bias is None else torch.empty_like(bias)
     return x.new_empty(batch, seqlen, dim).transpose(1, 2), torch.empty_like(weight), db
@@ -102,31 +105,42 @@ class CausalConv1dFused(torch.autograd.Function):
     Outputs are [B, D, L] views of [B, L, D] memory (what the following ``x_proj`` reads without
     a copy). Computes in float64 for float64 inputs, in float32 otherwise. The kernel calls are
     the custom ops ``torch.ops.sureflow.causal_conv1d_{fwd,bwd}`` (traceable by torch.compile).
+
+    With ``pair=True`` the output is returned twice (the second a view of the first), for two
+    consumers: their gradients then reach the backward separately and the kernel sums them while
+    reading, instead of autograd adding them in a separate pass (see :func:`causal_conv1d_fn_pair`).
     """
 
     @staticmethod
-    def forward(ctx, x, weight, bias, silu):
+    def forward(ctx, x, weight, bias, silu, pair=False):
         cdtype = torch.float64 if x.dtype == torch.float64 else torch.float32
         x_ = _channel_contiguous(x, cdtype)
         w_ = weight.to(cdtype).contiguous()
         b_ = None if bias is None else bias.to(cdtype).contiguous()
-        out = _op(_conv_fwd_op)(x_, w_, b_, bool(silu))
+        out = _op(_conv_fwd_op)(x_, w_, b_, bool(silu)).to(x.dtype)
+        ctx.set_materialize_grads(False)
         if any(ctx.needs_input_grad[:3]):
             ctx.save_for_backward(x_, w_, b_)
             ctx.silu = silu
             ctx.dtypes = (x.dtype, weight.dtype, None if bias is None else bias.dtype)
-        return out.to(x.dtype)
+        return (out, out.view(out.shape)) if pair else out
 
     @staticmethod
-    def backward(ctx, dout):
+    def backward(ctx, dout, dout2=None):
         x_, w_, b_ = ctx.saved_tensors
+        if dout is None:
+            dout, dout2 = dout2, None
+        if dout is None:
+            return None, None, None, None, None
         dout = _channel_contiguous(dout, x_.dtype)
-        dx, dw, db = _op(_conv_bwd_op)(x_, w_, b_, dout, bool(ctx.silu))
+        dout2 = None if dout2 is None else _channel_contiguous(dout2, x_.dtype)
+        dx, dw, db = _op(_conv_bwd_op)(x_, w_, b_, dout, dout2, bool(ctx.silu))
         x_dtype, w_dtype, b_dtype = ctx.dtypes
         return (
             dx.to(x_dtype),
             dw.to(w_dtype),
             None if b_ is None else db.to(b_dtype),
+            None,
             None,
         )
 
@@ -172,3 +186,28 @@ def causal_conv1d_fn(
     if all(t.device.type == "cpu" for t in tensors) and _cpu_ext.fused_kernels_available():
         return CausalConv1dFused.apply(x, weight, bias, activation in ("silu", "swish"))
     return causal_conv1d_ref(x, weight, bias, activation)
+
+
+def causal_conv1d_fn_pair(
+    x: Tensor, weight: Tensor, bias: Tensor | None = None, activation: str | None = None
+) -> tuple[Tensor, Tensor]:
+    """:func:`causal_conv1d_fn` for an output with two consumers: returns it twice.
+
+    Inside the Mamba mixer the convolution's output feeds both ``x_proj`` and the scan. On the
+    fused CPU path the two returned tensors are aliases whose gradients the backward kernel sums
+    while reading them (autograd would otherwise add them in a separate pass over [B, D, L]
+    first); elsewhere the same tensor is returned twice.
+
+    Examples:
+        >>> import torch
+        >>> x, w = torch.randn(2, 8, 5), torch.randn(8, 4)
+        >>> a, b = causal_conv1d_fn_pair(x, w, activation="silu")
+        >>> torch.equal(a, b)
+        True
+    """
+    _check(x, weight, bias, activation)
+    tensors = (x, weight) if bias is None else (x, weight, bias)
+    if all(t.device.type == "cpu" for t in tensors) and _cpu_ext.fused_kernels_available():
+        return CausalConv1dFused.apply(x, weight, bias, activation in ("silu", "swish"), True)
+    out = causal_conv1d_fn(x, weight, bias, activation)
+    return out, out

@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from sureflow_rl.modules.causal_conv1d import causal_conv1d_fn
+from sureflow_rl.modules.causal_conv1d import causal_conv1d_fn_pair
 from sureflow_rl.modules.selective_scan import selective_scan_fn
 
 __all__ = ["Mamba", "GatedMLP", "Block", "MambaBackbone"]
@@ -192,11 +192,12 @@ class Mamba(nn.Module):
         x, z = _linear_chunk2(hidden_states, self.in_proj)  # (B, L, d_inner) each
         x, z = x.transpose(1, 2), z.transpose(1, 2)  # (B, d_inner, L)
         A = -torch.exp(self.A_log.float())  # (d_inner, d_state)
-        # depthwise causal conv + SiLU (fused kernel on CPU / causal_conv1d on CUDA)
-        x = causal_conv1d_fn(
+        # depthwise causal conv + SiLU (fused kernel on CPU / causal_conv1d on CUDA); its output
+        # feeds x_proj and the scan, whose two gradients the CPU kernel sums itself
+        x_in, x = causal_conv1d_fn_pair(
             x, self.conv1d.weight.squeeze(1), self.conv1d.bias, activation="silu"
-        )  # (B, d_inner, L)
-        x_dbl = self.x_proj(x.transpose(1, 2))  # (B, L, dt_rank + 2 N)
+        )  # (B, d_inner, L) each
+        x_dbl = self.x_proj(x_in.transpose(1, 2))  # (B, L, dt_rank + 2 N)
         dt, B, C = torch.split(x_dbl, [self.dt_rank, self.d_state, self.d_state], dim=-1)
         dt = F.linear(dt, self.dt_proj.weight).transpose(1, 2)  # (B, d_inner, L), bias in scan
         y = selective_scan_fn(
@@ -242,7 +243,7 @@ class GatedMLP(nn.Module):
         self.fc2 = nn.Linear(hidden_features, out_features, bias=bias, **factory_kwargs)
 
     def forward(self, x: Tensor) -> Tensor:
-        y, gate = self.fc1(x).chunk(2, dim=-1)
+        y, gate = _linear_chunk2(x, self.fc1)
         return self.fc2(y * self.activation(gate))
 
 
