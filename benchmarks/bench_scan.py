@@ -4,10 +4,12 @@ Measures fwd+bwd time (median over interleaved rounds after warm-up, ratios as t
 per-round ratios: ``_timing.compare_ms``) of one Mamba mixer (d_model 256,
 d_state 64, expand 2, batch 64, L in {16, 64}) with three scan implementations, run side by side:
 
-* ``ours``: :func:`sureflow_rl.modules.selective_scan.selective_scan_fn`, i.e. the fused C++
-  kernel with its own backward (``sureflow_rl/csrc``) when it builds,
-* ``ours_torch``: the same function with ``SUREFLOW_SCAN_BACKEND=torch`` (the pure-PyTorch
-  scan with a hand-written backward; the implementation before the fused kernel),
+* ``ours``: the mixer's own path,
+  :func:`sureflow_rl.modules.selective_scan.selective_scan_dt_proj_fn`, i.e. the fused C++
+  kernel (``dt_proj`` included) with its own backward (``sureflow_rl/csrc``) when it builds,
+* ``ours_torch``: :func:`~sureflow_rl.modules.selective_scan.selective_scan_fn` with
+  ``SUREFLOW_SCAN_BACKEND=torch`` (the pure-PyTorch scan with a hand-written backward; the
+  implementation before the fused kernel),
 * ``loop``: a plain eager per-step autograd loop (``exp(dt_t A)`` per step, no [B, L, D, N]),
 * ``mambapy``: ``mambapy.pscan`` (Blelloch parallel scan over materialized [B, L, D, N] tensors),
 
@@ -17,7 +19,7 @@ dim_feedforward 256 = d_intermediate, pre-norm, GELU, dropout 0) on a [64, 15, 2
 ``mamba_ms`` (fused kernels), ``mamba_torch_ms`` (PyTorch scan and ``nn.Conv1d``, before),
 ``mamba_noscan_ms`` (a lower bound: the scan replaced by ``u * silu(z)``, so only the
 projections, convolution, norms and MLPs remain), and B=1 inference latency of both backbones
-(the rollout case).
+(the rollout case). The other scans get ``delta`` from ``dt_proj`` through ``F.linear``.
 
 Usage::
 
@@ -122,12 +124,24 @@ def _in_context(step, scan_fn, backend: str):
 
 @contextlib.contextmanager
 def _use_scan(fn):
-    old = mamba_mod.selective_scan_fn
-    mamba_mod.selective_scan_fn = fn
+    """Runs the mixer's scan through ``fn`` (``selective_scan_fn``'s signature, ``delta`` from
+    ``dt_proj`` with ``F.linear``); ``None`` keeps the library's own path (the fused kernel with
+    ``dt_proj`` inside, :func:`~sureflow_rl.modules.selective_scan.selective_scan_dt_proj_fn`)."""
+    if fn is None:
+        yield
+        return
+
+    def scan(u, dt, dt_proj_weight, A, B, C, D=None, z=None, delta_bias=None,
+             delta_softplus=False, return_last_state=False):
+        delta = F.linear(dt, dt_proj_weight).transpose(1, 2)
+        return fn(u, delta, A, B, C, D, z, delta_bias, delta_softplus)
+
+    old = mamba_mod.selective_scan_dt_proj_fn
+    mamba_mod.selective_scan_dt_proj_fn = scan
     try:
         yield
     finally:
-        mamba_mod.selective_scan_fn = old
+        mamba_mod.selective_scan_dt_proj_fn = old
 
 
 def _train_step(model, x):
@@ -156,7 +170,7 @@ def run(quick: bool = False) -> dict:
         "scan": [],
     }
     mixer = Mamba(d_model, d_state=d_state, expand=2)
-    impls = [("ours", selective_scan_fn, "auto"), ("ours_torch", selective_scan_fn, "torch"),
+    impls = [("ours", None, "auto"), ("ours_torch", selective_scan_fn, "torch"),
              ("loop", loop_scan, "auto")]
     if _has_mambapy:
         impls.append(("mambapy", mambapy_scan, "auto"))

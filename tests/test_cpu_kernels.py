@@ -17,6 +17,7 @@ import stat
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 from sureflow_rl.modules import _cpu_ext
 from sureflow_rl.modules import selective_scan as ss
@@ -338,6 +339,115 @@ def test_fused_multithread_deterministic(threads):
         assert torch.equal(a, b)
     for k in g1:
         assert torch.equal(g1[k], g2[k]), k
+
+
+# --- dt_proj inside the kernel (selective_scan_dt_proj_fn) ----------------------------------------
+
+def _dt_proj_case(b, d, seqlen, n, rank, dtype=torch.float32, seed=0, groups=None):
+    """Scan inputs with dt, B, C as slices of one x_proj-like [B, L, R + 2N] tensor (as in the
+    mixer) and a dt_proj weight [D, R]."""
+    ins = _inputs(b=b, d=d, seqlen=seqlen, n=n, dtype=dtype, seed=seed, groups=groups)
+    g = torch.Generator().manual_seed(seed + 1)
+    x_dbl = torch.randn(b, seqlen, rank + 2 * n, generator=g, dtype=dtype).requires_grad_()
+    weight = (torch.randn(d, rank, generator=g, dtype=dtype) * rank**-0.5).requires_grad_()
+    dt, Bl, Cl = torch.split(x_dbl, [rank, n, n], dim=-1)
+    if groups is None:
+        ins["B"], ins["C"] = Bl.transpose(1, 2), Cl.transpose(1, 2)
+    return ins, x_dbl, dt, weight
+
+
+def _dt_proj_run(fn, ins, dt, weight, leaves, seed=5):
+    out = fn(ins["u"], dt, weight, ins["A"], ins["B"], ins["C"], ins["D"], ins["z"],
+             ins["delta_bias"], delta_softplus=True)
+    g = torch.Generator().manual_seed(seed)
+    loss = (out * torch.randn(out.shape, generator=g, dtype=out.dtype)).sum()
+    return out, torch.autograd.grad(loss, leaves)
+
+
+def _dt_proj_reference(u, dt, weight, A, B, C, D, z, delta_bias, delta_softplus):
+    delta = F.linear(dt, weight).transpose(1, 2)
+    return selective_scan_cpu(u, delta, A, B, C, D, z, delta_bias, delta_softplus)
+
+
+@pytest.mark.parametrize("dtype,d", [(torch.float32, 48), (torch.float32, 20),
+                                     (torch.float64, 20)])
+def test_dt_proj_fused_matches_explicit_delta(dtype, d):
+    """delta = dt_proj(dt) computed in the kernel: output and every gradient (dt through the
+    x_proj-like tensor, the dt_proj weight) equal the PyTorch scan on F.linear(dt, W). d = 20
+    covers the scalar tail, float64 the 8-lane blocks."""
+    ins, x_dbl, dt, weight = _dt_proj_case(3, d, 9, 6, 5, dtype=dtype)
+    leaves = [ins["u"], x_dbl, weight, ins["A"], ins["D"], ins["z"], ins["delta_bias"]]
+    out, grads = _dt_proj_run(ss.selective_scan_dt_proj_fn, ins, dt, weight, leaves)
+    assert "SelectiveScanFusedBackward" in type(out.grad_fn).__name__
+    ref, ref_grads = _dt_proj_run(_dt_proj_reference, ins, dt, weight, leaves)
+    tol = 1e-5 if dtype == torch.float32 else 1e-10
+    _close(out.detach(), ref.detach(), tol)
+    for name, a, r in zip(["u", "x_dbl", "dt_proj.weight", "A", "D", "z", "delta_bias"], grads,
+                          ref_grads):
+        assert a.abs().sum() > 0, name
+        try:
+            _close(a, r, tol)
+        except AssertionError as err:
+            raise AssertionError(f"gradient of {name}: {err}") from None
+
+
+def test_dt_proj_fused_gradcheck_float64():
+    ins, x_dbl, dt, weight = _dt_proj_case(2, 10, 5, 3, 2, dtype=torch.float64, seed=4)
+
+    def f(u, x_dbl, weight, A, z, bias):
+        dt, Bl, Cl = torch.split(x_dbl, [2, 3, 3], dim=-1)
+        return ss.selective_scan_dt_proj_fn(u, dt, weight, A, Bl.transpose(1, 2),
+                                            Cl.transpose(1, 2), None, z, bias, True)
+
+    assert torch.autograd.gradcheck(
+        f, (ins["u"], x_dbl, weight, ins["A"], ins["z"], ins["delta_bias"])
+    )
+
+
+def test_dt_proj_fused_multithread(threads):
+    """Above the parallel threshold: 2 threads equal 1 thread (the per-thread d_dt_proj
+    accumulators) and repeat bitwise."""
+    results = []
+    for nthreads in (1, 2, 2):
+        torch.set_num_threads(nthreads)
+        ins, x_dbl, dt, weight = _dt_proj_case(MT["b"], MT["d"], MT["seqlen"], MT["n"], 4,
+                                               seed=21)
+        u = ins["u"]
+        assert ss._scan_args(u, u, None, True, ins["A"].t(), None, None, None, None,
+                             1).nthreads == nthreads
+        results.append(_dt_proj_run(ss.selective_scan_dt_proj_fn, ins, dt, weight,
+                                    [x_dbl, weight, u]))
+    (o1, g1), (o2, g2), (o3, g3) = results
+    _close(o2.detach(), o1.detach())
+    for a, b in zip(g2, g1):
+        _close(a, b)
+    assert torch.equal(o2, o3) and all(torch.equal(a, b) for a, b in zip(g2, g3))
+
+
+def test_dt_proj_groups_and_other_backends_take_the_explicit_path(monkeypatch):
+    """B / C with groups, or SUREFLOW_SCAN_BACKEND=torch: delta through F.linear, same values."""
+    ins, x_dbl, dt, weight = _dt_proj_case(2, 16, 6, 4, 3, groups=2)
+    leaves = [x_dbl, weight]
+    out, grads = _dt_proj_run(ss.selective_scan_dt_proj_fn, ins, dt, weight, leaves)
+    ref, ref_grads = _dt_proj_run(_dt_proj_reference, ins, dt, weight, leaves)
+    _close(out.detach(), ref.detach())
+    for a, r in zip(grads, ref_grads):
+        _close(a, r)
+    monkeypatch.setenv("SUREFLOW_SCAN_BACKEND", "torch")
+    ins, x_dbl, dt, weight = _dt_proj_case(2, 16, 6, 4, 3)
+    out = ss.selective_scan_dt_proj_fn(ins["u"], dt, weight, ins["A"], ins["B"], ins["C"])
+    assert "SelectiveScanCPUBackward" in type(out.grad_fn).__name__
+
+
+def test_dt_proj_bad_shapes_raise():
+    ins, x_dbl, dt, weight = _dt_proj_case(2, 16, 6, 4, 3)
+    args = (ins["A"], ins["B"], ins["C"])
+    with pytest.raises(ValueError, match="dt must be"):
+        ss.selective_scan_dt_proj_fn(ins["u"], dt[:, :-1], weight, *args)
+    with pytest.raises(ValueError, match="dt_proj_weight must be"):
+        ss.selective_scan_dt_proj_fn(ins["u"], dt, weight[:-1], *args)
+    with pytest.raises(ValueError, match="dt must be"):
+        ss.selective_scan_dt_proj_fn(ins["u"], dt[..., :2], weight, *args)
 
 
 # --- numerical robustness ----------------------------------------------------------------------

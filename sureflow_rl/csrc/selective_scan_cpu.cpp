@@ -78,6 +78,16 @@ struct ScanArgs {
   void* dC;
   void* dD;           // [D] or null
   void* ddelta_bias;  // [D] or null
+  // Low-rank delta (Mamba's dt_proj inside the kernel): with dt_low non-null, delta[b, d, t] =
+  // sum_r dt_wt[r, d] dt_low[b, t, r] is computed per block, `delta` / `ddelta` are unused, and
+  // the backward writes d_dt_low and d_dt_wt instead (groups must be 1 there: each (batch, group)
+  // item then owns its row of d_dt_low).
+  const void* dt_low;  // [B, L, R], element stride 1
+  int64_t sdlb, sdll;  // its batch / time strides
+  int64_t dt_rank;     // R
+  const void* dt_wt;   // [R, D]: dt_proj.weight transposed
+  void* d_dt_low;      // [B, L, R] contiguous
+  void* d_dt_wt;       // [R, D]
 };
 
 // dt = softplus(delta + bias) (or delta + bias) in place on an [L][stride] buffer of W lanes;
@@ -98,6 +108,25 @@ inline void make_dt(const ScanArgs& a, int64_t d0, int64_t L, int64_t stride, T*
     } else {
       store(dt + t * stride, softplus_v<T, V>(x));
     }
+  }
+}
+
+// delta of one block from the low-rank input (see ScanArgs): dst[t * stride + w] =
+// sum_r dt_wt[r, d0 + w] dt_low[b, t, r]; wbuf (R * W) receives the block's columns of dt_wt
+// (copied contiguously, as copy_A_block, for the same L1-set reason).
+template <typename T, typename V>
+inline void lowrank_delta(const ScanArgs& a, int64_t b, int64_t d0, int64_t L, int64_t stride,
+                          T* dst, T* wbuf) {
+  constexpr int W = lanes<T, V>();
+  const int64_t R = a.dt_rank, D = a.dim;
+  const T* wt = static_cast<const T*>(a.dt_wt);
+  for (int64_t r = 0; r < R; ++r) std::memcpy(wbuf + r * W, wt + r * D + d0, W * sizeof(T));
+  const T* x = static_cast<const T*>(a.dt_low) + b * a.sdlb;
+  for (int64_t t = 0; t < L; ++t) {
+    const T* xt = x + t * a.sdll;
+    V acc = splat<V>(T(0));
+    for (int64_t r = 0; r < R; ++r) acc += load<V>(wbuf + r * W) * xt[r];
+    store(dst + t * stride, acc);
   }
 }
 
@@ -154,15 +183,16 @@ inline const T* copy_A_block(const T* A_t, int64_t D, int64_t N, int64_t d0, T* 
 // Per-thread scratch of the forward, sized for kMaxLanes lanes (the backward has its own buffers).
 template <typename T>
 struct Scratch {
-  T *Ab, *u, *dt, *z, *y, *dtu;
-  Scratch(ScratchArena& arena, int64_t L, int64_t N) {
+  T *Ab, *u, *dt, *z, *y, *dtu, *wdt;
+  Scratch(ScratchArena& arena, int64_t L, int64_t N, int64_t R) {
     constexpr int S = kMaxLanes;
-    Ab = arena.get<T>(1, (N + 5 * L) * S);
+    Ab = arena.get<T>(1, (N + 5 * L + R) * S);
     u = Ab + N * S;
     dt = u + L * S;
     z = dt + L * S;
     y = z + L * S;
     dtu = y + L * S;
+    wdt = dtu + L * S;
   }
 };
 
@@ -211,7 +241,11 @@ void fwd_block(const ScanArgs& a, int64_t b, int64_t g, int64_t d0, Scratch<T>& 
   T* dtu = s.dtu;
   T* y = s.y;
   gather<T, W>(static_cast<const T*>(a.u), a.su, b, d0, L, u);
-  gather<T, W>(static_cast<const T*>(a.delta), a.sdt, b, d0, L, dt);
+  if (a.dt_low) {
+    lowrank_delta<T, V>(a, b, d0, L, W, dt, s.wdt);
+  } else {
+    gather<T, W>(static_cast<const T*>(a.delta), a.sdt, b, d0, L, dt);
+  }
   make_dt<T, V>(a, d0, L, W, dt, nullptr);
   for (int64_t t = 0; t < L; ++t) {
     const V ut = load<V>(u + t * W);
@@ -253,6 +287,17 @@ inline T sum_lanes(const T* p) {
   for (int i = 0; i < 8; ++i) a[i] = p[i] + p[i + 8];
   for (int i = 0; i < 4; ++i) a[i] += a[i + 4];
   return (a[0] + a[2]) + (a[1] + a[3]);
+}
+
+// Sum of the lanes of one vector (pairwise, as sum_lanes)
+template <typename T, typename V>
+inline T sum_vec(V v) {
+  constexpr int W = lanes<T, V>();
+  T a[W];
+  std::memcpy(a, &v, sizeof(V));
+  for (int h = W / 2; h >= 1; h /= 2)
+    for (int i = 0; i < h; ++i) a[i] += a[i + h];
+  return a[0];
 }
 
 // Per-(batch, group) inputs of one channel block, kMaxLanes lanes per time step.
@@ -345,7 +390,7 @@ inline void bwd_states(int64_t n0, int64_t L, int64_t N, int64_t D, const BlockD
 
 // Gathers one block's inputs (and applies the z gate: writes dz, turns dout into dy).
 template <typename T, typename V>
-void bwd_prepare(const ScanArgs& a, int64_t b, BlockData<T>& blk, T* zbuf, T* ybuf) {
+void bwd_prepare(const ScanArgs& a, int64_t b, BlockData<T>& blk, T* zbuf, T* ybuf, T* wbuf) {
   constexpr int W = lanes<T, V>();
   constexpr int S = kMaxLanes;
   const int64_t L = a.seqlen, d0 = blk.d0;
@@ -359,7 +404,11 @@ void bwd_prepare(const ScanArgs& a, int64_t b, BlockData<T>& blk, T* zbuf, T* yb
     }
   };
   get(a.u, a.su, blk.u);
-  get(a.delta, a.sdt, blk.dt);
+  if (a.dt_low) {
+    lowrank_delta<T, V>(a, b, d0, L, S, blk.dt, wbuf);
+  } else {
+    get(a.delta, a.sdt, blk.dt);
+  }
   make_dt<T, V>(a, d0, L, S, blk.dt, blk.sg);
   get(a.dout, a.sdo, blk.dy);
   if (a.z) {
@@ -381,10 +430,11 @@ void bwd_prepare(const ScanArgs& a, int64_t b, BlockData<T>& blk, T* zbuf, T* yb
   }
 }
 
-// du, d(delta), dD and d(delta_bias) of one block from the accumulated per-t sums.
+// du, d(delta), dD and d(delta_bias) of one block from the accumulated per-t sums. d(delta) goes
+// to the output, or (low-rank delta) into the item's [L][H] row ddrow at column col.
 template <typename T, typename V>
 void bwd_finish(const ScanArgs& a, int64_t b, const BlockData<T>& blk, T* accD, T* accBias,
-                T* buf) {
+                T* buf, T* ddrow, int64_t H, int64_t col) {
   constexpr int W = lanes<T, V>();
   constexpr int S = kMaxLanes;
   const int64_t L = a.seqlen, d0 = blk.d0;
@@ -404,7 +454,52 @@ void bwd_finish(const ScanArgs& a, int64_t b, const BlockData<T>& blk, T* accD, 
   store(accD + d0, load<V>(accD + d0) + dDv);
   store(accBias + d0, load<V>(accBias + d0) + dbias);
   scatter<T, W>(du, static_cast<T*>(a.du), a.sdu, b, d0, L);
-  scatter<T, W>(ddelta, static_cast<T*>(a.ddelta), a.sddt, b, d0, L);
+  if (ddrow) {
+    for (int64_t t = 0; t < L; ++t)
+      std::memcpy(ddrow + t * H + col, ddelta + t * W, W * sizeof(T));
+  } else {
+    scatter<T, W>(ddelta, static_cast<T*>(a.ddelta), a.sddt, b, d0, L);
+  }
+}
+
+// Gradients of the low-rank delta for one (batch b, group 0) item from its d(delta) row ddrow
+// [L][D]: d_dt_low[b, t, r] = sum_d ddrow[t, d] dt_wt[r, d] (written: the item owns row b), and
+// d_dt_wt[r, d] += sum_t ddrow[t, d] dt_low[b, t, r] into the thread's accumulator accW [R, D].
+template <typename T>
+void lowrank_grads(const ScanArgs& a, int64_t b, const T* ddrow, T* accW) {
+  using V = typename VecOf<T>::type;
+  constexpr int W = lanes<T, V>();
+  const int64_t L = a.seqlen, D = a.dim, R = a.dt_rank;
+  const T* x = static_cast<const T*>(a.dt_low) + b * a.sdlb;
+  const T* wt = static_cast<const T*>(a.dt_wt);
+  T* dlow = static_cast<T*>(a.d_dt_low) + b * L * R;
+  const int64_t Dv = D / W * W;
+  for (int64_t r = 0; r < R; ++r) {
+    T* row = accW + r * D;
+    int64_t d = 0;
+    for (; d < Dv; d += W) {
+      V s = splat<V>(T(0));
+      for (int64_t t = 0; t < L; ++t) s += load<V>(ddrow + t * D + d) * x[t * a.sdll + r];
+      store(row + d, load<V>(row + d) + s);
+    }
+    for (; d < D; ++d) {
+      T s = T(0);
+      for (int64_t t = 0; t < L; ++t) s += ddrow[t * D + d] * x[t * a.sdll + r];
+      row[d] += s;
+    }
+  }
+  for (int64_t t = 0; t < L; ++t) {
+    const T* dr = ddrow + t * D;
+    for (int64_t r = 0; r < R; ++r) {
+      const T* w = wt + r * D;
+      V s = splat<V>(T(0));
+      int64_t d = 0;
+      for (; d < Dv; d += W) s += load<V>(dr + d) * load<V>(w + d);
+      T tail = T(0);
+      for (; d < D; ++d) tail += dr[d] * w[d];
+      dlow[t * R + r] = sum_vec<T>(s) + tail;
+    }
+  }
 }
 
 template <typename T>
@@ -415,7 +510,7 @@ void scan_fwd(const ScanArgs& a) {
   const int64_t nthreads = std::max<int64_t>(1, std::min(a.nthreads, n_items));
   parallel_ranges(n_items, nthreads, [&](int64_t, int64_t begin, int64_t end) {
     ScratchArena arena;
-    Scratch<T> s(arena, a.seqlen, a.dstate);
+    Scratch<T> s(arena, a.seqlen, a.dstate, a.dt_low ? a.dt_rank : 0);
     for (int64_t i = begin; i < end; ++i) {
       int64_t b, g, d0, n_ch;
       it.decode(i, b, g, d0, n_ch);
@@ -438,8 +533,9 @@ void scan_bwd(const ScanArgs& a) {
   const int64_t nthreads = std::max<int64_t>(1, std::min(a.nthreads, n_items));
   // blocks of one group: full vector blocks, then one single-lane block per leftover channel
   const int64_t full = H / Wv, n_blocks = full + H % Wv;
-  // per-thread accumulators: [dA_t (N*D) | dD (D) | d(delta_bias) (D)]
-  const int64_t acc_size = N * D + 2 * D;
+  // per-thread accumulators: [dA_t (N*D) | dD (D) | d(delta_bias) (D) | d_dt_wt (R*D)]
+  const int64_t R = a.dt_low ? a.dt_rank : 0;
+  const int64_t acc_size = N * D + 2 * D + R * D;
   ScratchArena arena;  // of the calling thread (slot 0); each thread's own buffers use slot 1
   T* acc = arena.get<T>(0, static_cast<size_t>(nthreads * acc_size));
 
@@ -447,17 +543,20 @@ void scan_bwd(const ScanArgs& a) {
     T* accA = acc + tid * acc_size;
     T* accD = accA + N * D;
     T* accBias = accD + D;
+    T* accW = accBias + D;
     // per-block buffers (7 arrays of [L][kMaxLanes] per block), the [NB][L][kMaxLanes] tiles of
     // the states, exp(dt A) and the dB / dC lane partials, and the z-gate buffers
     ScratchArena thread_arena;
     const int64_t blk_size = n_blocks * 7 * L * S, tile = kNB * L * S;
-    T* blockbuf = thread_arena.get<T>(1, blk_size + 4 * tile + 3 * L * S);
+    T* blockbuf = thread_arena.get<T>(1, blk_size + 4 * tile + 3 * L * S + R * S + R * L * D);
     T* hs = blockbuf + blk_size;
     T* es = hs + tile;
     T* dBp = es + tile;
     T* dCp = dBp + tile;
     T* zbuf = dCp + tile;
     T* ybuf = zbuf + L * S;  // 2 L S
+    T* wbuf = ybuf + 2 * L * S;  // R S: a block's columns of dt_wt
+    T* ddrow = R ? wbuf + R * S : nullptr;  // L D: the item's d(delta) (low-rank delta, G = 1)
     std::vector<BlockData<T>> blocks(n_blocks);
     for (int64_t i = begin; i < end; ++i) {
       const int64_t b = i / G, g = i % G;
@@ -473,9 +572,9 @@ void scan_bwd(const ScanArgs& a) {
                base, base + L * S, base + 2 * L * S, base + 3 * L * S, base + 4 * L * S,
                base + 5 * L * S, base + 6 * L * S};
         if (blk.width == Wv) {
-          bwd_prepare<T, V>(a, b, blk, zbuf, ybuf);
+          bwd_prepare<T, V>(a, b, blk, zbuf, ybuf, wbuf);
         } else {
-          bwd_prepare<T, T>(a, b, blk, zbuf, ybuf);
+          bwd_prepare<T, T>(a, b, blk, zbuf, ybuf, wbuf);
         }
       }
       auto run_group = [&](auto nb_tag, int64_t n0) {
@@ -505,19 +604,21 @@ void scan_bwd(const ScanArgs& a) {
       for (; n0 < N; ++n0) run_group(std::integral_constant<int, 1>{}, n0);
       for (const BlockData<T>& blk : blocks) {
         if (blk.width == Wv) {
-          bwd_finish<T, V>(a, b, blk, accD, accBias, ybuf);
+          bwd_finish<T, V>(a, b, blk, accD, accBias, ybuf, ddrow, H, blk.d0 - g * H);
         } else {
-          bwd_finish<T, T>(a, b, blk, accD, accBias, ybuf);
+          bwd_finish<T, T>(a, b, blk, accD, accBias, ybuf, ddrow, H, blk.d0 - g * H);
         }
       }
+      if (ddrow) lowrank_grads<T>(a, b, ddrow, accW);
     }
   });
 
   // reduce the per-thread accumulators into the outputs
-  T* outs[3] = {static_cast<T*>(a.dA_t), static_cast<T*>(a.dD), static_cast<T*>(a.ddelta_bias)};
-  const int64_t offs[3] = {0, N * D, N * D + D};
-  const int64_t sizes[3] = {N * D, D, D};
-  for (int k = 0; k < 3; ++k) {
+  T* outs[4] = {static_cast<T*>(a.dA_t), static_cast<T*>(a.dD), static_cast<T*>(a.ddelta_bias),
+                R ? static_cast<T*>(a.d_dt_wt) : nullptr};
+  const int64_t offs[4] = {0, N * D, N * D + D, N * D + 2 * D};
+  const int64_t sizes[4] = {N * D, D, D, R * D};
+  for (int k = 0; k < 4; ++k) {
     if (!outs[k]) continue;
     T* o = outs[k];
     std::memcpy(o, acc + offs[k], sizes[k] * sizeof(T));
@@ -531,7 +632,7 @@ void scan_bwd(const ScanArgs& a) {
 }  // namespace
 
 // ABI version: bump when ScanArgs / ConvArgs change (checked by the Python loader).
-extern "C" int64_t sureflow_scan_abi_version() { return 5; }
+extern "C" int64_t sureflow_scan_abi_version() { return 6; }
 
 SUREFLOW_DTYPE_ENTRY(sureflow_scan_fwd, scan_fwd, ScanArgs)
 SUREFLOW_DTYPE_ENTRY(sureflow_scan_bwd, scan_bwd, ScanArgs)

@@ -54,7 +54,7 @@ logger = logging.getLogger(__name__)
 _CSRC = Path(__file__).resolve().parent.parent / "csrc"
 _SOURCES = ("selective_scan_cpu.cpp", "causal_conv1d_cpu.cpp")
 _HEADERS = ("cpu_simd.h",)
-_ABI_VERSION = 5
+_ABI_VERSION = 6
 _FLAGS = [
     "-O3",
     "-march=native",
@@ -102,6 +102,9 @@ class ScanArgs(ctypes.Structure):
         ("dz", ctypes.c_void_p), ("sdz", Strides),
         ("dA_t", ctypes.c_void_p), ("dB", ctypes.c_void_p), ("dC", ctypes.c_void_p),
         ("dD", ctypes.c_void_p), ("ddelta_bias", ctypes.c_void_p),
+        ("dt_low", ctypes.c_void_p), ("sdlb", ctypes.c_int64), ("sdll", ctypes.c_int64),
+        ("dt_rank", ctypes.c_int64), ("dt_wt", ctypes.c_void_p),
+        ("d_dt_low", ctypes.c_void_p), ("d_dt_wt", ctypes.c_void_p),
     ]
 
 

@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from sureflow_rl.modules.causal_conv1d import causal_conv1d_fn_pair
-from sureflow_rl.modules.selective_scan import selective_scan_fn
+from sureflow_rl.modules.selective_scan import selective_scan_dt_proj_fn
 
 __all__ = ["Mamba", "GatedMLP", "Block", "MambaBackbone"]
 
@@ -199,10 +199,12 @@ class Mamba(nn.Module):
         )  # (B, d_inner, L) each
         x_dbl = self.x_proj(x_in.transpose(1, 2))  # (B, L, dt_rank + 2 N)
         dt, B, C = torch.split(x_dbl, [self.dt_rank, self.d_state, self.d_state], dim=-1)
-        dt = F.linear(dt, self.dt_proj.weight).transpose(1, 2)  # (B, d_inner, L), bias in scan
-        y = selective_scan_fn(
+        # delta = dt_proj(dt) without its bias (the scan adds it before the softplus); on the
+        # CPU the kernel computes it per channel block
+        y = selective_scan_dt_proj_fn(
             x,
             dt,
+            self.dt_proj.weight,
             A,
             B.transpose(1, 2),
             C.transpose(1, 2),

@@ -39,6 +39,7 @@ from . import _cpu_ext
 
 __all__ = [
     "selective_scan_fn",
+    "selective_scan_dt_proj_fn",
     "selective_scan_cpu",
     "selective_scan_fused",
     "fused_scan_available",
@@ -137,7 +138,7 @@ def _check_shapes(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, D, 
     if u.dim() != 3:
         raise ValueError(f"u must be [batch, dim, seqlen], got shape {tuple(u.shape)}")
     batch, dim, seqlen = u.shape
-    if delta.shape != u.shape:
+    if delta is not None and delta.shape != u.shape:
         raise ValueError(f"delta shape {tuple(delta.shape)} must equal u shape {tuple(u.shape)}")
     if A.dim() != 2 or A.shape[0] != dim:
         raise ValueError(f"A must be [dim={dim}, dstate], got shape {tuple(A.shape)}")
@@ -358,17 +359,22 @@ def _empty_bld(batch: int, dim: int, seqlen: int, dtype: torch.dtype) -> Tensor:
 _FUSED_PARALLEL_MIN_WORK = 1 << 18
 
 
-def _scan_args(u, delta, bias, softplus, A_t, Bm, Cm, D, z, groups) -> _cpu_ext.ScanArgs:
+def _scan_args(u, delta, bias, softplus, A_t, Bm, Cm, D, z, groups, dt_low=None,
+               dt_wt=None) -> _cpu_ext.ScanArgs:
     batch, dim, seqlen = u.shape
     dstate = A_t.shape[0]
     work = batch * dim * seqlen * dstate
     nthreads = torch.get_num_threads() if work >= _FUSED_PARALLEL_MIN_WORK else 1
-    return _cpu_ext.ScanArgs(
+    args = _cpu_ext.ScanArgs(
         batch=batch, dim=dim, seqlen=seqlen, dstate=dstate, groups=groups, nthreads=nthreads,
         softplus=int(softplus), u=_ptr(u), su=_strides(u), delta=_ptr(delta),
         sdt=_strides(delta), delta_bias=_ptr(bias), z=_ptr(z), sz=_strides(z), A_t=_ptr(A_t),
         Bm=_ptr(Bm), Cm=_ptr(Cm), Dv=_ptr(D),
     )
+    if dt_low is not None:
+        args.dt_low, args.sdlb, args.sdll = dt_low.data_ptr(), dt_low.stride(0), dt_low.stride(1)
+        args.dt_rank, args.dt_wt = dt_wt.shape[0], dt_wt.data_ptr()
+    return args
 
 
 # The kernel calls are torch custom ops: opaque to torch.compile (no graph break around the
@@ -395,19 +401,20 @@ def _op(op):
 
 @_custom_op("sureflow::selective_scan_fwd")
 def _scan_fwd_op(
-    u: Tensor, delta: Tensor, delta_bias: Tensor | None, A_t: Tensor, B: Tensor, C: Tensor,
+    u: Tensor, delta: Tensor | None, delta_bias: Tensor | None, A_t: Tensor, B: Tensor, C: Tensor,
     D: Tensor | None, z: Tensor | None, softplus: bool, groups: int, save_y: bool,
-    save_last: bool,
+    save_last: bool, dt_low: Tensor | None, dt_wt: Tensor | None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Fused forward on prepared inputs: ``(out, last_state, y_pre)`` (``last_state`` empty unless
-    ``save_last``, ``y_pre`` unless ``save_y``)."""
+    ``save_last``, ``y_pre`` unless ``save_y``). ``delta`` is ``None`` when it is computed in the
+    kernel from ``dt_low`` [B, L, R] and ``dt_wt`` [R, D]."""
     batch, dim, seqlen = u.shape
     out = _empty_bld(batch, dim, seqlen, u.dtype)
     # the last state is written only when asked for: its [B, D, N] scatter (stride N per lane)
     # cost ~20 % of the forward at [64, 512, 15] x 64
     last = torch.empty(batch, dim, A_t.shape[0], dtype=u.dtype) if save_last else u.new_empty(0)
     y_pre = _empty_bld(batch, dim, seqlen, u.dtype) if save_y else u.new_empty(0)
-    args = _scan_args(u, delta, delta_bias, softplus, A_t, B, C, D, z, groups)
+    args = _scan_args(u, delta, delta_bias, softplus, A_t, B, C, D, z, groups, dt_low, dt_wt)
     args.out, args.so = out.data_ptr(), _strides(out)
     args.last_state = last.data_ptr() if save_last else None
     if save_y:
@@ -417,7 +424,7 @@ def _scan_fwd_op(
 
 
 @_scan_fwd_op.register_fake
-def _(u, delta, delta_bias, A_t, B, C, D, z, softplus, groups, save_y, save_last):
+def _(u, delta, delta_bias, A_t, B, C, D, z, softplus, groups, save_y, save_last, dt_low, dt_wt):
     batch, dim, seqlen = u.shape
     y_pre = u.new_empty(batch, seqlen, dim).transpose(1, 2) if save_y else u.new_empty(0)
     last = u.new_empty(batch, dim, A_t.shape[0]) if save_last else u.new_empty(0)
@@ -426,23 +433,30 @@ def _(u, delta, delta_bias, A_t, B, C, D, z, softplus, groups, save_y, save_last
 
 @_custom_op("sureflow::selective_scan_bwd")
 def _scan_bwd_op(
-    u: Tensor, delta: Tensor, delta_bias: Tensor | None, A_t: Tensor, B: Tensor, C: Tensor,
+    u: Tensor, delta: Tensor | None, delta_bias: Tensor | None, A_t: Tensor, B: Tensor, C: Tensor,
     D: Tensor | None, z: Tensor | None, y_pre: Tensor | None, dout: Tensor, dlast: Tensor | None,
-    softplus: bool, groups: int,
-) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """Fused backward: ``(du, ddelta, dA_t, dB, dC, dD, dz, ddelta_bias)``, the last three empty
-    when ``D`` / ``z`` / ``delta_bias`` are ``None``."""
+    softplus: bool, groups: int, dt_low: Tensor | None, dt_wt: Tensor | None,
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Fused backward: ``(du, ddelta, dA_t, dB, dC, dD, dz, ddelta_bias, d_dt_low, d_dt_wt)``;
+    ``dD`` / ``dz`` / ``ddelta_bias`` are empty when ``D`` / ``z`` / ``delta_bias`` are ``None``,
+    ``ddelta`` with a low-rank delta (``dt_low``), the last two without one."""
     batch, dim, seqlen = u.shape
     du = _empty_bld(batch, dim, seqlen, u.dtype)
-    ddelta = _empty_bld(batch, dim, seqlen, u.dtype)
+    lowrank = dt_low is not None
+    ddelta = u.new_empty(0) if lowrank else _empty_bld(batch, dim, seqlen, u.dtype)
+    d_dt_low = torch.empty(dt_low.shape, dtype=u.dtype) if lowrank else u.new_empty(0)
+    d_dt_wt = torch.empty_like(dt_wt) if lowrank else u.new_empty(0)
     dz = u.new_empty(0) if z is None else _empty_bld(batch, dim, seqlen, u.dtype)
     dA_t, dB, dC = torch.empty_like(A_t), torch.empty_like(B), torch.empty_like(C)
     dD = u.new_empty(0) if D is None else torch.empty_like(D)
     dbias = u.new_empty(0) if delta_bias is None else torch.empty_like(delta_bias)
-    args = _scan_args(u, delta, delta_bias, softplus, A_t, B, C, D, z, groups)
+    args = _scan_args(u, delta, delta_bias, softplus, A_t, B, C, D, z, groups, dt_low, dt_wt)
     args.dout, args.sdo, args.dlast = dout.data_ptr(), _strides(dout), _ptr(dlast)
     args.du, args.sdu = du.data_ptr(), _strides(du)
-    args.ddelta, args.sddt = ddelta.data_ptr(), _strides(ddelta)
+    if lowrank:
+        args.d_dt_low, args.d_dt_wt = d_dt_low.data_ptr(), d_dt_wt.data_ptr()
+    else:
+        args.ddelta, args.sddt = ddelta.data_ptr(), _strides(ddelta)
     if z is not None:
         args.dz, args.sdz = dz.data_ptr(), _strides(dz)
         args.y_pre, args.syp = y_pre.data_ptr(), _strides(y_pre)
@@ -450,20 +464,24 @@ def _scan_bwd_op(
     args.dD = None if D is None else dD.data_ptr()
     args.ddelta_bias = None if delta_bias is None else dbias.data_ptr()
     _cpu_ext.load_fused_scan().sureflow_scan_bwd(args, int(u.dtype == torch.float64))
-    return du, ddelta, dA_t, dB, dC, dD, dz, dbias
+    return du, ddelta, dA_t, dB, dC, dD, dz, dbias, d_dt_low, d_dt_wt
 
 
 @_scan_bwd_op.register_fake
-def _(u, delta, delta_bias, A_t, B, C, D, z, y_pre, dout, dlast, softplus, groups):
+def _(u, delta, delta_bias, A_t, B, C, D, z, y_pre, dout, dlast, softplus, groups, dt_low, dt_wt):
     batch, dim, seqlen = u.shape
+    lowrank = dt_low is not None
 
     def bld():
         return u.new_empty(batch, seqlen, dim).transpose(1, 2)
 
-    return (bld(), bld(), torch.empty_like(A_t), torch.empty_like(B), torch.empty_like(C),
+    return (bld(), u.new_empty(0) if lowrank else bld(), torch.empty_like(A_t),
+            torch.empty_like(B), torch.empty_like(C),
             u.new_empty(0) if D is None else torch.empty_like(D),
             u.new_empty(0) if z is None else bld(),
-            u.new_empty(0) if delta_bias is None else torch.empty_like(delta_bias))
+            u.new_empty(0) if delta_bias is None else torch.empty_like(delta_bias),
+            u.new_empty(dt_low.shape) if lowrank else u.new_empty(0),
+            torch.empty_like(dt_wt) if lowrank else u.new_empty(0))
 
 
 class SelectiveScanFused(torch.autograd.Function):
@@ -476,52 +494,73 @@ class SelectiveScanFused(torch.autograd.Function):
     Computes in float64 for float64 inputs, in float32 otherwise (like the PyTorch scan).
     The kernel calls are the custom ops ``torch.ops.sureflow.selective_scan_{fwd,bwd}``, so the
     function traces under ``torch.compile(fullgraph=True)``.
+
+    With ``dt_low`` [B, L, R] and ``dt_weight`` [D, R] (``delta`` then ``None``) the kernel also
+    computes ``delta = (dt_low @ dt_weight.T).transpose(1, 2)`` (Mamba's ``dt_proj``) per block
+    and returns the gradients of ``dt_low`` and ``dt_weight``: ``delta`` and its gradient, two
+    [B, D, L] tensors, are never materialized (``groups`` must be 1 then).
     """
 
     @staticmethod
     def forward(ctx, u, delta, A, B, C, D, z, delta_bias, delta_softplus, groups,
-                return_last_state=True):
+                return_last_state=True, dt_low=None, dt_weight=None):
         cdtype = torch.float64 if u.dtype == torch.float64 else torch.float32
         # the kernel reads any strides (sliced, chunked and broadcast views): no copies
         u_ = u.to(cdtype)
-        delta_ = delta.to(cdtype)
+        delta_ = None if delta is None else delta.to(cdtype)
+        lowrank = dt_low is not None
+        if lowrank:
+            if groups != 1:
+                raise ValueError(f"a low-rank delta (dt_low) needs groups == 1, got {groups}")
+            dt_low_ = dt_low.to(cdtype)
+            if dt_low_.stride(2) != 1:
+                dt_low_ = dt_low_.contiguous()
+            dt_wt = dt_weight.to(cdtype).t().contiguous()  # [R, D]: lane loads over channels
+        else:
+            dt_low_ = dt_wt = None
         bias_ = None if delta_bias is None else delta_bias.to(cdtype).contiguous()
         A_t = A.to(cdtype).t().contiguous()  # [N, D]: lane loads over channels
         B_ = _to_bgln(B, groups, cdtype)  # [B, G, L, N]
         C_ = _to_bgln(C, groups, cdtype)
         D_ = None if D is None else D.to(cdtype).contiguous()
         z_ = None if z is None else z.to(cdtype)
-        needs_grad = any(ctx.needs_input_grad[:8])
+        needs_grad = any(ctx.needs_input_grad[:8]) or any(ctx.needs_input_grad[11:13])
         # y before the z gate is kept for dz in the backward
         out, last, y_pre = _op(_scan_fwd_op)(
             u_, delta_, bias_, A_t, B_, C_, D_, z_, bool(delta_softplus), int(groups),
-            needs_grad and z is not None, bool(return_last_state),
+            needs_grad and z is not None, bool(return_last_state), dt_low_, dt_wt,
         )
         ctx.set_materialize_grads(False)
         if not return_last_state:
             ctx.mark_non_differentiable(last)  # an empty placeholder
         if needs_grad:
             ctx.save_for_backward(u_, delta_, bias_, A_t, B_, C_, D_, z_,
-                                  y_pre if z is not None else None, A, B, C, D, z)
+                                  y_pre if z is not None else None, A, B, C, D, z, dt_low_, dt_wt)
             ctx.groups = groups
             ctx.delta_softplus = delta_softplus
-            ctx.dtypes = (u.dtype, delta.dtype, None if delta_bias is None else delta_bias.dtype)
+            ctx.dtypes = (
+                u.dtype,
+                None if delta is None else delta.dtype,
+                None if delta_bias is None else delta_bias.dtype,
+                None if dt_low is None else (dt_low.dtype, dt_weight.dtype),
+            )
         return out.to(u.dtype), last
 
     @staticmethod
     def backward(ctx, dout, dlast):
-        u_, delta_, bias_, A_t, B_, C_, D_, z_, y_pre, A, B, C, D, z = ctx.saved_tensors
+        (u_, delta_, bias_, A_t, B_, C_, D_, z_, y_pre, A, B, C, D, z, dt_low_,
+         dt_wt) = ctx.saved_tensors
         cdtype = u_.dtype
         dout = torch.zeros_like(u_) if dout is None else dout.to(cdtype)
         dlast = None if dlast is None else dlast.to(cdtype).contiguous()
-        du, ddelta, dA_t, dB, dC, dD, dz, dbias = _op(_scan_bwd_op)(
+        du, ddelta, dA_t, dB, dC, dD, dz, dbias, d_dt_low, d_dt_wt = _op(_scan_bwd_op)(
             u_, delta_, bias_, A_t, B_, C_, D_, z_, y_pre, dout, dlast,
-            bool(ctx.delta_softplus), int(ctx.groups),
+            bool(ctx.delta_softplus), int(ctx.groups), dt_low_, dt_wt,
         )
-        u_dtype, delta_dtype, bias_dtype = ctx.dtypes
+        u_dtype, delta_dtype, bias_dtype, lowrank_dtypes = ctx.dtypes
         return (
             du.to(u_dtype),
-            ddelta.to(delta_dtype),
+            None if delta_ is None else ddelta.to(delta_dtype),
             dA_t.t().to(A.dtype),
             _sum_groups(dB.transpose(2, 3), B),
             _sum_groups(dC.transpose(2, 3), C),
@@ -531,6 +570,8 @@ class SelectiveScanFused(torch.autograd.Function):
             None,
             None,
             None,
+            None if dt_low_ is None else d_dt_low.to(lowrank_dtypes[0]),
+            None if dt_low_ is None else d_dt_wt.t().to(lowrank_dtypes[1]),
         )
 
 
@@ -567,6 +608,71 @@ def selective_scan_fused(
         bool(return_last_state),
     )
     return (out, last_state) if return_last_state else out
+
+
+def selective_scan_dt_proj_fn(
+    u: Tensor,
+    dt: Tensor,
+    dt_proj_weight: Tensor,
+    A: Tensor,
+    B: Tensor,
+    C: Tensor,
+    D: Tensor | None = None,
+    z: Tensor | None = None,
+    delta_bias: Tensor | None = None,
+    delta_softplus: bool = False,
+    return_last_state: bool = False,
+):
+    """:func:`selective_scan_fn` with ``delta = (dt @ dt_proj_weight.T).transpose(1, 2)``.
+
+    Mamba's ``dt_proj`` (without its bias, which is ``delta_bias``) in front of the scan. On the
+    fused CPU path (and ``B`` / ``C`` without groups) the kernel computes ``delta`` per channel
+    block and the gradients of ``dt`` and ``dt_proj_weight`` itself, so neither ``delta`` nor its
+    gradient (two [B, D, L] tensors) is materialized and the two skinny GEMMs of ``dt_proj``'s
+    backward disappear. Elsewhere ``delta`` is computed with ``F.linear`` and passed on.
+
+    Args:
+        u: [B, D, L].
+        dt: low-rank time step, [B, L, R] (the ``dt_rank`` columns of ``x_proj``'s output).
+        dt_proj_weight: [D, R].
+        A, B, C, D, z, delta_bias, delta_softplus, return_last_state: as
+            :func:`selective_scan_fn`.
+
+    Examples:
+        >>> import torch
+        >>> u, dt, W = torch.randn(2, 8, 5), torch.randn(2, 5, 3), torch.randn(8, 3)
+        >>> A, Bm, Cm = -torch.rand(8, 4), torch.randn(2, 4, 5), torch.randn(2, 4, 5)
+        >>> ref = selective_scan_fn(u, (dt @ W.T).transpose(1, 2), A, Bm, Cm, delta_softplus=True)
+        >>> out = selective_scan_dt_proj_fn(u, dt, W, A, Bm, Cm, delta_softplus=True)
+        >>> torch.allclose(out, ref, atol=1e-5)
+        True
+    """
+    if u.dim() != 3:
+        raise ValueError(f"u must be [batch, dim, seqlen], got shape {tuple(u.shape)}")
+    batch, dim, seqlen = u.shape
+    if dt_proj_weight.dim() != 2 or dt_proj_weight.shape[0] != dim:
+        raise ValueError(
+            f"dt_proj_weight must be [dim={dim}, dt_rank], got shape {tuple(dt_proj_weight.shape)}"
+        )
+    rank = dt_proj_weight.shape[1]
+    if dt.shape != (batch, seqlen, rank):
+        raise ValueError(
+            f"dt must be [batch={batch}, seqlen={seqlen}, dt_rank={rank}], "
+            f"got shape {tuple(dt.shape)}"
+        )
+    tensors = (u, dt, dt_proj_weight, A, B, C, D, z, delta_bias)
+    on_cpu = all(t is None or t.device.type == "cpu" for t in tensors)
+    if on_cpu and _groups(B, C) == 1 and fused_scan_available():
+        _check_shapes(u, None, A, B, C, D, z, delta_bias)
+        out, last_state = SelectiveScanFused.apply(
+            u, None, A, B, C, D, z, delta_bias, bool(delta_softplus), 1,
+            bool(return_last_state), dt, dt_proj_weight,
+        )
+        return (out, last_state) if return_last_state else out
+    delta = F.linear(dt, dt_proj_weight).transpose(1, 2)
+    return selective_scan_fn(
+        u, delta, A, B, C, D, z, delta_bias, delta_softplus, return_last_state
+    )
 
 
 def fused_scan_available() -> bool:
