@@ -489,6 +489,28 @@ def test_fused_exp_saturation(magnitude):
     assert grads[2].abs().max() <= 1e-6
 
 
+def test_no_grad_calls_skip_autograd_and_match():
+    """Without gradients the fused scan, dt_proj scan and conv run their forwards directly (no
+    autograd node) and give bit-identical outputs."""
+    ins, x_dbl, dt, weight = _dt_proj_case(2, 20, 6, 4, 3)
+    x, w, bb = _conv_case(2, 20, 6, 4, "channel_last", True)
+    calls = {
+        "scan": lambda: selective_scan_fused(ins["u"], ins["delta"], ins["A"], ins["B"],
+                                             ins["C"], ins["D"], ins["z"], ins["delta_bias"],
+                                             True),
+        "dt_proj": lambda: ss.selective_scan_dt_proj_fn(ins["u"], dt, weight, ins["A"],
+                                                        ins["B"], ins["C"], ins["D"], ins["z"],
+                                                        ins["delta_bias"], True),
+        "conv": lambda: causal_conv1d_fn(x, w, bb, "silu"),
+    }
+    for name, call in calls.items():
+        with_grad = call()
+        assert with_grad.grad_fn is not None, name
+        with torch.no_grad():
+            without = call()
+        assert without.grad_fn is None and torch.equal(without, with_grad), name
+
+
 def test_fused_exp_accuracy():
     """exp(dt A) inside the kernel against float64 exp, over the range a state decays through.
 

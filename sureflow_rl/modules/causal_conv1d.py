@@ -112,12 +112,18 @@ class CausalConv1dFused(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, x, weight, bias, silu, pair=False):
+    def run(x, weight, bias, silu):
+        """The forward on its own: ``(out, saved)`` (called directly when no gradient is
+        needed)."""
         cdtype = torch.float64 if x.dtype == torch.float64 else torch.float32
         x_ = _channel_contiguous(x, cdtype)
         w_ = weight.to(cdtype).contiguous()
         b_ = None if bias is None else bias.to(cdtype).contiguous()
-        out = _op(_conv_fwd_op)(x_, w_, b_, bool(silu)).to(x.dtype)
+        return _op(_conv_fwd_op)(x_, w_, b_, bool(silu)).to(x.dtype), (x_, w_, b_)
+
+    @staticmethod
+    def forward(ctx, x, weight, bias, silu, pair=False):
+        out, (x_, w_, b_) = CausalConv1dFused.run(x, weight, bias, silu)
         ctx.set_materialize_grads(False)
         if any(ctx.needs_input_grad[:3]):
             ctx.save_for_backward(x_, w_, b_)
@@ -184,8 +190,15 @@ def causal_conv1d_fn(
         return _cuda_fn(x, weight, bias, activation=activation)
     tensors = (x, weight) if bias is None else (x, weight, bias)
     if all(t.device.type == "cpu" for t in tensors) and _cpu_ext.fused_kernels_available():
-        return CausalConv1dFused.apply(x, weight, bias, activation in ("silu", "swish"))
+        silu = activation in ("silu", "swish")
+        if _needs_grad(tensors):
+            return CausalConv1dFused.apply(x, weight, bias, silu)
+        return CausalConv1dFused.run(x, weight, bias, silu)[0]
     return causal_conv1d_ref(x, weight, bias, activation)
+
+
+def _needs_grad(tensors) -> bool:
+    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
 
 
 def causal_conv1d_fn_pair(
@@ -207,7 +220,8 @@ def causal_conv1d_fn_pair(
     """
     _check(x, weight, bias, activation)
     tensors = (x, weight) if bias is None else (x, weight, bias)
-    if all(t.device.type == "cpu" for t in tensors) and _cpu_ext.fused_kernels_available():
+    cpu = all(t.device.type == "cpu" for t in tensors)
+    if cpu and _needs_grad(tensors) and _cpu_ext.fused_kernels_available():
         return CausalConv1dFused.apply(x, weight, bias, activation in ("silu", "swish"), True)
     out = causal_conv1d_fn(x, weight, bias, activation)
     return out, out

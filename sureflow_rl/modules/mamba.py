@@ -61,8 +61,13 @@ class _LinearChunk2(torch.autograd.Function):
 
 
 def _linear_chunk2(x: Tensor, linear: nn.Linear) -> tuple[Tensor, Tensor]:
-    """``linear(x).chunk(2, dim=-1)``; on the CPU (no autocast) through :class:`_LinearChunk2`."""
-    if x.device.type == "cpu" and not torch.is_autocast_enabled("cpu"):
+    """``linear(x).chunk(2, dim=-1)``; through :class:`_LinearChunk2` when it is trained on the
+    CPU (without autocast)."""
+    if (
+        x.device.type == "cpu"
+        and torch.is_grad_enabled()
+        and not torch.is_autocast_enabled("cpu")
+    ):
         return _LinearChunk2.apply(x, linear.weight, linear.bias)
     return linear(x).chunk(2, dim=-1)
 

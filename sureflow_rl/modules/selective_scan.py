@@ -502,14 +502,16 @@ class SelectiveScanFused(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, u, delta, A, B, C, D, z, delta_bias, delta_softplus, groups,
-                return_last_state=True, dt_low=None, dt_weight=None):
+    def run(u, delta, A, B, C, D, z, delta_bias, delta_softplus, groups, return_last_state=True,
+            dt_low=None, dt_weight=None, save_for_backward=False):
+        """The forward on its own: ``(out, last_state, saved)``, ``saved`` the tensors the
+        backward needs (``None`` unless ``save_for_backward``). Called directly when no
+        gradient is needed (no autograd bookkeeping)."""
         cdtype = torch.float64 if u.dtype == torch.float64 else torch.float32
         # the kernel reads any strides (sliced, chunked and broadcast views): no copies
         u_ = u.to(cdtype)
         delta_ = None if delta is None else delta.to(cdtype)
-        lowrank = dt_low is not None
-        if lowrank:
+        if dt_low is not None:
             if groups != 1:
                 raise ValueError(f"a low-rank delta (dt_low) needs groups == 1, got {groups}")
             dt_low_ = dt_low.to(cdtype)
@@ -524,18 +526,30 @@ class SelectiveScanFused(torch.autograd.Function):
         C_ = _to_bgln(C, groups, cdtype)
         D_ = None if D is None else D.to(cdtype).contiguous()
         z_ = None if z is None else z.to(cdtype)
-        needs_grad = any(ctx.needs_input_grad[:8]) or any(ctx.needs_input_grad[11:13])
         # y before the z gate is kept for dz in the backward
         out, last, y_pre = _op(_scan_fwd_op)(
             u_, delta_, bias_, A_t, B_, C_, D_, z_, bool(delta_softplus), int(groups),
-            needs_grad and z is not None, bool(return_last_state), dt_low_, dt_wt,
+            save_for_backward and z is not None, bool(return_last_state), dt_low_, dt_wt,
+        )
+        saved = None
+        if save_for_backward:
+            saved = (u_, delta_, bias_, A_t, B_, C_, D_, z_, y_pre if z is not None else None,
+                     dt_low_, dt_wt)
+        return out.to(u.dtype), last, saved
+
+    @staticmethod
+    def forward(ctx, u, delta, A, B, C, D, z, delta_bias, delta_softplus, groups,
+                return_last_state=True, dt_low=None, dt_weight=None):
+        needs_grad = any(ctx.needs_input_grad[:8]) or any(ctx.needs_input_grad[11:13])
+        out, last, saved = SelectiveScanFused.run(
+            u, delta, A, B, C, D, z, delta_bias, delta_softplus, groups, return_last_state,
+            dt_low, dt_weight, save_for_backward=needs_grad,
         )
         ctx.set_materialize_grads(False)
         if not return_last_state:
             ctx.mark_non_differentiable(last)  # an empty placeholder
         if needs_grad:
-            ctx.save_for_backward(u_, delta_, bias_, A_t, B_, C_, D_, z_,
-                                  y_pre if z is not None else None, A, B, C, D, z, dt_low_, dt_wt)
+            ctx.save_for_backward(*saved, A, B, C, D, z)
             ctx.groups = groups
             ctx.delta_softplus = delta_softplus
             ctx.dtypes = (
@@ -544,12 +558,12 @@ class SelectiveScanFused(torch.autograd.Function):
                 None if delta_bias is None else delta_bias.dtype,
                 None if dt_low is None else (dt_low.dtype, dt_weight.dtype),
             )
-        return out.to(u.dtype), last
+        return out, last
 
     @staticmethod
     def backward(ctx, dout, dlast):
-        (u_, delta_, bias_, A_t, B_, C_, D_, z_, y_pre, A, B, C, D, z, dt_low_,
-         dt_wt) = ctx.saved_tensors
+        (u_, delta_, bias_, A_t, B_, C_, D_, z_, y_pre, dt_low_, dt_wt, A, B, C, D,
+         z) = ctx.saved_tensors
         cdtype = u_.dtype
         dout = torch.zeros_like(u_) if dout is None else dout.to(cdtype)
         dlast = None if dlast is None else dlast.to(cdtype).contiguous()
@@ -573,6 +587,15 @@ class SelectiveScanFused(torch.autograd.Function):
             None if dt_low_ is None else d_dt_low.to(lowrank_dtypes[0]),
             None if dt_low_ is None else d_dt_wt.t().to(lowrank_dtypes[1]),
         )
+
+
+def _apply_fused(*args):
+    """``SelectiveScanFused.apply(*args)``, or its forward alone when no gradient can be asked
+    for (grad mode off or no input requiring one): no autograd node, ~15 us less per call."""
+    if torch.is_grad_enabled() and any(isinstance(a, Tensor) and a.requires_grad for a in args):
+        return SelectiveScanFused.apply(*args)
+    out, last, _ = SelectiveScanFused.run(*args)
+    return out, last
 
 
 def _groups(B: Tensor, C: Tensor) -> int:
@@ -603,7 +626,7 @@ def selective_scan_fused(
     not_cpu = [k for k, t in tensors.items() if t is not None and t.device.type != "cpu"]
     if not_cpu:
         raise ValueError(f"the fused CPU scan needs CPU tensors; {not_cpu} are not on the CPU")
-    out, last_state = SelectiveScanFused.apply(
+    out, last_state = _apply_fused(
         u, delta, A, B, C, D, z, delta_bias, bool(delta_softplus), _groups(B, C),
         bool(return_last_state),
     )
@@ -664,7 +687,7 @@ def selective_scan_dt_proj_fn(
     on_cpu = all(t is None or t.device.type == "cpu" for t in tensors)
     if on_cpu and _groups(B, C) == 1 and fused_scan_available():
         _check_shapes(u, None, A, B, C, D, z, delta_bias)
-        out, last_state = SelectiveScanFused.apply(
+        out, last_state = _apply_fused(
             u, None, A, B, C, D, z, delta_bias, bool(delta_softplus), 1,
             bool(return_last_state), dt, dt_proj_weight,
         )
