@@ -10,7 +10,6 @@ per-thread accumulators. Also: the causal conv1d kernel, backend selection
 from __future__ import annotations
 
 import logging
-import math
 import os
 import shutil
 import stat
@@ -518,8 +517,8 @@ def test_fused_exp_accuracy():
     D = 4100 grid points cover the 16-lane path (its 2^x with the rounding of a log2(e)) and the
     scalar tail (D % 16 = 4). Allowed: 3e-7 relative plus 1.3e-7 |A| (the rounding of a log2(e),
     next to 6e-8 |A| from the rounding of dt A that any float32 exp(dt A) has). Below exp(-87)
-    results may be flushed (the kernels run with denormals flushed to zero): only that they are
-    in [0, exp(-87)] is checked there.
+    results may be flushed (the kernels run with denormals flushed to zero), or held at ~exp(-87)
+    by the portable exp's clamp: only that they are in [0, 1.7e-38] is checked there.
     """
     grid = torch.cat([torch.linspace(-104.0, 12.0, 4000), -torch.logspace(-9, 0, 100)])
     d = grid.numel()
@@ -537,7 +536,7 @@ def test_fused_exp_accuracy():
     assert (rel <= allowed).all(), (
         f"exp({grid[normal][worst].item()}) relative error {rel[worst].item():.3g}"
     )
-    assert (got[~normal] <= math.exp(-87.0)).all() and (got[~normal] >= 0).all()
+    assert (got[~normal] <= 1.7e-38).all() and (got[~normal] >= 0).all()
 
 
 def test_fused_kernels_restore_the_fp_environment(threads):

@@ -139,7 +139,13 @@ inline int32_t round_bits_s(float& kf) {
   return (k - (0x4B400000 - 127)) << 23;
 }
 
-#if !(defined(__AVX512F__) && SUREFLOW_VEC_BYTES == 64)
+// the AVX-512 2^x exp below needs AVX512DQ (vreduceps); other builds use exp_poly
+#if defined(__AVX512F__) && defined(__AVX512DQ__) && SUREFLOW_VEC_BYTES == 64
+#define SUREFLOW_EXP2_AVX512 1
+#else
+#define SUREFLOW_EXP2_AVX512 0
+#endif
+#if !SUREFLOW_EXP2_AVX512
 inline v16f exp_v(v16f x) { return exp_poly<v16f, v16i>(x, round_bits_v); }
 #endif
 inline float exp_v(float x) { return exp_poly<float, int32_t>(x, round_bits_s); }
@@ -149,39 +155,11 @@ inline v8d exp_v(v8d x) {
   return x;
 }
 
-// exp of K independent vectors, in place. The AVX-512 version runs the K polynomial chains
-// stage by stage so that K independent operations are ready at every step: a single chain of
-// ~13 dependent operations otherwise fills the out-of-order scheduler before the next one starts.
+// exp of K independent vectors, in place.
 template <int K, typename V>
 inline void exp_many(V* x) {
   for (int j = 0; j < K; ++j) x[j] = exp_v(x[j]);
 }
-
-#if defined(__AVX512F__) && SUREFLOW_VEC_BYTES == 64
-template <int K>
-inline void exp_many(v16f* x) {
-  v16f k[K], r[K], p[K];
-  // Clamp so that the range reduction stays exact (beyond |x| ~ 1e13 it loses r, and inf * 0
-  // states gave NaN); vscalefps turns the clamped ends into 0 / inf. max_ps(lo, x) / min_ps(hi, x)
-  // return x when x is NaN (the second operand), so NaN still propagates.
-  for (int j = 0; j < K; ++j)
-    x[j] = (v16f)_mm512_min_ps(_mm512_set1_ps(89.0f),
-                               _mm512_max_ps(_mm512_set1_ps(-104.0f), (__m512)x[j]));
-  for (int j = 0; j < K; ++j) k[j] = x[j] * 1.44269504088896341f + 12582912.0f;
-  for (int j = 0; j < K; ++j) k[j] -= 12582912.0f;  // round to nearest (magic number)
-  for (int j = 0; j < K; ++j) r[j] = x[j] - k[j] * 0.693359375f;
-  for (int j = 0; j < K; ++j) r[j] = r[j] + k[j] * 2.12194440e-4f;
-  for (int j = 0; j < K; ++j) p[j] = r[j] * 1.9875691500e-4f + 1.3981999507e-3f;
-  for (int j = 0; j < K; ++j) p[j] = p[j] * r[j] + 8.3334519073e-3f;
-  for (int j = 0; j < K; ++j) p[j] = p[j] * r[j] + 4.1665795894e-2f;
-  for (int j = 0; j < K; ++j) p[j] = p[j] * r[j] + 1.6666665459e-1f;
-  for (int j = 0; j < K; ++j) p[j] = p[j] * r[j] + 5.0000001201e-1f;
-  for (int j = 0; j < K; ++j) p[j] = p[j] * r[j] + 1.0f;
-  for (int j = 0; j < K; ++j) p[j] = p[j] * r[j] + 1.0f;
-  for (int j = 0; j < K; ++j) x[j] = (v16f)_mm512_scalef_ps((__m512)p[j], (__m512)k[j]);
-}
-
-#endif
 
 // exp of K vectors whose arguments come pre-multiplied by ExpArg<V>::scale, so that a caller
 // with a constant factor in the argument (exp(dt A): A) folds the scale into it once. Generic
@@ -196,11 +174,12 @@ inline void exp_scaled_many(V* x) {
   exp_many<K>(x);
 }
 
-#if defined(__AVX512F__) && defined(__AVX512DQ__) && SUREFLOW_VEC_BYTES == 64
+#if SUREFLOW_EXP2_AVX512
 // AVX-512 float: exp(a) = 2^x with x = a log2(e) given. f = x - floor(x) in [0, 1] in one
-// vreduceps (rounded once: tiny negative x give f = 1), 2^f by a degree-6 minimax polynomial (approximation error 2e-9), and
-// vscalefps(p, x) multiplies by 2^floor(x) itself. 9 operations against exp_many's 15 (its
-// Cody-Waite reduction and clamps), and no clamp is needed: vreduceps gives f = 0 for
+// vreduceps (rounded once: tiny negative x give f = 1), 2^f by a degree-6 minimax polynomial
+// (approximation error 2e-9), and vscalefps(p, x) multiplies by 2^floor(x) itself. 9 operations
+// against 15 for exp_poly (Cody-Waite reduction, clamps), and no clamp is needed: vreduceps gives
+// f = 0 for
 // |x| >= 2^23 and for +-inf, so vscalefps returns exactly 0 / inf there, and NaN stays NaN. The
 // cost is the rounding of x = a log2(e): relative |a| 1.2e-7 instead of |a| 6e-8 for exp(a) from
 // a rounded a. For a <= 0 (exp(dt A), A < 0) that is an absolute error <= 5e-8, since
@@ -210,6 +189,8 @@ struct ExpArg<v16f> {
   static constexpr double scale = 1.44269504088896341;
 };
 
+// The K polynomial chains run stage by stage, so that K independent operations are ready at
+// every step (a single chain of ~9 dependent operations otherwise stalls the out-of-order core).
 template <int K>
 inline void exp_scaled_many(v16f* x) {
   v16f f[K], p[K];
@@ -238,8 +219,8 @@ inline v16f recip_12(v16f d) {
 #endif
 }
 
-#if defined(__AVX512F__) && SUREFLOW_VEC_BYTES == 64
-// AVX-512 exp of one vector: exp_scaled_many's 2^x where it is built (AVX512DQ), else exp_many.
+#if SUREFLOW_EXP2_AVX512
+// AVX-512 exp of one vector through exp_scaled_many's 2^x
 inline v16f exp_v(v16f x) {
   x *= float(ExpArg<v16f>::scale);
   exp_scaled_many<1>(&x);
