@@ -113,7 +113,7 @@ void conv_fwd(const ConvArgs& a) {
   const T* w = static_cast<const T*>(a.w);
   const T* bias = static_cast<const T*>(a.bias);
   T* out = static_cast<T*>(a.out);
-  ScratchArena arena;  // of the calling thread: slots 0 (taps) and 1 (accumulators)
+  ScratchArena arena;  // of the calling thread: slot 0 (taps)
   const T* wT = taps(arena, w, D, K);
   const int64_t rows = B * L;
   const int64_t nthreads = std::max<int64_t>(1, std::min(a.nthreads, rows));

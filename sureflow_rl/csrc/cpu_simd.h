@@ -33,7 +33,7 @@ constexpr int lanes() {
 
 // Zero-filled, 64-byte aligned scratch, kept per thread across kernel calls. Why not
 // std::vector: its storage is only 16-byte aligned, so every 64-byte vector access straddles two
-// cache lines (measured: the scan backward 11 % slower); and scratch freed after every call goes
+// cache lines (measured: the scan backward 12 % slower); and scratch freed after every call goes
 // back to the OS from the worker threads' malloc arenas, so the next call page-faults it in again
 // (~900 faults per scan backward at [64, 512, 15] x 64 with 2 threads). Each calling thread keeps
 // one buffer per slot (a kernel uses distinct slots for buffers alive at the same time), grown on
@@ -208,7 +208,8 @@ inline void exp_scaled_many(v16f* x) {
 
 // 1 / d for d in [1, 2] (the denominators below). Why not a division: vdivps on 16 floats has a
 // throughput of ~16 cycles, and the softplus / sigmoid / log1p of the scan's per-element
-// prologue ran three of them per element (measured: half of the backward's non-scan time).
+// prologue ran three of them per element (measured: replacing them cut the backward's
+// non-scan time by ~10 %).
 // AVX-512: vrcp14ps (relative error 2^-14) and one Newton step, error ~1 ulp.
 inline v16f recip_12(v16f d) {
 #if defined(__AVX512F__) && SUREFLOW_VEC_BYTES == 64
@@ -331,8 +332,8 @@ struct VecOf<double> {
 //
 // Each range runs with denormals flushed to zero (MXCSR FTZ | DAZ, restored afterwards): states
 // decaying through exp(dt A) ~ 1e-40 otherwise turn every multiply into a microcode assist
-// (measured: the scan forward at [64, 512, 15] x 64 with N(0, 1) deltas took 72 ms instead of
-// 7.3 ms). Values below 1.2e-38 become 0, far below the kernels' tolerance.
+// (measured, one thread: the scan forward at [64, 512, 15] x 64 with N(0, 1) deltas took 78 ms
+// without, 5.3 ms with the flush). Values below 1.2e-38 become 0, far below the kernels' tolerance.
 class FlushDenormals {
  public:
 #if defined(__SSE__) || defined(__x86_64__)

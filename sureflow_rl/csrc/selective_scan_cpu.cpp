@@ -277,9 +277,9 @@ void fwd_block(const ScanArgs& a, int64_t b, int64_t g, int64_t d0, Scratch<T>& 
 // (dB, dC) accumulate lane-wise in an [NB][L][kMaxLanes] buffer that stays in L1 across the
 // blocks and is reduced over lanes once per state group.
 
-// Sum of the kMaxLanes values of one lane-partial row by a pairwise tree. Why: a running sum is
-// one 16-add dependency chain per row (~64 cycles), and there are 2 NB L rows per state group and
-// (batch, group) item: measured ~15 % of the whole backward at [64, 512, 15] x 64.
+// Sum of the kMaxLanes values of one lane-partial row by a pairwise tree: 4 levels of
+// independent adds instead of a running sum's 16-add dependency chain (2 NB L rows per state
+// group and (batch, group) item).
 template <typename T>
 inline T sum_lanes(const T* p) {
   static_assert(kMaxLanes == 16, "sum_lanes is written for 16 lanes");

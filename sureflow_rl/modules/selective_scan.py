@@ -411,7 +411,7 @@ def _scan_fwd_op(
     batch, dim, seqlen = u.shape
     out = _empty_bld(batch, dim, seqlen, u.dtype)
     # the last state is written only when asked for: its [B, D, N] scatter (stride N per lane)
-    # cost ~20 % of the forward at [64, 512, 15] x 64
+    # cost ~30 % of the forward at [64, 512, 15] x 64 (one thread)
     last = torch.empty(batch, dim, A_t.shape[0], dtype=u.dtype) if save_last else u.new_empty(0)
     y_pre = _empty_bld(batch, dim, seqlen, u.dtype) if save_y else u.new_empty(0)
     args = _scan_args(u, delta, delta_bias, softplus, A_t, B, C, D, z, groups, dt_low, dt_wt)
@@ -591,7 +591,8 @@ class SelectiveScanFused(torch.autograd.Function):
 
 def _apply_fused(*args):
     """``SelectiveScanFused.apply(*args)``, or its forward alone when no gradient can be asked
-    for (grad mode off or no input requiring one): no autograd node, ~15 us less per call."""
+    for (grad mode off or no input requiring one): no autograd node (batch-1 sampling calls it
+    ten times per velocity step)."""
     if torch.is_grad_enabled() and any(isinstance(a, Tensor) and a.requires_grad for a in args):
         return SelectiveScanFused.apply(*args)
     out, last, _ = SelectiveScanFused.run(*args)
