@@ -290,11 +290,6 @@ inline v16f softplus_v<float, v16f>(v16f x) {
   return x > 20.0f ? x : sp;
 }
 
-template <>
-inline v16f softplus_grad_v<float, v16f>(v16f x) {
-  return x > 20.0f ? splat<v16f>(1.0f) : sigmoid(x);
-}
-
 // softplus(x), and its derivative into *grad (as softplus_v / softplus_grad_v)
 template <typename T, typename V>
 inline V softplus_with_grad(V x, V* grad) {

@@ -277,27 +277,27 @@ void fwd_block(const ScanArgs& a, int64_t b, int64_t g, int64_t d0, Scratch<T>& 
 // (dB, dC) accumulate lane-wise in an [NB][L][kMaxLanes] buffer that stays in L1 across the
 // blocks and is reduced over lanes once per state group.
 
-// Sum of the kMaxLanes values of one lane-partial row by a pairwise tree: 4 levels of
-// independent adds instead of a running sum's 16-add dependency chain (2 NB L rows per state
-// group and (batch, group) item).
-template <typename T>
-inline T sum_lanes(const T* p) {
-  static_assert(kMaxLanes == 16, "sum_lanes is written for 16 lanes");
-  T a[8];
-  for (int i = 0; i < 8; ++i) a[i] = p[i] + p[i + 8];
-  for (int i = 0; i < 4; ++i) a[i] += a[i + 4];
-  return (a[0] + a[2]) + (a[1] + a[3]);
-}
-
-// Sum of the lanes of one vector (pairwise, as sum_lanes)
-template <typename T, typename V>
-inline T sum_vec(V v) {
-  constexpr int W = lanes<T, V>();
-  T a[W];
-  std::memcpy(a, &v, sizeof(V));
-  for (int h = W / 2; h >= 1; h /= 2)
+// Sum of n values by a pairwise tree: log2(n) levels of independent adds instead of a running
+// sum's n-add dependency chain (used for the dB / dC lane-partial rows, 2 NB L of them per state
+// group and (batch, group) item, and for the lanes of one vector).
+template <typename T, int n>
+inline T pairwise_sum(const T* p) {
+  static_assert((n & (n - 1)) == 0, "pairwise_sum needs a power of two");
+  T a[n];
+  std::memcpy(a, p, sizeof(a));
+  for (int h = n / 2; h >= 1; h /= 2)
     for (int i = 0; i < h; ++i) a[i] += a[i + h];
   return a[0];
+}
+
+template <typename T>
+inline T sum_lanes(const T* p) {
+  return pairwise_sum<T, kMaxLanes>(p);
+}
+
+template <typename T, typename V>
+inline T sum_vec(V v) {
+  return pairwise_sum<T, lanes<T, V>()>(reinterpret_cast<const T*>(&v));
 }
 
 // Per-(batch, group) inputs of one channel block, kMaxLanes lanes per time step.

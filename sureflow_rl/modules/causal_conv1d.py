@@ -15,7 +15,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from . import _cpu_ext
-from .selective_scan import _custom_op, _op
+from .selective_scan import _custom_op, _needs_grad, _op
 
 __all__ = ["causal_conv1d_fn", "causal_conv1d_fn_pair", "causal_conv1d_ref", "CausalConv1dFused"]
 
@@ -195,10 +195,6 @@ def causal_conv1d_fn(
             return CausalConv1dFused.apply(x, weight, bias, silu)
         return CausalConv1dFused.run(x, weight, bias, silu)[0]
     return causal_conv1d_ref(x, weight, bias, activation)
-
-
-def _needs_grad(tensors) -> bool:
-    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
 
 
 def causal_conv1d_fn_pair(

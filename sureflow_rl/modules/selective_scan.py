@@ -589,11 +589,16 @@ class SelectiveScanFused(torch.autograd.Function):
         )
 
 
+def _needs_grad(args) -> bool:
+    """Whether a call on ``args`` can be asked for a gradient (grad mode on and a tensor among
+    them requiring one): the fused Functions skip autograd otherwise."""
+    return torch.is_grad_enabled() and any(isinstance(a, Tensor) and a.requires_grad for a in args)
+
+
 def _apply_fused(*args):
     """``SelectiveScanFused.apply(*args)``, or its forward alone when no gradient can be asked
-    for (grad mode off or no input requiring one): no autograd node (batch-1 sampling calls it
-    ten times per velocity step)."""
-    if torch.is_grad_enabled() and any(isinstance(a, Tensor) and a.requires_grad for a in args):
+    for: no autograd node (batch-1 sampling calls it ten times per velocity step)."""
+    if _needs_grad(args):
         return SelectiveScanFused.apply(*args)
     out, last, _ = SelectiveScanFused.run(*args)
     return out, last
