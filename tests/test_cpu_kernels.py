@@ -5,7 +5,8 @@ The fused selective scan (:func:`selective_scan_fused`) is checked against the p
 full 16-lane (float32) / 8-lane (float64) channel blocks and the scalar tail, state groups of 4
 and the N % 4 tail, B/C groups, arbitrary input strides, the OpenMP multi-thread path and its
 per-thread accumulators. Also: the causal conv1d kernel, backend selection
-(``SUREFLOW_SCAN_BACKEND``), build failures and the build cache.
+(``SUREFLOW_SCAN_BACKEND``) and the build cache. Build failures and the PyTorch fallback:
+``test_kernel_fallback.py`` (runs without a compiler).
 """
 from __future__ import annotations
 
@@ -770,58 +771,6 @@ def fresh_ext(monkeypatch, tmp_path):
     cache = tmp_path / "cache"
     monkeypatch.setenv("SUREFLOW_CACHE_DIR", str(cache))
     return cache
-
-
-def _failing_compiler(tmp_path):
-    path = tmp_path / "bad-cxx"
-    path.write_text("#!/bin/sh\necho 'fatal: bad-cxx cannot compile (FAKE_ERROR_42)' >&2\nexit 3\n")
-    path.chmod(path.stat().st_mode | stat.S_IXUSR)
-    return path
-
-
-def test_build_failure_auto_falls_back(monkeypatch, tmp_path, fresh_ext, caplog):
-    monkeypatch.setenv("CXX", str(_failing_compiler(tmp_path)))
-    ins, args, kwargs, names = _scan_args_small()
-    with caplog.at_level(logging.WARNING, logger=_cpu_ext.__name__):
-        assert not fused_scan_available()
-        assert not _cpu_ext.fused_kernels_available()  # remembered, warned once
-    warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
-    assert len(warnings) == 1, [r.getMessage() for r in warnings]
-    assert "FAKE_ERROR_42" in warnings[0].getMessage()
-    assert isinstance(_cpu_ext._ERROR, _cpu_ext.FusedScanUnavailable)
-    # no half-built file left in the cache
-    assert not list(fresh_ext.rglob("*.so")), list(fresh_ext.rglob("*"))
-    # scan and conv still work, through torch
-    out = selective_scan_fn(*args, **kwargs)
-    assert "SelectiveScanCPUBackward" in type(out.grad_fn).__name__
-    _close(out, ref_scan(*args, **kwargs))
-    x, w, bb = _conv_case(2, 20, 6, 4, "contiguous", True)
-    y = causal_conv1d_fn(x, w, bb, "silu")
-    assert "CausalConv1dFused" not in " ".join(_node_names(y))
-    _close(y, causal_conv1d_ref(x, w, bb, "silu"))
-
-
-@pytest.mark.parametrize("cxx", ["failing", "/bin/false", "missing"])
-def test_build_failure_fused_raises(monkeypatch, tmp_path, fresh_ext, cxx):
-    path = {"failing": lambda: str(_failing_compiler(tmp_path)), "/bin/false": lambda: "/bin/false",
-            "missing": lambda: str(tmp_path / "no-such-c++")}[cxx]()
-    if cxx == "/bin/false" and not os.path.exists("/bin/false"):
-        pytest.skip("no /bin/false")
-    monkeypatch.setenv("CXX", path)
-    monkeypatch.setenv("SUREFLOW_SCAN_BACKEND", "fused")
-    match = {"failing": r"failed \(exit 3\)[\s\S]*FAKE_ERROR_42",
-             "/bin/false": r"failed \(exit 1\)", "missing": "no C\\+\\+ compiler found"}[cxx]
-    with pytest.raises(_cpu_ext.FusedScanUnavailable, match=match):
-        fused_scan_available()
-    ins, args, kwargs, _ = _scan_args_small()
-    with pytest.raises(_cpu_ext.FusedScanUnavailable, match=match):  # remembered
-        selective_scan_fn(*args, **kwargs)
-    with pytest.raises(_cpu_ext.FusedScanUnavailable):
-        selective_scan_fused(*args, **kwargs)
-    x, w, bb = _conv_case(2, 20, 6, 4, "contiguous", True)
-    with pytest.raises(_cpu_ext.FusedScanUnavailable):
-        causal_conv1d_fn(x, w, bb)
-    assert not list(fresh_ext.rglob("*.so"))
 
 
 def test_build_cache(fresh_ext):

@@ -5,10 +5,10 @@ The kernels are dependency-free C++ files (no torch headers), compiled with the 
 compiler on first use into a per-machine cache (one shared library) and called through
 :mod:`ctypes` with the tensors' data pointers. They parallelize with OpenMP: loaded into a process
 that already imported torch, the library's ``libgomp.so.1`` resolves to torch's, so they share
-torch's thread pool and follow ``torch.set_num_threads``. Why not ``torch.utils.cpp_extension``: including the torch headers makes one build
-take about a minute on a 2-core machine (and needs ninja), against ~2 s here; and building at
-``pip install`` time would need torch inside pip's isolated build environment (a multi-GB CUDA
-download). ctypes releases the GIL during the call, and the kernel runs its own threads.
+torch's thread pool and follow ``torch.set_num_threads``. Why not ``torch.utils.cpp_extension``:
+including the torch headers makes one build take about a minute on a 2-core machine (and needs
+ninja), against ~2 s here; and building at ``pip install`` time would need torch inside pip's
+isolated build environment (a multi-GB CUDA download). ctypes releases the GIL during the call, and the kernel runs its own threads.
 
 The cache key covers the source, the compiler's version line, the flags and the CPU's feature
 flags (the build uses ``-march=native``), so a cache shared between machines never loads a binary
@@ -202,7 +202,10 @@ def _build(cxx: str) -> Path:
 
 _LOCK = threading.Lock()
 _LIB: ctypes.CDLL | None = None
-_ERROR: FusedScanUnavailable | None = None
+# Why the kernels are unavailable, remembered for the process as a message, not as the exception:
+# re-raising one stored exception object appends every raise's frames to its ``__traceback__``,
+# and those frames keep each caller's locals (its tensors) alive, so memory grew with every call.
+_ERROR: str | None = None
 
 
 def load_fused_scan() -> ctypes.CDLL:
@@ -217,32 +220,32 @@ def load_fused_scan() -> ctypes.CDLL:
 
     Examples:
         >>> lib = load_fused_scan()
-        >>> lib.sureflow_scan_abi_version()
-        4
+        >>> lib.sureflow_scan_abi_version() == _ABI_VERSION
+        True
     """
     global _LIB, _ERROR
     if _LIB is not None:
         return _LIB
     if _ERROR is not None:
-        raise _ERROR
+        raise FusedScanUnavailable(_ERROR)  # a fresh exception: see _ERROR
     with _LOCK:
         if _LIB is not None:
             return _LIB
+        if _ERROR is not None:
+            raise FusedScanUnavailable(_ERROR)
         try:
             path = _build(_compiler())
             lib = ctypes.CDLL(str(path))
         except FusedScanUnavailable as err:
-            _ERROR = err
+            _ERROR = str(err)
             raise
         except OSError as err:  # dlopen failure of a built file
-            _ERROR = FusedScanUnavailable(f"loading the fused kernel library failed: {err}")
-            raise _ERROR from err
+            _ERROR = f"loading the fused kernel library failed: {err}"
+            raise FusedScanUnavailable(_ERROR) from err
         lib.sureflow_scan_abi_version.restype = ctypes.c_int64
         if lib.sureflow_scan_abi_version() != _ABI_VERSION:
-            _ERROR = FusedScanUnavailable(
-                f"{path} has ABI {lib.sureflow_scan_abi_version()}, expected {_ABI_VERSION}"
-            )
-            raise _ERROR
+            _ERROR = f"{path} has ABI {lib.sureflow_scan_abi_version()}, expected {_ABI_VERSION}"
+            raise FusedScanUnavailable(_ERROR)
         for name, struct in (
             ("sureflow_scan_fwd", ScanArgs), ("sureflow_scan_bwd", ScanArgs),
             ("sureflow_conv_fwd", ConvArgs), ("sureflow_conv_bwd", ConvArgs),
@@ -270,13 +273,19 @@ def fused_kernels_available() -> bool:
     backend = scan_backend()
     if backend == "torch":
         return False
+    if _ERROR is not None and backend == "auto":
+        return False  # known unavailable and already warned: no exception on the hot path
     try:
         load_fused_scan()
     except FusedScanUnavailable as err:
         if backend == "fused":
             raise
         if not _WARNED_FALLBACK:
-            logger.warning("fused CPU kernels unavailable, using the PyTorch versions: %s", err)
+            # the message, not the exception: a handler that keeps records (pytest, a memory
+            # handler) would otherwise keep the exception's frames and their tensors alive
+            logger.warning(
+                "fused CPU kernels unavailable, using the PyTorch versions: %s", str(err)
+            )
             _WARNED_FALLBACK = True
         return False
     return True
