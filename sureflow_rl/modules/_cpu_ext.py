@@ -8,7 +8,8 @@ that already imported torch, the library's ``libgomp.so.1`` resolves to torch's,
 torch's thread pool and follow ``torch.set_num_threads``. Why not ``torch.utils.cpp_extension``:
 including the torch headers makes one build take about a minute on a 2-core machine (and needs
 ninja), against ~2 s here; and building at ``pip install`` time would need torch inside pip's
-isolated build environment (a multi-GB CUDA download). ctypes releases the GIL during the call, and the kernel runs its own threads.
+isolated build environment (a multi-GB CUDA download). ctypes releases the GIL during the
+call, and the kernel runs its own threads.
 
 The cache key covers the source, the compiler's version line, the flags and the CPU's feature
 flags (the build uses ``-march=native``), so a cache shared between machines never loads a binary
