@@ -10,10 +10,8 @@ per-thread accumulators. Also: the causal conv1d kernel, backend selection
 """
 from __future__ import annotations
 
-import logging
 import os
 import shutil
-import stat
 
 import pytest
 import torch

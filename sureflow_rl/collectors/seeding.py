@@ -21,7 +21,8 @@ __all__ = ["name_seed"]
 
 
 def name_seed(seed: int, task: str, stream: str, index: int = 0) -> int:
-    """A seed in ``[0, 2**31)`` for item ``index`` of ``stream`` of ``task`` in a run seeded ``seed``.
+    """A seed in ``[0, 2**31)`` for item ``index`` of ``stream`` of ``task`` in a run seeded
+    ``seed``.
 
     Args:
         seed: the run's base seed.
