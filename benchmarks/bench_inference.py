@@ -232,8 +232,8 @@ def print_table(res: dict) -> None:
           f"x{res['tensordict_over_network']:.3f} (identical output: {res['tensor_path_matches']})")
     if "compile_s" in res:
         print(f"  torch.compile(velocity field): first call {res['compile_s']:.1f} s; step "
-              f"{res['flow_step_compiled_ms']:.2f} ms, x{res['compiled_over_network']:.3f} the eager "
-              f"network; chunk at {res['compiled_chunk_flow_steps']} steps "
+              f"{res['flow_step_compiled_ms']:.2f} ms, x{res['compiled_over_network']:.3f} the "
+              f"eager network; chunk at {res['compiled_chunk_flow_steps']} steps "
               f"{res['compiled_chunk_ms_b1']:.1f} ms (eager {res['cached_chunk_ms_b1']:.1f} ms), "
               f"naive {res['compiled_naive_chunk_ms_b1']:.1f} ms: "
               f"x{res['compiled_naive_over_cached']:.2f}; "

@@ -175,7 +175,9 @@ def run(quick: bool = False) -> dict:
     if _has_mambapy:
         impls.append(("mambapy", mambapy_scan, "auto"))
     else:
-        results["note"] = "mambapy not installed (pip install sureflow_rl[bench]): mambapy_ms skipped"
+        results["note"] = (
+            "mambapy not installed (pip install sureflow_rl[bench]): mambapy_ms skipped"
+        )
     results["fused_kernels"] = _cpu_ext.fused_kernels_available()
     for seqlen in (16, 64):
         x = torch.randn(batch, seqlen, d_model)

@@ -1,8 +1,13 @@
-"""SUREFlow ablations in one command: paper Table III (FCM / MGAD / URFlow) and Table IV (lambda_u, K).
+"""SUREFlow ablations in one command.
 
-    python recipes/ablations.py                                   # the full study on the CPU main-job config
-    python recipes/ablations.py out_dir=outputs/abl_mw 'train_overrides=["env.tasks=[reach-v3]","train.steps=500"]'
-    python recipes/ablations.py 'train_overrides=["env.tasks=[reach-v3]","train.steps=3","model.preset=tiny","env.image_size=32"]' \
+Paper Table III (FCM / MGAD / URFlow) and Table IV (lambda_u, K)::
+
+    python recipes/ablations.py      # the full study on the CPU main-job config
+    python recipes/ablations.py out_dir=outputs/abl_mw \
+        'train_overrides=["env.tasks=[reach-v3]","train.steps=500"]'
+    python recipes/ablations.py \
+        "train_overrides=['env.tasks=[reach-v3]', 'train.steps=3', \
+                          'model.preset=tiny', 'env.image_size=32']" \
         'variants=[full,fcm]' 'lambda_u=[]' 'refine_steps=[2]' out_dir=/tmp/abl   # smoke test
 
 Every training run is ``recipes/train.py``'s ``Trainer`` (in process) on the training config
@@ -71,8 +76,11 @@ def variant_overrides(name: str) -> list[str]:
     if name not in VARIANTS:
         raise utils.ConfigError(f"variants: unknown variant {name!r}; valid: {list(VARIANTS)}.")
     fcm, mgad, urflow = VARIANTS[name]
-    out = [f"++model.overrides.use_fcm={str(fcm).lower()}", f"++model.overrides.use_mgad={str(mgad).lower()}",
-           f"++model.overrides.use_urflow={str(urflow).lower()}"]
+    out = [
+        f"++model.overrides.use_fcm={str(fcm).lower()}",
+        f"++model.overrides.use_mgad={str(mgad).lower()}",
+        f"++model.overrides.use_urflow={str(urflow).lower()}",
+    ]
     if not urflow:  # no log-variance head: "refinement off" would evaluate the same policy twice
         out.append("eval.compare_refinement=false")
     return out
@@ -149,25 +157,28 @@ def _f(x: Any) -> str:
 def format_markdown(table: Mapping[str, Any]) -> str:
     tick = {True: "✓", False: ""}
     lines = ["## Table III: components", "",
-             "| variant | FCM | MGAD | URFlow | params | SR | SR (no refinement) |", "|---|---|---|---|---|---|---|"]
+             "| variant | FCM | MGAD | URFlow | params | SR | SR (no refinement) |",
+             "|---|---|---|---|---|---|---|"]
     for r in table["components"]:
-        lines.append(f"| {LABELS.get(r['name'], r['name'])} | {tick[r['use_fcm']]} | {tick[r['use_mgad']]} | "
-                     f"{tick[r['use_urflow']]} | {r['params']:,} | {_f(r['success_rate'])} | "
-                     f"{_f(r['success_rate_no_refine'])} |")
+        lines.append(f"| {LABELS.get(r['name'], r['name'])} | {tick[r['use_fcm']]} | "
+                     f"{tick[r['use_mgad']]} | {tick[r['use_urflow']]} | {r['params']:,} | "
+                     f"{_f(r['success_rate'])} | {_f(r['success_rate_no_refine'])} |")
     if table["lambda_u"]:
         lines += ["", "## Table IV: uncertainty weight lambda_u (full model)", "",
-                  "| lambda_u | params | SR | SR (no refinement) | activation |", "|---|---|---|---|---|"]
+                  "| lambda_u | params | SR | SR (no refinement) | activation |",
+                  "|---|---|---|---|---|"]
         for r in table["lambda_u"]:
             lines.append(f"| {r['lambda_u']:g} | {r['params']:,} | {_f(r['success_rate'])} | "
-                         f"{_f(r['success_rate_no_refine'])} | {_f(r['refinement'].get('fraction'))} |")
+                         f"{_f(r['success_rate_no_refine'])} | "
+                         f"{_f(r['refinement'].get('fraction'))} |")
     if table["refine_steps"]:
         lines += ["", "## Table IV: refinement iterations K (full model, evaluation only)", "",
                   "| K | params | SR | activation |", "|---|---|---|---|"]
         for r in table["refine_steps"]:
             lines.append(f"| {r['refine_steps']} | {r['params']:,} | {_f(r['success_rate'])} | "
                          f"{_f(r['refinement'].get('fraction'))} |")
-    lines += ["", f"tasks: {', '.join(table['tasks'])}; {table['episodes_per_task']} episodes per task, "
-              f"{table['train_steps']} training steps, seed {table['seed']}."]
+    lines += ["", f"tasks: {', '.join(table['tasks'])}; {table['episodes_per_task']} episodes "
+              f"per task, {table['train_steps']} training steps, seed {table['seed']}."]
     return "\n".join(lines) + "\n"
 
 
@@ -195,8 +206,10 @@ def run_ablations(cfg: DictConfig) -> dict[str, Any]:
             lambda_rows.append(runs["full"])
             continue
         name = f"full_lambda_u_{lam:g}"
-        tcfg = compose_train_config(cfg.train_config_name,
-                                    base_overrides + variant_overrides("full") + [f"loss.lambda_u={lam}"])
+        tcfg = compose_train_config(
+            cfg.train_config_name,
+            base_overrides + variant_overrides("full") + [f"loss.lambda_u={lam}"],
+        )
         print(f"== ablation {name}", flush=True)
         lambda_rows.append(train_run(name, tcfg, out_dir, bool(cfg.reuse)))
     k_rows = eval_refine_steps(runs["full"], ks) if ks else []

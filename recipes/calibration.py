@@ -56,14 +56,18 @@ def rankdata(x: torch.Tensor) -> torch.Tensor:
     ordinal = torch.empty_like(x)
     ordinal[order] = torch.arange(1, x.numel() + 1, dtype=x.dtype, device=x.device)
     _, inverse, counts = torch.unique(x, return_inverse=True, return_counts=True)
-    sums = torch.zeros(counts.numel(), dtype=x.dtype, device=x.device).scatter_add_(0, inverse, ordinal)
+    sums = torch.zeros(counts.numel(), dtype=x.dtype, device=x.device)
+    sums = sums.scatter_add_(0, inverse, ordinal)
     return (sums / counts)[inverse]
 
 
 def spearman(x: torch.Tensor, y: torch.Tensor) -> float:
     """Spearman rank correlation of two 1-D tensors (Pearson correlation of their ranks)."""
     if x.shape != y.shape or x.ndim != 1:
-        raise ValueError(f"spearman expects two 1-D tensors of equal length, got {tuple(x.shape)} and {tuple(y.shape)}.")
+        raise ValueError(
+            "spearman expects two 1-D tensors of equal length, got "
+            f"{tuple(x.shape)} and {tuple(y.shape)}."
+        )
     rx, ry = rankdata(x), rankdata(y)
     rx, ry = rx - rx.mean(), ry - ry.mean()
     denom = (rx.pow(2).sum() * ry.pow(2).sum()).sqrt()
@@ -210,9 +214,13 @@ def collect_residuals(
     from sureflow_rl.data import DemoChunkTransform
 
     if not actor.config.use_urflow:
-        raise ValueError("calibration needs the log-variance head (model.overrides.use_urflow=true).")
+        raise ValueError(
+            "calibration needs the log-variance head (model.overrides.use_urflow=true)."
+        )
     if draws < 1 or num_samples < 1:
-        raise ValueError(f"calibration.draws and num_samples must be >= 1, got {draws}, {num_samples}.")
+        raise ValueError(
+            f"calibration.draws and num_samples must be >= 1, got {draws}, {num_samples}."
+        )
     gen = torch.Generator().manual_seed(int(seed))
     if indices.numel() > num_samples:
         indices = indices[torch.randperm(indices.numel(), generator=gen)[:num_samples]]
@@ -268,7 +276,9 @@ def evaluate_calibration(
         sel = (res["t"] >= lo) & ((res["t"] < hi) if hi < 1 else (res["t"] <= hi))
         if sel.sum() == 0:
             continue
-        m = calibration_metrics(res["residual"][sel], res["logvar"][sel], res["mask"][sel], num_bins=1)
+        m = calibration_metrics(
+            res["residual"][sel], res["logvar"][sel], res["mask"][sel], num_bins=1
+        )
         m.pop("reliability")
         by_t.append({"t_low": lo, "t_high": hi, **m})
     metrics.update(

@@ -21,7 +21,9 @@ from sureflow_rl.objectives import URFlowLoss
 CLIP_VIT_B32_PARAMS = 151_277_313
 
 
-def synthetic_batch(cfg: SUREFlowConfig, batch: int, tasks: list[str], g: torch.Generator) -> TensorDict:
+def synthetic_batch(
+    cfg: SUREFlowConfig, batch: int, tasks: list[str], g: torch.Generator
+) -> TensorDict:
     data = {
         ("observation", cam): torch.randint(
             0, 256, (batch, 3, cfg.image_size, cfg.image_size), dtype=torch.uint8, generator=g

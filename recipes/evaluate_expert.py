@@ -2,7 +2,8 @@
 
 Examples:
     python recipes/evaluate_expert.py env.tasks=[reach-v3,assembly-v3] episodes_per_task=10
-    python recipes/evaluate_expert.py env.simulator=robosuite env.tasks=[Lift] episodes_per_task=5 max_steps=200
+    python recipes/evaluate_expert.py env.simulator=robosuite env.tasks=[Lift] \
+        episodes_per_task=5 max_steps=200
 """
 from __future__ import annotations
 

@@ -1,4 +1,7 @@
-"""sureflow_rl: SUREFlow (State-space Uncertainty-aware REsidual Flow matching) as TorchRL building blocks."""
+"""sureflow_rl: SUREFlow as TorchRL building blocks.
+
+SUREFlow: State-space Uncertainty-aware REsidual Flow matching.
+"""
 from __future__ import annotations
 
 __version__ = "0.1.0"

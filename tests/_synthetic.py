@@ -14,10 +14,13 @@ def write_synthetic_dataset(path: Path, steps: int = 15, episodes: int = 3) -> P
     g = torch.Generator().manual_seed(0)
     tasks = ["reach-v3", "push-v3"]
     instructions = {"reach-v3": "reach the goal", "push-v3": "push the puck"}
-    with DemonstrationWriter(path, {"simulator": "metaworld", "tasks": tasks, "instructions": instructions}) as w:
+    meta = {"simulator": "metaworld", "tasks": tasks, "instructions": instructions}
+    with DemonstrationWriter(path, meta) as w:
         for task in tasks:
             for _ in range(episodes):
-                image = lambda: torch.randint(0, 256, (steps, 3, 32, 32), dtype=torch.uint8, generator=g)  # noqa: E731
+                image = lambda: torch.randint(  # noqa: E731
+                    0, 256, (steps, 3, 32, 32), dtype=torch.uint8, generator=g
+                )
                 ep = TensorDict({
                     "observation": {
                         "image": image(),

@@ -101,7 +101,11 @@ def _worker(rank: int, tmp: str, port: int) -> None:
 
     tmp_path = Path(tmp)
     trainer = train.Trainer(_cfg(tmp_path, "ddp", BATCH))
-    assert trainer.distributed and dist_utils.world_size() == WORLD and trainer.is_main == (rank == 0)
+    assert (
+        trainer.distributed
+        and dist_utils.world_size() == WORLD
+        and trainer.is_main == (rank == 0)
+    )
     out = _run(trainer)
     torch.save(out, tmp_path / f"rank{rank}.pt")
     dist_utils.cleanup()
@@ -151,7 +155,9 @@ def test_ddp_step_equals_single_process_step_on_combined_batch(tmp_path, monkeyp
         assert all(p.shape[0] == BATCH for p in parts)
         torch.testing.assert_close(torch.cat(parts), ref["items"][step], rtol=0, atol=0)
     for r in ranks:
-        assert torch.equal(r["loss_rng"], ref["loss_rng"]) and torch.equal(r["rb_rng"], ref["rb_rng"])
+        assert torch.equal(r["loss_rng"], ref["loss_rng"]) and torch.equal(
+            r["rb_rng"], ref["rb_rng"]
+        )
     # the all-reduced gradient is the global-batch gradient (its norm is logged every step)
     for r in ranks:
         torch.testing.assert_close([h["grad_norm"] for h in r["history"]],
@@ -159,13 +165,20 @@ def test_ddp_step_equals_single_process_step_on_combined_batch(tmp_path, monkeyp
     for name in ("actor", "ema"):
         for k, v in ref[name].items():
             for r, out in enumerate(ranks):
-                torch.testing.assert_close(out[name][k], v, rtol=1e-5, atol=1e-6, msg=f"rank {r} {name}.{k}")
+                torch.testing.assert_close(
+                    out[name][k], v, rtol=1e-5, atol=1e-6, msg=f"rank {r} {name}.{k}"
+                )
     # the parameters actually moved (the comparison is not vacuous)
     init = train.Trainer(_cfg(tmp_path, "init", WORLD * BATCH)).actor.state_dict()
-    moved = [k for k, v in ref["actor"].items() if v.is_floating_point() and not torch.equal(v, init[k])]
+    moved = [
+        k
+        for k, v in ref["actor"].items()
+        if v.is_floating_point() and not torch.equal(v, init[k])
+    ]
     assert len(moved) > 10
     # only rank 0 wrote the final checkpoint into the shared out_dir
-    assert sorted(p.name for p in (tmp_path / "ddp" / "checkpoints").glob("ckpt_*.pt")) == ["ckpt_000000002.pt"]
+    ckpts = (tmp_path / "ddp" / "checkpoints").glob("ckpt_*.pt")
+    assert sorted(p.name for p in ckpts) == ["ckpt_000000002.pt"]
 
 
 def test_rank_shard_sampler_and_noise_slices():
@@ -174,8 +187,8 @@ def test_rank_shard_sampler_and_noise_slices():
     # without replacement: one epoch of 12 items over 2 ranks x batch 3 -> disjoint, complete
     seen = []
     for r in range(WORLD):
-        rb = ReplayBuffer(storage=LazyTensorStorage(12), batch_size=3,
-                          sampler=dist_utils.RankShardSampler(SamplerWithoutReplacement(drop_last=True), r, WORLD),
+        sampler = dist_utils.RankShardSampler(SamplerWithoutReplacement(drop_last=True), r, WORLD)
+        rb = ReplayBuffer(storage=LazyTensorStorage(12), batch_size=3, sampler=sampler,
                           generator=torch.Generator().manual_seed(0))
         rb.extend(torch.arange(12))
         seen.append(torch.cat([rb.sample() for _ in range(2)]))
@@ -184,7 +197,8 @@ def test_rank_shard_sampler_and_noise_slices():
     parts = []
     for r in range(WORLD):
         with dist_utils.shard_random(g[r], rank=r, world_size=WORLD):
-            parts.append((torch.rand(3, generator=g[r]), torch.randn(torch.Size([3, 2]), generator=g[r]),
+            parts.append((torch.rand(3, generator=g[r]),
+                          torch.randn(torch.Size([3, 2]), generator=g[r]),
                           torch.randn(3)))  # no generator: untouched
     full = (torch.rand(6, generator=g[-1]), torch.randn(6, 2, generator=g[-1]))
     torch.testing.assert_close(torch.cat([p[0] for p in parts]), full[0])

@@ -28,7 +28,8 @@ def test_check_env_specs_cartpole(cartpole):
     td = cartpole.reset()
     assert td[IMAGE_KEY].shape == (3, SIZE, SIZE) and td[IMAGE_KEY].dtype == torch.uint8
     assert WRIST_IMAGE_KEY not in td.keys(True)
-    assert td["observation", "state"].shape == (5,) and td["observation", "state"].dtype == torch.float32
+    state = td["observation", "state"]
+    assert state.shape == (5,) and state.dtype == torch.float32
     torch.testing.assert_close(td["observation", "state"], td["observation", "env_obs"])
     assert td["language_instruction"] == "swing the pole up and balance it on the cart"
     assert "pixels" not in td.keys() and "position" not in td.keys()
@@ -38,8 +39,8 @@ def test_check_env_specs_cartpole(cartpole):
 
 
 def test_image_upright(cartpole):
-    # Upright cartpole: the checkered floor (high row variance) is in the lower part of the frame, the
-    # plain skybox at the top.
+    # Upright cartpole: the checkered floor (high row variance) is in the lower part of the frame,
+    # the plain skybox at the top.
     img = cartpole.reset()[IMAGE_KEY].float().mean(0)
     q = SIZE // 4
     assert img[-q:].std(1).mean() > 3 * img[:q].std(1).mean()
@@ -56,7 +57,14 @@ def test_seeding_determinism(cartpole):
 
 
 def test_state_only_max_steps_and_success_threshold():
-    env = make_env("dm_control", "reacher-easy", pixels=False, max_episode_steps=4, success_threshold=0.0, seed=0)
+    env = make_env(
+        "dm_control",
+        "reacher-easy",
+        pixels=False,
+        max_episode_steps=4,
+        success_threshold=0.0,
+        seed=0,
+    )
     check_env_specs(env)
     td = env.rollout(10)
     assert td.shape == (4,) and td["next", "truncated"][-1].item()

@@ -40,13 +40,15 @@ def test_check_env_specs_pixels(pixel_env):
     td = pixel_env.reset()
     for key in (IMAGE_KEY, WRIST_IMAGE_KEY):
         assert td[key].shape == (3, SIZE, SIZE) and td[key].dtype == torch.uint8
-    assert td["observation", "state"].shape == (4,) and td["observation", "state"].dtype == torch.float32
-    assert td["observation", "env_obs"].shape == (39,) and td["observation", "env_obs"].dtype == torch.float32
+    state, env_obs = td["observation", "state"], td["observation", "env_obs"]
+    assert state.shape == (4,) and state.dtype == torch.float32
+    assert env_obs.shape == (39,) and env_obs.dtype == torch.float32
     assert td["observation", "object_state"].shape == (17,)
     torch.testing.assert_close(td["observation", "state"], td["observation", "env_obs"][:4])
     assert td["language_instruction"] == "push the puck to the goal"
     rollout = pixel_env.rollout(3)
-    assert rollout["next", "success"].dtype == torch.bool and rollout["next", "success"].shape == (3, 1)
+    success = rollout["next", "success"]
+    assert success.dtype == torch.bool and success.shape == (3, 1)
     assert rollout["action"].dtype == torch.float32
     assert (rollout["action"].abs() <= 1).all()
 
@@ -61,7 +63,8 @@ def test_check_env_specs_state_only():
 
 @pytest.mark.parametrize("task", ["push-v3", "drawer-open-v3", "shelf-place-v3"])
 def test_agent_view_upright(task):
-    # Upright "corner" view: the brown wooden table top fills the lower half, the grey wall the upper.
+    # Upright "corner" view: the brown wooden table top fills the lower half, the grey wall the
+    # upper.
     env = make_env("metaworld", task, pixels=True, image_size=64, wrist_camera=None, seed=0)
     img = env.reset()[IMAGE_KEY].int()
     r, g, b = img
@@ -72,8 +75,9 @@ def test_agent_view_upright(task):
 
 
 def test_agent_view_not_mirrored():
-    # The corner camera is rolled 180 degrees: the fix is a rotation, not a vertical flip (which would
-    # mirror left/right). Check the red robot's pixels lie on the side where the robot base projects.
+    # The corner camera is rolled 180 degrees: the fix is a rotation, not a vertical flip (which
+    # would mirror left/right). Check the red robot's pixels lie on the side where the robot base
+    # projects.
     env = make_env("metaworld", "reach-v3", pixels=True, image_size=64, wrist_camera=None, seed=0)
     img = env.reset()[IMAGE_KEY].int()
     base = env.base_env._env
@@ -83,7 +87,10 @@ def test_agent_view_not_mirrored():
     cam = model.camera("corner").id
     rot = data.cam_xmat[cam].reshape(3, 3)
     right_upright = -rot[:, 0]  # rolled camera: the upright image's right is the camera's -x
-    p_base = data.body("right_arm_base_link").xpos if _has_body(model, "right_arm_base_link") else np.zeros(3)
+    if _has_body(model, "right_arm_base_link"):
+        p_base = data.body("right_arm_base_link").xpos
+    else:
+        p_base = np.zeros(3)
     side = np.sign(np.dot(p_base - data.cam_xpos[cam], right_upright))
     r, g, b = img
     red = (r > 100) & (g < 60) & (b < 60)
@@ -132,7 +139,9 @@ def test_max_episode_steps():
 
 def test_parallel_env_two_tasks():
     tasks = ["reach-v3", "push-v3"]
-    penv = ParallelEnv(2, [partial(make_env, "metaworld", t, pixels=True, image_size=32) for t in tasks])
+    penv = ParallelEnv(
+        2, [partial(make_env, "metaworld", t, pixels=True, image_size=32) for t in tasks]
+    )
     try:
         penv.set_seed(0)
         td = penv.rollout(3)
@@ -153,7 +162,12 @@ def test_bad_task_name():
 
 
 def test_task_lists():
-    assert {k: len(v) for k, v in METAWORLD_GROUPS.items()} == {"easy": 28, "medium": 11, "hard": 6, "very_hard": 5}
+    assert {k: len(v) for k, v in METAWORLD_GROUPS.items()} == {
+        "easy": 28,
+        "medium": 11,
+        "hard": 6,
+        "very_hard": 5,
+    }
     all_tasks = list_tasks("metaworld")
     assert len(all_tasks) == 50
     assert sorted(sum(METAWORLD_GROUPS.values(), [])) == sorted(all_tasks)
@@ -161,7 +175,9 @@ def test_task_lists():
     import metaworld
 
     assert set(all_tasks) == set(metaworld.env_dict.ALL_V3_ENVIRONMENTS)
-    assert all(isinstance(METAWORLD_INSTRUCTIONS[t], str) and METAWORLD_INSTRUCTIONS[t] for t in all_tasks)
+    assert all(
+        isinstance(METAWORLD_INSTRUCTIONS[t], str) and METAWORLD_INSTRUCTIONS[t] for t in all_tasks
+    )
     with pytest.raises(ValueError, match="group"):
         list_tasks("metaworld", "impossible")
     # short names are accepted

@@ -18,7 +18,9 @@ SIZE = 64
 
 @pytest.fixture(scope="module")
 def lift_env():
-    env = make_env("robosuite", "Lift", pixels=True, image_size=SIZE, object_state=True, horizon=8, seed=0)
+    env = make_env(
+        "robosuite", "Lift", pixels=True, image_size=SIZE, object_state=True, horizon=8, seed=0
+    )
     yield env
     env.close()
 
@@ -28,10 +30,14 @@ def test_check_env_specs_lift(lift_env):
     td = lift_env.reset()
     for key in (IMAGE_KEY, WRIST_IMAGE_KEY):
         assert td[key].shape == (3, SIZE, SIZE) and td[key].dtype == torch.uint8
-    assert td["observation", "state"].shape == (9,) and td["observation", "state"].dtype == torch.float32
+    state = td["observation", "state"]
+    assert state.shape == (9,) and state.dtype == torch.float32
     assert td["observation", "object_state"].shape == (10,)
-    # env_obs = state | object-state | joints: cube position at [9:12] (what RobosuiteLiftExpert reads)
-    torch.testing.assert_close(td["observation", "env_obs"][9:12], td["observation", "object_state"][:3])
+    # env_obs = state | object-state | joints: cube position at [9:12] (what RobosuiteLiftExpert
+    # reads)
+    torch.testing.assert_close(
+        td["observation", "env_obs"][9:12], td["observation", "object_state"][:3]
+    )
     assert td["language_instruction"] == "lift the red cube"
     assert lift_env.action_spec.shape == (7,)
 
@@ -44,7 +50,8 @@ def test_horizon_and_success(lift_env):
 
 
 def test_agentview_upright(lift_env):
-    # Upright agentview: the white table top fills the lower half, the darker wall/robot base the upper.
+    # Upright agentview: the white table top fills the lower half, the darker wall/robot base the
+    # upper.
     img = lift_env.reset()[IMAGE_KEY].float().mean(0)
     top, bottom = img[: SIZE // 2].mean().item(), img[SIZE // 2 :].mean().item()
     assert bottom > top + 20, (top, bottom)

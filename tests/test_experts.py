@@ -57,7 +57,9 @@ def test_metaworld_multitask_expert():
     multi = make_expert("metaworld", tasks)
     out = multi(TensorDict({("observation", "env_obs"): obs}, batch_size=[2]))["action"]
     for i, t in enumerate(tasks):
-        single = make_expert("metaworld", t)(TensorDict({("observation", "env_obs"): obs[i]}, batch_size=[]))
+        single = make_expert("metaworld", t)(
+            TensorDict({("observation", "env_obs"): obs[i]}, batch_size=[])
+        )
         torch.testing.assert_close(out[i], single["action"])
     with pytest.raises(ValueError, match="leading batch"):
         multi(TensorDict({("observation", "env_obs"): obs[:1]}, batch_size=[1]))
@@ -69,7 +71,12 @@ def test_robosuite_expert_success(task, episodes):
     from sureflow_rl.envs import make_env
 
     env = make_env("robosuite", task, pixels=False, terminate_on_success=True, seed=0)
-    rate = _success_rate(env, make_expert("robosuite", task), episodes=episodes, max_steps=env.transform[0].max_steps)
+    rate = _success_rate(
+        env,
+        make_expert("robosuite", task),
+        episodes=episodes,
+        max_steps=env.transform[0].max_steps,
+    )
     assert rate >= 0.9, f"{task}: {rate:.0%}"
     env.close()
 

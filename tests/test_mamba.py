@@ -131,7 +131,10 @@ def test_scan_bad_shapes_raise():
 # --- Mamba mixer -------------------------------------------------------------------------------
 
 def _mamba_ssm_mixer_keys(d_model, d_state=16, d_conv=4, expand=2, dt_rank="auto"):
-    """Key -> shape of ``mamba_ssm.modules.mamba_simple.Mamba(...).state_dict()`` (from its source)."""
+    """Key -> shape of ``mamba_ssm.modules.mamba_simple.Mamba(...).state_dict()``.
+
+    Taken from the mamba_ssm source.
+    """
     d_inner = expand * d_model
     r = math.ceil(d_model / 16) if dt_rank == "auto" else dt_rank
     return {

@@ -143,7 +143,9 @@ def test_network_token_order_uses_time_first():
 def test_network_bad_inputs():
     cfg, net = _tiny_network()
     with pytest.raises(KeyError, match="wrist_image"):
-        net.encode_observation({"image": torch.zeros(1, 3, 32, 32)}, torch.zeros(1, 9), torch.zeros(1, 16))
+        net.encode_observation(
+            {"image": torch.zeros(1, 3, 32, 32)}, torch.zeros(1, 9), torch.zeros(1, 16)
+        )
     ctx = torch.zeros(1, cfg.num_context_tokens, cfg.d_model)
     with pytest.raises(ValueError, match="x_t must be"):
         net(torch.zeros(1, 9, 7), torch.zeros(1), ctx)

@@ -33,7 +33,9 @@ def dataset(tmp_path_factory):
     path = tmp_path_factory.mktemp("rb") / "ds"
     eps = [("a" if i % 2 == 0 else "b", _episode(T, i)) for i, T in enumerate(LENGTHS)]
     return write_demonstrations(
-        path, eps, {"simulator": "toy", "tasks": ["a", "b"], "instructions": {"a": "do a", "b": "do b"}}
+        path,
+        eps,
+        {"simulator": "toy", "tasks": ["a", "b"], "instructions": {"a": "do a", "b": "do b"}},
     )
 
 

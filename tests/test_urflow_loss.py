@@ -157,6 +157,8 @@ def test_loss_decreases_and_overfits_single_chunk():
     assert sum(losses[-20:]) / 20 < 0.2 * sum(losses[:20]) / 20
     actor.eval()
     with set_interaction_type(InteractionType.RANDOM):
-        out = actor(data[:4].exclude(("vla_action", "chunk")), generator=torch.Generator().manual_seed(0))
+        out = actor(
+            data[:4].exclude(("vla_action", "chunk")), generator=torch.Generator().manual_seed(0)
+        )
     err = (out["vla_action", "chunk"] - target).abs().mean()
     assert err < 0.1, err

@@ -1,14 +1,16 @@
 """Scripted experts as TorchRL policies (demonstration collection, sanity checks of the envs).
 
-Every expert is a :class:`~tensordict.nn.TensorDictModuleBase` that reads the raw simulator observation
-``("observation", "env_obs")`` written by :func:`sureflow_rl.envs.make_env` and writes ``"action"``
-in ``[-1, 1]``; it accepts tensordicts of any batch shape (``[]``, ``[B]``, ``[B, T]``).
+Every expert is a :class:`~tensordict.nn.TensorDictModuleBase` that reads the raw simulator
+observation ``("observation", "env_obs")`` written by :func:`sureflow_rl.envs.make_env` and writes
+``"action"`` in ``[-1, 1]``; it accepts tensordicts of any batch shape (``[]``, ``[B]``,
+``[B, T]``).
 
 - :class:`MetaWorldExpert`: wraps Meta-World's own hand-written policies (``metaworld.policies``),
   which are stateless functions of the 39-d observation.
 - :class:`RobosuiteLiftExpert` / :class:`RobosuiteStackExpert`: scripted OSC_POSE pick (and place)
-  state machines; their phase is per batch element and resets where ``"is_init"`` is True (written by
-  :class:`~torchrl.envs.InitTracker`) — call :meth:`reset` when using them without it.
+  state machines; their phase is per batch element and resets where ``"is_init"`` is True
+  (written by :class:`~torchrl.envs.InitTracker`) — call :meth:`reset` when using them without
+  it.
 """
 from __future__ import annotations
 
@@ -44,8 +46,9 @@ class MetaWorldExpert(TensorDictModuleBase):
     """Meta-World's scripted policy for ``task`` as a TorchRL policy.
 
     Args:
-        task: Meta-World task name (``"push-v3"``; ``"push"`` accepted), or a list of task names, one
-            per element of the leading batch dimension (e.g. a ``ParallelEnv`` over different tasks).
+        task: Meta-World task name (``"push-v3"``; ``"push"`` accepted), or a list of task names,
+            one per element of the leading batch dimension (e.g. a ``ParallelEnv`` over different
+            tasks).
         in_key: raw 39-d observation key (default ``("observation", "env_obs")``).
         out_key: action key (default ``"action"``).
 
@@ -87,28 +90,37 @@ class MetaWorldExpert(TensorDictModuleBase):
         else:
             if obs.ndim < 2 or obs.shape[0] != len(self._policies):
                 raise ValueError(
-                    f"MetaWorldExpert got {len(self._policies)} tasks but {self.in_keys[0]!r} has shape "
-                    f"{tuple(obs.shape)}: the leading batch dimension must be {len(self._policies)}."
+                    f"MetaWorldExpert got {len(self._policies)} tasks but {self.in_keys[0]!r} "
+                    f"has shape {tuple(obs.shape)}: the leading batch dimension must be "
+                    f"{len(self._policies)}."
                 )
             per_env = flat.shape[0] // len(self._policies)
             policies = [p for p in self._policies for _ in range(per_env)]
         with warnings.catch_warnings():
-            # metaworld.policies.move() warns when its gain saturates the action; we clip on purpose.
-            warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high", category=UserWarning)
-            actions = np.stack([np.clip(p.get_action(o), -1.0, 1.0) for p, o in zip(policies, flat)])
+            # metaworld.policies.move() warns when its gain saturates the action; we clip on
+            # purpose.
+            warnings.filterwarnings(
+                "ignore", message="Constant\\(s\\) may be too high", category=UserWarning
+            )
+            actions = np.stack(
+                [np.clip(p.get_action(o), -1.0, 1.0) for p, o in zip(policies, flat)]
+            )
         action = torch.as_tensor(actions, dtype=torch.float32, device=obs.device)
         tensordict.set(self.out_keys[0], action.reshape(*obs.shape[:-1], action.shape[-1]))
         return tensordict
 
 
 class _RobosuitePickExpert(TensorDictModuleBase):
-    """Shared OSC_POSE pick state machine (position deltas only, orientation kept, gripper -1 open / +1 close).
+    """Shared OSC_POSE pick state machine.
+
+    Position deltas only, orientation kept, gripper -1 open / +1 close.
 
     ``env_obs`` layout (see :data:`sureflow_rl.envs.robosuite.ROBOSUITE_STATE_KEYS`): eef pos [0:3],
     eef quat [3:7], gripper qpos [7:9], then the task's ``object-state`` entries.
     """
 
-    #: phases: 0 above object, 1 descend, 2 close, 3 lift, 4 move above target, 5 lower, 6 release, 7 retreat
+    #: phases: 0 above object, 1 descend, 2 close, 3 lift, 4 move above target, 5 lower,
+    #: 6 release, 7 retreat
     hover = 0.10
     grasp_depth = 0.0
     close_steps = 12
@@ -215,10 +227,10 @@ class RobosuiteLiftExpert(_RobosuitePickExpert):
     Reads ``("observation", "env_obs")`` (cube position at ``[9:12]``) and ``"is_init"``.
 
     Examples:
-        >>> from sureflow_rl.envs import make_env  # doctest: +SKIP
-        >>> env = make_env("robosuite", "Lift", pixels=False, seed=0)  # doctest: +SKIP
-        >>> td = env.rollout(120, RobosuiteLiftExpert())  # doctest: +SKIP
-        >>> bool(td["next", "success"].any())  # doctest: +SKIP
+        >>> from sureflow_rl.envs import make_env
+        >>> env = make_env("robosuite", "Lift", pixels=False, seed=0)
+        >>> td = env.rollout(60, RobosuiteLiftExpert())
+        >>> bool(td["next", "success"].any())
         True
     """
 
@@ -262,7 +274,8 @@ def make_expert(simulator: str, task: str, **kwargs) -> TensorDictModuleBase:
         name = check_task_name("robosuite expert", task, list(_ROBOSUITE_EXPERTS))
         return _ROBOSUITE_EXPERTS[name](**kwargs)
     raise ValueError(
-        f"No scripted expert for simulator {simulator!r}; experts exist for 'metaworld' and 'robosuite'."
+        f"No scripted expert for simulator {simulator!r}; experts exist for 'metaworld' and "
+        "'robosuite'."
     )
 
 

@@ -27,6 +27,10 @@ Image orientation: LIBERO renders, and stores, its camera images upside down. Wi
 ``flip_images=True`` (the default) images are rotated by 180 degrees (``img[::-1, ::-1]``), which
 is what LIBERO's own loaders and TorchRL's ``LiberoEnv(flip_image=True)`` do, so imported
 demonstrations match what :func:`sureflow_rl.envs.libero.make_libero_env` observes.
+
+The examples read ``libero_dir``, a directory standing in for a downloaded LIBERO suite: it holds
+``open_the_drawer_demo.hdf5``, 2 demos of 5 steps in the schema above with 8x8 images (written by
+``sureflow_rl/conftest.py`` when the examples run under pytest).
 """
 
 from __future__ import annotations
@@ -142,7 +146,7 @@ def list_hdf5_files(paths_or_dir: str | os.PathLike | Iterable[str | os.PathLike
 
     Examples:
         >>> import tempfile
-        >>> list_hdf5_files(tempfile.mkdtemp())  # doctest: +SKIP
+        >>> list_hdf5_files(tempfile.mkdtemp())  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         FileNotFoundError: no *.hdf5 / *.h5 file under ...
     """
@@ -327,9 +331,9 @@ def validate_hdf5(
         ValueError: ragged lengths, a wrong image shape or dtype, an invalid ``problem_info``.
 
     Examples:
-        >>> demos = validate_hdf5("libero_spatial/task_demo.hdf5")  # doctest: +SKIP
-        >>> demos[0].instruction, demos[0].length  # doctest: +SKIP
-        ('pick up the black bowl ...', 105)
+        >>> demos = validate_hdf5(f"{libero_dir}/open_the_drawer_demo.hdf5")  # 2 demos, 5 steps
+        >>> demos[0].task, demos[0].instruction, demos[0].length
+        ('open_the_drawer', 'open the drawer', 5)
     """
     h5py = _require_h5py()
     path = Path(path)
@@ -425,8 +429,12 @@ def read_hdf5_demos(
         action_key, image_keys, instruction: see :func:`validate_hdf5`.
 
     Examples:
-        >>> for task, instruction, episode in read_hdf5_demos("task_demo.hdf5"):  # doctest: +SKIP
+        >>> for task, instruction, episode in read_hdf5_demos(
+        ...     f"{libero_dir}/open_the_drawer_demo.hdf5", image_size=16
+        ... ):
         ...     print(task, episode["observation", "image"].shape)
+        open_the_drawer torch.Size([5, 3, 16, 16])
+        open_the_drawer torch.Size([5, 3, 16, 16])
     """
     h5py = _require_h5py()
     size = _image_size(image_size)
@@ -483,10 +491,11 @@ def import_hdf5(
         the written :class:`sureflow_rl.data.storage.DemonstrationDataset`.
 
     Examples:
+        >>> import tempfile
         >>> from sureflow_rl.data.hdf5 import import_hdf5
-        >>> ds = import_hdf5("datasets/libero_spatial", "demos/libero_spatial")  # doctest: +SKIP
-        >>> ds.tasks[0], ds.data["observation", "image"].shape  # doctest: +SKIP
-        ('pick_up_the_black_bowl_...', torch.Size([N, 3, 128, 128]))
+        >>> ds = import_hdf5(libero_dir, tempfile.mkdtemp() + "/libero_spatial")
+        >>> ds.tasks, ds.num_episodes, ds.data["observation", "image"].shape
+        (['open_the_drawer'], 2, torch.Size([10, 3, 8, 8]))
     """
     from sureflow_rl.data.storage import DemonstrationWriter
 

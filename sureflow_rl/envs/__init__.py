@@ -52,8 +52,8 @@ def make_env(simulator: str, task: str, **options) -> EnvBase:
     Args:
         simulator: ``"metaworld"``, ``"robosuite"``, ``"dm_control"`` or ``"libero"``.
         task: the task name (``"push-v3"``, ``"Lift"``, ``"cartpole-swingup"``, ...).
-        **options: simulator options (``pixels``, ``image_size``, ``max_episode_steps``, ``seed``, ...):
-            see :func:`~sureflow_rl.envs.metaworld.make_metaworld_env`,
+        **options: simulator options (``pixels``, ``image_size``, ``max_episode_steps``,
+            ``seed``, ...): see :func:`~sureflow_rl.envs.metaworld.make_metaworld_env`,
             :func:`~sureflow_rl.envs.robosuite.make_robosuite_env`,
             :func:`~sureflow_rl.envs.dm_control.make_dm_control_env`.
 
@@ -99,7 +99,9 @@ def list_tasks(simulator: str, group: str | None = None) -> list[str]:
 
         return list_libero_tasks() if group is None else list_libero_tasks(group)
     if group is not None:
-        raise ValueError(f"Task groups exist for Meta-World and LIBERO only, got group={group!r} for {sim}.")
+        raise ValueError(
+            f"Task groups exist for Meta-World and LIBERO only, got group={group!r} for {sim}."
+        )
     if sim == "robosuite":
         from sureflow_rl.envs.robosuite import list_robosuite_tasks
 

@@ -1,6 +1,7 @@
-"""Shared helpers of the simulator envs: key schema, fast MuJoCo rendering, image orientation, task lookup.
+"""Shared helpers of the simulator envs.
 
-Everything simulator-specific lives in :mod:`sureflow_rl.envs.metaworld`, :mod:`sureflow_rl.envs.robosuite`
+Key schema, fast MuJoCo rendering, image orientation and task lookup. Everything
+simulator-specific lives in :mod:`sureflow_rl.envs.metaworld`, :mod:`sureflow_rl.envs.robosuite`
 and :mod:`sureflow_rl.envs.dm_control`; this module only holds what they share.
 """
 from __future__ import annotations
@@ -13,7 +14,8 @@ import weakref
 from collections.abc import Sequence
 from typing import Literal
 
-# MuJoCo reads MUJOCO_GL when it is first imported: set a headless default before anything imports it.
+# MuJoCo reads MUJOCO_GL when it is first imported: set a headless default before anything
+# imports it.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
@@ -36,9 +38,9 @@ ACTION_KEY = "action"
 
 #: How a raw rendered frame must be re-oriented to be upright.
 #: ``"none"``: already upright; ``"flipud"``: bottom-up row order (OpenGL buffers, robosuite's own
-#: camera observations); ``"rot180"``: the camera itself is rolled by 180 degrees (Meta-World ``corner*``:
-#: their "up" axis points to the floor), so both axes must be flipped — a vertical flip alone would
-#: mirror the scene left/right.
+#: camera observations); ``"rot180"``: the camera itself is rolled by 180 degrees (Meta-World
+#: ``corner*``: their "up" axis points to the floor), so both axes must be flipped — a vertical
+#: flip alone would mirror the scene left/right.
 Orientation = Literal["none", "flipud", "rot180"]
 
 
@@ -67,8 +69,9 @@ def upright_image(image: np.ndarray, orientation: Orientation) -> np.ndarray:
 def camera_orientation(model, data, camera: str) -> Orientation:
     """Tells from a camera's pose whether its frames come out upside down.
 
-    A MuJoCo camera's image "up" direction is the second column of ``data.cam_xmat``; when it points
-    downwards (negative world z) the camera is rolled over and its frames need a 180 degree rotation.
+    A MuJoCo camera's image "up" direction is the second column of ``data.cam_xmat``; when it
+    points downwards (negative world z) the camera is rolled over and its frames need a 180 degree
+    rotation.
 
     Args:
         model: the ``mujoco.MjModel``.
@@ -117,9 +120,10 @@ def disable_shadows_and_reflections(model) -> None:
 def _make_mujoco_renderer(model, height: int, width: int):
     """``mujoco.Renderer`` on the GL backend named by ``MUJOCO_GL`` (default ``egl``).
 
-    MuJoCo picks its GL backend once, when it is first imported; when that happened before this module
-    set ``MUJOCO_GL=egl`` (torchrl imports mujoco), it falls back to GLFW, which needs an X display.
-    We then build the renderer on an EGL context instead (MuJoCo offers no argument for that).
+    MuJoCo picks its GL backend once, when it is first imported; when that happened before this
+    module set ``MUJOCO_GL=egl`` (torchrl imports mujoco), it falls back to GLFW, which needs an X
+    display. We then build the renderer on an EGL context instead (MuJoCo offers no argument for
+    that).
     """
     import mujoco
     from mujoco import gl_context
@@ -141,10 +145,11 @@ def _make_mujoco_renderer(model, height: int, width: int):
 
 
 class MujocoCameraRenderer:
-    """Renders a few named MuJoCo cameras with the fast settings, as upright uint8 ``[3, H, W]`` tensors.
+    """Renders a few named MuJoCo cameras with the fast settings.
 
-    We wrap :class:`mujoco.Renderer` by hand because neither Meta-World nor robosuite let us render two
-    cameras at a chosen resolution with shadows, reflections and MSAA off.
+    Frames come out as upright uint8 ``[3, H, W]`` tensors. We wrap :class:`mujoco.Renderer` by
+    hand because neither Meta-World nor robosuite let us render two cameras at a chosen resolution
+    with shadows, reflections and MSAA off.
 
     Args:
         model: the ``mujoco.MjModel``.
@@ -152,10 +157,10 @@ class MujocoCameraRenderer:
         cameras: camera names to render.
         height: image height.
         width: image width (defaults to ``height``).
-        orientations: per-camera orientation fix (see :func:`upright_image`); by default it is read from
-            the camera pose with :func:`camera_orientation`.
-        hidden_geom_groups: geom groups not to draw (robosuite: ``(0,)``, its collision meshes, hidden
-            by robosuite's own renderer too; also ~1.5x faster).
+        orientations: per-camera orientation fix (see :func:`upright_image`); by default it is
+            read from the camera pose with :func:`camera_orientation`.
+        hidden_geom_groups: geom groups not to draw (robosuite: ``(0,)``, its collision meshes,
+            hidden by robosuite's own renderer too; also ~1.5x faster).
 
     Examples:
         >>> import mujoco
@@ -198,7 +203,8 @@ class MujocoCameraRenderer:
             if not 0 <= int(group) < len(self._option.geomgroup):
                 raise ValueError(f"hidden_geom_groups entries must be in [0, 6), got {group}.")
             self._option.geomgroup[int(group)] = 0
-        # Free the GL context before interpreter teardown (EGL errors out when it is freed afterwards).
+        # Free the GL context before interpreter teardown (EGL errors out when it is freed
+        # afterwards).
         atexit.register(_close_weak, weakref.ref(self))
         mujoco.mj_forward(model, data)
         orientations = dict(orientations or {})
@@ -246,18 +252,19 @@ def check_task_name(simulator: str, task: str, valid: Sequence[str]) -> str:
 
 
 class LanguageInstruction(Transform):
-    """Writes a constant natural-language instruction (``NonTensorData`` str) at reset and at every step.
+    """Writes a constant natural-language instruction at reset and at every step.
 
-    TorchRL has no transform that adds a constant non-tensor entry, hence this small one.
+    The instruction is a ``NonTensorData`` str. TorchRL has no transform that adds a constant
+    non-tensor entry, hence this small one.
 
     Args:
         instruction: the instruction string.
         out_key: where to write it (default ``"language_instruction"``).
 
     Examples:
-        >>> from torchrl.envs import GymEnv, TransformedEnv  # doctest: +SKIP
-        >>> env = TransformedEnv(GymEnv("Pendulum-v1"), LanguageInstruction("swing up"))  # doctest: +SKIP
-        >>> env.reset()["language_instruction"]  # doctest: +SKIP
+        >>> from torchrl.envs import GymEnv, TransformedEnv
+        >>> env = TransformedEnv(GymEnv("Pendulum-v1"), LanguageInstruction("swing up"))
+        >>> env.reset()["language_instruction"]
         'swing up'
     """
 
@@ -270,11 +277,15 @@ class LanguageInstruction(Transform):
     def _write(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict.set(
             self.out_keys[0],
-            NonTensorData(self.instruction, batch_size=tensordict.batch_size, device=tensordict.device),
+            NonTensorData(
+                self.instruction, batch_size=tensordict.batch_size, device=tensordict.device
+            ),
         )
         return tensordict
 
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+    def _reset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
         return self._write(tensordict_reset)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:

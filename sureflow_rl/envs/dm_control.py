@@ -1,16 +1,17 @@
 """dm_control suite tasks through TorchRL's ``DMControlWrapper`` with the SUREFlow key schema.
 
-Pipeline (TorchRL transforms): ``DoubleToFloat`` → ``CatTensors`` (the observation dict, flattened, into
-``("observation", "env_obs")`` and ``("observation", "state")``) → ``PermuteTransform`` +
-``RenameTransform`` (``"pixels"`` [H, W, 3] → ``("observation", "image")`` uint8 [3, H, W]) →
-``StepCounter`` / ``InitTracker`` → :class:`~sureflow_rl.envs._common.LanguageInstruction` →
-:class:`RewardThresholdSuccess`.
+Pipeline (TorchRL transforms): ``DoubleToFloat`` → ``CatTensors`` (the observation dict,
+flattened, into ``("observation", "env_obs")`` and ``("observation", "state")``) →
+``PermuteTransform`` + ``RenameTransform`` (``"pixels"`` [H, W, 3] → ``("observation", "image")``
+uint8 [3, H, W]) → ``StepCounter`` / ``InitTracker`` →
+:class:`~sureflow_rl.envs._common.LanguageInstruction` → :class:`RewardThresholdSuccess`.
 
-dm_control has no wrist camera (the SUREFlow wrist branch must be disabled), and suite tasks define no
-success: ``"success"`` is False unless ``success_threshold`` is given (success = ``reward >=
+dm_control has no wrist camera (the SUREFlow wrist branch must be disabled), and suite tasks define
+no success: ``"success"`` is False unless ``success_threshold`` is given (success = ``reward >=
 success_threshold``, e.g. 1.0 for the sparse ``reacher``/``ball_in_cup`` rewards). The
-``dm_control.manipulation`` (composer, Jaco arm) tasks load offline, but TorchRL's ``DMControlWrapper``
-only accepts ``dm_control.rl.control.Environment``; they are not exposed here.
+``dm_control.manipulation`` (composer, Jaco arm) tasks load offline, but TorchRL's
+``DMControlWrapper`` only accepts ``dm_control.rl.control.Environment``; they are not exposed
+here.
 """
 from __future__ import annotations
 
@@ -47,7 +48,8 @@ logger = logging.getLogger(__name__)
 
 _has_dm_control = importlib.util.find_spec("dm_control") is not None
 
-#: Instructions for the dm_control suite domains (the suite has no language; these describe the goal).
+#: Instructions for the dm_control suite domains (the suite has no language; these describe the
+#: goal).
 DM_CONTROL_INSTRUCTIONS: dict[str, str] = {
     "acrobot": "swing the acrobot up and balance it",
     "ball_in_cup": "swing the ball into the cup",
@@ -94,11 +96,16 @@ _TASK_INSTRUCTIONS = {
 
 def _require_dm_control() -> None:
     if not _has_dm_control:
-        raise ImportError("dm_control is not installed: `pip install sureflow_rl[sim]` (dm-control>=1.0.20).")
+        raise ImportError(
+            "dm_control is not installed: `pip install sureflow_rl[sim]` (dm-control>=1.0.20)."
+        )
 
 
 def list_dm_control_tasks() -> list[str]:
-    """``"domain-task"`` names of every dm_control suite task (``cartpole-swingup``, ``reacher-easy``, ...)."""
+    """``"domain-task"`` names of every dm_control suite task.
+
+    For example ``cartpole-swingup``, ``reacher-easy``, ...
+    """
     _require_dm_control()
     from dm_control import suite
 
@@ -120,7 +127,9 @@ def _split_task(task: str) -> tuple[str, str]:
 
 
 class RewardThresholdSuccess(Transform):
-    """Writes ``"success"`` (bool [1]): ``reward >= threshold``, or always False when ``threshold`` is None.
+    """Writes ``"success"`` (bool [1]): ``reward >= threshold``.
+
+    ``"success"`` is always False when ``threshold`` is None.
 
     dm_control suite tasks define no success signal; TorchRL's ``SuccessReward`` goes the other way
     (success → reward), hence this transform.
@@ -131,14 +140,22 @@ class RewardThresholdSuccess(Transform):
         out_key: success key.
     """
 
-    def __init__(self, threshold: float | None = None, in_key="reward", out_key=SUCCESS_KEY) -> None:
+    def __init__(
+        self, threshold: float | None = None, in_key="reward", out_key=SUCCESS_KEY
+    ) -> None:
         super().__init__(in_keys=[in_key], out_keys=[out_key])
         self.threshold = None if threshold is None else float(threshold)
 
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+    def _reset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
         tensordict_reset.set(
             self.out_keys[0],
-            torch.zeros((*tensordict_reset.batch_size, 1), dtype=torch.bool, device=tensordict_reset.device),
+            torch.zeros(
+                (*tensordict_reset.batch_size, 1),
+                dtype=torch.bool,
+                device=tensordict_reset.device,
+            ),
         )
         return tensordict_reset
 
@@ -178,11 +195,13 @@ def make_dm_control_env(
     """A dm_control suite task with the SUREFlow keys.
 
     Args:
-        task: ``"domain-task"`` (``"cartpole-swingup"``, ``"reacher-easy"``, see :func:`list_dm_control_tasks`).
+        task: ``"domain-task"`` (``"cartpole-swingup"``, ``"reacher-easy"``, see
+            :func:`list_dm_control_tasks`).
         pixels: render ``("observation", "image")`` (uint8 [3, H, W]); no wrist camera exists.
         image_size: square image size (default 128).
         camera: dm_control camera id or name (default 0).
-        max_episode_steps: episode length (default: the suite's own time limit, 1000 steps for most).
+        max_episode_steps: episode length (default: the suite's own time limit, 1000 steps for
+            most).
         frame_skip: action repeat (TorchRL ``frame_skip``).
         success_threshold: success = ``reward >= success_threshold``; ``None``: never successful.
         instruction: override the domain's instruction.
@@ -207,16 +226,20 @@ def make_dm_control_env(
     dm_env = suite.load(domain, task_name, task_kwargs=task_kwargs)
     obs_keys = list(dm_env.observation_spec().keys())
     if pixels:
-        # The render context is created at the first render (pixels.Wrapper renders once to build its
-        # spec): set the fast settings on the model before that. dm_control owns its MjvScene, so
-        # shadows and reflections are switched off in the model itself.
+        # The render context is created at the first render (pixels.Wrapper renders once to build
+        # its spec): set the fast settings on the model before that. dm_control owns its MjvScene,
+        # so shadows and reflections are switched off in the model itself.
         model = dm_env.physics.model
         apply_fast_render_settings(model, image_size, image_size)
         disable_shadows_and_reflections(model)
         dm_env = dm_pixels.Wrapper(
             dm_env,
             pixels_only=False,
-            render_kwargs={"height": int(image_size), "width": int(image_size), "camera_id": camera},
+            render_kwargs={
+                "height": int(image_size),
+                "width": int(image_size),
+                "camera_id": camera,
+            },
         )
     base = DMControlWrapper(dm_env, frame_skip=frame_skip, device=device)
     transforms = [
@@ -231,18 +254,31 @@ def make_dm_control_env(
         ]
     if max_episode_steps is not None:
         if int(max_episode_steps) < 1:
-            raise ValueError(f"max_episode_steps must be a positive int, got {max_episode_steps!r}.")
+            raise ValueError(
+                f"max_episode_steps must be a positive int, got {max_episode_steps!r}."
+            )
         transforms.append(StepCounter(max_steps=int(max_episode_steps)))
     else:
         transforms.append(StepCounter())
     if instruction is None:
-        instruction = _TASK_INSTRUCTIONS.get((domain, task_name), DM_CONTROL_INSTRUCTIONS.get(domain))
+        instruction = _TASK_INSTRUCTIONS.get(
+            (domain, task_name), DM_CONTROL_INSTRUCTIONS.get(domain)
+        )
         instruction = instruction or f"solve {domain} {task_name}"
-    transforms += [InitTracker(), LanguageInstruction(instruction), RewardThresholdSuccess(success_threshold)]
+    transforms += [
+        InitTracker(),
+        LanguageInstruction(instruction),
+        RewardThresholdSuccess(success_threshold),
+    ]
     env = TransformedEnv(base, Compose(*transforms))
     if seed is not None:
         env.set_seed(seed)
     return env
 
 
-__all__ = ["DM_CONTROL_INSTRUCTIONS", "RewardThresholdSuccess", "list_dm_control_tasks", "make_dm_control_env"]
+__all__ = [
+    "DM_CONTROL_INSTRUCTIONS",
+    "RewardThresholdSuccess",
+    "list_dm_control_tasks",
+    "make_dm_control_env",
+]

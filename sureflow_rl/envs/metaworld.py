@@ -1,13 +1,14 @@
 """Meta-World (v3, Sawyer) as a TorchRL env with the SUREFlow key schema.
 
-The base :class:`MetaWorldEnv` is a custom :class:`~torchrl.envs.EnvBase` around the goal-observable
-Meta-World task class (goal and object pose re-sampled at every reset from the env's seeded RNG, the
-usual protocol of imitation-learning papers on Meta-World). We do not go through ``gym.make`` +
-``GymWrapper`` because (i) the MT1 observation space declares ``[0, 0]`` bounds for the goal entries it
-fills (``check_env_specs`` fails), (ii) its task sampler draws from a fixed list of 50 goals, and
-(iii) we render two cameras per step at our own resolution with the fast settings.
-:func:`make_metaworld_env` adds TorchRL transforms: :class:`~torchrl.envs.StepCounter` (episode length,
-``truncated``), :class:`~torchrl.envs.InitTracker` and the language instruction.
+The base :class:`MetaWorldEnv` is a custom :class:`~torchrl.envs.EnvBase` around the
+goal-observable Meta-World task class (goal and object pose re-sampled at every reset from the
+env's seeded RNG, the usual protocol of imitation-learning papers on Meta-World). We do not go
+through ``gym.make`` + ``GymWrapper`` because (i) the MT1 observation space declares ``[0, 0]``
+bounds for the goal entries it fills (``check_env_specs`` fails), (ii) its task sampler draws from
+a fixed list of 50 goals, and (iii) we render two cameras per step at our own resolution with the
+fast settings. :func:`make_metaworld_env` adds TorchRL transforms:
+:class:`~torchrl.envs.StepCounter` (episode length, ``truncated``),
+:class:`~torchrl.envs.InitTracker` and the language instruction.
 """
 from __future__ import annotations
 
@@ -38,12 +39,13 @@ METAWORLD_GROUPS: dict[str, list[str]] = {
     "easy": [
         f"{n}-v3"
         for n in (
-            "button-press", "button-press-topdown", "button-press-topdown-wall", "button-press-wall",
-            "coffee-button", "dial-turn", "door-close", "door-lock", "door-open", "door-unlock",
-            "drawer-close", "drawer-open", "faucet-close", "faucet-open", "handle-press",
-            "handle-press-side", "handle-pull", "handle-pull-side", "lever-pull", "plate-slide",
-            "plate-slide-back", "plate-slide-back-side", "plate-slide-side", "reach", "reach-wall",
-            "window-close", "window-open", "peg-unplug-side",
+            "button-press", "button-press-topdown", "button-press-topdown-wall",
+            "button-press-wall", "coffee-button", "dial-turn", "door-close", "door-lock",
+            "door-open", "door-unlock", "drawer-close", "drawer-open", "faucet-close",
+            "faucet-open", "handle-press", "handle-press-side", "handle-pull", "handle-pull-side",
+            "lever-pull", "plate-slide", "plate-slide-back", "plate-slide-back-side",
+            "plate-slide-side", "reach", "reach-wall", "window-close", "window-open",
+            "peg-unplug-side",
         )
     ],
     "medium": [
@@ -58,7 +60,8 @@ METAWORLD_GROUPS: dict[str, list[str]] = {
         for n in ("assembly", "hand-insert", "pick-out-of-hole", "pick-place", "push", "push-back")
     ],
     "very_hard": [
-        f"{n}-v3" for n in ("shelf-place", "disassemble", "stick-pull", "stick-push", "pick-place-wall")
+        f"{n}-v3"
+        for n in ("shelf-place", "disassemble", "stick-pull", "stick-push", "pick-place-wall")
     ],
 }
 
@@ -130,7 +133,8 @@ METAWORLD_MAX_EPISODE_STEPS = 500
 def _require_metaworld() -> None:
     if not _has_metaworld:
         raise ImportError(
-            "Meta-World is not installed: `pip install sureflow_rl[sim]` (or `pip install metaworld`)."
+            "Meta-World is not installed: `pip install sureflow_rl[sim]` "
+            "(or `pip install metaworld`)."
         )
 
 
@@ -152,13 +156,15 @@ def normalize_metaworld_task(task: str) -> str:
 
 
 class MetaWorldEnv(EnvBase):
-    """A single Meta-World v3 task as a TorchRL env (base env, no episode limit: see :func:`make_metaworld_env`).
+    """A single Meta-World v3 task as a TorchRL env.
 
+    A base env without an episode limit: see :func:`make_metaworld_env`.
     Emits ``("observation", "state")`` (hand xyz + gripper opening, float32 [4]),
     ``("observation", "env_obs")`` (the full 39-d Meta-World observation, float32),
     optionally ``("observation", "object_state")`` (objects pos+quat and goal, float32 [17]),
-    ``("observation", "image")`` / ``("observation", "wrist_image")`` (uint8 [3, H, W], upright) when
-    ``pixels=True``, ``"success"`` (bool [1]), ``"reward"``, ``"done"``, ``"terminated"``, ``"truncated"``.
+    ``("observation", "image")`` / ``("observation", "wrist_image")`` (uint8 [3, H, W], upright)
+    when ``pixels=True``, ``"success"`` (bool [1]), ``"reward"``, ``"done"``, ``"terminated"``,
+    ``"truncated"``.
 
     Args:
         task: Meta-World task name (``"push-v3"``; ``"push"`` is accepted).
@@ -214,17 +220,23 @@ class MetaWorldEnv(EnvBase):
         if self.pixels:
             cams = [camera] + ([wrist_camera] if wrist_camera is not None else [])
             self._renderer = MujocoCameraRenderer(
-                self._env.model, self._env.data, cams, self.image_size, orientations=camera_orientations
+                self._env.model,
+                self._env.data,
+                cams,
+                self.image_size,
+                orientations=camera_orientations,
             )
         self._make_specs()
         if seed is not None:
             self.set_seed(seed)
 
-    # -- specs ---------------------------------------------------------------------------------------
+    # -- specs -------------------------------------------------------------------------------------
     def _make_specs(self) -> None:
         obs = {
             "state": Unbounded(shape=(4,), dtype=torch.float32, device=self.device),
-            "env_obs": Unbounded(shape=(METAWORLD_OBS_DIM,), dtype=torch.float32, device=self.device),
+            "env_obs": Unbounded(
+                shape=(METAWORLD_OBS_DIM,), dtype=torch.float32, device=self.device
+            ),
         }
         if self.object_state:
             obs["object_state"] = Unbounded(
@@ -243,7 +255,9 @@ class MetaWorldEnv(EnvBase):
             success=Categorical(2, shape=(1,), dtype=torch.bool, device=self.device),
             device=self.device,
         )
-        self.action_spec = Bounded(low=-1.0, high=1.0, shape=(4,), dtype=torch.float32, device=self.device)
+        self.action_spec = Bounded(
+            low=-1.0, high=1.0, shape=(4,), dtype=torch.float32, device=self.device
+        )
         self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=self.device)
         self.done_spec = Composite(
             done=Categorical(2, shape=(1,), dtype=torch.bool, device=self.device),
@@ -252,7 +266,7 @@ class MetaWorldEnv(EnvBase):
             device=self.device,
         )
 
-    # -- helpers -------------------------------------------------------------------------------------
+    # -- helpers -----------------------------------------------------------------------------------
     def _observation(self, raw: np.ndarray) -> TensorDict:
         raw32 = torch.as_tensor(np.asarray(raw, dtype=np.float32))
         obs = {"state": raw32[_STATE_SLICE].clone(), "env_obs": raw32}
@@ -265,7 +279,7 @@ class MetaWorldEnv(EnvBase):
                 obs["wrist_image"] = frames[self.wrist_camera]
         return TensorDict(obs, batch_size=[])
 
-    # -- EnvBase API ---------------------------------------------------------------------------------
+    # -- EnvBase API -------------------------------------------------------------------------------
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         raw, _ = self._env.reset()
         false = torch.zeros(1, dtype=torch.bool)
@@ -303,8 +317,8 @@ class MetaWorldEnv(EnvBase):
     def _set_seed(self, seed: int | None) -> None:
         if seed is None:
             return
-        # SawyerXYZEnv.seed re-creates np_random (used for the goal / object re-sampling) and seeds the
-        # action / observation / goal spaces.
+        # SawyerXYZEnv.seed re-creates np_random (used for the goal / object re-sampling) and seeds
+        # the action / observation / goal spaces.
         self._env.seed(int(seed))
 
     def close(self, *, raise_if_closed: bool = True) -> None:
@@ -336,9 +350,11 @@ def make_metaworld_env(
         task: Meta-World task name, e.g. ``"push-v3"`` (see :data:`METAWORLD_TASKS`).
         pixels: emit ``("observation", "image")`` and ``("observation", "wrist_image")``.
         image_size: square image resolution (default 128).
-        camera: agent-view camera (default ``"corner"``; any of topview, corner..corner4, behindGripper).
+        camera: agent-view camera (default ``"corner"``; any of topview, corner..corner4,
+            behindGripper).
         wrist_camera: wrist camera (default ``"gripperPOV"``), ``None`` for none.
-        camera_orientations: override the automatic upright fix per camera (``"none"``/``"flipud"``/``"rot180"``).
+        camera_orientations: override the automatic upright fix per camera (``"none"`` /
+            ``"flipud"`` / ``"rot180"``).
         object_state: emit ``("observation", "object_state")`` (objects pos+quat, goal: 17-d).
         max_episode_steps: episode length (``truncated`` after this many steps; Meta-World: 500).
         terminate_on_success: end the episode (``terminated``) at the first success.
@@ -382,7 +398,10 @@ def make_metaworld_env(
 
 
 def list_metaworld_tasks(group: str | None = None) -> list[str]:
-    """Meta-World v3 task names, all or one difficulty group (``easy``, ``medium``, ``hard``, ``very_hard``)."""
+    """Meta-World v3 task names: all, or one difficulty group.
+
+    Groups: ``easy``, ``medium``, ``hard``, ``very_hard`` (:data:`METAWORLD_GROUPS`).
+    """
     if group is None:
         return list(METAWORLD_TASKS)
     key = group.replace(" ", "_").replace("-", "_").lower()

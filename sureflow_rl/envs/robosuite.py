@@ -1,11 +1,12 @@
 """robosuite (1.5, Panda + OSC_POSE) as a TorchRL env with the SUREFlow key schema.
 
-:class:`RobosuiteEnv` is a custom :class:`~torchrl.envs.EnvBase`: TorchRL has no robosuite wrapper, and
-robosuite's own gym wrapper flattens every observation into one vector. Cameras are rendered by
-:class:`~sureflow_rl.envs._common.MujocoCameraRenderer` straight from robosuite's ``MjModel`` with the
-fast settings (robosuite's renderer keeps MSAA, shadows and reflections, and returns OpenGL bottom-up
-frames); ``mujoco.Renderer`` frames are already upright. The horizon is enforced by TorchRL's
-:class:`~torchrl.envs.StepCounter` (robosuite runs with ``ignore_done=True``).
+:class:`RobosuiteEnv` is a custom :class:`~torchrl.envs.EnvBase`: TorchRL has no robosuite
+wrapper, and robosuite's own gym wrapper flattens every observation into one vector. Cameras are
+rendered by :class:`~sureflow_rl.envs._common.MujocoCameraRenderer` straight from robosuite's
+``MjModel`` with the fast settings (robosuite's renderer keeps MSAA, shadows and reflections, and
+returns OpenGL bottom-up frames); ``mujoco.Renderer`` frames are already upright. The horizon is
+enforced by TorchRL's :class:`~torchrl.envs.StepCounter` (robosuite runs with
+``ignore_done=True``).
 """
 from __future__ import annotations
 
@@ -54,7 +55,8 @@ ROBOSUITE_INSTRUCTIONS: dict[str, str] = {
     "TwoArmTransport": "transport the hammer from one bin to the other",
 }
 
-#: Proprio (``("observation", "state")``, 9-d): robot0 eef position, eef quaternion (xyzw), gripper qpos.
+#: Proprio (``("observation", "state")``, 9-d): robot0 eef position, eef quaternion (xyzw),
+#: gripper qpos.
 ROBOSUITE_STATE_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
 #: ``("observation", "env_obs")`` = state keys, then robosuite's ``object-state``, then these.
 ROBOSUITE_EXTRA_KEYS = ("robot0_joint_pos", "robot0_joint_vel", "robot0_gripper_qvel")
@@ -63,11 +65,16 @@ ROBOSUITE_DEFAULT_HORIZON = {"Lift": 200, "Stack": 300}
 
 def _require_robosuite() -> None:
     if not _has_robosuite:
-        raise ImportError("robosuite is not installed: `pip install sureflow_rl[sim]` (robosuite>=1.5.2,<1.6).")
+        raise ImportError(
+            "robosuite is not installed: `pip install sureflow_rl[sim]` (robosuite>=1.5.2,<1.6)."
+        )
 
 
 def list_robosuite_tasks() -> list[str]:
-    """Names of the robosuite environments (``robosuite.ALL_ENVIRONMENTS``, else the built-in table)."""
+    """Names of the robosuite environments.
+
+    ``robosuite.ALL_ENVIRONMENTS``, or the built-in instruction table without robosuite.
+    """
     if _has_robosuite:
         import robosuite
 
@@ -76,13 +83,14 @@ def list_robosuite_tasks() -> list[str]:
 
 
 class RobosuiteEnv(EnvBase):
-    """A robosuite task (Panda, OSC_POSE) as a TorchRL base env (no horizon: see :func:`make_robosuite_env`).
+    """A robosuite task (Panda, OSC_POSE) as a TorchRL base env.
 
-    Emits ``("observation", "state")`` (float32 [9]: eef pos, eef quat, gripper qpos),
-    ``("observation", "env_obs")`` (float32: state, object-state, joint pos/vel, gripper qvel — what the
-    scripted experts read), optionally ``("observation", "object_state")``, and with ``pixels=True``
-    ``("observation", "image")`` (agentview) and ``("observation", "wrist_image")`` (robot0_eye_in_hand),
-    uint8 [3, H, W], upright. ``"success"`` is ``env._check_success()``.
+    No horizon here: see :func:`make_robosuite_env`. Emits ``("observation", "state")`` (float32
+    [9]: eef pos, eef quat, gripper qpos), ``("observation", "env_obs")`` (float32: state,
+    object-state, joint pos/vel, gripper qvel — what the scripted experts read), optionally
+    ``("observation", "object_state")``, and with ``pixels=True`` ``("observation", "image")``
+    (agentview) and ``("observation", "wrist_image")`` (robot0_eye_in_hand), uint8 [3, H, W],
+    upright. ``"success"`` is ``env._check_success()``.
 
     Args:
         task: robosuite env name (``"Lift"``, ``"Stack"``, ...).
@@ -127,8 +135,9 @@ class RobosuiteEnv(EnvBase):
         self.task = check_task_name("robosuite", task, list_robosuite_tasks())
         super().__init__(device=device, batch_size=torch.Size([]))
         robot_list = [robots] if isinstance(robots, str) else list(robots)
-        # The robot's own default composite config (Panda: BASIC with one OSC_POSE arm, nothing else:
-        # the generic "BASIC" file also declares torso/head/legs parts and warns about each of them).
+        # The robot's own default composite config (Panda: BASIC with one OSC_POSE arm, nothing
+        # else: the generic "BASIC" file also declares torso/head/legs parts and warns about each
+        # of them).
         config = load_composite_controller_config(controller=None, robot=robot_list[0])
         arms = [k for k in ("right", "left") if k in config["body_parts"]]
         for arm in arms:
@@ -175,7 +184,7 @@ class RobosuiteEnv(EnvBase):
         if seed is not None:
             self.set_seed(seed)
 
-    # -- helpers -------------------------------------------------------------------------------------
+    # -- helpers -----------------------------------------------------------------------------------
     @staticmethod
     def _cat(raw: dict, keys: Sequence[str]) -> np.ndarray:
         missing = [k for k in keys if k not in raw]
@@ -185,7 +194,9 @@ class RobosuiteEnv(EnvBase):
 
     def _env_obs(self, raw: dict) -> np.ndarray:
         obj = np.asarray(raw.get("object-state", np.zeros(0)), dtype=np.float32).reshape(-1)
-        return np.concatenate([self._cat(raw, ROBOSUITE_STATE_KEYS), obj, self._cat(raw, ROBOSUITE_EXTRA_KEYS)])
+        return np.concatenate(
+            [self._cat(raw, ROBOSUITE_STATE_KEYS), obj, self._cat(raw, ROBOSUITE_EXTRA_KEYS)]
+        )
 
     def _observation(self, raw: dict) -> TensorDict:
         env_obs = torch.from_numpy(self._env_obs(raw))
@@ -208,7 +219,9 @@ class RobosuiteEnv(EnvBase):
         if self.object_state:
             obs["object_state"] = Unbounded(shape=(self._obj_dim,), dtype=torch.float32, device=d)
         if self.pixels:
-            img = Bounded(0, 255, shape=(3, self.image_size, self.image_size), dtype=torch.uint8, device=d)
+            img = Bounded(
+                0, 255, shape=(3, self.image_size, self.image_size), dtype=torch.uint8, device=d
+            )
             obs["image"] = img
             if self.wrist_camera is not None:
                 obs["wrist_image"] = img.clone()
@@ -217,7 +230,9 @@ class RobosuiteEnv(EnvBase):
             success=Categorical(2, shape=(1,), dtype=torch.bool, device=d),
             device=d,
         )
-        self.action_spec = Bounded(-1.0, 1.0, shape=(self._action_dim,), dtype=torch.float32, device=d)
+        self.action_spec = Bounded(
+            -1.0, 1.0, shape=(self._action_dim,), dtype=torch.float32, device=d
+        )
         self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=d)
         self.done_spec = Composite(
             done=Categorical(2, shape=(1,), dtype=torch.bool, device=d),
@@ -226,7 +241,7 @@ class RobosuiteEnv(EnvBase):
             device=d,
         )
 
-    # -- EnvBase API ---------------------------------------------------------------------------------
+    # -- EnvBase API -------------------------------------------------------------------------------
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         raw = self._env.reset()
         false = torch.zeros(1, dtype=torch.bool)
@@ -300,7 +315,8 @@ def make_robosuite_env(
         camera: agent camera (``agentview``; also frontview, birdview, sideview, robot0_robotview).
         wrist_camera: wrist camera (``robot0_eye_in_hand``).
         object_state: emit ``("observation", "object_state")`` (robosuite ``object-state``).
-        horizon: episode length (default: Lift 200, Stack 300, others 500); ``max_episode_steps`` is an alias.
+        horizon: episode length (default: Lift 200, Stack 300, others 500); ``max_episode_steps``
+            is an alias.
         robots: robot (default Panda).
         controller: arm controller (default OSC_POSE).
         instruction: override the instruction of :data:`ROBOSUITE_INSTRUCTIONS`.
@@ -309,8 +325,8 @@ def make_robosuite_env(
         **kwargs: forwarded to :class:`RobosuiteEnv` / ``robosuite.make``.
 
     Examples:
-        >>> env = make_robosuite_env("Lift", image_size=64, seed=0)  # doctest: +SKIP
-        >>> env.reset()["observation", "image"].shape  # doctest: +SKIP
+        >>> env = make_robosuite_env("Lift", image_size=64, seed=0)
+        >>> env.reset()["observation", "image"].shape
         torch.Size([3, 64, 64])
     """
     if horizon is not None and max_episode_steps is not None and horizon != max_episode_steps:
@@ -334,7 +350,8 @@ def make_robosuite_env(
     if instruction is None:
         instruction = ROBOSUITE_INSTRUCTIONS.get(base.task, f"solve the {base.task} task")
     env = TransformedEnv(
-        base, Compose(StepCounter(max_steps=horizon), InitTracker(), LanguageInstruction(instruction))
+        base,
+        Compose(StepCounter(max_steps=horizon), InitTracker(), LanguageInstruction(instruction)),
     )
     if seed is not None:
         env.set_seed(seed)

@@ -537,8 +537,8 @@ class MiniLMTextEncoder(TaskEncoder):
         batch_size (int): sentences per forward pass when encoding uncached instructions.
 
     Examples:
-        >>> enc = MiniLMTextEncoder()  # doctest: +SKIP
-        >>> enc(["open the drawer", "close the drawer"]).shape  # doctest: +SKIP
+        >>> enc = MiniLMTextEncoder()
+        >>> enc(["open the drawer", "close the drawer"]).shape
         torch.Size([2, 384])
     """
 

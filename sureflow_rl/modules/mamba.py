@@ -5,12 +5,12 @@ shapes and initialization), and :class:`MambaBackbone` mirrors ``mamba_ssm.model
 MixerModel`` without the token embedding (its input is already a ``[B, L, d_model]`` sequence), so
 ``mamba_ssm`` checkpoints load with ``strict=True`` (after dropping ``embedding.weight``).
 
-Written by hand because ``mamba_ssm`` only installs with CUDA (its modules import the CUDA kernels at
-import time), while SUREFlow trains and runs on CPU as well; on CUDA with ``mamba_ssm`` installed the
-scan dispatches to its kernel (see :mod:`sureflow_rl.modules.selective_scan`). The non-fused path of
-``mamba_ssm`` is reproduced (``nn.LayerNorm``/``nn.RMSNorm`` instead of the Triton fused add+norm,
-and :func:`~sureflow_rl.modules.causal_conv1d.causal_conv1d_fn`, which uses ``causal_conv1d`` on CUDA
-and a fused kernel on CPU), which is numerically the same model.
+Written by hand because ``mamba_ssm`` only installs with CUDA (its modules import the CUDA kernels
+at import time), while SUREFlow trains and runs on CPU as well; on CUDA with ``mamba_ssm``
+installed the scan dispatches to its kernel (see :mod:`sureflow_rl.modules.selective_scan`). The
+non-fused path of ``mamba_ssm`` is reproduced (``nn.LayerNorm``/``nn.RMSNorm`` instead of the
+Triton fused add+norm, and :func:`~sureflow_rl.modules.causal_conv1d.causal_conv1d_fn`, which uses
+``causal_conv1d`` on CUDA and a fused kernel on CPU), which is numerically the same model.
 """
 from __future__ import annotations
 
@@ -255,7 +255,9 @@ class GatedMLP(nn.Module):
 
 
 class Block(nn.Module):
-    """``mamba_ssm.modules.block.Block`` (non-fused path): Add -> Norm -> Mixer [-> Add -> Norm -> MLP].
+    """``mamba_ssm.modules.block.Block`` (non-fused path).
+
+    Add -> Norm -> Mixer [-> Add -> Norm -> MLP].
 
     ``forward(hidden_states, residual)`` returns ``(hidden_states, residual)``.
     """

@@ -35,7 +35,9 @@ class ContextStack(nn.Module):
 
     def forward(self, *tokens: torch.Tensor) -> torch.Tensor:
         if len(tokens) != len(self.names):
-            raise ValueError(f"ContextStack expects tokens {self.names}, got {len(tokens)} tensors.")
+            raise ValueError(
+                f"ContextStack expects tokens {self.names}, got {len(tokens)} tensors."
+            )
         shapes = {name: tuple(tok.shape) for name, tok in zip(self.names, tokens)}
         if any(tok.ndim != 2 for tok in tokens):
             raise ValueError(f"Observation tokens must all be [B, d]; got {shapes}.")

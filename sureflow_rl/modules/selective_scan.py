@@ -750,8 +750,9 @@ def selective_scan_fn(
 ):
     """Selective scan with mamba_ssm's ``selective_scan_ref`` semantics.
 
-    ``h_t = exp(dt_t A) h_{t-1} + dt_t u_t B_t``, ``y_t = <h_t, C_t> + D u_t``, ``out = y * silu(z)``
-    with ``dt = softplus(delta + delta_bias)`` (softplus only if ``delta_softplus``).
+    ``h_t = exp(dt_t A) h_{t-1} + dt_t u_t B_t``, ``y_t = <h_t, C_t> + D u_t``,
+    ``out = y * silu(z)`` with ``dt = softplus(delta + delta_bias)`` (softplus only if
+    ``delta_softplus``).
 
     Args:
         u: input, [B, D, L].

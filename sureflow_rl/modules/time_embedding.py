@@ -67,6 +67,8 @@ class TimeEmbedding(nn.Module):
         if t.ndim == 2 and t.shape[-1] == 1:
             t = t.squeeze(-1)
         if t.ndim != 1:
-            raise ValueError(f"TimeEmbedding expects t of shape [B] or [B, 1], got {tuple(t.shape)}.")
+            raise ValueError(
+                f"TimeEmbedding expects t of shape [B] or [B, 1], got {tuple(t.shape)}."
+            )
         feats = sinusoidal_features(t * self.scale, self.frequencies)
         return self.mlp(feats.to(self.mlp[0].weight.dtype))

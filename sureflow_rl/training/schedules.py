@@ -1,4 +1,7 @@
-"""Learning-rate schedules: linear warm-up + cosine, and the tri-stage schedule of the authors' code."""
+"""Learning-rate schedules.
+
+Linear warm-up + cosine, and the tri-stage schedule of the authors' code.
+"""
 from __future__ import annotations
 
 import math
