@@ -7,6 +7,8 @@ Sections (see ``docs/benchmarks.md`` for what each figure means):
   refine split, cached vs naive encoding, sampler-step overhead);
 * ``train``: :mod:`bench_train` (training-step samples/s, paper and CPU presets);
 * ``env``: :mod:`bench_env` (Meta-World steps/s, single / Serial / Parallel, policy in the loop);
+* ``shared``: :mod:`bench_shared` (training beside a competing busy process: fixed vs adaptive
+  thread count, idle and loaded);
 * ``machine``: cores, torch version and threads, device, load average (``noisy`` when the
   1-minute load average exceeds the core count).
 
@@ -38,7 +40,7 @@ import torch  # noqa: E402
 from _timing import machine_info  # noqa: E402
 
 _has_metaworld = importlib.util.find_spec("metaworld") is not None
-SECTIONS = ("scan", "inference", "train", "env")
+SECTIONS = ("scan", "inference", "train", "env", "shared")
 
 
 def run_all(
@@ -49,7 +51,7 @@ def run_all(
     Args:
         quick: the ``--quick`` sizes of every section.
         sections: any of ``"scan"`` (gives both ``scan`` and ``backbone``), ``"inference"``,
-            ``"train"``, ``"env"``.
+            ``"train"``, ``"env"``, ``"shared"``.
         tiny: tiny sizes for the inference/train/env sections (for tests; ``scan`` has none).
         env_parallel: include ``ParallelEnv(2)`` in the ``env`` section.
     """
@@ -81,6 +83,10 @@ def run_all(
             import bench_train
 
             results["train"] = bench_train.run(quick, tiny=tiny)
+        elif name == "shared":
+            import bench_shared
+
+            results["shared"] = bench_shared.run(quick, tiny=tiny)
         elif name == "env":
             if not _has_metaworld:
                 results["env"] = {
@@ -130,6 +136,10 @@ def print_table(res: dict) -> None:
             import bench_env
 
             bench_env.print_table(res["env"])
+    if "shared" in res:
+        import bench_shared
+
+        bench_shared.print_table(res["shared"])
 
 
 def main(argv=None) -> dict:

@@ -114,3 +114,16 @@ def test_scan_section_quick():
 def test_unknown_section_raises():
     with pytest.raises(ValueError, match="bogus"):
         bench_run.run_all(sections=["bogus"])
+
+
+def test_shared_tiny():
+    import bench_shared
+
+    res = bench_shared.run(tiny=True)
+    for name in ("idle_fixed", "idle_adaptive", "loaded_fixed", "loaded_adaptive"):
+        _check(res["fused"][name], ["steps_per_s"])
+    assert res["fused"]["loaded_adaptive"]["probes"], "the tuner never finished a probe"
+    _check(res["fused"], ["fixed_loaded_over_idle", "adaptive_loaded_over_idle"])
+    for name in ("split_idle", "split_loaded"):
+        _check(res[name], ["step_s", "aten_s"])
+    bench_shared.print_table(res)
