@@ -14,6 +14,9 @@ evaluation -- with the checkpoint's training config as the base: with the defaul
 episodes, horizon, sampler) the success rate is the train-time one, and ``results.json`` records
 the comparison with the run's ``results.json`` when there is one (``train_time_comparison``).
 
+The initial noise is the checkpoint's ``eval.noise`` (``random``: ``z ~ N(0, I)`` seeded per
+episode; ``deterministic``: ``z = 0``) unless ``noise=`` overrides it.
+
 Writes into ``out_dir`` (default ``<run dir>/eval``): ``results.json`` (every run, per task, per
 group, refinement activation rate and log-variance statistics, calibration), ``results.csv`` (one
 line per run and task), ``table.md`` (Table I / II-shaped summaries) and PNG plots:
@@ -83,6 +86,8 @@ def base_config(train_cfg: Mapping[str, Any], cfg: DictConfig, out_dir: Path) ->
         base.eval.num_envs = int(cfg.num_envs)
     if cfg.parallel is not None:
         base.eval.parallel = bool(cfg.parallel)
+    if cfg.get("noise") is not None:  # null: the checkpoint's eval.noise
+        base.eval.noise = str(cfg.noise)
     base.eval.video = bool(cfg.video)
     base.eval.compile_velocity = bool(cfg.get("compile_velocity", False))
     base.out_dir = str(out_dir)
@@ -158,6 +163,7 @@ def run_one(actor, base: DictConfig, tasks: Sequence[str], setting: Mapping[str,
         activation_rate=res.refinement.get("fraction", float("nan")) if setting["refine"] else 0.0,
         episodes_per_task=int(ecfg.eval.episodes_per_task),
         seed=int(ecfg.seed),
+        noise=res.noise,
         time_s=time.perf_counter() - t0,
     )
     return row
@@ -184,6 +190,7 @@ def train_time_comparison(rows, actor_base, train_cfg, payload, run_dir: Path, b
         int(train_res.get("train_steps", -1)) == int(payload["step"])
         and int(base.seed) == int(train_cfg["seed"])
         and int(base.eval.episodes_per_task) == int(train_cfg["eval"]["episodes_per_task"])
+        and base.eval.get("noise") == train_cfg["eval"].get("noise")
         and list(tasks) == list(train_res["tasks"])
     )
     match = [r for r in rows if _is_base(r, actor_base, train_cfg)]
@@ -460,6 +467,7 @@ def evaluate_checkpoint(cfg: DictConfig) -> dict[str, Any]:
         "simulator": base.env.simulator,
         "seed": int(base.seed),
         "episodes_per_task": int(base.eval.episodes_per_task),
+        "noise": base.eval.get("noise"),
         "sampler_defaults": actor_base,
         "sweep": OmegaConf.to_container(cfg.sweep, resolve=True),
         "runs": rows,

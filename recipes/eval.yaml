@@ -20,6 +20,8 @@ seed: null              # null: the checkpoint's seed (the train-time final eval
 episodes: null          # rollouts per task; null: the checkpoint's eval.episodes_per_task
 num_envs: null          # env copies per task; null: the checkpoint's eval.num_envs
 parallel: null          # ParallelEnv (true) / SerialEnv (false); null: the checkpoint's
+noise: null             # initial noise: random (z ~ N(0, I), seeded per episode) | deterministic
+                        # (z = 0); null: the checkpoint's eval.noise
 env_kwargs: {}          # merged into the checkpoint's env.kwargs (e.g. {suite: libero_object})
 video: false
 compile_velocity: false # torch.compile the velocity field (one graph; ~10 s once, ~1.5x faster steps on CPU)

@@ -13,7 +13,10 @@ INSTR = "push the T-shaped block onto the target"
 
 def make_actor(**kw):
     cfg = SUREFlowConfig.preset("tiny", **kw)
-    enc = LearnedTaskEncoder([INSTR, "lift the cube"], cfg.task_embedding_dim) if cfg.use_language else None
+    enc = (
+        LearnedTaskEncoder([INSTR, "lift the cube"], cfg.task_embedding_dim)
+        if cfg.use_language else None
+    )
     return SUREFlowActor(cfg, task_encoder=enc).eval()
 
 
@@ -122,11 +125,17 @@ def test_normalization_stored_and_applied():
 @pytest.mark.parametrize(
     "mutate, exc, match",
     [
-        (lambda td: td.set(("observation", "image"), torch.zeros(2, 3, 16, 16, dtype=torch.uint8)), ValueError, "'image'"),
-        (lambda td: td.set(("observation", "image"), torch.zeros(2, 32, 32, 3, dtype=torch.uint8)), ValueError, "'image'"),
-        (lambda td: td.set(("observation", "wrist_image"), torch.zeros(2, 3, 32, 32, dtype=torch.int32)), ValueError, "wrist_image"),
-        (lambda td: td.set(("observation", "image"), torch.full((2, 3, 32, 32), float("nan"))), ValueError, "'image'.*NaN"),
-        (lambda td: td.set(("observation", "state"), torch.full((2, 9), float("nan"))), ValueError, "'state'.*NaN"),
+        (lambda td: td.set(("observation", "image"),
+                           torch.zeros(2, 3, 16, 16, dtype=torch.uint8)), ValueError, "'image'"),
+        (lambda td: td.set(("observation", "image"),
+                           torch.zeros(2, 32, 32, 3, dtype=torch.uint8)), ValueError, "'image'"),
+        (lambda td: td.set(("observation", "wrist_image"),
+                           torch.zeros(2, 3, 32, 32, dtype=torch.int32)),
+         ValueError, "wrist_image"),
+        (lambda td: td.set(("observation", "image"),
+                           torch.full((2, 3, 32, 32), float("nan"))), ValueError, "'image'.*NaN"),
+        (lambda td: td.set(("observation", "state"),
+                           torch.full((2, 9), float("nan"))), ValueError, "'state'.*NaN"),
         (lambda td: td.set(("observation", "state"), torch.zeros(2, 5)), ValueError, "'state'"),
         (lambda td: td.exclude(("observation", "wrist_image")), KeyError, "wrist_image"),
         (lambda td: td.exclude("language_instruction"), KeyError, "language_instruction"),
@@ -176,7 +185,9 @@ def test_backbone_replaceable_by_tensordict_module():
     layer = torch.nn.TransformerEncoderLayer(cfg.d_model, 2, 64, batch_first=True)
     transformer = torch.nn.TransformerEncoder(layer, 1)
     backbone = TensorDictModule(
-        transformer, in_keys=[SUREFlowActor.backbone_in_key], out_keys=[SUREFlowActor.backbone_out_key]
+        transformer,
+        in_keys=[SUREFlowActor.backbone_in_key],
+        out_keys=[SUREFlowActor.backbone_out_key],
     )
     actor = SUREFlowActor(cfg, backbone=backbone).eval()
     td = actor(make_obs(cfg))
@@ -187,7 +198,8 @@ def test_backbone_replaceable_by_tensordict_module():
 def test_encoders_reusable_in_other_pipelines():
     actor = make_actor()
     td = actor.observation_encoder(make_obs(actor.config))
-    assert td["_sureflow", "context"].shape == (2, actor.config.num_context_tokens, actor.config.d_model)
+    context_shape = (2, actor.config.num_context_tokens, actor.config.d_model)
+    assert td["_sureflow", "context"].shape == context_shape
     assert td["_sureflow", "token", "image"].shape == (2, actor.config.d_model)
 
 
@@ -200,7 +212,8 @@ def test_actor_in_multistep_wrapper_and_collector():
     cfg = SUREFlowConfig.preset(
         "tiny", cameras=("image",), action_dim=4, state_dim=6, chunk=4, flow_steps=3
     )
-    actor = SUREFlowActor(cfg, task_encoder=LearnedTaskEncoder([INSTR], cfg.task_embedding_dim)).eval()
+    enc = LearnedTaskEncoder([INSTR], cfg.task_embedding_dim)
+    actor = SUREFlowActor(cfg, task_encoder=enc).eval()
     calls = {"n": 0}
     actor.register_forward_hook(lambda *a: calls.__setitem__("n", calls["n"] + 1))
     policy = MultiStepActorWrapper(actor, n_steps=cfg.chunk)
@@ -270,3 +283,44 @@ def test_compile_velocity_matches_eager_and_falls_back():
     assert calls and not actor.velocity_compiled
     with pytest.raises(ValueError, match="plain TensorDictModule"):
         actor.compile_velocity()
+
+
+def test_seed_noise_per_row_generators():
+    """seed_noise: each row draws from its own generator, whatever rows share the call."""
+    actor = make_actor()
+    obs = make_obs(actor.config, batch=3)
+    seeds = [11, 12, 13]
+    full = actor.seed_noise(seeds)(obs.clone())["vla_action", "chunk"]
+    second = actor(obs.clone())["vla_action", "chunk"]  # each generator advanced by one chunk
+    assert not torch.allclose(second, full)
+    # row 2 alone (as a MultiStepActorWrapper passes the re-planning rows): its own first draw
+    actor.seed_noise(seeds)
+    sub = obs[2:].clone().set("noise_row", torch.tensor([2]))
+    torch.testing.assert_close(actor(sub)["vla_action", "chunk"][0], full[2], rtol=1e-5, atol=1e-5)
+    # then rows 0 and 2 together: row 0's first draw, row 2's second one
+    both = obs[torch.tensor([0, 2])].clone().set("noise_row", torch.tensor([0, 2]))
+    out = actor(both)["vla_action", "chunk"]
+    torch.testing.assert_close(out[0], full[0], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(out[1], second[2], rtol=1e-5, atol=1e-5)
+    # deterministic modes still start from z = 0; an explicit generator wins over the rows
+    with set_interaction_type(InteractionType.DETERMINISTIC):
+        zero = actor(obs.clone())["vla_action", "chunk"]
+    zero_start = actor.sample(actor.encode(obs), noise=torch.zeros(3, 10, 7))[0]
+    torch.testing.assert_close(zero, actor.action_normalizer.unnormalize(zero_start))
+    g_chunk = actor(obs.clone(), generator=torch.Generator().manual_seed(7))["vla_action", "chunk"]
+    # seed_noise(None): back to the single generator, bit-identical for a seed
+    actor.seed_noise(None)
+    ref = actor(obs.clone(), generator=torch.Generator().manual_seed(7))["vla_action", "chunk"]
+    assert torch.equal(g_chunk, ref)
+    assert actor._row_generators is None
+
+
+def test_seed_noise_bad_rows_name_the_key():
+    actor = make_actor().seed_noise([1, 2])
+    obs = make_obs(actor.config, batch=3)
+    with pytest.raises(ValueError, match="noise_row"):
+        actor(obs.clone())  # 3 rows, 2 generators, no row entry
+    with pytest.raises(IndexError, match="noise_row"):
+        actor(obs.clone().set("noise_row", torch.tensor([0, 1, 2])))
+    with pytest.raises(ValueError, match="empty"):
+        actor.seed_noise([])

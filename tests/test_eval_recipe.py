@@ -1,4 +1,5 @@
-"""recipes/eval.py, recipes/calibration.py, recipes/ablations.py and the paper configs (recipes/configs/)."""
+"""recipes/eval.py, recipes/calibration.py, recipes/ablations.py and the paper configs
+(recipes/configs/)."""
 from __future__ import annotations
 
 import json
@@ -39,8 +40,9 @@ def _write_state_dataset(path: Path, steps: int = 14, episodes: int = 3) -> Path
 
 def _train_overrides(tmp: Path) -> list[str]:
     return [
-        "state_only=true", "dataset.source=dir", f"dataset.dir={tmp / 'demos'}", f"env.tasks=[{TASK}]",
-        "model.preset=tiny", "train.steps=3", "train.batch_size=4", "train.num_threads=1", "train.log_every=1",
+        "state_only=true", "dataset.source=dir", f"dataset.dir={tmp / 'demos'}",
+        f"env.tasks=[{TASK}]", "model.preset=tiny", "train.steps=3", "train.batch_size=4",
+        "train.num_threads=1", "train.log_every=1",
         "optim.warmup_steps=1", "logger.backend=", "eval.episodes_per_task=2", "eval.max_steps=8",
         "eval.parallel=false", "eval.num_envs=2", "eval.compare_refinement=false",
     ]
@@ -64,7 +66,8 @@ def trained(tmp_path_factory):
     trainer.train()
     results = trainer.evaluate(0.0)
     train.write_outputs(trainer.out_dir, results, trainer.history)
-    in_memory = utils.evaluate_actor(trainer.ema.module, cfg, trainer.tasks, refine=True, seed=int(cfg.seed))
+    in_memory = utils.evaluate_actor(trainer.ema.module, cfg, trainer.tasks, refine=True,
+                                     seed=int(cfg.seed))
     return trainer, in_memory, tmp
 
 
@@ -76,11 +79,12 @@ def test_eval_checkpoint_reproduces_in_memory_ema(trained):
     run_dir = tmp / "run"
     out = tmp / "eval"
     cfg = _compose("eval", [f"checkpoint={run_dir}", f"out_dir={out}", "num_threads=1",
-                            "calibration.num_samples=16", "calibration.draws=2", "sweep.tau=[0.0,0.9]",
-                            "sweep.horizon=[4,8]"])
+                            "calibration.num_samples=16", "calibration.draws=2",
+                            "sweep.tau=[0.0,0.9]", "sweep.horizon=[4,8]"])
     res = eval_recipe.evaluate_checkpoint(cfg)
     base = [r for r in res["runs"] if r["refine"] and r["tau"] == 0.9 and r["horizon"] == 8]
-    assert len(base) == 1 and len(res["runs"]) == 6  # 2 tau x 2 horizons + refinement off per horizon
+    # 2 tau x 2 horizons + refinement off per horizon
+    assert len(base) == 1 and len(res["runs"]) == 6
     base = base[0]
     mem = in_memory.per_task[TASK]
     assert base["per_task"][TASK]["successes"] == mem.successes
@@ -89,9 +93,14 @@ def test_eval_checkpoint_reproduces_in_memory_ema(trained):
     assert base["success_rate"] == in_memory.success_rate
     # the log-variance statistics accumulate over every chunk sampled in the rollouts: equal only
     # when the weights, normalization and observations are bit-identical
-    assert base["refinement"]["logvar_mean"] == pytest.approx(in_memory.refinement["logvar_mean"], rel=0, abs=1e-12)
+    assert base["refinement"]["logvar_mean"] == pytest.approx(
+        in_memory.refinement["logvar_mean"], rel=0, abs=1e-12
+    )
     comp = res["train_time_comparison"]
     assert comp["comparable"] and comp["match"] and comp["logvar_mean_match"]
+    # the initial noise setting (config.yaml: eval.noise=random) is recorded everywhere
+    assert res["noise"] == base["noise"] == "random"
+    assert json.loads((run_dir / "results.json").read_text())["noise"] == "random"
     # tau is a threshold on the log-variance: a lower tau refines at least as many entries
     acts = {(r["tau"], r["horizon"]): r["activation_rate"] for r in res["runs"] if r["refine"]}
     assert acts[(0.0, 8)] >= acts[(0.9, 8)]
@@ -105,8 +114,29 @@ def test_eval_checkpoint_reproduces_in_memory_ema(trained):
     actor, _ = utils.load_policy(run_dir)
     batch = trainer.rb.sample()
     a = actor(batch.clone(), generator=torch.Generator().manual_seed(3))["vla_action", "chunk"]
-    b = trainer.ema.module(batch.clone(), generator=torch.Generator().manual_seed(3))["vla_action", "chunk"]
+    b = trainer.ema.module(batch.clone(), generator=torch.Generator().manual_seed(3))
+    b = b["vla_action", "chunk"]
     assert torch.equal(a, b)
+
+
+def test_eval_noise_option(trained):
+    """eval.noise: validated by evaluate_actor, overridable in eval.py (null: the checkpoint's)."""
+    import eval as eval_recipe
+    import utils
+    from omegaconf import OmegaConf
+
+    trainer, _, tmp = trained
+    cfg = _compose("config", _train_overrides(tmp) + ["eval.noise=zero"])
+    with pytest.raises(utils.ConfigError, match="eval.noise='zero'"):
+        utils.evaluate_actor(trainer.ema.module, cfg, trainer.tasks)
+    OmegaConf.set_struct(cfg, False)
+    cfg.eval.pop("noise")
+    with pytest.raises(utils.ConfigError, match="eval.noise=None"):
+        utils.evaluate_actor(trainer.ema.module, cfg, trainer.tasks)
+    train_cfg = OmegaConf.to_container(trainer.cfg, resolve=True)
+    for override, expected in (("noise=deterministic", "deterministic"), ("noise=null", "random")):
+        ecfg = _compose("eval", ["checkpoint=/x", override])
+        assert eval_recipe.base_config(train_cfg, ecfg, tmp / "e").eval.noise == expected
 
 
 def test_calibration_metrics_synthetic():
@@ -121,7 +151,8 @@ def test_calibration_metrics_synthetic():
     assert m["coverage_2sigma"] == pytest.approx(0.9545, abs=0.003)
     assert m["variance_ratio"] == pytest.approx(1.0, abs=0.05)
     assert m["nll"] < m["nll_constant"] - 0.3
-    assert m["spearman"] > 0.6  # r^2 is a noisy (chi^2_1) draw around exp(s): rho < 1 even when calibrated
+    # r^2 is a noisy (chi^2_1) draw around exp(s): rho < 1 even when calibrated
+    assert m["spearman"] > 0.6
     for b in m["reliability"]:
         assert b["obs_sq_residual"] == pytest.approx(b["pred_variance"], rel=0.15)
     # a shuffled head: no rank information, worse than a constant variance
@@ -146,8 +177,10 @@ def test_spearman_matches_scipy_with_ties():
     g = torch.Generator().manual_seed(1)
     x = torch.randint(0, 5, (300,), generator=g).double()
     y = x + torch.randn(300, generator=g)
-    assert calibration.rankdata(x).tolist() == pytest.approx(scipy_stats.rankdata(x.numpy()).tolist())
-    assert calibration.spearman(x, y) == pytest.approx(scipy_stats.spearmanr(x.numpy(), y.numpy())[0], abs=1e-10)
+    ref_ranks = scipy_stats.rankdata(x.numpy()).tolist()
+    assert calibration.rankdata(x).tolist() == pytest.approx(ref_ranks)
+    ref_rho = scipy_stats.spearmanr(x.numpy(), y.numpy())[0]
+    assert calibration.spearman(x, y) == pytest.approx(ref_rho, abs=1e-10)
 
 
 def test_ablations_smoke(trained):
@@ -159,7 +192,8 @@ def test_ablations_smoke(trained):
     quoted = ",".join(f'"{o}"' for o in overrides)
     with initialize_config_dir(config_dir=str(RECIPES), version_base="1.3"):
         cfg = compose("ablations", overrides=[f"out_dir={out}", f"train_overrides=[{quoted}]",
-                                              "variants=[fcm,full]", "lambda_u=[]", "refine_steps=[2]"])
+                                              "variants=[fcm,full]", "lambda_u=[]",
+                                              "refine_steps=[2]"])
         table = ablations.run_ablations(cfg)
     assert [r["name"] for r in table["components"]] == ["fcm", "full"]
     fcm, full = table["components"]
@@ -194,7 +228,8 @@ def test_paper_configs_compose():
     assert lib.env.kwargs.suite == "libero_object" and len(lib.env.tasks) == 10
     assert lib.env.tasks[0] == "pick_up_the_alphabet_soup_and_place_it_in_the_basket"
     net = SUREFlowConfig.preset(lib.model.preset, **lib.model.overrides)
-    assert (net.chunk, net.flow_steps, net.refine_tau, net.refine_steps, net.d_model) == (10, 70, 0.9, 3, 256)
+    sampler = (net.chunk, net.flow_steps, net.refine_tau, net.refine_steps, net.d_model)
+    assert sampler == (10, 70, 0.9, 3, 256)
     for suite in ("libero_spatial", "libero_goal", "libero_10"):
         assert len(_compose("configs/libero", [f"libero.suite={suite}"]).env.tasks) == 10
 
@@ -209,14 +244,16 @@ def test_perturbation_table_shape(tmp_path):
 
     def row(pert, refine, sr):
         return {"perturbation": pert, "horizon": 220, "replan_interval": None, "flow_steps": 70,
-                "refine": refine, "refine_steps": 3 if refine else 0, "tau": 0.9 if refine else None,
+                "refine": refine, "refine_steps": 3 if refine else 0,
+                "tau": 0.9 if refine else None,
                 "success_rate": sr, "groups": {}, "activation_rate": 0.1 if refine else 0.0,
                 "refinement": {"logvar_mean": -1.0}, "episodes_per_task": 2,
                 "per_task": {t: {"success_rate": sr, "successes": [True, False], "lengths": [5, 9],
                                  "mean_length": 7.0, "seeds": [1, 2]} for t in ("a", "b")}}
 
     perts = [None, "object", "position"]
-    runs = [r for p, v in zip(perts, (0.9, 0.5, 0.25)) for r in (row(p, True, v), row(p, False, v / 2))]
+    runs = [r for p, v in zip(perts, (0.9, 0.5, 0.25))
+            for r in (row(p, True, v), row(p, False, v / 2))]
     results = {"runs": runs, "primary_run": 0}
     md = eval_recipe.format_tables(results)
     table = md.split("## Perturbations")[1].strip().splitlines()

@@ -4,13 +4,17 @@ import json
 import os
 import time
 
+import traceback
+
 import pytest
+import torch
 from tensordict.nn import TensorDictModule
 from torchrl.envs import StepCounter, TransformedEnv
 from torchrl.envs.custom import ToyVLAEnv
 from torchrl.modules import MultiStepActorWrapper
 
 from sureflow_rl.collectors.evaluation import EvaluationError, episode_seed, evaluate
+from sureflow_rl.collectors.seeding import name_seed
 
 
 def toy_env(task: str, seed: int):
@@ -21,7 +25,7 @@ def toy_env(task: str, seed: int):
 class _CrashingToy(ToyVLAEnv):
     """Kills its worker process on the first step of the episode seeded with CRASH_SEED."""
 
-    CRASH_SEED = episode_seed(0, 0, 1)
+    CRASH_SEED = name_seed(0, "a", "evaluate", 1)  # = episode_seed(0, "a", 1)
 
     def _set_seed(self, seed):
         super()._set_seed(seed)
@@ -48,7 +52,8 @@ def crashing_env(task: str, seed: int):
 
 
 def oracle():
-    return TensorDictModule(lambda s: s[..., 2:4], in_keys=[("observation", "state")], out_keys=["action"])
+    return TensorDictModule(lambda s: s[..., 2:4], in_keys=[("observation", "state")],
+                            out_keys=["action"])
 
 
 def test_oracle_succeeds_random_fails(tmp_path):
@@ -72,10 +77,12 @@ def test_seeded_reproducibility_independent_of_num_envs():
     # the episode seeds, hence the initial states, do not depend on how many envs run together:
     # the oracle reading the target gets the same outcome episode by episode
     one = evaluate(oracle(), "toy", ["a"], 5, env_factory=toy_env, seed=7)
-    two = evaluate(oracle(), "toy", ["a"], 5, env_factory=toy_env, seed=7, num_envs=2, parallel=False)
+    two = evaluate(oracle(), "toy", ["a"], 5, env_factory=toy_env, seed=7, num_envs=2,
+                   parallel=False)
     assert one.per_task["a"].seeds == two.per_task["a"].seeds
     assert one.per_task["a"].lengths == two.per_task["a"].lengths
-    assert one.per_task["a"].seeds != evaluate(oracle(), "toy", ["a"], 5, env_factory=toy_env).per_task["a"].seeds
+    other_seed = evaluate(oracle(), "toy", ["a"], 5, env_factory=toy_env)
+    assert one.per_task["a"].seeds != other_seed.per_task["a"].seeds
 
 
 def test_multistep_actor_gets_init_tracker():
@@ -127,3 +134,133 @@ def test_hanging_worker_times_out():
         evaluate(oracle(), "toy", ["a"], 2, env_factory=hanging_env, num_envs=2, parallel=True,
                  step_timeout=2, mp_start_method="fork")
     assert time.perf_counter() - t0 < 30
+
+
+def half_oracle():
+    """Tracks the target when its first coordinate is positive: the outcome depends on the seed."""
+
+    def act(s):
+        return torch.where(s[..., 2:3] > 0, s[..., 2:4], torch.full_like(s[..., 2:4], 5.0))
+
+    return TensorDictModule(act, in_keys=[("observation", "state")], out_keys=["action"])
+
+
+# a deterministic policy object: the warning that its noise is not seeded does not apply
+_NO_NOISE_WARNING = pytest.mark.filterwarnings(r"ignore:evaluate\(noise='random'\):UserWarning")
+
+
+@_NO_NOISE_WARNING
+def test_episode_seeds_follow_the_task_name_not_its_position():
+    alone = evaluate(half_oracle(), "toy", ["b"], 6, env_factory=toy_env, seed=3).per_task["b"]
+    listed = evaluate(half_oracle(), "toy", ["a", "b"], 6, env_factory=toy_env, seed=3,
+                      num_envs=2, parallel=False).per_task["b"]
+    assert alone.seeds == [name_seed(3, "b", "evaluate", i) for i in range(6)] == listed.seeds
+    assert (alone.successes, alone.lengths) == (listed.successes, listed.lengths)
+    assert True in alone.successes and False in alone.successes  # the seeds decide the outcome
+    with pytest.raises(TypeError, match="task's name"):
+        episode_seed(0, 1, 0)
+
+
+# -- the policy's initial noise ---------------------------------------------------------------
+_ACTIONS: dict[int, list[torch.Tensor]] = {}  # episode seed -> executed actions (SerialEnv only)
+
+
+class _RecordingToy(ToyVLAEnv):
+    """Logs every executed action under the seed of the running episode (in-process envs)."""
+
+    def _set_seed(self, seed):
+        super()._set_seed(seed)
+        self.episode = seed
+
+    def _step(self, tensordict):
+        _ACTIONS.setdefault(self.episode, []).append(tensordict["action"].clone())
+        return super()._step(tensordict)
+
+
+def recording_env(task: str, seed: int):
+    # a loose tolerance: an untrained actor succeeds at some steps, so the sampled actions decide
+    # the successes and lengths (and the rows of a wave end at different steps)
+    env = _RecordingToy(action_dim=2, state_dim=4, success_steps=1, success_tol=0.5,
+                        image_shape=(3, 32, 32))
+    return TransformedEnv(env, StepCounter(8))
+
+
+def sureflow_policy():
+    from torchrl.envs.custom.vla import _DEFAULT_INSTRUCTION
+
+    from sureflow_rl.modules import LearnedTaskEncoder, SUREFlowActor, SUREFlowConfig
+
+    torch.manual_seed(0)
+    cfg = SUREFlowConfig.preset("tiny", cameras=("image",), action_dim=2, state_dim=4, chunk=4,
+                                flow_steps=3)
+    enc = LearnedTaskEncoder([_DEFAULT_INSTRUCTION], cfg.task_embedding_dim)
+    actor = SUREFlowActor(cfg, task_encoder=enc).eval()
+    return actor, MultiStepActorWrapper(actor, n_steps=cfg.chunk)
+
+
+def _run_recorded(policy, episodes, **kw):
+    _ACTIONS.clear()
+    result = evaluate(policy, "toy", ["a"], episodes, env_factory=recording_env, parallel=False,
+                      **kw)
+    r = result.per_task["a"]
+    return result, r, {s: torch.stack(_ACTIONS[s]) for s in r.seeds}
+
+
+def test_sureflow_noise_is_seeded_per_episode_independent_of_num_envs():
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    actor, policy = sureflow_policy()
+    res1, one, act1 = _run_recorded(policy, 5, num_envs=1)  # the default: noise="random"
+    res4, four, act4 = _run_recorded(policy, 5, num_envs=4)  # 2nd wave: 1 episode of 4 rows
+    assert one.seeds == four.seeds
+    assert (one.successes, one.lengths) == (four.successes, four.lengths)
+    assert len(set(one.lengths)) > 1  # informative outcomes; episodes of a wave end apart
+    for s in one.seeds:  # the same noise for each episode, whichever rows share its batch
+        torch.testing.assert_close(act1[s], act4[s], rtol=1e-4, atol=1e-4)
+    # the default samples: an episode's first action is not the one integrated from z = 0
+    for s in one.seeds:
+        env = recording_env("a", 0)
+        env.set_seed(s)
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            from_zero = actor(env.reset().unsqueeze(0))["action"][0]
+        assert (act1[s][0] - from_zero).abs().max() > 1e-2
+    assert res1.noise == res4.noise == "random" and res1.to_dict()["noise"] == "random"
+    # it is noise: z = 0 integrates to other actions and other outcomes
+    _, zero, act0 = _run_recorded(policy, 5, num_envs=4, noise="deterministic")
+    assert zero.seeds == one.seeds and zero.lengths != one.lengths
+    for s in one.seeds:
+        n = min(len(act0[s]), len(act1[s]))
+        assert (act1[s][:n] - act0[s][:n]).abs().max() > 1e-2
+    # the harness leaves the actor as it was: no per-row generators afterwards
+    assert actor._row_generators is None
+
+
+def test_noise_setting_recorded_and_validated():
+    res = evaluate(oracle(), "toy", ["a"], 1, env_factory=toy_env, noise="deterministic")
+    assert res.to_dict()["noise"] == "deterministic" and res.success_rate == 1.0
+    with pytest.raises(ValueError, match="noise"):
+        evaluate(oracle(), "toy", ["a"], 1, env_factory=toy_env, noise="zero")
+    # a policy object without per-episode noise seeding: said loudly with noise="random"
+    with pytest.warns(UserWarning, match="not seeded per episode"):
+        evaluate(oracle(), "toy", ["a"], 1, env_factory=toy_env, noise="random")
+
+
+# -- a bug in the policy is the policy's exception, not a worker failure ----------------------
+def _boom(state):
+    _boom.calls += 1
+    if _boom.calls >= 2:  # after one env step: the rollout is under way
+        raise RuntimeError("boom")
+    return state[..., 2:4]
+
+
+@_NO_NOISE_WARNING
+@pytest.mark.parametrize("num_envs,parallel", [(1, False), (2, True)])
+def test_policy_error_propagates_unchanged(num_envs, parallel):
+    _boom.calls = 0
+    policy = TensorDictModule(_boom, in_keys=[("observation", "state")], out_keys=["action"])
+    with pytest.raises(RuntimeError, match="^boom$") as info:
+        evaluate(policy, "toy", ["a"], 2, env_factory=toy_env, num_envs=num_envs,
+                 parallel=parallel, mp_start_method="fork", step_timeout=30)
+    assert type(info.value) is RuntimeError  # not EvaluationError
+    frames = [f.name for f in traceback.extract_tb(info.value.__traceback__)]
+    assert frames[-1] == "_boom"

@@ -26,9 +26,9 @@ def test_ray_matches_local_evaluation(local_ray):
     assert isinstance(on_ray, EvaluationResult) and list(on_ray.per_task) == TASKS
     local = evaluate("expert", "metaworld", TASKS, 2, seed=3, num_envs=1, max_steps=150,
                      env_kwargs=KWARGS)
-    for j, task in enumerate(TASKS):
+    for task in TASKS:
         r, ref = on_ray.per_task[task], local.per_task[task]
-        assert r.seeds == [episode_seed(3, j, i) for i in range(2)] == ref.seeds
+        assert r.seeds == [episode_seed(3, task, i) for i in range(2)] == ref.seeds
         assert r.successes == ref.successes and r.lengths == ref.lengths
     assert on_ray.success_rate == local.success_rate > 0  # the expert solves these tasks
     assert on_ray.group_success_rates() == local.group_success_rates()
@@ -71,3 +71,38 @@ def test_missing_ray_raises_importerror(monkeypatch):
     monkeypatch.setattr(ray_evaluation, "_has_ray", False)
     with pytest.raises(ImportError, match="pip install ray"):
         evaluate_on_ray("expert", "metaworld", TASKS, 1)
+
+
+def test_ray_sureflow_noise_matches_local_evaluation(local_ray):
+    """A SUREFlow actor samples z ~ N(0, I) seeded per episode: the same outcomes on Ray actors
+    (one episode at a time) as in evaluate()'s waves; noise="deterministic" reaches the workers."""
+    import torch
+    from torchrl.envs import StepCounter, TransformedEnv
+    from torchrl.envs.custom import ToyVLAEnv
+    from torchrl.envs.custom.vla import _DEFAULT_INSTRUCTION
+    from torchrl.modules import MultiStepActorWrapper
+
+    from sureflow_rl.modules import LearnedTaskEncoder, SUREFlowActor, SUREFlowConfig
+
+    def env_factory(task, seed):  # a loose tolerance: the outcome depends on the sampled actions
+        env = ToyVLAEnv(action_dim=2, state_dim=4, success_steps=1, success_tol=0.5,
+                        image_shape=(3, 32, 32), seed=seed)
+        return TransformedEnv(env, StepCounter(max_steps=8))
+
+    torch.manual_seed(0)
+    cfg = SUREFlowConfig.preset("tiny", cameras=("image",), action_dim=2, state_dim=4, chunk=4,
+                                flow_steps=3)
+    actor = SUREFlowActor(cfg, task_encoder=LearnedTaskEncoder([_DEFAULT_INSTRUCTION],
+                                                          cfg.task_embedding_dim)).eval()
+    policy = MultiStepActorWrapper(actor, n_steps=cfg.chunk)
+    kw = dict(seed=0, max_steps=8, env_factory=env_factory)
+    outcomes = {}
+    for noise in ("random", "deterministic"):
+        on_ray = evaluate_on_ray(policy, "toy", ["a"], 6, num_workers=2, noise=noise, **kw)
+        local = evaluate(policy, "toy", ["a"], 6, num_envs=3, parallel=False, noise=noise, **kw)
+        r, ref = on_ray.per_task["a"], local.per_task["a"]
+        assert r.seeds == ref.seeds
+        assert (r.successes, r.lengths) == (ref.successes, ref.lengths)
+        assert on_ray.to_dict()["noise"] == noise
+        outcomes[noise] = r.lengths
+    assert outcomes["random"] != outcomes["deterministic"]

@@ -4,16 +4,30 @@
 ``TensorDictModule``, an actor wrapped in :class:`~torchrl.modules.MultiStepActorWrapper`, the
 scripted expert...) on a ``ParallelEnv`` (``parallel=True``) / ``SerialEnv`` of ``num_envs``
 copies. Episodes run in *waves* of ``num_envs``: before each wave every worker re-seeds its env
-with the seed of the episode it is about to run, ``episode_seed(seed, task_index, episode)``, so
-the result does not depend on ``num_envs`` or on the backend and two evaluations of the same
-(deterministic) policy give identical results. An episode succeeds when ``success`` is True at any
-step before it ends.
+with the seed of the episode it is about to run, ``episode_seed(seed, task, episode)`` (derived
+from the task's *name*), so the result does not depend on ``num_envs``, on the backend or on the
+other tasks of the list, and two evaluations of the same policy give identical results. An
+episode succeeds when ``success`` is True at any step before it ends.
+
+Initial noise (``noise=``): ``"random"`` (the default, the paper's inference setting) runs the
+policy under ``ExplorationType.RANDOM`` -- a SUREFlow actor draws ``z ~ N(0, I)`` -- and seeds
+the noise per episode: before each wave the harness calls ``seed_noise(seeds)`` on every module
+of the policy that has it (:meth:`~sureflow_rl.modules.SUREFlowActor.seed_noise`), with one seed
+per env row, ``name_seed(seed, task, "noise", episode)``, and writes the row index at the
+module's ``noise_row_key`` into the tensordict, so that each row draws from its own episode's
+generator however the rows are batched or filtered (a ``MultiStepActorWrapper`` calls the actor
+on the re-planning rows only). A policy without such a module is run unchanged (the scripted
+expert samples nothing); for a policy passed in (or made by a factory), a ``UserWarning`` says
+that its noise, if any, is not seeded per episode. ``"deterministic"`` runs under
+``ExplorationType.DETERMINISTIC`` (a SUREFlow actor integrates from ``z = 0``).
 
 Why not :class:`torchrl.collectors.Evaluator`: it aggregates reward / length metrics of a batch of
 trajectories on one env factory, without per-episode seeds, per-task success rates or a
 per-worker crash report; the loop here is a plain ``env.rollout`` per wave (TorchRL's partial
 steps keep finished workers idle until the whole wave is done).
 
+Failures: an exception raised by the policy propagates unchanged (same object, its traceback
+intact): the policy runs inside a thin recorder that tells its exceptions apart from the env's.
 A worker that dies or hangs (``ParallelEnv`` raises ``RuntimeError`` "worker ... dead" / "time
 limit"; a closed pipe raises ``EOFError`` / ``BrokenPipeError`` / ``ConnectionError``; a Python
 exception inside a worker is re-raised by ``ParallelEnv``) is reported as :class:`EvaluationError`
@@ -29,6 +43,7 @@ import math
 import os
 import re
 import time
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,9 +52,12 @@ from typing import Any
 import torch
 import torch.nn as nn
 from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase, ParallelEnv, SerialEnv, TransformedEnv
 from torchrl.envs.transforms import Compose, InitTracker
 from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from sureflow_rl.collectors.seeding import name_seed
 
 logger = logging.getLogger(__name__)
 
@@ -49,10 +67,14 @@ __all__ = [
     "TaskEvaluation",
     "episode_seed",
     "evaluate",
+    "noise_seed",
 ]
 
 # Exceptions torchrl's batched envs raise when a worker dies, hangs or its pipe breaks.
 _WORKER_ERRORS = (RuntimeError, EOFError, BrokenPipeError, ConnectionError, TimeoutError)
+
+# evaluate(noise=...) -> the exploration type the policy runs under
+NOISE_MODES = {"random": ExplorationType.RANDOM, "deterministic": ExplorationType.DETERMINISTIC}
 
 
 class EvaluationError(RuntimeError):
@@ -64,11 +86,32 @@ class EvaluationError(RuntimeError):
         self.seeds = list(seeds)
 
 
-def episode_seed(seed: int, task_index: int, episode: int) -> int:
-    """Seed of evaluation episode ``episode`` of the ``task_index``-th task."""
-    # far from the collection seeds (sureflow_rl.collectors.demonstrations.task_seed) by design:
-    # evaluation episodes are not the demonstration initial states
-    return 1_000_000_007 + int(seed) * 7_919 + int(task_index) * 100_003 + int(episode)
+def episode_seed(seed: int, task: str, episode: int) -> int:
+    """Env seed of evaluation episode ``episode`` of task ``task`` in a run seeded ``seed``.
+
+    Derived from the task's name (``name_seed(seed, task, "evaluate", episode)``): a task gets
+    the same episodes whatever the other tasks of the list. The ``"evaluate"`` stream keeps them
+    apart from the demonstration seeds (``"collect"``) and from the policy's noise (``"noise"``).
+
+    Examples:
+        >>> episode_seed(0, "reach-v3", 1) == name_seed(0, "reach-v3", "evaluate", 1)
+        True
+    """
+    if not isinstance(task, str):
+        raise TypeError(
+            f"episode_seed takes the task's name, got {type(task).__name__} {task!r}."
+        )
+    return name_seed(seed, task, "evaluate", episode)
+
+
+def noise_seed(seed: int, task: str, episode: int) -> int:
+    """Seed of the policy's noise in episode ``episode`` of ``task`` (``noise="random"``).
+
+    Examples:
+        >>> noise_seed(0, "reach-v3", 1) == name_seed(0, "reach-v3", "noise", 1)
+        True
+    """
+    return name_seed(seed, task, "noise", episode)
 
 
 @dataclass
@@ -103,6 +146,7 @@ class EvaluationResult:
     groups: dict[str, list[str]] = field(default_factory=dict)
     seed: int = 0
     num_envs: int = 1
+    noise: str | None = None  # evaluate's noise= ("random" / "deterministic"); None: not recorded
 
     @property
     def success_rate(self) -> float:
@@ -148,6 +192,7 @@ class EvaluationResult:
             "simulator": self.simulator,
             "seed": self.seed,
             "num_envs": self.num_envs,
+            "noise": self.noise,
             "success_rate": clean(self.success_rate),
             "groups": {g: clean(r) for g, r in self.group_success_rates().items()},
             "per_task": {
@@ -169,7 +214,7 @@ class EvaluationResult:
         path.write_text(json.dumps(self.to_dict(), indent=2))
 
 
-# -- worker-side helpers (module level: picklable for ParallelEnv) ----------------------------------
+# -- worker-side helpers (module level: picklable for ParallelEnv) -------------------------------
 def _seed_for_wave(env: EnvBase, seeds: Sequence[int], worker_index: int) -> int:
     """Called in every worker with the wave's seed list: each seeds itself with its own entry."""
     s = int(seeds[worker_index])
@@ -221,9 +266,53 @@ def _resolve_policy(policy_or_factory, simulator: str, task: str, env: EnvBase):
     if callable(policy_or_factory):
         return policy_or_factory(task, env)
     raise TypeError(
-        "evaluate expects a policy (nn.Module / TensorDictModule), a factory (task, env) -> policy, "
+        "evaluate expects a policy (nn.Module / TensorDictModule), a factory "
+        "(task, env) -> policy, "
         f"or 'expert' / 'random'; got {type(policy_or_factory).__name__}."
     )
+
+
+class _PolicyCall(TensorDictModuleBase):
+    """Runs the policy and keeps the exception it raised, if any.
+
+    ``env.rollout`` calls the policy and the env's step in one loop: whatever the loop raises,
+    ``error`` says whether it came out of the policy (then it is re-raised as is) or not (a
+    worker failure).
+    """
+
+    def __init__(self, policy: Callable[[TensorDictBase], TensorDictBase]) -> None:
+        super().__init__()
+        self.policy = policy
+        self.error: Exception | None = None
+
+    @property
+    def in_keys(self) -> list:
+        return list(getattr(self.policy, "in_keys", []))
+
+    @property
+    def out_keys(self) -> list:
+        return list(getattr(self.policy, "out_keys", []))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        try:
+            return self.policy(tensordict)
+        except Exception as err:  # recorded, then re-raised unchanged
+            self.error = err
+            raise
+
+
+def _noise_modules(policy: Any) -> list[nn.Module]:
+    """The modules of ``policy`` with per-row noise seeding (``seed_noise`` + ``noise_row_key``)."""
+    if not isinstance(policy, nn.Module):
+        return []
+    found = [m for m in policy.modules() if callable(getattr(m, "seed_noise", None))]
+    for m in found:
+        if not hasattr(m, "noise_row_key"):
+            raise TypeError(
+                f"evaluate: {type(m).__name__} has seed_noise() but no noise_row_key: the "
+                "per-episode noise protocol needs both (see SUREFlowActor.seed_noise)."
+            )
+    return found
 
 
 def _episode_outcome(rollout: TensorDictBase) -> tuple[list[bool], list[int]]:
@@ -259,17 +348,19 @@ def evaluate(
     stop_on_success: bool = True,
     mp_start_method: str | None = None,
     progress: bool = False,
+    noise: str = "random",
 ) -> EvaluationResult:
     """Evaluate a policy on ``tasks``: success rate (success at any step), mean episode length.
 
     Args:
-        policy_or_factory: a policy (any ``nn.Module`` reading the env's tensordict and writing
-            ``"action"``, e.g. a ``MultiStepActorWrapper``; used for every task), a factory
-            ``(task, env) -> policy`` (a non-Module callable), or ``"expert"`` / ``"random"``.
+        policy_or_factory: a policy (any ``nn.Module`` called on the env's tensordict and
+            writing ``"action"``, e.g. a ``MultiStepActorWrapper``; used for every task), a
+            factory ``(task, env) -> policy`` (a non-Module callable), or ``"expert"`` /
+            ``"random"``.
         simulator: passed to :func:`sureflow_rl.envs.make_env`.
         tasks: task names.
-        episodes_per_task: episodes per task; episode ``i`` of task ``j`` is seeded with
-            :func:`episode_seed` ``(seed, j, i)``.
+        episodes_per_task: episodes per task; episode ``i`` of task ``t`` is seeded with
+            :func:`episode_seed` ``(seed, t, i)``.
         seed: base seed.
         num_envs: env copies run together (1: a single env).
         parallel: ``ParallelEnv`` (one process per copy) when ``num_envs > 1``, else ``SerialEnv``.
@@ -293,9 +384,25 @@ def evaluate(
             but is unsafe once CUDA is initialized in the parent process and deadlocked with MuJoCo
             rendering (``pixels=True``) in our measurements: use it for state-only envs.
         progress: tqdm bar over episodes.
+        noise: the policy's initial noise. ``"random"`` (default; the paper's inference
+            setting): ``ExplorationType.RANDOM``, every module of the policy with
+            ``seed_noise`` (a SUREFlow actor) gets, per env row, a generator seeded
+            :func:`noise_seed` ``(seed, task, episode)`` before each wave, and the row index at
+            its ``noise_row_key``: each episode's noise depends on its seed only, not on
+            ``num_envs``. ``"deterministic"``: ``ExplorationType.DETERMINISTIC`` (``z = 0``).
+            Recorded in the result (``noise``).
 
     Raises:
         EvaluationError: a worker crashed, hung or raised; the message names task and seeds.
+        ValueError: an unknown ``noise``, ``episodes_per_task`` or ``num_envs`` < 1.
+
+    Warns:
+        UserWarning: ``noise="random"`` with a policy (or a factory's policy; not ``"expert"``
+            / ``"random"``) that has no module offering ``seed_noise``: whatever noise it
+            samples is not seeded per episode.
+
+    An exception raised by the policy itself propagates unchanged (not as
+    :class:`EvaluationError`).
 
     Examples:
         >>> result = evaluate("expert", "metaworld", ["reach-v3"], 3,
@@ -306,6 +413,8 @@ def evaluate(
         raise ValueError(f"episodes_per_task must be >= 1, got {episodes_per_task}.")
     if num_envs < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}.")
+    if noise not in NOISE_MODES:
+        raise ValueError(f"noise must be one of {sorted(NOISE_MODES)}, got {noise!r}.")
     tasks = [str(t) for t in tasks]
     env_kwargs = dict(env_kwargs or {})
     if env_factory is None:
@@ -322,7 +431,7 @@ def evaluate(
         groups = METAWORLD_GROUPS
     result = EvaluationResult(
         str(simulator), groups={g: list(m) for g, m in (groups or {}).items()}, seed=int(seed),
-        num_envs=int(num_envs),
+        num_envs=int(num_envs), noise=noise,
     )
     rollout_steps = int(max_steps) if max_steps is not None else 10_000
     bar = None
@@ -331,11 +440,11 @@ def evaluate(
 
         bar = tqdm(total=len(tasks) * episodes_per_task, desc="evaluate", unit="ep")
     try:
-        for j, task in enumerate(tasks):
+        for task in tasks:
             result.per_task[task] = _evaluate_task(
-                policy_or_factory, simulator, task, j, episodes_per_task, seed, num_envs,
+                policy_or_factory, simulator, task, episodes_per_task, seed, num_envs,
                 parallel, factory, worker_kwargs, rollout_steps, video_dir, step_timeout, bar,
-                stop_on_success, mp_start_method,
+                stop_on_success, mp_start_method, noise,
             )
             r = result.per_task[task]
             logger.info(
@@ -372,14 +481,15 @@ def _build_env(
 
 
 def _evaluate_task(
-    policy_or_factory, simulator, task, task_index, episodes, seed, num_envs, parallel, factory,
+    policy_or_factory, simulator, task, episodes, seed, num_envs, parallel, factory,
     worker_kwargs, rollout_steps, video_dir, step_timeout, bar, stop_on_success,
-    mp_start_method=None,
+    mp_start_method=None, noise="random",
 ) -> TaskEvaluation:
     out = TaskEvaluation(task)
     t0 = time.perf_counter()
     env: EnvBase | None = None
     seeds: list[int] = []
+    seeded: list[nn.Module] = []
     try:
         try:
             env = _build_env(
@@ -400,23 +510,50 @@ def _evaluate_task(
         if video_dir is not None:
             recorder = _add_video_recorder(env, video_dir, task)
         policy = _resolve_policy(policy_or_factory, simulator, task, env)
+        if noise == "random":
+            seeded = _noise_modules(policy)
+            if not seeded and not isinstance(policy_or_factory, str):
+                warnings.warn(
+                    "evaluate(noise='random'): no module of the policy offers per-episode noise "
+                    "seeding (seed_noise() and noise_row_key, as SUREFlowActor): noise it samples "
+                    "under ExplorationType.RANDOM is not seeded per episode, so its outcomes may "
+                    "depend on num_envs and on the episode order. Pass noise='deterministic' for "
+                    "a policy that samples nothing.",
+                    UserWarning,
+                    stacklevel=3,
+                )
+        row_keys = list(dict.fromkeys(m.noise_row_key for m in seeded))
+        policy_call = _PolicyCall(policy)
         n_waves = -(-episodes // num_envs)
         for w in range(n_waves):
+            # every row runs an episode, also the rows past ``episodes`` in the last wave (their
+            # outcome is dropped): each row keeps its own seeds, whatever the others do
             episode_ids = [w * num_envs + k for k in range(num_envs)]
-            seeds = [episode_seed(seed, task_index, i) for i in episode_ids]
+            seeds = [episode_seed(seed, task, i) for i in episode_ids]
+            if seeded:
+                noise_seeds = [noise_seed(seed, task, i) for i in episode_ids]
+                for m in seeded:
+                    m.seed_noise(noise_seeds)
+            policy_call.error = None
             try:
                 env.sureflow_seed_wave(seeds)
-                with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+                with set_exploration_type(NOISE_MODES[noise]), torch.no_grad():
                     td = env.reset()
+                    for key in row_keys:  # kept at the root by step_mdp: every step carries it
+                        td.set(key, torch.arange(num_envs).reshape(td.batch_size))
                     rollout = env.rollout(
                         rollout_steps,
-                        policy,
+                        policy_call,
                         tensordict=td,
                         auto_reset=False,
                         break_when_any_done=False,
                         break_when_all_done=True,
                     )
             except _WORKER_ERRORS as err:
+                if policy_call.error is not None:
+                    raise  # the policy's own exception, unchanged
+                # TorchRL's dead-worker RuntimeError names the worker in its text only ("Cannot
+                # proceed, worker 1 dead."): its processes are shut down before it is raised
                 culprit = ""
                 match = re.search(r"worker (\d+)", str(err))
                 if match is not None and int(match.group(1)) < len(seeds):
@@ -448,6 +585,8 @@ def _evaluate_task(
                     recorder.skip = 10**12
                 recorder = None
     finally:
+        for m in seeded:  # leave the policy as it came
+            m.seed_noise(None)
         if env is not None and not env.is_closed:
             try:
                 env.close()
@@ -467,6 +606,8 @@ def _add_video_recorder(env: TransformedEnv, video_dir, task: str):
     except ImportError:
         fmt = "pt"
     csv_logger = CSVLogger(exp_name="eval", log_dir=str(video_dir), video_format=fmt)
-    recorder = VideoRecorder(csv_logger, tag=task, in_keys=[("observation", "image")], make_grid=False)
+    recorder = VideoRecorder(
+        csv_logger, tag=task, in_keys=[("observation", "image")], make_grid=False
+    )
     env.append_transform(recorder)
     return recorder

@@ -1,7 +1,7 @@
 """Policy evaluation spread over a Ray cluster: per-task success rates, seeded episodes.
 
 :func:`evaluate_on_ray` runs the same episodes as :func:`sureflow_rl.collectors.evaluation.evaluate`
--- episode ``i`` of the ``j``-th task is seeded with ``episode_seed(seed, j, i)``, an episode
+-- episode ``i`` of task ``t`` is seeded with ``episode_seed(seed, t, i)``, an episode
 succeeds when ``success`` is True at any step and ends at its first success -- but hands them to
 ``num_workers`` Ray actors (one CPU each by default, anywhere on the cluster). Every actor builds
 one env and one policy per task it is given and keeps them for its next episodes of that task;
@@ -18,10 +18,12 @@ like ``evaluate``'s.
 
 Determinism: each episode re-seeds its env and torch's global RNG with its episode seed before
 the reset, so the outcomes do not depend on ``num_workers`` or on which actor ran the episode.
-For a deterministic policy (the scripted expert, a SUREFlow actor with a per-episode-seeded
-sampler) they equal :func:`~sureflow_rl.collectors.evaluation.evaluate`'s; a policy keeping its
-own random state across episodes (e.g. ``"random"``, which draws from its own generator) gives
-different -- still seeded -- samples than ``evaluate``'s wave order does.
+``noise=`` is ``evaluate``'s: with ``"random"`` (default) every module of the policy with
+``seed_noise`` (a SUREFlow actor) draws the episode's noise from a generator seeded
+``noise_seed(seed, task, episode)``, as in ``evaluate``. For the scripted expert and for a
+SUREFlow actor the outcomes therefore equal :func:`~sureflow_rl.collectors.evaluation.evaluate`'s;
+a policy keeping its own random state across episodes (e.g. ``"random"``, which draws from its
+own generator) gives different -- still seeded -- samples than ``evaluate``'s wave order does.
 
 Install Ray with ``pip install ray`` (not a dependency of ``sureflow_rl``).
 
@@ -34,6 +36,7 @@ Examples:
 """
 from __future__ import annotations
 
+import functools
 import importlib.util
 import logging
 import time
@@ -42,11 +45,18 @@ from typing import Any
 
 import torch
 import torch.nn as nn
-from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.envs import EnvBase, SerialEnv, TransformedEnv
 from torchrl.envs.transforms import InitTracker
-from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.envs.utils import set_exploration_type
 
-from sureflow_rl.collectors.evaluation import EvaluationResult, TaskEvaluation, episode_seed
+from sureflow_rl.collectors.evaluation import (
+    NOISE_MODES,
+    EvaluationResult,
+    TaskEvaluation,
+    _noise_modules,
+    episode_seed,
+    noise_seed,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -79,6 +89,7 @@ class _EpisodeRunner:
         max_steps: int | None,
         stop_on_success: bool,
         num_threads: int,
+        noise: str = "random",
     ) -> None:
         import os
 
@@ -91,11 +102,10 @@ class _EpisodeRunner:
         self.env_factory = env_factory
         self.max_steps = max_steps
         self.stop_on_success = stop_on_success
+        self.noise = noise
         self._cache: dict[str, tuple[EnvBase, Any]] = {}
 
-    def _env_and_policy(self, task: str) -> tuple[EnvBase, Any]:
-        if task in self._cache:
-            return self._cache[task]
+    def _make_env(self, task: str) -> EnvBase:
         if self.env_factory is not None:
             env = self.env_factory(task, 0)
         else:
@@ -110,8 +120,14 @@ class _EpisodeRunner:
             from sureflow_rl.collectors.demonstrations import _add_stop
 
             env = _add_stop(env, 0)
-        if not isinstance(env, TransformedEnv):
-            env = TransformedEnv(env)
+        return env
+
+    def _env_and_policy(self, task: str) -> tuple[EnvBase, Any]:
+        if task in self._cache:
+            return self._cache[task]
+        # one in-process copy in a SerialEnv, as evaluate() runs it: chunk-executing policies
+        # (MultiStepActorWrapper) need the batch dimension
+        env = TransformedEnv(SerialEnv(1, [functools.partial(self._make_env, task)]))
         if "is_init" not in env.observation_spec.keys():  # MultiStepActorWrapper resets on is_init
             env.append_transform(InitTracker())
         if isinstance(self.policy, str):
@@ -125,19 +141,28 @@ class _EpisodeRunner:
         self._cache[task] = (env, policy)
         return env, policy
 
-    def run(self, task: str, episode_seed_: int) -> tuple[bool, int, float]:
+    def run(self, task: str, episode_seed_: int, noise_seed_: int) -> tuple[bool, int, float]:
         """One episode: ``(success at any step, length, seconds)``."""
         from sureflow_rl.collectors.evaluation import _episode_outcome
 
         t0 = time.perf_counter()
         env, policy = self._env_and_policy(task)
+        seeded = _noise_modules(policy) if self.noise == "random" else []
+        for m in seeded:  # one env, one row: the episode's noise generator is row 0's
+            m.seed_noise([int(noise_seed_)])
         env.set_seed(int(episode_seed_))
         torch.manual_seed(int(episode_seed_))
         steps = int(self.max_steps) if self.max_steps is not None else 10_000
-        with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-            td = env.reset()
-            rollout = env.rollout(steps, policy, tensordict=td, auto_reset=False,
-                                  break_when_any_done=True)
+        try:
+            with set_exploration_type(NOISE_MODES[self.noise]), torch.no_grad():
+                td = env.reset()
+                for key in dict.fromkeys(m.noise_row_key for m in seeded):
+                    td.set(key, torch.zeros(td.batch_size, dtype=torch.long))
+                rollout = env.rollout(steps, policy, tensordict=td, auto_reset=False,
+                                      break_when_any_done=True)
+        finally:
+            for m in seeded:
+                m.seed_noise(None)
         ok, lengths = _episode_outcome(rollout.unsqueeze(0) if rollout.batch_dims == 1 else rollout)
         return bool(ok[0]), int(lengths[0]), time.perf_counter() - t0
 
@@ -166,6 +191,7 @@ def evaluate_on_ray(
     stop_on_success: bool = True,
     ray_address: str | None = None,
     progress: bool = False,
+    noise: str = "random",
 ) -> EvaluationResult:
     """Evaluates a policy on ``tasks`` with ``num_workers`` Ray actors (see the module docstring).
 
@@ -175,7 +201,7 @@ def evaluate_on_ray(
             ``recipes/utils.load_policy``), a policy ``nn.Module`` (pickled to every worker), or
             ``"expert"`` / ``"random"``.
         simulator: passed to :func:`sureflow_rl.envs.make_env`.
-        tasks: task names; the ``j``-th task's episode ``i`` gets ``episode_seed(seed, j, i)``.
+        tasks: task names; episode ``i`` of task ``t`` gets ``episode_seed(seed, t, i)``.
         episodes_per_task: episodes per task (>= 1).
         seed: base seed.
         num_workers: Ray actors (>= 1).
@@ -191,6 +217,9 @@ def evaluate_on_ray(
         ray_address: ``ray.init(address=...)`` if Ray is not initialized yet (``"auto"``: join the
             running cluster; ``None``: a local one).
         progress: tqdm bar over episodes.
+        noise: ``"random"`` (default: ``z ~ N(0, I)``, seeded per episode with
+            ``noise_seed(seed, task, episode)`` through ``seed_noise``) or ``"deterministic"``
+            (``z = 0``), as :func:`~sureflow_rl.collectors.evaluation.evaluate`.
 
     Returns:
         an :class:`~sureflow_rl.collectors.evaluation.EvaluationResult` (``num_envs`` =
@@ -198,7 +227,7 @@ def evaluate_on_ray(
 
     Raises:
         ImportError: Ray is not installed.
-        ValueError: ``episodes_per_task`` or ``num_workers`` < 1.
+        ValueError: ``episodes_per_task`` or ``num_workers`` < 1, or an unknown ``noise``.
 
     Examples:
         >>> result = evaluate_on_ray("expert", "metaworld", ["reach-v3"], 4, num_workers=2,
@@ -210,6 +239,8 @@ def evaluate_on_ray(
         raise ValueError(f"episodes_per_task must be >= 1, got {episodes_per_task}.")
     if num_workers < 1:
         raise ValueError(f"num_workers must be >= 1, got {num_workers}.")
+    if noise not in NOISE_MODES:
+        raise ValueError(f"noise must be one of {sorted(NOISE_MODES)}, got {noise!r}.")
     if not (isinstance(policy_factory, (str, nn.Module)) or callable(policy_factory)):
         raise TypeError(
             "evaluate_on_ray expects a policy nn.Module, a factory (task, env) -> policy, or "
@@ -227,14 +258,14 @@ def evaluate_on_ray(
         groups = METAWORLD_GROUPS
     result = EvaluationResult(
         str(simulator), groups={g: list(m) for g, m in (groups or {}).items()}, seed=int(seed),
-        num_envs=int(num_workers),
+        num_envs=int(num_workers), noise=noise,
     )
     jobs = [(j, task, i) for j, task in enumerate(tasks) for i in range(episodes_per_task)]
     n_actors = min(int(num_workers), len(jobs))
     Runner = ray.remote(num_cpus=num_cpus_per_worker, num_gpus=num_gpus_per_worker)(_EpisodeRunner)
     actors = [
         Runner.remote(policy_factory, str(simulator), dict(env_kwargs or {}), env_factory,
-                      max_steps, bool(stop_on_success), int(worker_threads))
+                      max_steps, bool(stop_on_success), int(worker_threads), noise)
         for _ in range(n_actors)
     ]
     bar = None
@@ -248,7 +279,12 @@ def evaluate_on_ray(
         # map (ordered) keeps the results in job order; the pool still runs n_actors at a time
         for (j, task, i), out in zip(
             jobs,
-            pool.map(lambda a, job: a.run.remote(job[1], episode_seed(seed, job[0], job[2])), jobs),
+            pool.map(
+                lambda a, job: a.run.remote(
+                    job[1], episode_seed(seed, job[1], job[2]), noise_seed(seed, job[1], job[2])
+                ),
+                jobs,
+            ),
         ):
             outcomes[(j, i)] = out
             if bar is not None:
@@ -263,7 +299,7 @@ def evaluate_on_ray(
         r = TaskEvaluation(task)
         for i in range(episodes_per_task):
             ok, length, dt = outcomes[(j, i)]
-            r.seeds.append(episode_seed(seed, j, i))
+            r.seeds.append(episode_seed(seed, task, i))
             r.successes.append(ok)
             r.lengths.append(length)
             r.time_s += dt

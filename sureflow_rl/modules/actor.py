@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 import torch
 from torch import nn
@@ -34,6 +34,12 @@ def _k(*names: str) -> tuple[str, ...]:
     return (_PREFIX, *names)
 
 
+def _draws_noise() -> bool:
+    """Whether the current interaction type samples ``z`` (RANDOM) or starts from ``z = 0``."""
+    mode = interaction_type()
+    return mode not in (InteractionType.DETERMINISTIC, InteractionType.MODE, InteractionType.MEAN)
+
+
 class SUREFlowActor(TensorDictModuleBase):
     """SUREFlow policy as a TorchRL actor.
 
@@ -52,6 +58,13 @@ class SUREFlowActor(TensorDictModuleBase):
     chunk); ``DETERMINISTIC``/``MODE``/``MEAN`` start from ``z = 0`` as TorchRL's
     ``DiffusionActor`` does. ``forward`` runs under ``torch.no_grad()`` (training goes through
     :meth:`encode` and :meth:`velocity`, as :class:`~sureflow_rl.objectives.URFlowLoss` does).
+
+    Per-row noise (:meth:`seed_noise`): row ``i`` of a batch can draw its noise from its own
+    generator, so that the chunks of one episode do not depend on which other episodes share its
+    batch -- nor on which rows a ``MultiStepActorWrapper`` passes on (it calls the actor on the
+    rows that re-plan only). The optional integer entry at ``noise_row_key`` (``[*B]``) tells
+    which generator each row uses; it travels with the rows through the wrapper's filtering.
+    This is the protocol :func:`~sureflow_rl.collectors.evaluation.evaluate` uses.
 
     Works inside TorchRL as is: ``MultiStepActorWrapper(actor, n_steps=config.chunk)`` over a
     batched env with ``InitTracker``.
@@ -74,6 +87,8 @@ class SUREFlowActor(TensorDictModuleBase):
         backbone: a ``TensorDictModuleBase`` replacing the Mamba backbone in the velocity
             field (it must read ``backbone_in_key`` and write ``backbone_out_key``).
         generator: default ``torch.Generator`` for the initial noise.
+        noise_row_key: optional input entry (integer, ``[*B]``) naming the per-row generator of
+            each row (:meth:`seed_noise`). Defaults to ``"noise_row"``.
 
     Examples:
         >>> from sureflow_rl.modules import SUREFlowConfig, SUREFlowActor, LearnedTaskEncoder
@@ -108,6 +123,7 @@ class SUREFlowActor(TensorDictModuleBase):
         state_normalization: str = "meanstd",
         backbone: TensorDictModuleBase | None = None,
         generator: torch.Generator | None = None,
+        noise_row_key: NestedKey = "noise_row",
     ) -> None:
         super().__init__()
         self.config = config
@@ -131,7 +147,9 @@ class SUREFlowActor(TensorDictModuleBase):
             image_keys = {cam: ("observation", cam) for cam in config.cameras}
         missing = [cam for cam in config.cameras if cam not in image_keys]
         if missing:
-            raise ValueError(f"image_keys lacks cameras {missing}; config.cameras={config.cameras}.")
+            raise ValueError(
+                f"image_keys lacks cameras {missing}; config.cameras={config.cameras}."
+            )
         self.image_keys = {cam: unravel_key(image_keys[cam]) for cam in config.cameras}
         self.state_key = unravel_key(state_key)
         self.instruction_key = unravel_key(instruction_key)
@@ -145,6 +163,11 @@ class SUREFlowActor(TensorDictModuleBase):
             else None
         )
         self.generator = generator
+        self.noise_row_key = unravel_key(noise_row_key)
+        # seed_noise: one seed per row, and its generator (made on the first draw, on the
+        # device of that draw); None: no per-row generators
+        self._row_seeds: list[int] | None = None
+        self._row_generators: list[torch.Generator | None] | None = None
         # Sampling settings (sweepable at evaluation without rebuilding the actor).
         self.flow_steps = config.flow_steps
         self.refine_steps = config.refine_steps if config.use_urflow else 0
@@ -163,18 +186,24 @@ class SUREFlowActor(TensorDictModuleBase):
         if self.task_encoder is not None:
             modules.append(
                 TensorDictModule(
-                    self.task_encoder, in_keys=[self.instruction_key], out_keys=[_k("task_embedding")]
+                    self.task_encoder,
+                    in_keys=[self.instruction_key],
+                    out_keys=[_k("task_embedding")],
                 )
             )
             modules.append(
                 TensorDictModule(
-                    net.task_projection, in_keys=[_k("task_embedding")], out_keys=[_k("token", "task")]
+                    net.task_projection,
+                    in_keys=[_k("task_embedding")],
+                    out_keys=[_k("token", "task")],
                 )
             )
             token_keys.append(_k("token", "task"))
         for cam, key in self.image_keys.items():
             modules.append(
-                TensorDictModule(net.image_encoders[cam], in_keys=[key], out_keys=[_k("token", cam)])
+                TensorDictModule(
+                    net.image_encoders[cam], in_keys=[key], out_keys=[_k("token", cam)]
+                )
             )
             token_keys.append(_k("token", cam))
         if self.state_normalizer is not None:
@@ -184,10 +213,14 @@ class SUREFlowActor(TensorDictModuleBase):
                 )
             )
             modules.append(
-                TensorDictModule(net.state_encoder, in_keys=[_k("state")], out_keys=[_k("token", "state")])
+                TensorDictModule(
+                    net.state_encoder, in_keys=[_k("state")], out_keys=[_k("token", "state")]
+                )
             )
             token_keys.append(_k("token", "state"))
-        modules.append(TensorDictModule(net.context_stack, in_keys=token_keys, out_keys=[_k("context")]))
+        modules.append(
+            TensorDictModule(net.context_stack, in_keys=token_keys, out_keys=[_k("context")])
+        )
         return TensorDictSequential(*modules)
 
     def _build_velocity_field(self, backbone: TensorDictModuleBase | None) -> TensorDictSequential:
@@ -237,7 +270,9 @@ class SUREFlowActor(TensorDictModuleBase):
         for key in self.in_keys:
             if key not in tensordict.keys(include_nested=True):
                 present = present or sorted(map(str, tensordict.keys(True, True)))
-                raise KeyError(f"SUREFlowActor: missing input key {key!r}; present keys: {present}.")
+                raise KeyError(
+                    f"SUREFlowActor: missing input key {key!r}; present keys: {present}."
+                )
         size = self.config.image_size
         for cam, key in self.image_keys.items():
             img = tensordict.get(key)
@@ -292,7 +327,9 @@ class SUREFlowActor(TensorDictModuleBase):
                 return compiled[1](x_t, t, context)
             return _run_plan(plan, x_t, t, context)
         td = TensorDict(
-            {_k("x_t"): x_t, _k("t"): t, _k("context"): context}, batch_size=[batch], device=x_t.device
+            {_k("x_t"): x_t, _k("t"): t, _k("context"): context},
+            batch_size=[batch],
+            device=x_t.device,
         )
         td = self.velocity_field(td)
         return td.get(_k("velocity")), td.get(_k("log_variance"), None)
@@ -335,7 +372,7 @@ class SUREFlowActor(TensorDictModuleBase):
         self.__dict__["_compiled_velocity"] = (plan, torch.compile(run, **kwargs))
 
     def _tensor_plan(self) -> list[tuple[nn.Module, list, list]] | None:
-        """``[(module, in_keys, out_keys)]`` of :attr:`velocity_field`, or ``None`` (see velocity)."""
+        """``[(module, in_keys, out_keys)]`` of :attr:`velocity_field`, or ``None`` (velocity)."""
         field = self.velocity_field
         stages = list(field.module) if type(field) is TensorDictSequential else None
         # hooks can be registered at any time: checked on every call (a few dict lookups)
@@ -354,15 +391,112 @@ class SUREFlowActor(TensorDictModuleBase):
         return plan
 
     def initial_noise(
-        self, batch: int, device: torch.device, generator: torch.Generator | None = None
+        self,
+        batch: int,
+        device: torch.device,
+        generator: torch.Generator | None = None,
+        *,
+        rows: Sequence[int] | None = None,
     ) -> torch.Tensor:
-        """``z`` at ``t = 1``: Gaussian in RANDOM mode, zeros in deterministic modes."""
+        """``z`` at ``t = 1``: Gaussian in RANDOM mode, zeros in deterministic modes.
+
+        Args:
+            batch: number of chunks.
+            device: device of the noise.
+            generator: draws all ``batch`` chunks at once (default: :attr:`generator`; ``None``
+                there too: torch's global RNG).
+            rows: per-row generators instead (:meth:`seed_noise`): chunk ``b`` is drawn from
+                the generator of row ``rows[b]``, which advances by one chunk.
+        """
         shape = (batch, self.config.chunk, self.config.action_dim)
-        mode = interaction_type()
-        if mode in (InteractionType.DETERMINISTIC, InteractionType.MODE, InteractionType.MEAN):
+        if not _draws_noise():
             return torch.zeros(shape, device=device)
+        if rows is not None:
+            if len(rows) != batch:
+                raise ValueError(f"initial_noise: {len(rows)} rows for a batch of {batch}.")
+            noise = torch.empty(shape, device=device)
+            for b, row in enumerate(rows):
+                noise[b] = torch.randn(
+                    shape[1:], device=device, generator=self._row_generator(row, device)
+                )
+            return noise
         generator = generator if generator is not None else self.generator
         return torch.randn(shape, device=device, generator=generator)
+
+    def seed_noise(self, seeds: Sequence[int] | None) -> SUREFlowActor:
+        """Gives every batch row its own noise generator, row ``i`` seeded ``seeds[i]``.
+
+        Until the next call, a forward call without an explicit ``generator`` / ``noise``
+        draws the chunk of each row from that row's generator, which advances only when that
+        row's chunk is drawn: the chunks of a row depend on its seed and on how many chunks it
+        drew, never on the other rows of the batch. A row's generator is named by the input
+        entry at :attr:`noise_row_key` (integer ``[*B]``); without that entry the batch must have
+        exactly ``len(seeds)`` rows, row ``i`` using generator ``i``. Deterministic interaction
+        modes still start from ``z = 0``. ``seed_noise(None)`` removes the per-row generators
+        (back to :attr:`generator`).
+
+        Args:
+            seeds: one seed per row (e.g. per evaluation episode), or ``None``.
+
+        Returns:
+            ``self``.
+
+        Examples:
+            >>> cfg = SUREFlowConfig.preset("tiny", use_language=False)
+            >>> actor = SUREFlowActor(cfg).eval().seed_noise([11, 12])
+            >>> td = TensorDict({
+            ...     ("observation", "image"): torch.zeros(2, 3, 32, 32, dtype=torch.uint8),
+            ...     ("observation", "wrist_image"): torch.zeros(2, 3, 32, 32, dtype=torch.uint8),
+            ...     ("observation", "state"): torch.zeros(2, 9),
+            ... }, batch_size=[2])
+            >>> both = actor(td.clone())["vla_action", "chunk"]
+            >>> # only row 1 re-plans: it says which generator is its own
+            >>> row1 = td[1:].clone().set("noise_row", torch.tensor([1]))
+            >>> chunk = actor.seed_noise([11, 12])(row1)["vla_action", "chunk"]
+            >>> torch.allclose(chunk[0], both[1], atol=1e-5)
+            True
+        """
+        if seeds is None:
+            self._row_seeds = self._row_generators = None
+            return self
+        seeds = [int(s) for s in seeds]
+        if not seeds:
+            raise ValueError("seed_noise: an empty list of seeds (pass None to remove them).")
+        self._row_seeds = seeds
+        self._row_generators = [None] * len(seeds)
+        return self
+
+    def _row_generator(self, row: int, device: torch.device) -> torch.Generator:
+        if self._row_generators is None:
+            raise RuntimeError("per-row noise requested but seed_noise() was not called.")
+        if not 0 <= row < len(self._row_generators):
+            raise IndexError(
+                f"SUREFlowActor: {self.noise_row_key!r} entry {row} is out of range for the "
+                f"{len(self._row_generators)} per-row generators set by seed_noise()."
+            )
+        gen = self._row_generators[row]
+        if gen is None:
+            gen = torch.Generator(device=device).manual_seed(self._row_seeds[row])
+            self._row_generators[row] = gen
+        return gen
+
+    def _noise_rows(self, flat: TensorDictBase) -> list[int]:
+        """The per-row generator of each row of a flat input (see :meth:`seed_noise`)."""
+        rows = flat.get(self.noise_row_key, None)
+        if rows is None:
+            if flat.shape[0] != len(self._row_generators):
+                raise ValueError(
+                    f"SUREFlowActor: seed_noise() set {len(self._row_generators)} per-row "
+                    f"generators but the input has {flat.shape[0]} rows and no "
+                    f"{self.noise_row_key!r} entry naming the generator of each row."
+                )
+            return list(range(flat.shape[0]))
+        if rows.is_floating_point() or rows.numel() != flat.shape[0]:
+            raise ValueError(
+                f"SUREFlowActor: {self.noise_row_key!r} must hold one integer per row "
+                f"({flat.shape[0]}), got dtype {rows.dtype} and shape {tuple(rows.shape)}."
+            )
+        return [int(r) for r in rows.reshape(-1).tolist()]
 
     @torch.no_grad()
     def sample(
@@ -395,7 +529,12 @@ class SUREFlowActor(TensorDictModuleBase):
             chunk, stats = urflow_refine(self.velocity, chunk, context, k, tau, eta)
         else:
             nan = torch.full((chunk.shape[0],), math.nan, device=chunk.device)
-            stats = {"fraction": torch.zeros_like(nan), "logvar_min": nan, "logvar_mean": nan, "logvar_max": nan}
+            stats = {
+                "fraction": torch.zeros_like(nan),
+                "logvar_min": nan,
+                "logvar_mean": nan,
+                "logvar_max": nan,
+            }
         return chunk, stats
 
     def set_sampling(
@@ -429,7 +568,11 @@ class SUREFlowActor(TensorDictModuleBase):
 
     # ------------------------------------------------------------------ forward
     def forward(
-        self, tensordict: TensorDictBase, *, generator: torch.Generator | None = None, **sample_kwargs
+        self,
+        tensordict: TensorDictBase,
+        *,
+        generator: torch.Generator | None = None,
+        **sample_kwargs,
     ) -> TensorDictBase:
         with torch.no_grad():
             return self._forward(tensordict, generator=generator, **sample_kwargs)
@@ -443,6 +586,15 @@ class SUREFlowActor(TensorDictModuleBase):
         if len(batch_shape) == 0:
             flat = tensordict.unsqueeze(0)
         context = self.encode(flat)
+        if (
+            self._row_generators is not None
+            and generator is None
+            and sample_kwargs.get("noise") is None
+            and _draws_noise()
+        ):
+            sample_kwargs["noise"] = self.initial_noise(
+                flat.shape[0], context.device, rows=self._noise_rows(flat)
+            )
         chunk, stats = self.sample(context, generator=generator, **sample_kwargs)
         chunk = self.action_normalizer.unnormalize(chunk)
         chunk = chunk.reshape(*batch_shape, *chunk.shape[1:])
@@ -485,7 +637,9 @@ class SUREFlowActor(TensorDictModuleBase):
             key = unravel_key(tuple(key.split(".")) if isinstance(key, str) and "." in key else key)
             normalized[key] = value
         if self.action_key not in normalized and "action" not in normalized:
-            raise KeyError(f"Normalization statistics lack {self.action_key!r}; got {list(normalized)}.")
+            raise KeyError(
+                f"Normalization statistics lack {self.action_key!r}; got {list(normalized)}."
+            )
         self.action_normalizer.fit(normalized.get(self.action_key, normalized.get("action")))
         if self.state_normalizer is not None:
             if self.state_key not in normalized:
