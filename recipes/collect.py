@@ -1,11 +1,17 @@
-"""Collect scripted-expert demonstrations into a dataset directory (see docs/data.md).
+"""Collect scripted-expert demonstrations into the per-task demonstration cache (docs/data.md).
+
+Each task is stored once under ``<out_dir>/<simulator>/<task>/<request>/``; tasks already cached
+with the same request are reused, so any task list collects only what is missing.
+``export_dir=DIR`` also writes the multi-task dataset of ``env.tasks`` as one dataset directory
+(for ``dataset.source=dir`` of recipes/train.py or ``calibration.dataset_dir`` of recipes/eval.py).
 
 Examples:
-    python recipes/collect.py env.simulator=metaworld env.tasks=[reach-v3,push-v3] demos_per_task=10 out_dir=/tmp/demos
-    python recipes/collect.py env.simulator=robosuite env.tasks=[Lift] demos_per_task=5 out_dir=/tmp/lift
+    python recipes/collect.py env.simulator=metaworld env.tasks=[reach-v3,push-v3] \\
+        demos_per_task=10 out_dir=demos
+    python recipes/collect.py env.simulator=robosuite env.tasks=[Lift] demos_per_task=5
     # dm_control has no scripted expert: random-policy episodes, no success filter
     python recipes/collect.py env.simulator=dm_control env.tasks=[cartpole-swingup] policy=random \\
-        require_success=false stop_after_success=null env.max_episode_steps=200 out_dir=/tmp/dmc
+        require_success=false stop_after_success=null env.max_episode_steps=200
 """
 from __future__ import annotations
 
@@ -28,7 +34,8 @@ def main(cfg: DictConfig) -> None:
     if sim in ("dm_control", "dmc") and cfg.policy == "expert":
         raise ValueError(
             "dm_control has no scripted expert: collect with policy=random require_success=false "
-            "stop_after_success=null (or plug your own policy through collect_demonstrations(policy=...))."
+            "stop_after_success=null (or plug your own policy through "
+            "collect_demonstrations(policy=...))."
         )
     env_kwargs = OmegaConf.to_container(cfg.env.kwargs, resolve=True) or {}
     summary = collect_demonstrations(
@@ -52,6 +59,11 @@ def main(cfg: DictConfig) -> None:
         mp_start_method=cfg.mp_start_method,
     )
     print(summary.table())
+    for task, stats in summary.per_task.items():
+        print(f"{task}: {stats.path or '(no episode kept, nothing cached)'}")
+    if cfg.export_dir:
+        dataset = summary.export(cfg.export_dir, overwrite=bool(cfg.overwrite))
+        print(f"multi-task dataset of {dataset.tasks}: {dataset.path}")
 
 
 if __name__ == "__main__":

@@ -16,7 +16,7 @@ env:
   max_episode_steps: null   # null: the env's default (Meta-World 500)
   kwargs: {}                # extra make_env options (camera=..., wrist_camera=..., ...)
 demos_per_task: 10
-out_dir: demos/${env.simulator}
+out_dir: demos              # the per-task cache root: <out_dir>/<simulator>/<task>/<request>/
 seed: 0
 num_envs: 1
 parallel: true              # ParallelEnv (true) or SerialEnv (false) when num_envs > 1
@@ -25,7 +25,8 @@ policy: expert              # expert (Meta-World, robosuite Lift/Stack) | random
 require_success: true       # keep only successful episodes (false for policy=random / dm_control)
 stop_after_success: 10      # end an episode this many steps after its first success (null: never)
 max_attempts_factor: 3
-overwrite: false
+overwrite: false            # true: recollect the requested tasks even when they are cached
+export_dir: null            # a directory: also write the multi-task dataset of env.tasks there
 progress: true
 
 hydra:

@@ -19,7 +19,9 @@ env:
 dataset:
   source: scripted      # scripted | hdf5 | dir
   demos_per_task: 10
-  dir: demos/${env.simulator}_${env.image_size}px_${dataset.demos_per_task}demos_seed${seed}
+  # source=scripted: the per-task demonstration cache (<dir>/<simulator>/<task>/<request>/), shared
+  # by every task list and request; source=hdf5 / dir: a dataset directory of its own (set it)
+  dir: demos
   hdf5_dir: null        # for source=hdf5: a directory of LIBERO/robomimic *.hdf5 files
   num_envs: 2
   stop_after_success: 10
@@ -54,7 +56,8 @@ train:
   keep_checkpoints: 2
   compile: false        # torch.compile the update step (CUDA recommended)
   amp: false            # bf16 autocast on CUDA
-  num_threads: 0        # 0: torch default
+  num_threads: auto     # auto: adaptive (fastest measured count; keeps speed beside other busy
+                        # processes); 0: torch default; N: fixed (bitwise-reproducible runs)
   distributed: auto     # auto: DDP when launched with torchrun (WORLD_SIZE > 1); true | false
 
 eval:
@@ -63,6 +66,8 @@ eval:
   parallel: false       # SerialEnv (in-process): on 2 cores worker processes cost more than they save
   max_steps: ${env.max_episode_steps}
   replan_interval: null # null: execute whole chunks open loop
+  noise: random         # initial noise: random (z ~ N(0, I) as in the paper, seeded per episode)
+                        # | deterministic (z = 0)
   compare_refinement: true
   video: false
   compile_velocity: false # torch.compile the velocity field for evaluation (SUREFlowActor.compile_velocity)

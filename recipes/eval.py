@@ -416,14 +416,22 @@ def write_outputs(out_dir: Path, results: dict[str, Any]) -> None:
 def run_calibration(cfg: DictConfig, actor, payload: Mapping[str, Any]) -> dict[str, Any]:
     from sureflow_rl.data import DemonstrationDataset
 
-    train_dir = payload["config"]["dataset"]["dir"]
-    directory = cfg.calibration.dataset_dir or train_dir
-    if not Path(directory).is_dir():
-        raise FileNotFoundError(
-            f"calibration: dataset directory {directory!r} does not exist (set "
-            "calibration.dataset_dir=... or calibration.enabled=false)."
-        )
-    dataset = DemonstrationDataset.load(directory)
+    train_cfg = OmegaConf.create(payload["config"])
+    train_dir = train_cfg.dataset.dir
+    directory = cfg.calibration.dataset_dir
+    if directory is None and train_cfg.dataset.source == "scripted":
+        # the training demonstrations, read back from the per-task cache (dataset.dir is its root)
+        dataset = utils.make_dataset(train_cfg, utils.resolve_tasks(train_cfg))
+        in_training = True
+    else:
+        directory = directory or train_dir
+        if not Path(directory).is_dir():
+            raise FileNotFoundError(
+                f"calibration: dataset directory {directory!r} does not exist (set "
+                "calibration.dataset_dir=... or calibration.enabled=false)."
+            )
+        dataset = DemonstrationDataset.load(directory)
+        in_training = Path(directory).resolve() == Path(train_dir).resolve()
     spec = payload["policy_spec"]
     keys = [tuple(k) for k in spec["image_keys"].values()] + [tuple(spec["state_key"])]
     c = cfg.calibration
@@ -432,7 +440,7 @@ def run_calibration(cfg: DictConfig, actor, payload: Mapping[str, Any]) -> dict[
         draws=int(c.draws), seed=int(c.seed), num_bins=int(c.bins),
     )
     # train.py trains on every episode of its dataset: the "held-out" tail of that dataset was seen
-    metrics["in_training_data"] = Path(directory).resolve() == Path(train_dir).resolve()
+    metrics["in_training_data"] = in_training
     return metrics
 
 

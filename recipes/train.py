@@ -57,7 +57,7 @@ class Trainer:
 
     def __init__(self, cfg: DictConfig) -> None:
         self.cfg = cfg
-        utils.set_threads(cfg)
+        self.threads = utils.set_threads(cfg)  # an adaptive thread count, or None (fixed)
         torch.manual_seed(int(cfg.seed))
         self.out_dir = Path(cfg.out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
@@ -163,6 +163,8 @@ class Trainer:
             self.sched.step()
             self.ema.update_parameters(self.actor)
             self.step += 1
+            if self.threads is not None and self.device.type == "cpu":
+                self.threads.tick()
             n_log += batch.shape[0] * dist_utils.world_size()  # global samples; losses: rank 0's
             if self.step % int(cfg.train.log_every) == 0 or self.step == total_steps:
                 dt = time.perf_counter() - t_log
@@ -210,6 +212,7 @@ class Trainer:
             "mean_success_rate": on.success_rate,
             "groups": on.group_success_rates(),
             "refinement": on.refinement,
+            "noise": on.noise,
             "train_steps": self.step,
             "train_time_s": train_time,
             "eval_time_s": eval_time,

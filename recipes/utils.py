@@ -84,17 +84,22 @@ def env_kwargs(cfg: DictConfig) -> dict[str, Any]:
 
 # ---------------------------------------------------------------------------- data
 def make_dataset(cfg: DictConfig, tasks: Sequence[str]) -> DemonstrationDataset:
-    """Generates (or reuses) scripted demonstrations, imports HDF5 files, or loads a directory."""
+    """Generates (or reuses) scripted demonstrations, imports HDF5 files, or loads a directory.
+
+    ``source=scripted``: ``dataset.dir`` is the per-task demonstration cache (any task list reuses
+    the tasks already there and collects the others); the result is the multi-task dataset over
+    ``tasks`` in that order (``task_id`` = index in ``tasks``), concatenated in RAM when
+    ``dataset.in_memory`` (the replay buffer copies it to RAM anyway), memory-mapped otherwise.
+    """
     source = cfg.dataset.source
     if source == "scripted":
         from sureflow_rl.collectors import collect_demonstrations
 
-        out = Path(cfg.dataset.dir)
         summary = collect_demonstrations(
             cfg.env.simulator,
             list(tasks),
             int(cfg.dataset.demos_per_task),
-            out,
+            Path(cfg.dataset.dir),
             pixels=not cfg.state_only,
             image_size=int(cfg.env.image_size),
             seed=int(cfg.seed),
@@ -103,8 +108,8 @@ def make_dataset(cfg: DictConfig, tasks: Sequence[str]) -> DemonstrationDataset:
             max_episode_steps=cfg.env.max_episode_steps,
             progress=True,
         )
-        log.info("demonstrations: %s", summary)
-        return DemonstrationDataset.load(out)
+        log.info("demonstrations:\n%s", summary.table())
+        return summary.dataset(in_memory=bool(cfg.dataset.in_memory))
     if source == "hdf5":
         from sureflow_rl.data.hdf5 import import_hdf5
 
@@ -268,6 +273,12 @@ def make_logger(cfg: DictConfig):
 
 # ---------------------------------------------------------------------------- evaluation
 def make_eval_policy(actor: SUREFlowActor, replan_interval: int | None = None):
+    """The actor executing whole chunks (or re-planning every ``replan_interval`` actions).
+
+    The evaluation harness finds the actor inside the wrapper and seeds its noise per episode
+    (``SUREFlowActor.seed_noise``); the wrapper passes the row index entry on with the rows it
+    re-plans.
+    """
     from torchrl.modules import MultiStepActorWrapper
 
     return MultiStepActorWrapper(
@@ -286,9 +297,20 @@ def evaluate_actor(
     max_steps: int | None = None,
     replan_interval: int | None = None,
 ):
-    """Runs the evaluation harness on ``tasks`` with refinement on or off (same seeds)."""
-    from sureflow_rl.collectors.evaluation import evaluate
+    """Runs the evaluation harness on ``tasks`` with refinement on or off (same seeds).
 
+    ``cfg.eval.noise``: ``random`` (the paper's ``z ~ N(0, I)``; the harness seeds each
+    episode's noise through ``actor.seed_noise``, so the outcomes do not depend on
+    ``eval.num_envs``) or ``deterministic`` (``z = 0``).
+    """
+    from sureflow_rl.collectors.evaluation import NOISE_MODES, evaluate
+
+    noise = cfg.eval.get("noise")
+    if noise not in NOISE_MODES:
+        raise ConfigError(
+            f"eval.noise={noise!r}; valid: {', '.join(NOISE_MODES)} (a checkpoint whose config "
+            "has no eval.noise was evaluated with z = 0: noise=deterministic)."
+        )
     seed = int(cfg.seed) if seed is None else int(seed)
     actor.eval()
     if cfg.eval.get("compile_velocity", False) and not actor.velocity_compiled:
@@ -296,11 +318,13 @@ def evaluate_actor(
     saved = actor.refine_steps
     if not refine:
         actor.set_sampling(refine_steps=0)
-    actor.generator = torch.Generator(device=next(actor.parameters()).device).manual_seed(seed)
     actor.reset_refinement_summary()
     try:
         result = evaluate(
-            make_eval_policy(actor, replan_interval if replan_interval is not None else cfg.eval.replan_interval),
+            make_eval_policy(
+                actor,
+                replan_interval if replan_interval is not None else cfg.eval.replan_interval,
+            ),
             cfg.env.simulator,
             list(tasks),
             int(cfg.eval.episodes_per_task if episodes is None else episodes),
@@ -310,6 +334,7 @@ def evaluate_actor(
             max_steps=int(cfg.eval.max_steps if max_steps is None else max_steps),
             env_kwargs=env_kwargs(cfg),
             video_dir=str(Path(cfg.out_dir) / "videos") if cfg.eval.video else None,
+            noise=noise,
         )
     finally:
         actor.refine_steps = saved
@@ -343,11 +368,20 @@ def resolve_distributed(cfg: DictConfig) -> bool:
     raise ConfigError(f"train.distributed={value!r}; valid: auto, true, false.")
 
 
-def set_threads(cfg: DictConfig) -> None:
-    n = int(cfg.train.get("num_threads", 0) or 0)
-    if n > 0:
-        torch.set_num_threads(n)
+def set_threads(cfg: DictConfig):
+    """``train.num_threads``: ``auto`` (an :class:`~sureflow_rl.training.AdaptiveThreadCount`,
+    returned for the training loop to ``tick()``), ``0`` (torch's default) or a fixed count."""
+    from sureflow_rl.training import AdaptiveThreadCount
+
     os.environ.setdefault("MUJOCO_GL", "egl")
+    value = cfg.train.get("num_threads", "auto")
+    if value == "auto":
+        return AdaptiveThreadCount()
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise ConfigError(f"train.num_threads={value!r}; valid: auto, 0 (torch default), N >= 1.")
+    if value > 0:
+        torch.set_num_threads(value)
+    return None
 
 
 # ---------------------------------------------------------------------------- checkpoints

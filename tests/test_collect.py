@@ -1,6 +1,8 @@
 from __future__ import annotations
 
 import os
+import shutil
+from pathlib import Path
 
 import pytest
 import torch
@@ -8,8 +10,8 @@ from tensordict.nn import TensorDictModule
 from torchrl.envs import StepCounter, TransformedEnv
 from torchrl.envs.custom import ToyVLAEnv
 
-from sureflow_rl.collectors import StopAfterSuccess, collect_demonstrations
-from sureflow_rl.data import DemonstrationDataset, DemonstrationDatasetError, DemonstrationWriter
+from sureflow_rl.collectors import StopAfterSuccess, collect_demonstrations, task_seed
+from sureflow_rl.data import DemonstrationDataset, DemonstrationDatasetError
 
 SUCCESS_STEPS = 3
 
@@ -24,7 +26,9 @@ def toy_env(task: str, seed: int):
 
 
 def oracle(task, env):
-    return TensorDictModule(lambda s: s[..., 2:4], in_keys=[("observation", "state")], out_keys=["action"])
+    return TensorDictModule(
+        lambda s: s[..., 2:4], in_keys=[("observation", "state")], out_keys=["action"]
+    )
 
 
 def _collect(path, **kw):
@@ -41,19 +45,22 @@ def test_collect_round_trip(tmp_path):
     assert {t: (s.successes, s.attempts) for t, s in summary.per_task.items()} == {
         "a": (3, 3), "b": (3, 3)
     }
-    ds = DemonstrationDataset.load(tmp_path / "d1")
+    ds = summary.dataset()
     assert len(ds) == 6 * SUCCESS_STEPS and ds.num_episodes == 6
     assert ds.instructions == {"a": "track the target (a)", "b": "track the target (b)"}
     assert ds.metadata["cameras"] == ["image"]
     # the stored actions are the oracle's: the target read off the stored state of the same step
-    assert torch.equal(ds.data["action"].as_subclass(torch.Tensor), ds.data["observation", "state"][:, 2:4])
+    assert torch.equal(
+        ds.data["action"].as_subclass(torch.Tensor), ds.data["observation", "state"][:, 2:4]
+    )
     assert ds.data["next", "success"].view(6, SUCCESS_STEPS)[:, -1].all()
     assert ds.data["observation", "image"].shape[1:] == (3, 8, 8)
     # deterministic: the same request elsewhere gives identical tensors (seeded envs)
-    _collect(tmp_path / "d2")
-    ds2 = DemonstrationDataset.load(tmp_path / "d2")
+    ds2 = _collect(tmp_path / "d2").dataset()
     for key in ds.data.keys(True, True):
-        assert torch.equal(ds.data[key].as_subclass(torch.Tensor), ds2.data[key].as_subclass(torch.Tensor)), key
+        assert torch.equal(
+            ds.data[key].as_subclass(torch.Tensor), ds2.data[key].as_subclass(torch.Tensor)
+        ), key
 
 
 def test_serial_envs_and_stop_after_success(tmp_path):
@@ -62,13 +69,17 @@ def test_serial_envs_and_stop_after_success(tmp_path):
         num_envs=2, parallel=False, stop_after_success=0,
     )
     assert summary.per_task["a"].successes == 4
-    ds = DemonstrationDataset.load(tmp_path / "d")
+    ds = summary.dataset()
     assert ds.episode_lengths.tolist() == [SUCCESS_STEPS] * 4
-    assert len(set(ds.metadata["collection"]["a"]["seeds"])) == 2
+    # one seed per attempt, from the task name (not one per env copy)
+    assert ds.metadata["collection"]["a"]["seeds"] == [task_seed(0, "a", i) for i in range(4)]
+    assert len(set(ds.metadata["collection"]["a"]["seeds"])) == 4
 
 
 def test_stop_after_success_transform():
-    env = TransformedEnv(ToyVLAEnv(action_dim=2, state_dim=4, success_steps=1, seed=0), StopAfterSuccess(2))
+    env = TransformedEnv(
+        ToyVLAEnv(action_dim=2, state_dim=4, success_steps=1, seed=0), StopAfterSuccess(2)
+    )
     env.append_transform(StepCounter(50))
     # ToyVLAEnv terminates at success itself; a policy off-target then never finishes before 50
     td = env.rollout(50, lambda td: td.set("action", td["observation", "state"][..., 2:4]))
@@ -92,7 +103,7 @@ def test_failed_attempts_are_counted_not_stored(tmp_path):
     assert (s.successes, s.attempts, s.failures) == (0, 4, 4)
     assert summary.per_task["b"].successes == 2
     assert "a" in summary.table()
-    ds = DemonstrationDataset.load(tmp_path / "d")
+    ds = summary.dataset()
     assert ds.num_episodes == 2 and (ds.data["task_id"] == 1).all()
     assert ds.metadata["per_task"]["a"] == {"episodes": 0, "steps": 0, "attempts": 4, "failures": 4}
     with pytest.raises(RuntimeError, match="no successful episode"):
@@ -107,31 +118,193 @@ def test_random_policy_without_success_filter(tmp_path):
         require_success=False,
     )
     assert summary.per_task["a"].successes == 2
-    assert DemonstrationDataset.load(tmp_path / "d").episode_lengths.tolist() == [12, 12]
+    assert summary.dataset().episode_lengths.tolist() == [12, 12]
+
+
+def _entry(summary, task):
+    return Path(summary.per_task[task].path)
 
 
 def test_reuse_on_disk_and_refusals(tmp_path):
     path = tmp_path / "d"
-    _collect(path)
-    marker = path / "COMPLETE"
-    mtime = marker.stat().st_mtime_ns
+    first = _collect(path)
+    markers = {t: _entry(first, t) / "COMPLETE" for t in ("a", "b")}
+    mtimes = {t: m.stat().st_mtime_ns for t, m in markers.items()}
     again = _collect(path)
-    assert again.reused and marker.stat().st_mtime_ns == mtime
+    assert again.reused and {t: m.stat().st_mtime_ns for t, m in markers.items()} == mtimes
     assert again.per_task["a"].successes == 3
-    with pytest.raises(FileExistsError, match="demos_per_task"):
-        collect_demonstrations("toy", ["a", "b"], 4, path, env_factory=toy_env, policy=oracle,
-                               progress=False, stop_after_success=None)
-    # partial directory (interrupted collection)
-    partial = tmp_path / "partial"
-    DemonstrationWriter(partial, {}).add_episode(DemonstrationDataset.load(path).episode(0), "a")
-    with pytest.raises(DemonstrationDatasetError, match="partial"):
-        _collect(partial)
-    redone = _collect(partial, overwrite=True)
-    assert not redone.reused
-    # corrupt directory
-    os.truncate(path / "data" / "action.memmap", 8)
-    with pytest.raises(DemonstrationDatasetError, match="corrupt"):
+    # another request is a new cache entry next to the first one, never a refusal
+    more = collect_demonstrations("toy", ["a", "b"], 4, path, env_factory=toy_env, policy=oracle,
+                                  progress=False, stop_after_success=None)
+    assert not more.reused and more.per_task["a"].successes == 4
+    assert _entry(more, "a") != _entry(first, "a") and markers["a"].exists()
+    assert more.dataset().num_episodes == 8
+    # partial entry (no completion marker): named in the error, redone with overwrite=True
+    markers["a"].unlink()
+    with pytest.raises(DemonstrationDatasetError, match="partial") as err:
         _collect(path)
+    assert str(_entry(first, "a")) in str(err.value)
+    redone = _collect(path, overwrite=True)
+    assert not redone.reused and _entry(redone, "a") == _entry(first, "a")
+    assert DemonstrationDataset.load(_entry(redone, "a")).num_episodes == 3
+    # corrupt entry
+    os.truncate(_entry(first, "b") / "data" / "action.memmap", 8)
+    with pytest.raises(DemonstrationDatasetError, match="corrupt") as err:
+        _collect(path)
+    assert str(_entry(first, "b")) in str(err.value)
+    # the cache root is not a dataset directory: the error says what it is
+    with pytest.raises(DemonstrationDatasetError, match="demonstration cache"):
+        DemonstrationDataset.load(path)
+
+
+def _leaves(ds, episodes=None):
+    """{key: plain tensor} of the dataset, or of the given episode indices (in that order)."""
+    data = ds.data
+    if episodes is not None:
+        slices = ds.episode_slices()
+        data = torch.cat([data[slices[i]] for i in episodes]) if episodes else data[:0]
+    return {k: data[k].as_subclass(torch.Tensor) for k in data.keys(True, True)}
+
+
+def _assert_equal(a, b, skip=()):
+    assert a.keys() == b.keys()
+    for key in a:
+        if key in skip:
+            continue
+        assert a[key].dtype == b[key].dtype, key
+        assert torch.equal(a[key], b[key]), key
+
+
+def _episodes_of(ds, task):
+    return [i for i, t in enumerate(ds.episode_task_ids.tolist()) if ds.tasks[t] == task]
+
+
+def test_cache_is_per_task_and_shared_by_task_lists(tmp_path):
+    root = tmp_path / "cache"
+    ab = _collect(root)
+    b_entry = _entry(ab, "b")
+    b_mtime = (b_entry / "COMPLETE").stat().st_mtime_ns
+    bc = collect_demonstrations("toy", ["b", "c"], 3, root, env_factory=toy_env, policy=oracle,
+                                progress=False, stop_after_success=None)
+    assert bc.per_task["b"].reused and not bc.per_task["c"].reused and not bc.reused
+    assert _entry(bc, "b") == b_entry and (b_entry / "COMPLETE").stat().st_mtime_ns == b_mtime
+    ds_ab, ds_bc = ab.dataset(), bc.dataset()
+    assert ds_bc.tasks == ["b", "c"] and ds_bc.instruction_list == [
+        "track the target (b)", "track the target (c)"
+    ]
+    assert ds_bc.episode_task_ids.tolist() == [0, 0, 0, 1, 1, 1]
+    assert ds_bc.data["episode"].as_subclass(torch.Tensor).unique().tolist() == list(range(6))
+    # "b" is bit-identical in both datasets (up to its task id / episode numbering)
+    _assert_equal(_leaves(ds_ab, _episodes_of(ds_ab, "b")),
+                  _leaves(ds_bc, _episodes_of(ds_bc, "b")), skip=("task_id", "episode"))
+    # the same task list in another order: the same data per task, task ids follow the order
+    ba = collect_demonstrations("toy", ["b", "a"], 3, tmp_path / "other", env_factory=toy_env,
+                                policy=oracle, progress=False, stop_after_success=None)
+    ds_ba = ba.dataset()
+    assert ds_ba.tasks == ["b", "a"] and ds_ba.episode_task_ids.tolist() == [0, 0, 0, 1, 1, 1]
+    for task in ("a", "b"):
+        _assert_equal(_leaves(ds_ab, _episodes_of(ds_ab, task)),
+                      _leaves(ds_ba, _episodes_of(ds_ba, task)), skip=("task_id", "episode"))
+    # the memory-mapped assembly (in_memory=False) holds the same tensors, and is reused
+    on_disk = bc.dataset(in_memory=False)
+    assert Path(on_disk.path).parent.parent == root and on_disk.tasks == ["b", "c"]
+    _assert_equal(_leaves(ds_bc), _leaves(on_disk))
+    assert DemonstrationDataset.load(on_disk.path).num_episodes == 6
+    marker = Path(on_disk.path) / "COMPLETE"
+    mtime = marker.stat().st_mtime_ns
+    assert bc.dataset(in_memory=False).path == on_disk.path and marker.stat().st_mtime_ns == mtime
+    # a standalone copy (dataset.source=dir, calibration.dataset_dir)
+    exported = bc.export(tmp_path / "export")
+    _assert_equal(_leaves(ds_bc), _leaves(DemonstrationDataset.load(tmp_path / "export")))
+    assert exported.tasks == ["b", "c"]
+    with pytest.raises(FileExistsError, match="export"):
+        bc.export(tmp_path / "export")
+    assert not list(root.rglob(".tmp-*")) and not list(tmp_path.glob(".tmp-*"))
+
+
+def picky_oracle(task, env):
+    """Tracks the target only when its first coordinate is > -0.1: the other attempts fail (and run
+    4x longer), so episodes of parallel env copies finish out of attempt order."""
+    def act(state):
+        target = state[..., 2:4]
+        return torch.where(target[..., :1] > -0.1, target, target + 0.5)
+
+    return TensorDictModule(act, in_keys=[("observation", "state")], out_keys=["action"])
+
+
+@pytest.mark.parametrize("policy", [picky_oracle, "random"])
+def test_same_demonstrations_for_any_num_envs(tmp_path, policy):
+    kw = {"env_factory": toy_env, "policy": policy, "progress": False, "stop_after_success": None,
+          "parallel": False, "max_attempts_factor": 4}
+    if policy == "random":
+        kw["require_success"] = False
+    runs = [collect_demonstrations("toy", ["a"], 4, tmp_path / f"n{n}", num_envs=n, **kw)
+            for n in (1, 2, 3)]
+    if policy is picky_oracle:
+        assert 0 < runs[0].per_task["a"].failures  # some attempts fail: the order matters
+    counts = {(s.per_task["a"].successes, s.per_task["a"].attempts) for s in runs}
+    assert len(counts) == 1
+    reference = _leaves(runs[0].dataset())
+    for summary in runs[1:]:
+        _assert_equal(reference, _leaves(summary.dataset()))
+
+
+def test_lost_race_reuses_the_other_entry(tmp_path, monkeypatch):
+    """Two runs sharing the cache: the second to rename its entry into place keeps the first's."""
+    from sureflow_rl.collectors import demonstrations
+
+    winner = _collect(tmp_path / "winner")
+    root = tmp_path / "shared"
+    rename = demonstrations._rename_into_place
+
+    def rename_after_the_other_run(tmp, final):
+        # the other run moves its (identical) entry into place just before this one does
+        rel = final.relative_to(root)
+        shutil.copytree(tmp_path / "winner" / rel, final, dirs_exist_ok=True)
+        return rename(tmp, final)
+
+    monkeypatch.setattr(demonstrations, "_rename_into_place", rename_after_the_other_run)
+    summary = _collect(root)
+    assert {t: _entry(summary, t) for t in ("a", "b")} == {
+        t: root / _entry(winner, t).relative_to(tmp_path / "winner") for t in ("a", "b")
+    }
+    assert not list(root.rglob(".tmp-*"))
+    _assert_equal(_leaves(winner.dataset()), _leaves(summary.dataset()))
+
+
+def test_collection_leaves_torch_threads_and_rng_alone(tmp_path):
+    """ParallelEnv changes the parent's thread count: a run that collected must train like a run
+    that read the cache (same threads, same global RNG)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        torch.manual_seed(0)
+        rng = torch.get_rng_state()
+        collect_demonstrations("toy", ["a"], 2, tmp_path / "d", env_factory=toy_env,
+                               policy=_random_for_a, progress=False, require_success=False,
+                               num_envs=2, parallel=True, mp_start_method="fork")
+        assert torch.get_num_threads() == 1
+        assert torch.equal(torch.get_rng_state(), rng)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def test_fresh_dataset_equals_the_cached_one(tmp_path):
+    """The dataset a collecting run trains on is the one a later run reads back: values, dtypes,
+    strides and order."""
+    for tasks in (["a"], ["a", "b"]):
+        root = tmp_path / "-".join(tasks)
+        kw = {"env_factory": toy_env, "policy": oracle, "progress": False,
+              "stop_after_success": None}
+        fresh = collect_demonstrations("toy", tasks, 2, root, **kw)
+        cached = collect_demonstrations("toy", tasks, 2, root, **kw)
+        assert not fresh.reused and cached.reused
+        for in_memory in (True, False):
+            a, b = fresh.dataset(in_memory), cached.dataset(in_memory)
+            la, lb = _leaves(a), _leaves(b)
+            _assert_equal(la, lb)
+            assert all(la[k].stride() == lb[k].stride() for k in la)
+            assert a.metadata["tasks"] == b.metadata["tasks"] == tasks
 
 
 def test_collect_metaworld(tmp_path):
@@ -141,7 +314,7 @@ def test_collect_metaworld(tmp_path):
         stop_after_success=5,
     )
     assert summary.per_task["reach-v3"].successes == 2
-    ds = DemonstrationDataset.load(tmp_path / "mw")
+    ds = summary.dataset()
     assert ds.data["observation", "image"].shape[1:] == (3, 32, 32)
     assert ds.data["observation", "wrist_image"].dtype == torch.uint8
     assert ds.data["observation", "env_obs"].shape[1:] == (39,)
@@ -153,3 +326,15 @@ def test_collect_metaworld(tmp_path):
         first = int(succ.nonzero()[0])
         assert sl.stop - sl.start == first + 6
         assert ds.data["next", "truncated"][sl][-1].item()
+
+
+@pytest.mark.parametrize("pixels", [False, True])
+def test_metaworld_same_demonstrations_for_any_num_envs(tmp_path, pixels):
+    pytest.importorskip("metaworld")
+    runs = [
+        collect_demonstrations("metaworld", ["push-v3"], 2, tmp_path / f"n{n}", pixels=pixels,
+                               image_size=16, num_envs=n, parallel=False, progress=False,
+                               max_episode_steps=150)
+        for n in (1, 2)
+    ]
+    _assert_equal(_leaves(runs[0].dataset()), _leaves(runs[1].dataset()))

@@ -64,7 +64,8 @@ def test_round_trip(tmp_path):
     assert [(s.start, s.stop) for s in ds.episode_slices()] == [(0, 5), (5, 8), (8, 12)]
     for i, (task, ep) in enumerate(eps):
         stored = ds.episode(i)
-        for key in ["action", ("observation", "state"), ("observation", "image"), ("next", "reward")]:
+        keys = ["action", ("observation", "state"), ("observation", "image"), ("next", "reward")]
+        for key in keys:
             assert torch.equal(stored[key].as_subclass(torch.Tensor), ep[key]), key
         assert (stored["task_id"] == ds.tasks.index(task)).all()
         assert torch.equal(stored["step"].as_subclass(torch.Tensor), torch.arange(ep.shape[0]))
@@ -159,3 +160,39 @@ def test_torchrl_storage_over_dataset(tmp_path):
     assert len(storage) == 5
     item = storage.get(torch.tensor([1, 3]))
     assert torch.equal(item["observation", "state"][:, 0], torch.tensor([1.0, 3.0]))
+
+
+def test_concatenate_renumbers_episodes_and_tasks(tmp_path):
+    a = write_demonstrations(tmp_path / "a", [("a", _episode(5, 0)), ("a", _episode(2, 10))],
+                             {"simulator": "toy", "tasks": ["a"], "instructions": {"a": "do a"}})
+    b = write_demonstrations(tmp_path / "b", [("b", _episode(3, 100))],
+                             {"simulator": "toy", "tasks": ["b"], "instructions": {"b": "do b"}})
+    order = ["b", "none", "a"]
+    for prefix in (None, tmp_path / "ab"):
+        ds = DemonstrationDataset.concatenate(
+            [b, a], order, prefix=prefix,
+            metadata={"per_task": {"none": {"attempts": 4, "failures": 4}}},
+        )
+        if prefix is not None:
+            ds = DemonstrationDataset.load(prefix, verify="full")
+        assert ds.tasks == order and ds.instruction_list == ["do b", "", "do a"]
+        assert ds.episode_task_ids.tolist() == [0, 2, 2]
+        assert ds.episode_lengths.tolist() == [3, 5, 2]
+        assert ds.data["episode"].tolist() == [0] * 3 + [1] * 5 + [2] * 2
+        assert ds.metadata["per_task"]["none"] == {"episodes": 0, "steps": 0, "attempts": 4,
+                                                  "failures": 4}
+        assert ds.metadata["per_task"]["a"]["steps"] == 7
+        for key in ["action", ("observation", "image"), ("next", "reward"), "step"]:
+            expected = torch.cat([b.data[key], a.data[key]]).as_subclass(torch.Tensor)
+            got = ds.data[key].as_subclass(torch.Tensor)
+            assert got.dtype == expected.dtype and torch.equal(got, expected), key
+    # the sources are untouched (read through shallow copies)
+    assert a.data["task_id"].tolist() == [0] * 7 and a.data["episode"].tolist()[-1] == 1
+    with pytest.raises(ValueError, match="not in tasks"):
+        DemonstrationDataset.concatenate([a, b], ["a"])
+    plain = write_demonstrations(tmp_path / "plain", [("c", _episode(3, 0, image=False))],
+                                 {"simulator": "toy"})
+    with pytest.raises(ValueError, match=r"key layouts.*observation\.image"):
+        DemonstrationDataset.concatenate([a, plain])
+    with pytest.raises(FileExistsError, match="ab"):
+        DemonstrationDataset.concatenate([a], prefix=tmp_path / "ab")

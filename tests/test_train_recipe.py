@@ -53,7 +53,9 @@ def _params(module):
 def test_resume_is_exact(tmp_path, dataset_dir):
     import train
 
-    full = train.Trainer(_cfg(tmp_path, "train.steps=6", "train.ckpt_every=3", f"out_dir={tmp_path / 'a'}"))
+    full = train.Trainer(
+        _cfg(tmp_path, "train.steps=6", "train.ckpt_every=3", f"out_dir={tmp_path / 'a'}")
+    )
     full.train()
 
     cfg_b = _cfg(tmp_path, "train.steps=6", "train.ckpt_every=3", f"out_dir={tmp_path / 'b'}")
@@ -74,7 +76,8 @@ def test_resume_is_exact(tmp_path, dataset_dir):
                                  f"out_dir={tmp_path / 'b'}", "resume=true"))
     assert resumed.step == 3
     resumed.train()
-    for name, (pa, pb) in zip(("actor", "ema"), ((full.actor, resumed.actor), (full.ema, resumed.ema))):
+    pairs = ((full.actor, resumed.actor), (full.ema, resumed.ema))
+    for name, (pa, pb) in zip(("actor", "ema"), pairs):
         a, b = _params(pa), _params(pb)
         assert a.keys() == b.keys()
         for k in a:
@@ -91,7 +94,9 @@ def test_corrupt_newest_checkpoint_falls_back(tmp_path, dataset_dir, caplog):
     assert [p.name for p in ckpts] == ["ckpt_000000002.pt", "ckpt_000000004.pt"]
     ckpts[-1].write_bytes(b"not a checkpoint")
     with caplog.at_level(logging.ERROR):
-        resumed = train.Trainer(_cfg(tmp_path, "train.steps=4", "train.ckpt_every=2", "resume=true"))
+        resumed = train.Trainer(
+            _cfg(tmp_path, "train.steps=4", "train.ckpt_every=2", "resume=true")
+        )
     assert resumed.step == 2
     assert any("ckpt_000000004.pt" in r.getMessage() for r in caplog.records)
 
@@ -149,5 +154,35 @@ def test_train_py_smoke_writes_results(tmp_path):
     assert "success_rate_no_refine" in task
     for key in ("mean_success_rate", "mean_success_rate_no_refine", "wall_time_s"):
         assert isinstance(results[key], float)
-    assert (tmp_path / "run" / "success.png").exists() and (tmp_path / "run" / "results.csv").exists()
+    assert (tmp_path / "run" / "success.png").exists()
+    assert (tmp_path / "run" / "results.csv").exists()
     assert "reach-v3" in proc.stdout
+
+
+def test_make_dataset_shares_the_demonstration_cache(tmp_path):
+    """dataset.dir is a per-task cache: a new task list reuses the cached tasks, never refuses."""
+    pytest.importorskip("metaworld")
+    from utils import make_dataset
+
+    def cfg(tasks, *overrides):
+        return _cfg(tmp_path, "dataset.source=scripted", f"dataset.dir={tmp_path / 'cache'}",
+                    "state_only=true", "dataset.demos_per_task=1", "dataset.num_envs=1",
+                    f"env.tasks=[{','.join(tasks)}]", *overrides)
+
+    one = make_dataset(cfg(["reach-v3"]), ["reach-v3"])
+    both = make_dataset(cfg(["button-press-v3", "reach-v3"]), ["button-press-v3", "reach-v3"])
+    assert one.tasks == ["reach-v3"] and both.tasks == ["button-press-v3", "reach-v3"]
+    assert both.episode_task_ids.tolist() == [0, 1]
+    reach = both.episode_slices()[1]
+    for key in one.data.keys(True, True):
+        if key in ("episode", "task_id"):
+            continue
+        assert torch.equal(one.data[key].as_subclass(torch.Tensor),
+                           both.data[key][reach].as_subclass(torch.Tensor)), key
+    assert both.instruction_list[1] == one.instruction_list[0]
+    # memory-mapped assembly (dataset.in_memory=false): same tensors
+    mapped = make_dataset(cfg(["button-press-v3", "reach-v3"], "dataset.in_memory=false"),
+                          ["button-press-v3", "reach-v3"])
+    for key in both.data.keys(True, True):
+        assert torch.equal(both.data[key].as_subclass(torch.Tensor),
+                           mapped.data[key].as_subclass(torch.Tensor)), key

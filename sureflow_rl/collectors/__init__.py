@@ -18,6 +18,7 @@ from sureflow_rl.collectors.evaluation import (
     TaskEvaluation,
     episode_seed,
     evaluate,
+    noise_seed,
 )
 
 __all__ = [
@@ -31,5 +32,6 @@ __all__ = [
     "episode_seed",
     "evaluate",
     "make_collection_policy",
+    "noise_seed",
     "task_seed",
 ]

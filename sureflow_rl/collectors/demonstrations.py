@@ -1,27 +1,55 @@
-"""Scripted-expert demonstration collection into a :mod:`sureflow_rl.data.storage` dataset.
+"""Scripted-expert demonstration collection into a per-task cache of
+:mod:`sureflow_rl.data.storage` datasets.
 
 :func:`collect_demonstrations` runs, task by task, a TorchRL :class:`~torchrl.collectors.Collector`
 with the scripted expert as its policy over one env or a ``ParallelEnv`` / ``SerialEnv`` of
-``num_envs`` differently seeded copies. The collector yields *complete* trajectories
-(``trajs_per_batch=1, traj_format="cat"``); an episode is kept when it succeeds at any step
-(failed attempts are counted, not stored) until ``demos_per_task`` are kept or
-``max_attempts_factor * demos_per_task`` attempts are spent. With ``stop_after_success=k`` the
-episode is truncated ``k`` steps after its first success (:class:`StopAfterSuccess`), so a
-Meta-World demo is "reach success + k steps" instead of 500 steps.
+``num_envs`` env copies. The collector yields *complete* trajectories (``trajs_per_batch=1,
+traj_format="cat"``); an episode is kept when it succeeds at any step (failed attempts are
+counted, not stored). With ``stop_after_success=k`` the episode is truncated ``k`` steps after its
+first success (:class:`StopAfterSuccess`), so a Meta-World demo is "reach success + k steps"
+instead of 500 steps.
 
-Collecting again with the same request (simulator, tasks, demos, pixels, resolution, cameras,
-seed, ...) reuses the dataset on disk; a partial / corrupt directory or a different request raises
-an error naming the directory (``overwrite=True`` redoes it).
+**Seeding, independent of the task list and of** ``num_envs``: attempt (episode) ``i`` of a task
+runs on an env re-seeded at its reset with :func:`task_seed` ``(seed, task, i)``, a hash of the
+task *name* (:func:`sureflow_rl.collectors.seeding.name_seed`). Env copy ``k`` of ``n`` runs the
+attempts ``k, k + n, k + 2n, ...`` (the :class:`_AttemptSeeder` transform inside every copy
+counts its finished episodes); finished trajectories are buffered by attempt index and consumed
+in attempt order, and collection stops once the completed prefix of attempts holds
+``demos_per_task`` kept episodes or ``max_attempts`` attempts. The kept episodes are therefore the
+same for any ``num_envs`` and any position of the task in the list (trajectories that the other
+copies finished past that point are dropped). This keeps TorchRL's ``Collector`` (auto-resets,
+partial resets of batched envs, trajectory assembly): the seeding happens inside each env copy at
+its own resets, so the order in which the collector steps, resets and yields does not matter.
+
+**Cache**: ``out_dir`` is a cache root holding one dataset per task, keyed by everything that
+changes its content (:data:`_TASK_REQUEST_FIELDS`; not the task list, not ``num_envs``)::
+
+    <out_dir>/<simulator>/<task>/<px64|state>_<demos>demos_seed<seed>_<digest>/
+
+Collecting any task list reuses the tasks on disk and collects only the missing ones; the
+returned :class:`CollectionSummary` assembles the multi-task dataset
+(:meth:`CollectionSummary.dataset`). A task is written into a temporary directory next to its
+final place and moved there with one ``os.rename`` (atomic), so concurrent runs sharing the cache
+never see a half-written entry; the loser of a race verifies and reuses the winner's entry. A
+partial / corrupt entry raises an error naming it (``overwrite=True`` redoes it).
+
+Collection leaves torch's process state as it found it (thread count, global RNG): TorchRL's
+``ParallelEnv`` changes the parent's thread count when it starts and closes its workers.
 """
 from __future__ import annotations
 
+import contextlib
+import errno
 import functools
+import hashlib
 import json
 import logging
 import os
+import re
 import shutil
 import time
-from collections.abc import Callable, Mapping, Sequence
+import uuid
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,11 +58,15 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector
+from torchrl.data import Unbounded
 from torchrl.envs import EnvBase, ParallelEnv, SerialEnv, TransformedEnv
 from torchrl.envs.transforms import Transform
 from torchrl.envs.utils import ExplorationType
 
+from sureflow_rl.collectors.seeding import name_seed
 from sureflow_rl.data.storage import (
+    CACHE_FILENAME,
+    MARKER_FILENAME,
     DemonstrationDataset,
     DemonstrationDatasetError,
     DemonstrationWriter,
@@ -52,25 +84,107 @@ __all__ = [
     "task_seed",
 ]
 
-# Fields of the request that must match for a dataset on disk to be reused.
-_REQUEST_FIELDS = (
+# Bumped when the collection scheme (seeding, stopping rule) changes what a request produces, so
+# that entries of another scheme are never reused.
+_CACHE_VERSION = 1
+
+# Fields of the per-task request: everything that changes a task's demonstrations. The cache entry
+# is keyed by their digest; the task list and num_envs are deliberately absent.
+_TASK_REQUEST_FIELDS = (
+    "cache_version",
     "simulator",
-    "tasks",
-    "demos_per_task",
+    "task",
     "pixels",
     "image_size",
+    "demos_per_task",
     "seed",
     "stop_after_success",
     "require_success",
     "policy",
     "max_episode_steps",
     "env_kwargs",
+    "max_attempts_factor",
 )
 
+# Entries written by _AttemptSeeder into every step (root-level: the storage does not keep them)
+ATTEMPT_KEY = "attempt"
+ATTEMPT_STEP_KEY = "attempt_step"
 
-def task_seed(seed: int, task_index: int, worker: int = 0) -> int:
-    """Seed of env copy ``worker`` for the ``task_index``-th task (distinct across tasks/workers)."""
-    return int(seed) + 100_003 * int(task_index) + 1_009 * int(worker)
+_COMBINED_DIRNAME = "_combined"
+
+
+def task_seed(seed: int, task: str, attempt: int = 0) -> int:
+    """Seed of attempt (episode) ``attempt`` of ``task`` in a collection seeded ``seed``.
+
+    Depends on the task *name*, not its position in a task list, nor on which env copy runs it.
+
+    Examples:
+        >>> task_seed(0, "reach-v3", 1) == task_seed(0, "reach-v3", 1) != task_seed(0, "push-v3", 1)
+        True
+    """
+    return name_seed(seed, str(task), "collect", attempt)
+
+
+class _AttemptSeeder(Transform):
+    """Numbers the episodes of env copy ``worker`` of ``num_workers`` and seeds each one.
+
+    The copy runs attempts ``worker, worker + num_workers, ...``: the attempt index advances when
+    an episode finishes (a step returns ``done``), and every reset first re-seeds the base env
+    with :func:`task_seed` ``(seed, task, attempt)`` (``_reset_env_preprocess`` runs before the
+    base env's reset). A reset before the current attempt finished (e.g. the collector's initial
+    reset) re-seeds with the same seed, so it restarts the same attempt. Writes ``"attempt"`` and
+    ``"attempt_step"`` (int64) into every reset / step output: the trajectories carry their
+    attempt index, and the random policy seeds its draws with it. Must be the LAST transform of an
+    unbatched env (it reads the final ``done``).
+    """
+
+    def __init__(self, seed: int, task: str, worker: int = 0, num_workers: int = 1) -> None:
+        super().__init__(in_keys=[], out_keys=[ATTEMPT_KEY, ATTEMPT_STEP_KEY])
+        if not 0 <= worker < num_workers:
+            raise ValueError(f"_AttemptSeeder: worker={worker} not in [0, {num_workers}).")
+        self.seed = int(seed)
+        self.task = str(task)
+        self.worker = int(worker)
+        self.num_workers = int(num_workers)
+        self._finished = 0
+        self._step_count = 0
+
+    @property
+    def attempt(self) -> int:
+        return self.worker + self.num_workers * self._finished
+
+    def _reset_env_preprocess(self, tensordict: TensorDictBase | None) -> TensorDictBase | None:
+        parent = self.parent
+        if parent is None:
+            raise RuntimeError("_AttemptSeeder must be appended to an env (TransformedEnv).")
+        parent.base_env.set_seed(task_seed(self.seed, self.task, self.attempt), static_seed=True)
+        return tensordict
+
+    def _write(self, td: TensorDictBase) -> None:
+        td.set(ATTEMPT_KEY, torch.tensor(self.attempt, dtype=torch.int64, device=td.device))
+        step = torch.tensor(self._step_count, dtype=torch.int64, device=td.device)
+        td.set(ATTEMPT_STEP_KEY, step)
+
+    def _reset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        self._step_count = 0
+        self._write(tensordict_reset)
+        return tensordict_reset
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        self._step_count += 1
+        self._write(next_tensordict)
+        if bool(next_tensordict.get("done").any()):
+            self._finished += 1
+        return next_tensordict
+
+    def transform_observation_spec(self, observation_spec):
+        for key in (ATTEMPT_KEY, ATTEMPT_STEP_KEY):
+            observation_spec[key] = Unbounded(
+                shape=observation_spec.shape, dtype=torch.int64, device=observation_spec.device
+            )
+        return observation_spec
 
 
 class StopAfterSuccess(Transform):
@@ -84,7 +198,11 @@ class StopAfterSuccess(Transform):
     Examples:
         >>> from torchrl.envs import TransformedEnv
         >>> from torchrl.envs.custom import ToyVLAEnv
-        >>> env = TransformedEnv(ToyVLAEnv(success_steps=1), StopAfterSuccess(0))
+        >>> env = TransformedEnv(
+        ...     ToyVLAEnv(action_dim=2, state_dim=4, success_steps=1), StopAfterSuccess(0))
+        >>> policy = lambda td: td.set("action", td["observation", "state"][..., 2:4])
+        >>> bool(env.rollout(5, policy)["next", "success"][-1])
+        True
     """
 
     def __init__(self, steps: int, success_key: str = "success") -> None:
@@ -95,7 +213,9 @@ class StopAfterSuccess(Transform):
         self.success_key = success_key
         self._since: int = -1
 
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+    def _reset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
         self._since = -1
         return tensordict_reset
 
@@ -103,7 +223,8 @@ class StopAfterSuccess(Transform):
         success = next_tensordict.get(self.success_key, None)
         if success is None:
             raise KeyError(
-                f"StopAfterSuccess: the env does not emit {self.success_key!r}; it needs a success flag."
+                f"StopAfterSuccess: the env does not emit {self.success_key!r}; it needs a "
+                "success flag."
             )
         if self._since >= 0:
             self._since += 1
@@ -121,13 +242,15 @@ class StopAfterSuccess(Transform):
 
 @dataclass
 class TaskCollectionStats:
-    """Per-task collection outcome."""
+    """Per-task collection outcome (``reused``: read from the cache entry at ``path``)."""
 
     successes: int = 0
-    attempts: int = 0
+    attempts: int = 0  # attempts of the completed prefix that decided the task (see module doc)
     steps: int = 0  # stored steps (kept episodes)
-    env_steps: int = 0  # all executed env steps (kept + failed episodes)
+    env_steps: int = 0  # all executed env steps (kept + failed + dropped episodes)
     time_s: float = 0.0
+    path: str | None = None  # the task's cache entry (None: no episode kept, nothing cached)
+    reused: bool = False
 
     @property
     def failures(self) -> int:
@@ -144,22 +267,34 @@ class TaskCollectionStats:
 
 @dataclass
 class CollectionSummary:
-    """What :func:`collect_demonstrations` did (or found on disk, ``reused=True``)."""
+    """What :func:`collect_demonstrations` did, per task in the requested order.
+
+    ``path`` is the cache root; ``reused`` is True when every task came from the cache. Build the
+    training dataset with :meth:`dataset`.
+    """
 
     path: str
     per_task: dict[str, TaskCollectionStats] = field(default_factory=dict)
     reused: bool = False
 
+    @property
+    def tasks(self) -> list[str]:
+        return list(self.per_task)
+
     def table(self) -> str:
-        header = f"{'task':<28} {'demos':>6} {'attempts':>8} {'kept%':>8} {'steps':>8} {'steps/s':>8} {'time[s]':>8}"
+        header = (
+            f"{'task':<28} {'demos':>6} {'attempts':>8} {'kept%':>8} {'steps':>8} "
+            f"{'steps/s':>8} {'time[s]':>8} {'from':>6}"
+        )
         lines = [header, "-" * len(header)]
         for task, s in self.per_task.items():
             lines.append(
                 f"{task:<28} {s.successes:>6d} {s.attempts:>8d} {100 * s.success_rate:>8.1f} "
-                f"{s.steps:>8d} {s.steps_per_s:>8.1f} {s.time_s:>8.1f}"
+                f"{s.steps:>8d} {s.steps_per_s:>8.1f} {s.time_s:>8.1f} "
+                f"{'cache' if s.reused else 'run':>6}"
             )
-        tag = " (reused from disk)" if self.reused else ""
-        lines.append(f"dataset: {self.path}{tag}")
+        tag = " (every task reused from the cache)" if self.reused else ""
+        lines.append(f"cache: {self.path}{tag}")
         return "\n".join(lines)
 
     def to_dict(self) -> dict[str, Any]:
@@ -172,31 +307,189 @@ class CollectionSummary:
             },
         }
 
+    def dataset(self, in_memory: bool = True) -> DemonstrationDataset:
+        """The multi-task dataset over :attr:`tasks`, in the requested order.
+
+        ``task_id`` is the index of the task in the requested list, ``episode`` runs over all
+        tasks (the tasks' episodes in list order), instructions come per task. A task that kept no
+        episode is listed (``per_task`` counts its attempts) without data.
+
+        One task: its cache entry itself, memory-mapped, no copy. Several:
+        :meth:`DemonstrationDataset.concatenate` of the entries, in RAM
+        with ``in_memory=True`` (the replay buffer copies its keys to RAM anyway), or, with
+        ``in_memory=False``, written once as a memory-mapped dataset under
+        ``<cache>/_combined/<digest>/`` (digest of the task order and of the entries' checksums,
+        reused by later runs, moved into place atomically like the entries) so that a dataset
+        larger than RAM stays file-backed. ``_combined`` is derived data: deleting it is safe.
+
+        Raises:
+            RuntimeError: no task kept any episode.
+
+        Examples:
+            >>> summary = collect_demonstrations("metaworld", ["reach-v3", "push-v3"], 2,
+            ...                                  "demos", pixels=False)  # doctest: +SKIP
+            >>> ds = summary.dataset()  # doctest: +SKIP
+            >>> ds.tasks  # doctest: +SKIP
+            ['reach-v3', 'push-v3']
+        """
+        tasks = self.tasks
+        parts, extra = self._parts()
+        if len(parts) == 1 and parts[0].tasks == tasks:
+            return parts[0]
+        if in_memory:
+            return DemonstrationDataset.concatenate(parts, tasks, path=self.path, metadata=extra)
+        return _combined_on_disk(Path(self.path), parts, tasks, extra)
+
+    def export(self, path: str | os.PathLike, *, overwrite: bool = False) -> DemonstrationDataset:
+        """Write the multi-task dataset of :meth:`dataset` as a standalone dataset directory.
+
+        ``path`` gets the format of :mod:`sureflow_rl.data.storage` (what
+        :meth:`DemonstrationDataset.load`, ``dataset.source=dir`` of the training recipe and
+        ``calibration.dataset_dir`` of the evaluation recipe read); written next to ``path`` and
+        renamed into place.
+
+        Raises:
+            FileExistsError: ``path`` exists and is not empty (``overwrite=True`` replaces it).
+        """
+        path = Path(path)
+        status = dataset_status(path)
+        if status not in ("missing", "empty") and not overwrite:
+            raise FileExistsError(
+                f"CollectionSummary.export: {path} already exists ({status}). Pass "
+                "overwrite=True to replace it."
+            )
+        parts, extra = self._parts()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = _tmp_sibling(path)
+        try:
+            DemonstrationDataset.concatenate(parts, self.tasks, prefix=tmp, metadata=extra)
+            if overwrite:
+                _replace_entry(tmp, path)
+            elif not _rename_into_place(tmp, path):
+                raise FileExistsError(
+                    f"CollectionSummary.export: another process wrote {path} meanwhile."
+                )
+        finally:
+            if tmp.exists():
+                shutil.rmtree(tmp)
+        return DemonstrationDataset.load(path)
+
+    def _parts(self) -> tuple[list[DemonstrationDataset], dict[str, Any]]:
+        """The cache entries of the tasks that kept episodes, and the counts of the others."""
+        parts = [DemonstrationDataset.load(s.path) for s in self.per_task.values() if s.path]
+        if not parts:
+            raise RuntimeError(
+                f"CollectionSummary: no task of {self.tasks} kept an episode:\n{self.table()}"
+            )
+        extra = {
+            "per_task": {
+                t: {"episodes": 0, "steps": 0, "attempts": s.attempts, "failures": s.failures}
+                for t, s in self.per_task.items()
+                if s.path is None
+            },
+            "collection": {
+                t: {"env_steps": s.env_steps, "time_s": s.time_s}
+                for t, s in self.per_task.items()
+                if s.path is None
+            },
+        }
+        return parts, extra
+
+
+def _combined_on_disk(
+    root: Path, parts: list[DemonstrationDataset], tasks: list[str], extra: dict[str, Any]
+) -> DemonstrationDataset:
+    """The memory-mapped concatenation under ``<root>/_combined/<digest>``, written once."""
+    # keyed by the task order and the entries' metadata checksums: an entry redone with
+    # overwrite=True gets a new checksum, hence a new assembly
+    identity = {
+        "tasks": tasks,
+        "parts": [
+            [
+                Path(os.path.relpath(ds.path, root)).as_posix(),
+                json.loads((ds.path / MARKER_FILENAME).read_text())["metadata_sha256"],
+            ]
+            for ds in parts
+        ],
+        "extra": extra,
+    }
+    digest = hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:16]
+    final = root / _COMBINED_DIRNAME / digest
+    if dataset_status(final) not in ("missing", "empty"):
+        return _load_combined(final, tasks)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp_sibling(final)
+    try:
+        DemonstrationDataset.concatenate(parts, tasks, prefix=tmp, metadata=extra)
+        if not _rename_into_place(tmp, final):
+            logger.info("Another process assembled %s first: reusing it.", final)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+    return _load_combined(final, tasks)
+
+
+def _load_combined(path: Path, tasks: list[str]) -> DemonstrationDataset:
+    try:
+        ds = DemonstrationDataset.load(path)
+    except DemonstrationDatasetError as err:
+        raise DemonstrationDatasetError(
+            f"CollectionSummary.dataset: the assembled dataset {path} is partial or corrupt "
+            f"({err}); it is derived from the per-task entries: delete it to rebuild it."
+        ) from err
+    if ds.tasks != tasks:
+        raise DemonstrationDatasetError(
+            f"CollectionSummary.dataset: {path} holds tasks {ds.tasks}, expected {tasks}; it is "
+            "derived from the per-task entries: delete it to rebuild it."
+        )
+    return ds
+
 
 class _RandomPolicy(TensorDictModuleBase):
     """Seeded uniform random actions within the env's (bounded) action spec.
 
-    For simulators without a scripted expert (dm_control); the spec's own ``rand`` draws from the
-    global RNG, hence the dedicated generator.
+    For simulators without a scripted expert (dm_control). Under :func:`collect_demonstrations`
+    (the env carries ``"attempt"`` / ``"attempt_step"``) the action of step ``t`` of attempt ``i``
+    is drawn from a generator seeded with ``name_seed(seed, task, "random_policy.<i>", t)``: it
+    depends on the task name and the attempt, not on which env copy runs it nor on how many copies
+    are batched. Without those entries, draws come in sequence from one generator seeded with
+    ``name_seed(seed, task, "random_policy", 0)``. (The spec's own ``rand`` draws from the global
+    RNG, hence the dedicated generator.)
     """
 
-    def __init__(self, action_spec, seed: int = 0) -> None:
+    def __init__(self, action_spec, seed: int = 0, task: str = "", batch_dims: int = 0) -> None:
         super().__init__()
         self.in_keys = []
         self.out_keys = ["action"]
         space = getattr(action_spec, "space", None)
         if space is None or not hasattr(space, "low"):
             raise ValueError(f"policy='random' needs a bounded action spec, got {action_spec}.")
-        self.register_buffer("low", torch.as_tensor(space.low, dtype=torch.float32))
-        self.register_buffer("high", torch.as_tensor(space.high, dtype=torch.float32))
+        # per-env bounds: a batched env's spec repeats the copy's bounds along the batch dims
+        index = (0,) * int(batch_dims)
+        low = torch.as_tensor(space.low, dtype=torch.float32)[index].clone()
+        high = torch.as_tensor(space.high, dtype=torch.float32)[index].clone()
+        self.register_buffer("low", low)
+        self.register_buffer("high", high)
+        self.seed = int(seed)
+        self.task = str(task)
         self._generator = torch.Generator()
-        self._generator.manual_seed(int(seed))
+        self._generator.manual_seed(name_seed(self.seed, self.task, "random_policy", 0))
+        self._step_generator = torch.Generator()
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        shape = self.low.shape
-        if shape[: tensordict.batch_dims] != tensordict.batch_size:
-            shape = (*tensordict.batch_size, *shape)
-        u = torch.rand(shape, generator=self._generator)
+        attempt = tensordict.get(ATTEMPT_KEY, None)
+        event = self.low.shape
+        if attempt is None:
+            u = torch.rand((*tensordict.batch_size, *event), generator=self._generator)
+        else:
+            steps = tensordict.get(ATTEMPT_STEP_KEY).reshape(-1).tolist()
+            draws = []
+            for a, t in zip(attempt.reshape(-1).tolist(), steps):
+                self._step_generator.manual_seed(
+                    name_seed(self.seed, self.task, f"random_policy.{int(a)}", int(t))
+                )
+                draws.append(torch.rand(event, generator=self._step_generator))
+            u = torch.stack(draws).reshape(*attempt.shape, *event)
         tensordict.set("action", self.low + (self.high - self.low) * u)
         return tensordict
 
@@ -209,7 +502,8 @@ def make_collection_policy(
     seed: int = 0,
 ):
     """``"expert"`` -> ``sureflow_rl.collectors.experts.make_expert(simulator, task)``; ``"random"``
-    -> uniform actions from ``env.action_spec``; a callable ``(task, env) -> policy`` is called."""
+    -> uniform actions from ``env.action_spec`` (seeded from ``seed`` and the task name, see
+    :class:`_RandomPolicy`); a callable ``(task, env) -> policy`` is called."""
     if callable(policy):
         return policy(task, env)
     if policy == "expert":
@@ -217,30 +511,43 @@ def make_collection_policy(
 
         return make_expert(simulator, task)
     if policy == "random":
-        return _RandomPolicy(env.full_action_spec["action"], seed=seed)
+        return _RandomPolicy(
+            env.full_action_spec["action"], seed=seed, task=task, batch_dims=len(env.batch_size)
+        )
     raise ValueError(f"policy must be 'expert', 'random' or a callable, got {policy!r}.")
 
 
-def _default_env_factory(
-    simulator: str, task: str, *, seed: int, stop_after_success: int | None, **kwargs
-) -> EnvBase:
+def _make_default_env(simulator: str, task: str, seed: int, **kwargs) -> EnvBase:
     from sureflow_rl.envs import make_env
 
-    env = make_env(simulator, task, seed=seed, **kwargs)
-    return _add_stop(env, stop_after_success)
+    return make_env(simulator, task, seed=seed, **kwargs)
 
 
 def _add_stop(env: EnvBase, stop_after_success: int | None) -> EnvBase:
     if stop_after_success is None:
         return env
+    return _append_transform(env, StopAfterSuccess(stop_after_success))
+
+
+def _append_transform(env: EnvBase, transform: Transform) -> EnvBase:
     if isinstance(env, TransformedEnv):
-        env.append_transform(StopAfterSuccess(stop_after_success))
+        env.append_transform(transform)
         return env
-    return TransformedEnv(env, StopAfterSuccess(stop_after_success))
+    return TransformedEnv(env, transform)
 
 
-def _custom_env_factory(factory, task: str, *, seed: int, stop_after_success: int | None) -> EnvBase:
-    return _add_stop(factory(task, seed), stop_after_success)
+def _worker_env(
+    make: Callable[[int], EnvBase],
+    task: str,
+    *,
+    seed: int,
+    worker: int,
+    num_workers: int,
+    stop_after_success: int | None,
+) -> EnvBase:
+    """Env copy ``worker``: ``make(seed)`` + :class:`StopAfterSuccess` + :class:`_AttemptSeeder`."""
+    env = _add_stop(make(task_seed(seed, task, worker)), stop_after_success)
+    return _append_transform(env, _AttemptSeeder(seed, task, worker, num_workers))
 
 
 def _first_instruction(td: TensorDictBase) -> str | None:
@@ -257,15 +564,116 @@ def _cameras(td: TensorDictBase) -> list[str]:
     return sorted(k for k in ("image", "wrist_image") if k in obs.keys())
 
 
-def _check_existing(path: Path, request: dict[str, Any], overwrite: bool) -> CollectionSummary | None:
-    """Return a summary when ``path`` already holds this request; raise on partial / mismatching data."""
-    status = dataset_status(path)
-    if status in ("missing", "empty") or overwrite:
-        return None
-    if status == "partial":
+def _canonical(value: Any) -> Any:
+    return json.loads(json.dumps(value, sort_keys=True))
+
+
+def _slug(name: str) -> str:
+    slug = re.sub(r"[^A-Za-z0-9._-]+", "_", str(name)).strip(".")
+    return slug or "_"
+
+
+def _policy_name(policy: str | Callable) -> str:
+    if isinstance(policy, str):
+        return policy
+    # module + qualified name: stable across processes (a repr with an address would never match)
+    qualname = getattr(policy, "__qualname__", None)
+    if qualname is None:
+        return repr(policy)
+    return f"{getattr(policy, '__module__', '')}.{qualname}"
+
+
+def _entry_path(root: Path, request: Mapping[str, Any]) -> Path:
+    """``<root>/<simulator>/<task>/<px64|state>_<demos>demos_seed<seed>_<digest>``."""
+    try:
+        text = json.dumps(request, sort_keys=True)
+    except TypeError as err:
+        raise ValueError(
+            f"collect_demonstrations: the request of task {request['task']!r} is not "
+            f"JSON-serializable (env_kwargs={request['env_kwargs']!r}): {err}"
+        ) from err
+    digest = hashlib.sha256(text.encode()).hexdigest()[:16]
+    view = f"px{request['image_size']}" if request["pixels"] else "state"
+    name = f"{view}_{request['demos_per_task']}demos_seed{request['seed']}_{digest}"
+    return root / _slug(request["simulator"]) / _slug(request["task"]) / name
+
+
+def _tmp_sibling(path: Path) -> Path:
+    return path.parent / f".tmp-{path.name}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+
+
+def _rename_into_place(tmp: Path, final: Path) -> bool:
+    """``os.rename(tmp, final)``; False when ``final`` already exists (another process won).
+
+    The rename is atomic and refuses a non-empty target: readers see either no entry or a
+    complete one (an empty directory left at ``final`` is replaced).
+    """
+    try:
+        os.rename(tmp, final)
+    except OSError as err:
+        if err.errno not in (errno.EEXIST, errno.ENOTEMPTY):
+            raise
+        return False
+    return True
+
+
+def _replace_entry(tmp: Path, final: Path) -> None:
+    """``overwrite=True``: move the old ``final`` aside, rename ``tmp`` in place, delete the old."""
+    old = final.parent / f".old-{final.name}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    if final.exists():
+        os.rename(final, old)
+    try:
+        if not _rename_into_place(tmp, final):
+            raise FileExistsError(
+                f"collect_demonstrations: another process wrote {final} while it was overwritten."
+            )
+    finally:
+        if old.exists():
+            shutil.rmtree(old)
+
+
+def _makedirs(path: Path) -> list[Path]:
+    """``mkdir -p path``; returns the directories it created, outermost first."""
+    created = []
+    for parent in [*reversed(path.parents), path]:
+        if not parent.exists():
+            created.append(parent)
+    path.mkdir(parents=True, exist_ok=True)
+    return created
+
+
+def _remove_if_empty(directories: Sequence[Path]) -> None:
+    for directory in reversed(directories):
+        try:
+            directory.rmdir()
+        except OSError:
+            # not empty: another run sharing the cache put an entry there meanwhile; keep it
+            return
+
+
+def _write_cache_marker(root: Path) -> None:
+    marker = root / CACHE_FILENAME
+    if marker.is_file():
+        return
+    tmp = _tmp_sibling(marker)
+    tmp.write_text(
+        json.dumps(
+            {
+                "format": "sureflow_rl.demonstration_cache",
+                "layout": "<simulator>/<task>/<px<size>|state>_<demos>demos_seed<seed>_<digest>",
+            },
+            indent=2,
+        )
+    )
+    os.replace(tmp, marker)
+
+
+def _load_entry(path: Path, request: Mapping[str, Any]) -> DemonstrationDataset:
+    """Load a complete cache entry and check it holds ``request``; raise naming ``path`` if not."""
+    if dataset_status(path) == "partial":
         raise DemonstrationDatasetError(
-            f"collect_demonstrations: {path} holds a partial dataset (no completion marker: an "
-            "earlier collection was interrupted). Pass overwrite=True to redo it."
+            f"collect_demonstrations: {path} holds a partial dataset (no completion marker). "
+            "Pass overwrite=True to redo it."
         )
     try:
         ds = DemonstrationDataset.load(path)
@@ -273,31 +681,54 @@ def _check_existing(path: Path, request: dict[str, Any], overwrite: bool) -> Col
         raise DemonstrationDatasetError(
             f"collect_demonstrations: {path} is corrupt ({err}). Pass overwrite=True to redo it."
         ) from err
-    stored = ds.metadata.get("request", {})
-    diff = {
-        k: (stored.get(k), request.get(k))
-        for k in _REQUEST_FIELDS
-        if json.loads(json.dumps(stored.get(k))) != json.loads(json.dumps(request.get(k)))
-    }
-    if diff:
-        raise FileExistsError(
-            f"collect_demonstrations: {path} holds a dataset collected with a different request "
-            f"(field: (on disk, requested)) {diff}. Use another out_dir or overwrite=True."
+    stored = _canonical(ds.metadata.get("request", {}))
+    wanted = _canonical(dict(request))
+    if stored != wanted:
+        diff = {
+            k: (stored.get(k), wanted.get(k))
+            for k in sorted(set(stored) | set(wanted))
+            if stored.get(k) != wanted.get(k)
+        }
+        raise DemonstrationDatasetError(
+            f"collect_demonstrations: {path} is corrupt: it holds another request than its name "
+            f"(field: (on disk, requested)) {diff}. Pass overwrite=True to redo it."
         )
-    logger.info("Reusing the demonstration dataset already at %s (same request).", path)
-    collection = ds.metadata.get("collection", {})
-    summary = CollectionSummary(str(path), reused=True)
-    for task in ds.tasks:
-        pt = ds.metadata["per_task"][task]
-        c = collection.get(task, {})
-        summary.per_task[task] = TaskCollectionStats(
-            successes=pt["episodes"],
-            attempts=pt["attempts"],
-            steps=pt["steps"],
-            env_steps=c.get("env_steps", 0),
-            time_s=c.get("time_s", 0.0),
-        )
-    return summary
+    return ds
+
+
+def _stats_from_entry(ds: DemonstrationDataset, task: str) -> TaskCollectionStats:
+    pt = ds.metadata["per_task"][task]
+    c = ds.metadata.get("collection", {}).get(task, {})
+    return TaskCollectionStats(
+        successes=pt["episodes"],
+        attempts=pt["attempts"],
+        steps=pt["steps"],
+        env_steps=c.get("env_steps", 0),
+        time_s=c.get("time_s", 0.0),
+        path=str(ds.path),
+        reused=True,
+    )
+
+
+@contextlib.contextmanager
+def _torch_process_state() -> Iterator[None]:
+    """Restore torch's intra-op thread count and global (CPU) RNG state on exit.
+
+    ``ParallelEnv`` sets the parent's thread count to ``max(1, n - workers)`` when it starts its
+    workers and to ``min(n at torchrl import, n + workers)`` when it closes them: a training run
+    that asked for 1 thread then trained with 2 after collecting, and its floating-point
+    reductions (hence its weights) differed from the same run reading the cache. The RNG is
+    restored for the same reason: whatever an env or policy draws from torch's global generator
+    must not shift the draws of the training that follows.
+    """
+    threads = torch.get_num_threads()
+    rng = torch.get_rng_state()
+    try:
+        yield
+    finally:
+        if torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)
+        torch.set_rng_state(rng)
 
 
 def collect_demonstrations(
@@ -324,18 +755,22 @@ def collect_demonstrations(
     mp_start_method: str | None = None,
     step_timeout: float = 300.0,
 ) -> CollectionSummary:
-    """Collect ``demos_per_task`` successful episodes per task with a scripted policy.
+    """Collect (or reuse from the cache) ``demos_per_task`` successful episodes per task.
 
     Args:
         simulator: ``"metaworld"``, ``"robosuite"`` or ``"dm_control"`` (passed to
-            :func:`sureflow_rl.envs.make_env`; any string when ``env_factory`` is given).
-        tasks: task names.
+            :func:`sureflow_rl.envs.make_env`; any string naming the env family when
+            ``env_factory`` is given: it is part of the cache key).
+        tasks: task names (the order of the assembled dataset, see
+            :meth:`CollectionSummary.dataset`).
         demos_per_task: episodes kept per task.
-        out_dir: dataset directory (see :mod:`sureflow_rl.data.storage`).
+        out_dir: the cache root: one dataset per task under
+            ``<out_dir>/<simulator>/<task>/<request>/`` (module docstring).
         pixels / image_size: env rendering options.
-        seed: base seed; copy ``k`` of task ``j`` is seeded with :func:`task_seed` ``(seed, j, k)``.
+        seed: base seed; attempt ``i`` of ``task`` is seeded with :func:`task_seed`
+            ``(seed, task, i)``.
         num_envs: env copies stepped together (``ParallelEnv`` when ``parallel`` else
-            ``SerialEnv``; 1: a plain env).
+            ``SerialEnv``; 1: a plain env). Does not change the demonstrations.
         max_attempts_factor: stop a task after ``max_attempts_factor * demos_per_task`` attempts
             (it then has fewer demos: logged as a warning and visible in the summary/metadata).
         progress: show a tqdm bar.
@@ -346,12 +781,12 @@ def collect_demonstrations(
         require_success: keep only episodes that succeed at some step (``False`` keeps every
             episode, e.g. for ``policy="random"`` on dm_control, which has no success notion).
         policy: ``"expert"`` (``sureflow_rl.collectors.experts.make_expert``), ``"random"``, or a
-            callable ``(task, env) -> policy``.
+            callable ``(task, env) -> policy`` (its module + qualified name is part of the key).
         max_episode_steps: episode length passed to ``make_env`` (``None``: the env's default).
-        env_kwargs: extra ``make_env`` options (cameras...), recorded in the metadata.
+        env_kwargs: extra ``make_env`` options (cameras...), part of the cache key.
         env_factory: ``(task, seed) -> EnvBase`` replacing ``make_env`` (tests, custom envs).
-            Must be picklable for ``ParallelEnv``.
-        overwrite: redo a partial / corrupt / different dataset at ``out_dir``.
+            Must be picklable for ``ParallelEnv``; ``env.set_seed`` must fix the next episode.
+        overwrite: redo the requested tasks' cache entries even when they are complete.
         frames_per_poll: env steps per env copy between the collector's trajectory checks.
         mp_start_method: ``ParallelEnv`` start method (``None``: TorchRL's default ``"spawn"``;
             ``"fork"`` starts workers ~50x faster on CPU-only machines, but deadlocked with
@@ -359,12 +794,19 @@ def collect_demonstrations(
         step_timeout: seconds a ``ParallelEnv`` waits for a worker before failing.
 
     Returns:
-        a :class:`CollectionSummary` (``reused=True`` when the dataset on disk was reused).
+        a :class:`CollectionSummary` (per task: counts, cache entry, whether it was reused);
+        :meth:`CollectionSummary.dataset` gives the multi-task dataset.
+
+    Raises:
+        DemonstrationDatasetError: a requested task's cache entry is partial or corrupt (the
+            message names it; ``overwrite=True`` redoes it).
+        RuntimeError: no task kept any episode (nothing is written).
 
     Examples:
         >>> summary = collect_demonstrations("metaworld", ["reach-v3"], 2, "/tmp/demos",
         ...                                  pixels=False)  # doctest: +SKIP
         >>> print(summary.table())  # doctest: +SKIP
+        >>> ds = summary.dataset()  # doctest: +SKIP
     """
     if demos_per_task < 1:
         raise ValueError(f"demos_per_task must be >= 1, got {demos_per_task}.")
@@ -373,47 +815,31 @@ def collect_demonstrations(
     if not tasks:
         raise ValueError("tasks is empty.")
     tasks = [str(t) for t in tasks]
+    if len(set(tasks)) != len(tasks):
+        raise ValueError(f"tasks has duplicates: {tasks}.")
     env_kwargs = dict(env_kwargs or {})
-    path = Path(out_dir)
-    request = {
+    root = Path(out_dir)
+    base_request = {
+        "cache_version": _CACHE_VERSION,
         "simulator": str(simulator),
-        "tasks": tasks,
-        "demos_per_task": int(demos_per_task),
         "pixels": bool(pixels),
         "image_size": int(image_size),
+        "demos_per_task": int(demos_per_task),
         "seed": int(seed),
-        "stop_after_success": stop_after_success,
+        "stop_after_success": None if stop_after_success is None else int(stop_after_success),
         "require_success": bool(require_success),
-        "policy": policy if isinstance(policy, str) else getattr(policy, "__name__", repr(policy)),
-        "max_episode_steps": max_episode_steps,
+        "policy": _policy_name(policy),
+        "max_episode_steps": None if max_episode_steps is None else int(max_episode_steps),
         "env_kwargs": env_kwargs,
-        "max_attempts_factor": max_attempts_factor,
-        "num_envs": int(num_envs),
+        "max_attempts_factor": float(max_attempts_factor),
     }
-    existing = _check_existing(path, request, overwrite)
-    if existing is not None:
-        return existing
-
     make_kwargs = dict(env_kwargs)
     if env_factory is None:
         make_kwargs.update(pixels=bool(pixels), image_size=int(image_size))
         if max_episode_steps is not None:
             make_kwargs["max_episode_steps"] = int(max_episode_steps)
-
-    metadata = {
-        "simulator": str(simulator),
-        "tasks": tasks,
-        "instructions": {},
-        "pixels": bool(pixels),
-        "image_size": [int(image_size), int(image_size)] if pixels else None,
-        "seed": int(seed),
-        "request": request,
-    }
-    writer = DemonstrationWriter(path, metadata, overwrite=overwrite)
     max_attempts = max(demos_per_task, int(round(max_attempts_factor * demos_per_task)))
-    summary = CollectionSummary(str(path))
-    collection_meta: dict[str, Any] = {}
-    cameras: list[str] = []
+    summary = CollectionSummary(str(root))
 
     bar = None
     if progress:
@@ -421,106 +847,214 @@ def collect_demonstrations(
 
         bar = tqdm(total=len(tasks) * demos_per_task, desc=f"collect {simulator}", unit="demo")
     try:
-        for j, task in enumerate(tasks):
-            stats = TaskCollectionStats()
-            summary.per_task[task] = stats
-            seeds = [task_seed(seed, j, k) for k in range(num_envs)]
-            if env_factory is None:
-                fns = [
-                    functools.partial(
-                        _default_env_factory, simulator, task, seed=s,
-                        stop_after_success=stop_after_success, **make_kwargs,
+        with _torch_process_state():
+            for task in tasks:
+                request = {**base_request, "task": task}
+                request = {k: request[k] for k in _TASK_REQUEST_FIELDS}
+                entry = _entry_path(root, request)
+                if not overwrite and dataset_status(entry) not in ("missing", "empty"):
+                    stats = _stats_from_entry(_load_entry(entry, request), task)
+                    logger.info("Task %s: reusing the cached demonstrations at %s.", task, entry)
+                else:
+                    if env_factory is None:
+                        make = functools.partial(_make_default_env, simulator, task, **make_kwargs)
+                    else:
+                        make = functools.partial(env_factory, task)
+                    stats = _collect_task(
+                        task, request, entry, make, policy,
+                        num_envs=num_envs, parallel=parallel, mp_start_method=mp_start_method,
+                        step_timeout=step_timeout, frames_per_poll=frames_per_poll,
+                        max_attempts=max_attempts, overwrite=overwrite, bar=bar,
                     )
-                    for s in seeds
-                ]
-            else:
-                fns = [
-                    functools.partial(
-                        _custom_env_factory, env_factory, task, seed=s,
-                        stop_after_success=stop_after_success,
+                summary.per_task[task] = stats
+                if bar is not None and stats.reused:
+                    bar.update(stats.successes)
+    finally:
+        if bar is not None:
+            bar.close()
+    summary.reused = all(s.reused for s in summary.per_task.values())
+    if not any(s.path for s in summary.per_task.values()):
+        raise RuntimeError(
+            f"collect_demonstrations: no successful episode for any task, nothing written to "
+            f"{root}:\n{summary.table()}"
+        )
+    return summary
+
+
+def _make_batched_env(fns, *, parallel: bool, mp_start_method, step_timeout: float) -> EnvBase:
+    if len(fns) == 1:
+        return fns[0]()
+    if parallel:
+        env = ParallelEnv(len(fns), fns, mp_start_method=mp_start_method)
+        env.start()
+        # a hung worker fails the collection instead of blocking it forever
+        env.BATCHED_PIPE_TIMEOUT = float(step_timeout)
+        return env
+    return SerialEnv(len(fns), fns)
+
+
+def _trajectory_attempt(traj: TensorDictBase, task: str) -> int:
+    attempt = traj.get(ATTEMPT_KEY).reshape(-1)
+    if not bool((attempt == attempt[0]).all()):
+        raise RuntimeError(
+            f"collect_demonstrations: a trajectory of task {task!r} spans attempts "
+            f"{sorted(set(attempt.tolist()))} (the collector split episodes unexpectedly)."
+        )
+    return int(attempt[0])
+
+
+def _collect_task(
+    task: str,
+    request: Mapping[str, Any],
+    entry: Path,
+    make: Callable[[int], EnvBase],
+    policy: str | Callable[[str, EnvBase], Any],
+    *,
+    num_envs: int,
+    parallel: bool,
+    mp_start_method: str | None,
+    step_timeout: float,
+    frames_per_poll: int,
+    max_attempts: int,
+    overwrite: bool,
+    bar,
+) -> TaskCollectionStats:
+    """Collect one task into a temporary sibling of ``entry``, then move it into place."""
+    seed = int(request["seed"])
+    demos = int(request["demos_per_task"])
+    require_success = bool(request["require_success"])
+    created = _makedirs(entry.parent)
+    tmp = _tmp_sibling(entry)
+    metadata = {
+        "simulator": request["simulator"],
+        "tasks": [task],
+        "instructions": {},
+        "pixels": request["pixels"],
+        "image_size": [request["image_size"]] * 2 if request["pixels"] else None,
+        "seed": seed,
+        "request": dict(request),
+    }
+    stats = TaskCollectionStats()
+    published = False
+    try:
+        writer = DemonstrationWriter(tmp, metadata)
+        fns = [
+            functools.partial(
+                _worker_env, make, task, seed=seed, worker=k, num_workers=num_envs,
+                stop_after_success=request["stop_after_success"],
+            )
+            for k in range(num_envs)
+        ]
+        cameras: list[str] = []
+        t0 = time.perf_counter()
+        env = _make_batched_env(
+            fns, parallel=parallel, mp_start_method=mp_start_method, step_timeout=step_timeout
+        )
+        collector = None
+        try:
+            task_policy = make_collection_policy(
+                policy, request["simulator"], task, env, seed
+            )
+            collector = Collector(
+                env,
+                task_policy,
+                frames_per_batch=num_envs * int(frames_per_poll),
+                total_frames=-1,
+                trajs_per_batch=1,
+                traj_format="cat",
+                exploration_type=ExplorationType.DETERMINISTIC,
+                auto_register_policy_transforms=False,
+            )
+            # Trajectories finish out of attempt order across env copies: buffer them by attempt
+            # (None for a failed one) and consume the completed prefix, so that which episodes are
+            # kept does not depend on num_envs. Only kept trajectories are held in RAM.
+            pending: dict[int, TensorDictBase | None] = {}
+            last: dict[int, int] = {}
+            next_attempt = 0
+            finished = False
+            for traj in collector:
+                stats.env_steps += traj.shape[0]
+                attempt = _trajectory_attempt(traj, task)
+                worker = attempt % num_envs
+                expected = last.get(worker, worker - num_envs) + num_envs
+                if attempt != expected:
+                    raise RuntimeError(
+                        f"collect_demonstrations: env copy {worker} of task {task!r} finished "
+                        f"attempt {attempt}, expected {expected} (an episode was lost)."
                     )
-                    for s in seeds
-                ]
-            if num_envs == 1:
-                env = fns[0]()
-            elif parallel:
-                env = ParallelEnv(num_envs, fns, mp_start_method=mp_start_method)
-                env.start()
-                # a hung worker fails the collection instead of blocking it forever
-                env.BATCHED_PIPE_TIMEOUT = float(step_timeout)
-            else:
-                env = SerialEnv(num_envs, fns)
-            t0 = time.perf_counter()
-            collector = None
-            try:
-                task_policy = make_collection_policy(policy, simulator, task, env, seeds[0])
-                collector = Collector(
-                    env,
-                    task_policy,
-                    frames_per_batch=num_envs * int(frames_per_poll),
-                    total_frames=-1,
-                    trajs_per_batch=1,
-                    traj_format="cat",
-                    exploration_type=ExplorationType.DETERMINISTIC,
-                    auto_register_policy_transforms=False,
-                )
-                for traj in collector:
+                last[worker] = attempt
+                if attempt >= max_attempts:
+                    continue
+                success = traj.get(("next", "success"), None)
+                if require_success and success is None:
+                    raise KeyError(
+                        f"collect_demonstrations: task {task!r} emits no ('next', 'success') "
+                        "entry; pass require_success=False to keep every episode."
+                    )
+                ok = (not require_success) or bool(success.any())
+                pending[attempt] = traj.clone() if ok else None
+                while next_attempt in pending and not finished:
+                    kept = pending.pop(next_attempt)
+                    next_attempt += 1
                     stats.attempts += 1
-                    stats.env_steps += traj.shape[0]
-                    success = traj.get(("next", "success"), None)
-                    if require_success and success is None:
-                        raise KeyError(
-                            f"collect_demonstrations: task {task!r} emits no ('next', 'success') "
-                            "entry; pass require_success=False to keep every episode."
-                        )
-                    ok = (not require_success) or bool(success.any())
-                    if ok:
-                        instruction = _first_instruction(traj)
-                        writer.add_episode(traj, task, instruction=instruction)
+                    if kept is not None:
+                        writer.add_episode(kept, task, instruction=_first_instruction(kept))
                         stats.successes += 1
-                        stats.steps += traj.shape[0]
+                        stats.steps += kept.shape[0]
                         if not cameras:
-                            cameras = _cameras(traj)
+                            cameras = _cameras(kept)
                         if bar is not None:
                             bar.update(1)
                     else:
                         writer.record_failures(task)
-                    if bar is not None:
-                        bar.set_postfix(task=task, attempts=stats.attempts, ok=stats.successes)
-                    if stats.successes >= demos_per_task or stats.attempts >= max_attempts:
-                        break
-            finally:
-                if collector is not None:
-                    collector.shutdown()
-                if not env.is_closed:
-                    env.close()
-            stats.time_s = time.perf_counter() - t0
-            collection_meta[task] = {
+                    finished = stats.successes >= demos or stats.attempts >= max_attempts
+                if bar is not None:
+                    bar.set_postfix(task=task, attempts=stats.attempts, ok=stats.successes)
+                if finished:
+                    break
+        finally:
+            if collector is not None:
+                collector.shutdown()
+            if not env.is_closed:
+                env.close()
+        stats.time_s = time.perf_counter() - t0
+        if stats.successes < demos:
+            logger.warning(
+                "Task %s: only %d/%d successful demos after %d attempts.",
+                task, stats.successes, demos, stats.attempts,
+            )
+        logger.info(
+            "Task %s: %d demos, %d attempts, %d env steps in %.1fs (%.1f steps/s)",
+            task, stats.successes, stats.attempts, stats.env_steps, stats.time_s,
+            stats.steps_per_s,
+        )
+        if writer.num_episodes == 0:
+            # nothing to cache: the task is re-attempted (with the same seeds) by the next call
+            return stats
+        writer.metadata["collection"] = {
+            task: {
                 "env_steps": stats.env_steps,
                 "time_s": stats.time_s,
-                "seeds": seeds,
+                "seeds": [task_seed(seed, task, i) for i in range(stats.attempts)],
             }
-            if stats.successes < demos_per_task:
-                logger.warning(
-                    "Task %s: only %d/%d successful demos after %d attempts.",
-                    task, stats.successes, demos_per_task, stats.attempts,
-                )
-            logger.info(
-                "Task %s: %d demos, %d attempts, %d env steps in %.1fs (%.1f steps/s)",
-                task, stats.successes, stats.attempts, stats.env_steps, stats.time_s,
-                stats.steps_per_s,
-            )
+        }
+        writer.metadata["cameras"] = cameras
+        writer.metadata["num_envs"] = int(num_envs)
+        writer.close()
+        if overwrite:
+            _replace_entry(tmp, entry)
+        elif not _rename_into_place(tmp, entry):
+            logger.info("Task %s: another process cached %s first: reusing it.", task, entry)
+            reused = _stats_from_entry(_load_entry(entry, request), task)
+            reused.reused = False  # collected here too (identical demonstrations), kept theirs
+            reused.env_steps, reused.time_s = stats.env_steps, stats.time_s
+            stats = reused
+        published = True
+        _write_cache_marker(entry.parents[2])
+        stats.path = str(entry)
+        return stats
     finally:
-        if bar is not None:
-            bar.close()
-    if writer.num_episodes == 0:
-        shutil.rmtree(path, ignore_errors=True)
-        raise RuntimeError(
-            f"collect_demonstrations: no successful episode for any task, nothing written to "
-            f"{path}:\n{summary.table()}"
-        )
-    writer.metadata["collection"] = collection_meta
-    writer.metadata["cameras"] = cameras
-    writer.metadata["num_envs"] = int(num_envs)
-    writer.close()
-    return summary
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        if not published:
+            _remove_if_empty(created)

@@ -13,11 +13,12 @@ A training item for step ``t`` of an episode ``[s, e]`` (global indices, inclusi
 - ``"task_id"`` [B], ``"episode"`` [B], ``"step"`` [B], and ``"language_instruction"`` (a
   ``NonTensorStack`` of str, looked up from the per-task instructions of the metadata).
 
-Why not :class:`~torchrl.envs.transforms.ActionChunkTransform` directly: it windows *time-structured*
-``[B, T, A]`` data (one contiguous trajectory window per row), so it would require sampling a
-``[B, t..t+H-1]`` slice of *every* key (a :class:`~torchrl.data.SliceSampler` with
-``slice_len=H``) -- H times the image gathers for the one frame a training item uses, and slices
-that cannot start at the last ``H-1`` steps of an episode (``strict_length``) or come back short.
+Why not :class:`~torchrl.envs.transforms.ActionChunkTransform` directly: it windows
+*time-structured* ``[B, T, A]`` data (one contiguous trajectory window per row), so it would
+require sampling a ``[B, t..t+H-1]`` slice of *every* key (a :class:`~torchrl.data.SliceSampler`
+with ``slice_len=H``) -- H times the image gathers for the one frame a training item uses, and
+slices that cannot start at the last ``H-1`` steps of an episode (``strict_length``) or come back
+short.
 Instead the sampler draws single steps ``t`` (uniform over all steps, with or without
 replacement, so one epoch = every step once) and :class:`DemoChunkTransform` builds the chunk from
 a precomputed per-step ``episode_end_index`` map over the (small, in-RAM) action tensor:
@@ -36,7 +37,7 @@ import logging
 from collections.abc import Sequence
 
 import torch
-from tensordict import NonTensorData, NonTensorStack, TensorDictBase
+from tensordict import MemoryMappedTensor, NonTensorData, NonTensorStack, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import (
     RandomSampler,
@@ -154,7 +155,8 @@ class DemoChunkTransform(Transform):
             tensordict.set(self.observation_pad_key, hpad)
         task_id = tensordict.get("task_id")
         device = tensordict.device
-        # one NonTensorData per task, reused: building B of them per batch dominated the sampling time
+        # one NonTensorData per task, reused: building B of them per batch dominated the sampling
+        # time
         cache = self._instruction_cache.get(device)
         if cache is None:
             cache = [NonTensorData(s, device=device) for s in self._instructions]
@@ -205,7 +207,8 @@ def make_demo_replay_buffer(
 
     Keyword Args:
         extra_keys: other stored keys to return (e.g. ``("next", "reward")``).
-        in_memory: copy the selected keys to RAM first (for small datasets / many epochs).
+        in_memory: copy the selected (memory-mapped) keys to RAM first (for small datasets /
+            many epochs).
         drop_last: without replacement, drop the last incomplete batch of an epoch.
         prefetch: number of batches prefetched by background threads (TorchRL ``prefetch``).
         pin_memory: pin the sampled batches (for fast host-to-GPU copies).
@@ -228,7 +231,13 @@ def make_demo_replay_buffer(
     storage_keys = base_keys + (list(observation_keys) if history == 1 else [])
     td = dataset.data.select(*storage_keys, strict=True)
     if in_memory:
-        td = td.apply(lambda x: x.as_subclass(torch.Tensor).clone())
+        # memory maps are copied to RAM; tensors already in RAM (e.g. a multi-task dataset
+        # concatenated by DemonstrationDataset.concatenate) are shared, not copied a second time
+        td = td.apply(
+            lambda x: x.as_subclass(torch.Tensor).clone()
+            if isinstance(x, MemoryMappedTensor)
+            else x.as_subclass(torch.Tensor)
+        )
     else:
         # plain-tensor views of the memory maps (same file-backed storage, no copy): indexing a
         # MemoryMappedTensor goes through its Python __getitem__, ~10x slower per key in our runs

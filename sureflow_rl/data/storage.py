@@ -25,7 +25,8 @@ per step; :mod:`sureflow_rl.data.replay_buffer` re-attaches them as ``"language_
 
 The writer is the public entry point for every producer of demonstrations (the scripted-expert
 collector in :mod:`sureflow_rl.collectors.demonstrations`, the HDF5 importer in
-:mod:`sureflow_rl.data.hdf5`).
+:mod:`sureflow_rl.data.hdf5`). :meth:`DemonstrationDataset.concatenate` assembles several datasets
+(e.g. the per-task entries of the collector's cache) into one, re-numbering episodes and task ids.
 """
 from __future__ import annotations
 
@@ -47,6 +48,7 @@ from torchrl.data import TensorStorage
 logger = logging.getLogger(__name__)
 
 __all__ = [
+    "CACHE_FILENAME",
     "DATA_DIRNAME",
     "MARKER_FILENAME",
     "METADATA_FILENAME",
@@ -63,6 +65,8 @@ FORMAT_VERSION = 1
 DATA_DIRNAME = "data"
 METADATA_FILENAME = "metadata.json"
 MARKER_FILENAME = "COMPLETE"
+# written at the root of a per-task demonstration cache (sureflow_rl.collectors.demonstrations)
+CACHE_FILENAME = "DEMONSTRATION_CACHE"
 _EPISODES_TMP = ".episodes"
 
 # Entries of an episode that are stored. Everything else (root done flags, which duplicate the
@@ -144,6 +148,38 @@ def dataset_status(path: str | os.PathLike) -> str:
     return "partial"
 
 
+def _finalize_directory(path: Path, meta: dict[str, Any]) -> None:
+    """Write ``metadata.json`` (with the format fields) then, LAST, the ``COMPLETE`` marker.
+
+    ``path / DATA_DIRNAME`` must hold the complete data; ``meta`` its description (``tasks``,
+    ``num_steps``, ``num_episodes``, ``per_task``, ``keys``...).
+    """
+    meta = {
+        **meta,
+        "format": FORMAT_NAME,
+        "format_version": FORMAT_VERSION,
+        "sureflow_rl_version": _sureflow_version(),
+        "created": datetime.datetime.now(datetime.timezone.utc).isoformat(),
+    }
+    meta_bytes = json.dumps(meta, indent=2, sort_keys=False).encode()
+    (path / METADATA_FILENAME).write_bytes(meta_bytes)
+    files = _data_files(path)
+    marker = {
+        "num_steps": meta["num_steps"],
+        "num_episodes": meta["num_episodes"],
+        "metadata_sha256": hashlib.sha256(meta_bytes).hexdigest(),
+        "files": {
+            rel: {"size": size, "sha256": _file_sha256(path / rel)} for rel, size in files.items()
+        },
+    }
+    tmp = path / (MARKER_FILENAME + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(marker, f, indent=2)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path / MARKER_FILENAME)  # atomic: the dataset is complete from here on
+
+
 def _select_episode(td: TensorDictBase) -> TensorDictBase:
     """Keep the stored entries of a [T] episode (see module docstring)."""
     keys = []
@@ -201,7 +237,7 @@ class DemonstrationWriter:
         ...                  "action": torch.randn(5, 2)}, batch_size=[5])
         >>> with DemonstrationWriter(path, {"simulator": "toy", "tasks": ["reach"],
         ...                                 "instructions": {"reach": "reach the goal"}}) as w:
-        ...     w.add_episode(ep, task="reach")
+        ...     episode_id = w.add_episode(ep, task="reach")
         ...     w.record_failures("reach", 2)
         >>> ds = DemonstrationDataset.load(path)
         >>> len(ds), ds.tasks, ds.metadata["per_task"]["reach"]["attempts"]
@@ -232,7 +268,9 @@ class DemonstrationWriter:
         try:
             json.dumps(self.metadata)
         except TypeError as err:
-            raise ValueError(f"DemonstrationWriter: metadata is not JSON-serializable: {err}") from err
+            raise ValueError(
+                f"DemonstrationWriter: metadata is not JSON-serializable: {err}"
+            ) from err
         self.tasks: list[str] = [str(t) for t in self.metadata.get("tasks", [])]
         self.instructions: dict[str, str] = dict(self.metadata.get("instructions", {}))
         self._per_task: dict[str, dict[str, int]] = {
@@ -358,10 +396,6 @@ class DemonstrationWriter:
         meta = dict(self.metadata)
         meta.update(
             {
-                "format": FORMAT_NAME,
-                "format_version": FORMAT_VERSION,
-                "sureflow_rl_version": _sureflow_version(),
-                "created": datetime.datetime.now(datetime.timezone.utc).isoformat(),
                 "tasks": list(self.tasks),
                 "instructions": {t: self.instructions.get(t, "") for t in self.tasks},
                 "num_episodes": len(self._episodes),
@@ -373,24 +407,7 @@ class DemonstrationWriter:
                 },
             }
         )
-        meta_bytes = json.dumps(meta, indent=2, sort_keys=False).encode()
-        (self.path / METADATA_FILENAME).write_bytes(meta_bytes)
-        files = _data_files(self.path)
-        marker = {
-            "num_steps": N,
-            "num_episodes": len(self._episodes),
-            "metadata_sha256": hashlib.sha256(meta_bytes).hexdigest(),
-            "files": {
-                rel: {"size": size, "sha256": _file_sha256(self.path / rel)}
-                for rel, size in files.items()
-            },
-        }
-        tmp = self.path / (MARKER_FILENAME + ".tmp")
-        with open(tmp, "w") as f:
-            json.dump(marker, f, indent=2)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, self.path / MARKER_FILENAME)  # atomic: the dataset is complete from here on
+        _finalize_directory(self.path, meta)
         self._closed = True
         logger.info(
             "Wrote %d episodes / %d steps to %s", len(self._episodes), N, self.path
@@ -413,7 +430,15 @@ def write_demonstrations(
     *,
     overwrite: bool = False,
 ) -> DemonstrationDataset:
-    """Write ``(task, episode_td)`` pairs with a :class:`DemonstrationWriter` and return the dataset."""
+    """Write ``(task, episode_td)`` pairs with a :class:`DemonstrationWriter`; returns the dataset.
+
+    Examples:
+        >>> import tempfile, torch
+        >>> from tensordict import TensorDict
+        >>> ep = TensorDict({"action": torch.zeros(3, 1)}, batch_size=[3])
+        >>> write_demonstrations(tempfile.mkdtemp() + "/d", [("t", ep)]).num_episodes
+        1
+    """
     writer = DemonstrationWriter(path, metadata, overwrite=overwrite)
     for task, ep in episodes:
         writer.add_episode(ep, task)
@@ -490,6 +515,14 @@ class DemonstrationDataset:
         if not path.is_dir():
             raise FileNotFoundError(f"Demonstration dataset {path} does not exist.")
         marker_path = path / MARKER_FILENAME
+        if not marker_path.is_file() and (path / CACHE_FILENAME).is_file():
+            raise DemonstrationDatasetError(
+                f"{path} is a demonstration cache (one dataset per task under "
+                "<simulator>/<task>/<request>/), not a dataset directory: load one of its task "
+                "entries, assemble a multi-task dataset with "
+                "sureflow_rl.collectors.collect_demonstrations(...).dataset(), or export one as a "
+                "dataset directory (recipes/collect.py export_dir=DIR)."
+            )
         if not marker_path.is_file():
             raise DemonstrationDatasetError(
                 f"Demonstration dataset {path} is incomplete: no {MARKER_FILENAME} marker (the "
@@ -498,7 +531,9 @@ class DemonstrationDataset:
             )
         meta_path = path / METADATA_FILENAME
         if not meta_path.is_file():
-            raise DemonstrationDatasetError(f"Demonstration dataset {path}: {meta_path} is missing.")
+            raise DemonstrationDatasetError(
+                f"Demonstration dataset {path}: {meta_path} is missing."
+            )
         try:
             marker = json.loads(marker_path.read_text())
         except json.JSONDecodeError as err:
@@ -507,8 +542,8 @@ class DemonstrationDataset:
         if verify != "none":
             if hashlib.sha256(meta_bytes).hexdigest() != marker.get("metadata_sha256"):
                 raise DemonstrationDatasetError(
-                    f"Demonstration dataset {path}: {METADATA_FILENAME} does not match the checksum "
-                    f"in {MARKER_FILENAME} (edited or corrupt)."
+                    f"Demonstration dataset {path}: {METADATA_FILENAME} does not match the "
+                    f"checksum in {MARKER_FILENAME} (edited or corrupt)."
                 )
             files = _data_files(path)
             expected = marker.get("files", {})
@@ -575,6 +610,160 @@ class DemonstrationDataset:
             if name not in present:
                 raise DemonstrationDatasetError(f"Demonstration dataset {path}: no {name!r} key.")
         return cls(path, data, metadata)
+
+    @classmethod
+    def concatenate(
+        cls,
+        datasets: Sequence[DemonstrationDataset],
+        tasks: Sequence[str] | None = None,
+        *,
+        path: str | os.PathLike | None = None,
+        prefix: str | os.PathLike | None = None,
+        metadata: Mapping[str, Any] | None = None,
+    ) -> DemonstrationDataset:
+        """One dataset holding the episodes of ``datasets`` (in that order) over ``tasks``.
+
+        ``episode`` is re-numbered (0..E-1 over the result) and ``task_id`` re-mapped to the index
+        of the episode's task in ``tasks``; instructions, per-task counts and ``collection``
+        entries are merged per task. Every dataset must have the same key layout (keys, per-step
+        shapes and dtypes); a task may come from several datasets (its episodes keep that order).
+
+        Memory: with ``prefix=None`` the result lives in RAM (``torch.cat`` of every key, images
+        included): right for a replay buffer that copies its data to RAM anyway (``in_memory``).
+        With ``prefix`` the result is written as a dataset directory there (the on-disk format of
+        this module, ``COMPLETE`` marker included) and returned memory-mapped, so that a dataset
+        larger than RAM stays file-backed (the pages of a memory map can be evicted, anonymous RAM
+        cannot). Views over the sources without any copy are not possible: TorchRL's
+        ``TensorStorage`` and the consumers index one tensor per key.
+
+        Args:
+            datasets: the source datasets (e.g. one per task).
+            tasks: the task order of the result (``task_id`` indexes it); defaults to the tasks of
+                ``datasets`` in order of appearance. A task without any episode is allowed (its
+                ``per_task`` counts are zero unless ``metadata`` gives them).
+            path: the ``path`` attribute of an in-RAM result (for messages; defaults to the first
+                source's). Ignored with ``prefix``.
+            prefix: a missing or empty directory to write the result to (see above).
+            metadata: entries merged into the result's metadata; its ``"per_task"`` and
+                ``"collection"`` entries are merged task by task (e.g. the attempt counts of a task
+                that kept no episode).
+
+        Raises:
+            ValueError: no dataset, a source task missing from ``tasks``, differing key layouts,
+                simulators or instructions (the message names the datasets).
+
+        Examples:
+            >>> a = DemonstrationDataset.load("/tmp/demos/reach")  # doctest: +SKIP
+            >>> b = DemonstrationDataset.load("/tmp/demos/push")  # doctest: +SKIP
+            >>> ds = DemonstrationDataset.concatenate(
+            ...     [b, a], tasks=["reach", "push"])  # doctest: +SKIP
+            >>> ds.tasks, ds.episode_task_ids.unique().tolist()  # doctest: +SKIP
+            (['reach', 'push'], [0, 1])
+        """
+        datasets = list(datasets)
+        if not datasets:
+            raise ValueError("DemonstrationDataset.concatenate: no dataset given.")
+        if tasks is None:
+            tasks = list(dict.fromkeys(t for ds in datasets for t in ds.tasks))
+        tasks = [str(t) for t in tasks]
+        if len(set(tasks)) != len(tasks):
+            raise ValueError(f"DemonstrationDataset.concatenate: duplicate tasks in {tasks}.")
+        first = datasets[0]
+        layout = first.metadata["keys"]
+        simulator = first.metadata.get("simulator")
+        instructions: dict[str, str] = {}
+        per_task = {t: {"episodes": 0, "steps": 0, "attempts": 0, "failures": 0} for t in tasks}
+        collection: dict[str, Any] = {}
+        for ds in datasets:
+            if ds.metadata["keys"] != layout:
+                mine, theirs = ds.metadata["keys"], layout
+                diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
+                raise ValueError(
+                    f"DemonstrationDataset.concatenate: {ds.path} and {first.path} have different "
+                    f"key layouts (keys / per-step shapes / dtypes differ for {diff})."
+                )
+            if ds.metadata.get("simulator") != simulator:
+                raise ValueError(
+                    f"DemonstrationDataset.concatenate: {ds.path} is from simulator "
+                    f"{ds.metadata.get('simulator')!r}, {first.path} from {simulator!r}."
+                )
+            for task in ds.tasks:
+                if task not in per_task:
+                    raise ValueError(
+                        f"DemonstrationDataset.concatenate: task {task!r} of {ds.path} is not in "
+                        f"tasks={tasks}."
+                    )
+                text = ds.instructions.get(task, "")
+                if instructions.get(task, text) != text:
+                    raise ValueError(
+                        f"DemonstrationDataset.concatenate: task {task!r} has instruction "
+                        f"{instructions[task]!r} in one dataset and {text!r} in {ds.path}."
+                    )
+                instructions[task] = text
+                for name, value in ds.metadata.get("per_task", {}).get(task, {}).items():
+                    per_task[task][name] = per_task[task].get(name, 0) + int(value)
+            collection.update(ds.metadata.get("collection", {}))
+        extra = dict(metadata or {})
+        for task, counts in dict(extra.pop("per_task", {})).items():
+            if task not in per_task:
+                raise ValueError(
+                    f"DemonstrationDataset.concatenate: metadata['per_task'] names {task!r}, "
+                    f"not in tasks={tasks}."
+                )
+            per_task[task].update({k: int(v) for k, v in counts.items()})
+        collection.update(extra.pop("collection", {}))
+        num_steps = sum(len(ds) for ds in datasets)
+        num_episodes = sum(ds.num_episodes for ds in datasets)
+        meta = {
+            key: first.metadata[key]
+            for key in ("simulator", "pixels", "image_size", "cameras", "seed")
+            if key in first.metadata
+        }
+        meta.update(
+            {
+                "tasks": tasks,
+                "instructions": {t: instructions.get(t, "") for t in tasks},
+                "num_episodes": num_episodes,
+                "num_steps": num_steps,
+                "per_task": per_task,
+                "keys": layout,
+                "collection": collection,
+                "sources": [
+                    {"path": str(ds.path), "tasks": ds.tasks, "num_episodes": ds.num_episodes}
+                    for ds in datasets
+                ],
+            }
+        )
+        meta.update(extra)
+
+        def renumbered(ds: DemonstrationDataset, episode_offset: int) -> TensorDictBase:
+            # a shallow copy: the source's memory maps are read, never written
+            td = ds.data.copy()
+            remap = torch.tensor([tasks.index(t) for t in ds.tasks], dtype=torch.int64)
+            td.set("episode", ds.data.get("episode").as_subclass(torch.Tensor) + episode_offset)
+            td.set("task_id", remap[ds.data.get("task_id").as_subclass(torch.Tensor)])
+            return td.apply(lambda x: x.as_subclass(torch.Tensor))
+
+        offsets = [0]
+        for ds in datasets[:-1]:
+            offsets.append(offsets[-1] + ds.num_episodes)
+        if prefix is None:
+            data = torch.cat([renumbered(ds, off) for ds, off in zip(datasets, offsets)], 0)
+            return cls(Path(path) if path is not None else first.path, data, meta)
+        out_path = Path(prefix)
+        status = dataset_status(out_path)
+        if status not in ("missing", "empty"):
+            raise FileExistsError(
+                f"DemonstrationDataset.concatenate: {out_path} already exists ({status})."
+            )
+        out = first.data[:1].expand(num_steps).memmap_like(prefix=out_path / DATA_DIRNAME)
+        start = 0
+        for ds, off in zip(datasets, offsets):
+            out[start : start + len(ds)].update_(renumbered(ds, off))
+            start += len(ds)
+        del out
+        _finalize_directory(out_path, meta)
+        return cls.load(out_path)
 
     # -- accessors ------------------------------------------------------------------------------
     def __len__(self) -> int:

@@ -282,6 +282,13 @@ class MetaWorldEnv(EnvBase):
     # -- EnvBase API -------------------------------------------------------------------------------
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         raw, _ = self._env.reset()
+        if self._renderer is not None:
+            import mujoco
+
+            # Meta-World's reset sets qpos / qvel without recomputing the kinematics the renderer
+            # reads: without this the reset frame shows some bodies where the previous episode
+            # left them (an episode's first image then depended on the env's history)
+            mujoco.mj_forward(self._env.model, self._env.data)
         false = torch.zeros(1, dtype=torch.bool)
         out = TensorDict(
             {
