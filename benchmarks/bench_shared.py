@@ -125,11 +125,16 @@ def _compare(step, threads: int, steps: int, settle: int) -> dict:
     with competitor():
         res["loaded_fixed"] = steps_per_s(step, threads, steps, False, settle)
         res["loaded_adaptive"] = steps_per_s(step, threads, steps, True, settle)
+    # idle again, in the same order: the two idle rounds of each setting bracket the loaded ones
     res["idle_fixed_again"] = steps_per_s(step, threads, steps, False, settle)
+    res["idle_adaptive_again"] = steps_per_s(step, threads, steps, True, settle)
     idle = 0.5 * (res["idle_fixed"]["steps_per_s"] + res["idle_fixed_again"]["steps_per_s"])
+    idle_adaptive = 0.5 * (
+        res["idle_adaptive"]["steps_per_s"] + res["idle_adaptive_again"]["steps_per_s"]
+    )
     res["fixed_loaded_over_idle"] = res["loaded_fixed"]["steps_per_s"] / idle
     res["adaptive_loaded_over_idle"] = res["loaded_adaptive"]["steps_per_s"] / idle
-    res["adaptive_idle_over_fixed_idle"] = res["idle_adaptive"]["steps_per_s"] / idle
+    res["adaptive_idle_over_fixed_idle"] = idle_adaptive / idle
     return res
 
 
@@ -171,7 +176,8 @@ def print_table(res: dict) -> None:
         r = res[name]
         print(f"  {name:<10} idle fixed {r['idle_fixed']['steps_per_s']:6.2f} "
               f"(again {r['idle_fixed_again']['steps_per_s']:5.2f}), idle adaptive "
-              f"{r['idle_adaptive']['steps_per_s']:6.2f} | loaded fixed "
+              f"{r['idle_adaptive']['steps_per_s']:6.2f} "
+              f"(again {r['idle_adaptive_again']['steps_per_s']:5.2f}) | loaded fixed "
               f"{r['loaded_fixed']['steps_per_s']:6.2f} (x{r['fixed_loaded_over_idle']:.2f}), "
               f"loaded adaptive {r['loaded_adaptive']['steps_per_s']:6.2f} "
               f"(x{r['adaptive_loaded_over_idle']:.2f}, {r['loaded_adaptive']['threads_end']} "

@@ -1,11 +1,15 @@
 """Evaluate a saved SUREFlow checkpoint: sampler sweeps, horizon / tau analyses, calibration.
 
-    python recipes/eval.py checkpoint=outputs/main                    # reproduces train.py's final eval
+    # reproduces train.py's final eval
+    python recipes/eval.py checkpoint=outputs/main
     python recipes/eval.py checkpoint=outputs/main 'tasks=[reach-v3]' episodes=50
+    # paper analyses (a), (b), (c)
     python recipes/eval.py checkpoint=outputs/main 'sweep.tau=[0.6,0.8,0.9]' \
-        'sweep.horizon=[100,200,300]'                                 # paper analyses (a), (b), (c)
-    python recipes/eval.py checkpoint=outputs/main 'sweep.refine_steps=[2,3,5]' 'sweep.flow_steps=[10,70]'
-    python recipes/eval.py --config-name configs/libero_pro_eval checkpoint=outputs/libero  # LIBERO-PRO
+        'sweep.horizon=[100,200,300]'
+    python recipes/eval.py checkpoint=outputs/main 'sweep.refine_steps=[2,3,5]' \
+        'sweep.flow_steps=[10,70]'
+    # LIBERO-PRO
+    python recipes/eval.py --config-name configs/libero_pro_eval checkpoint=outputs/libero
 
 The policy and its normalization come from the checkpoint (``utils.load_policy``: the EMA
 weights and the normalizer buffers fitted at training time; nothing is recomputed from data).
@@ -135,7 +139,9 @@ def sweep_runs(cfg: DictConfig, actor, base: DictConfig) -> list[dict[str, Any]]
     return runs
 
 
-def run_one(actor, base: DictConfig, tasks: Sequence[str], setting: Mapping[str, Any]) -> dict[str, Any]:
+def run_one(
+    actor, base: DictConfig, tasks: Sequence[str], setting: Mapping[str, Any]
+) -> dict[str, Any]:
     """One evaluation (``utils.evaluate_actor``) at ``setting``; returns a results row."""
     ecfg = OmegaConf.create(OmegaConf.to_container(base, resolve=True))  # a deep copy
     ecfg.eval.max_steps = int(setting["horizon"])
@@ -149,7 +155,9 @@ def run_one(actor, base: DictConfig, tasks: Sequence[str], setting: Mapping[str,
     if setting["refine"]:
         actor.set_sampling(refine_steps=setting["refine_steps"], tau=setting["tau"])
     t0 = time.perf_counter()
-    res = utils.evaluate_actor(actor, ecfg, tasks, refine=bool(setting["refine"]), seed=int(ecfg.seed))
+    res = utils.evaluate_actor(
+        actor, ecfg, tasks, refine=bool(setting["refine"]), seed=int(ecfg.seed)
+    )
     row = dict(setting)
     row.update(
         success_rate=res.success_rate,
@@ -169,10 +177,13 @@ def run_one(actor, base: DictConfig, tasks: Sequence[str], setting: Mapping[str,
     return row
 
 
-def _is_base(row: Mapping[str, Any], actor_base: Mapping[str, Any], train_cfg: Mapping[str, Any]) -> bool:
+def _is_base(
+    row: Mapping[str, Any], actor_base: Mapping[str, Any], train_cfg: Mapping[str, Any]
+) -> bool:
     return (
         row["refine"] == (actor_base["refine_steps"] > 0)
-        and (not row["refine"] or (row["refine_steps"] == actor_base["refine_steps"] and row["tau"] == actor_base["tau"]))
+        and (not row["refine"] or (row["refine_steps"] == actor_base["refine_steps"]
+                                   and row["tau"] == actor_base["tau"]))
         and row["flow_steps"] == actor_base["flow_steps"]
         and row["horizon"] == int(train_cfg["eval"]["max_steps"])
         and row["replan_interval"] == train_cfg["eval"].get("replan_interval")
@@ -180,7 +191,9 @@ def _is_base(row: Mapping[str, Any], actor_base: Mapping[str, Any], train_cfg: M
     )
 
 
-def train_time_comparison(rows, actor_base, train_cfg, payload, run_dir: Path, base: DictConfig, tasks) -> dict | None:
+def train_time_comparison(
+    rows, actor_base, train_cfg, payload, run_dir: Path, base: DictConfig, tasks
+) -> dict | None:
     """The train run's final success rate next to this evaluation's at the same settings."""
     path = run_dir / "results.json"
     if not path.is_file():
@@ -202,9 +215,10 @@ def train_time_comparison(rows, actor_base, train_cfg, payload, run_dir: Path, b
     # only when weights, normalization and observations are identical (a check even at SR 0)
     s_tr = (train_res.get("refinement") or {}).get("logvar_mean")
     s_ev = match[0]["refinement"].get("logvar_mean")
-    s_match = None if s_tr is None or s_ev is None else bool(abs(s_tr - s_ev) <= 1e-9 * max(1.0, abs(s_tr)))
-    return {"comparable": True, "train_success_rate": tr, "eval_success_rate": ev, "match": tr == ev,
-            "logvar_mean_match": s_match, "train_results": str(path)}
+    s_match = (None if s_tr is None or s_ev is None
+               else bool(abs(s_tr - s_ev) <= 1e-9 * max(1.0, abs(s_tr))))
+    return {"comparable": True, "train_success_rate": tr, "eval_success_rate": ev,
+            "match": tr == ev, "logvar_mean_match": s_match, "train_results": str(path)}
 
 
 # ---------------------------------------------------------------------------- outputs
@@ -240,21 +254,30 @@ def format_tables(results: Mapping[str, Any]) -> str:
     rows = results["runs"]
     first = rows[results.get("primary_run", 0)]
     groups = sorted({g for r in rows for g in r["groups"]})
-    head = ["perturbation", "horizon", "replan", "N", "K", "tau", "refine", "SR", *[f"SR[{g}]" for g in groups], "activation", "s_mean"]
+    head = ["perturbation", "horizon", "replan", "N", "K", "tau", "refine", "SR",
+            *[f"SR[{g}]" for g in groups], "activation", "s_mean"]
     lines = ["## All runs", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
-        cells = [r["perturbation"], r["horizon"], r["replan_interval"], r["flow_steps"], r["refine_steps"],
-                 r["tau"], "on" if r["refine"] else "off", r["success_rate"], *[r["groups"].get(g) for g in groups],
+        cells = [r["perturbation"], r["horizon"], r["replan_interval"], r["flow_steps"],
+                 r["refine_steps"], r["tau"], "on" if r["refine"] else "off", r["success_rate"],
+                 *[r["groups"].get(g) for g in groups],
                  r["activation_rate"], r["refinement"].get("logvar_mean")]
         lines.append("| " + " | ".join(_fmt(c) for c in cells) + " |")
     # Table I shape: per task (and group) of the primary run, refinement on / off
-    off = next((r for r in rows if not r["refine"] and all(r[d] == first[d] for d in SWEEP_DIMS[:4])), None)
-    lines += ["", f"## Per task ({_label(first)})", "", "| task | SR | SR (no refinement) |", "|---|---|---|"]
+    off = next((r for r in rows
+                if not r["refine"] and all(r[d] == first[d] for d in SWEEP_DIMS[:4])), None)
+    lines += ["", f"## Per task ({_label(first)})", "",
+              "| task | SR | SR (no refinement) |", "|---|---|---|"]
     for t, v in first["per_task"].items():
-        lines.append(f"| {t} | {_fmt(v['success_rate'])} | {_fmt(off['per_task'][t]['success_rate']) if off and off is not first else '-'} |")
+        lines.append(
+            f"| {t} | {_fmt(v['success_rate'])} | "
+            f"{_fmt(off['per_task'][t]['success_rate']) if off and off is not first else '-'} |"
+        )
     for g, v in first["groups"].items():
-        lines.append(f"| [{g}] | {_fmt(v)} | {_fmt(off['groups'].get(g)) if off and off is not first else '-'} |")
-    lines.append(f"| **mean** | {_fmt(first['success_rate'])} | {_fmt(off['success_rate']) if off and off is not first else '-'} |")
+        lines.append(f"| [{g}] | {_fmt(v)} | "
+                     f"{_fmt(off['groups'].get(g)) if off and off is not first else '-'} |")
+    lines.append(f"| **mean** | {_fmt(first['success_rate'])} | "
+                 f"{_fmt(off['success_rate']) if off and off is not first else '-'} |")
     perts = list(dict.fromkeys(r["perturbation"] for r in rows))
     if len(perts) > 1:  # Table II shape: perturbation x task, at the first sampler setting
         tasks = list(first["per_task"])
@@ -263,38 +286,49 @@ def format_tables(results: Mapping[str, Any]) -> str:
                   "|" + "---|" * (len(tasks) + 3)]
         same = ("horizon", "replan_interval", "flow_steps")
         for p in perts:
-            on = next(r for r in rows if r["perturbation"] == p and all(r[d] == first[d] for d in (*same, "refine", "refine_steps", "tau")))
-            no = next((r for r in rows if r["perturbation"] == p and not r["refine"] and all(r[d] == first[d] for d in same)), None)
-            lines.append(f"| {p if p is not None else 'none'} | " + " | ".join(_fmt(on["per_task"][t]["success_rate"]) for t in tasks)
-                         + f" | {_fmt(on['success_rate'])} | {_fmt(no['success_rate']) if no and first['refine'] else '-'} |")
+            on = next(r for r in rows if r["perturbation"] == p
+                      and all(r[d] == first[d] for d in (*same, "refine", "refine_steps", "tau")))
+            no = next((r for r in rows if r["perturbation"] == p and not r["refine"]
+                       and all(r[d] == first[d] for d in same)), None)
+            lines.append(f"| {p if p is not None else 'none'} | "
+                         + " | ".join(_fmt(on["per_task"][t]["success_rate"]) for t in tasks)
+                         + f" | {_fmt(on['success_rate'])} | "
+                         f"{_fmt(no['success_rate']) if no and first['refine'] else '-'} |")
     cal = results.get("calibration")
     if cal:
         lines += ["", "## Log-variance calibration (held-out chunks)", "",
-                  "| NLL | NLL (constant var) | Spearman | cover 1σ (0.683) | cover 2σ (0.954) | E[r²]/E[exp s] | in training data |",
+                  "| NLL | NLL (constant var) | Spearman | cover 1σ (0.683) | cover 2σ (0.954) "
+                  "| E[r²]/E[exp s] | in training data |",
                   "|---|---|---|---|---|---|---|",
                   f"| {_fmt(cal['nll'])} | {_fmt(cal['nll_constant'])} | {_fmt(cal['spearman'])} | "
-                  f"{_fmt(cal['coverage_1sigma'])} | {_fmt(cal['coverage_2sigma'])} | {_fmt(cal['variance_ratio'])} | "
+                  f"{_fmt(cal['coverage_1sigma'])} | {_fmt(cal['coverage_2sigma'])} | "
+                  f"{_fmt(cal['variance_ratio'])} | "
                   f"{cal['in_training_data']} |"]
     comp = results.get("train_time_comparison")
     if comp and comp.get("comparable"):
-        lines += ["", f"Train-time final evaluation: SR {_fmt(comp['train_success_rate'])}; this evaluation at "
-                  f"the same settings: {_fmt(comp['eval_success_rate'])} (match: {comp['match']})."]
+        lines += ["", f"Train-time final evaluation: SR {_fmt(comp['train_success_rate'])}; "
+                  f"this evaluation at the same settings: {_fmt(comp['eval_success_rate'])} "
+                  f"(match: {comp['match']})."]
     return "\n".join(lines) + "\n"
 
 
 def write_csv(path: Path, rows: Sequence[Mapping[str, Any]]) -> None:
-    cols = ["perturbation", "horizon", "replan_interval", "flow_steps", "refine_steps", "tau", "refine"]
+    cols = ["perturbation", "horizon", "replan_interval", "flow_steps", "refine_steps", "tau",
+            "refine"]
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow([*cols, "task", "success_rate", "episodes", "mean_length", "activation_rate", "logvar_mean"])
+        w.writerow([*cols, "task", "success_rate", "episodes", "mean_length", "activation_rate",
+                    "logvar_mean"])
         for r in rows:
             base = [r[c] for c in cols]
             extra = [_fmt(r["activation_rate"], 4), _fmt(r["refinement"].get("logvar_mean"), 4)]
             for t, v in r["per_task"].items():
-                w.writerow([*base, t, _fmt(v["success_rate"], 4), len(v["successes"]), _fmt(v["mean_length"], 1), *extra])
+                w.writerow([*base, t, _fmt(v["success_rate"], 4), len(v["successes"]),
+                            _fmt(v["mean_length"], 1), *extra])
             for g, v in r["groups"].items():
                 w.writerow([*base, f"[{g}]", _fmt(v, 4), "", "", *extra])
-            w.writerow([*base, "mean", _fmt(r["success_rate"], 4), r["episodes_per_task"], "", *extra])
+            w.writerow([*base, "mean", _fmt(r["success_rate"], 4), r["episodes_per_task"], "",
+                        *extra])
 
 
 def _select(rows, **fixed):
@@ -313,11 +347,13 @@ def make_plots(out_dir: Path, results: Mapping[str, Any]) -> list[str]:
     first = rows[results.get("primary_run", 0)]
     pert, replan, flow = first["perturbation"], first["replan_interval"], first["flow_steps"]
     on_rows = [r for r in rows if r["refine"]]
-    k0 = first["refine_steps"] if first["refine"] else (on_rows[0]["refine_steps"] if on_rows else 0)
+    k0 = (first["refine_steps"] if first["refine"]
+          else (on_rows[0]["refine_steps"] if on_rows else 0))
     taus = sorted({r["tau"] for r in on_rows})
     horizons = sorted({r["horizon"] for r in rows})
     fixed = dict(perturbation=pert, replan_interval=replan, flow_steps=flow)
-    note = f"N={flow}, K={k0}" + (f", replan={replan}" if replan is not None else "") + (f", {pert}" if pert else "")
+    note = (f"N={flow}, K={k0}" + (f", replan={replan}" if replan is not None else "")
+            + (f", {pert}" if pert else ""))
 
     def save(fig, name):
         fig.tight_layout()
@@ -330,9 +366,11 @@ def make_plots(out_dir: Path, results: Mapping[str, Any]) -> list[str]:
     off = _select(rows, refine=False, horizon=first["horizon"], **fixed)
     fig, ax = plt.subplots(figsize=(max(5, 1.1 * len(names) + 2), 3.5))
     x = range(len(names))
-    ax.bar([i - 0.2 for i in x], [first["per_task"][n]["success_rate"] for n in names], 0.4, label=_label(first))
+    ax.bar([i - 0.2 for i in x], [first["per_task"][n]["success_rate"] for n in names], 0.4,
+           label=_label(first))
     if off and first["refine"]:
-        ax.bar([i + 0.2 for i in x], [off[0]["per_task"][n]["success_rate"] for n in names], 0.4, label="no refinement")
+        ax.bar([i + 0.2 for i in x], [off[0]["per_task"][n]["success_rate"] for n in names], 0.4,
+               label="no refinement")
     ax.set_xticks(list(x), names, rotation=30, ha="right")
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("success rate")
@@ -341,11 +379,14 @@ def make_plots(out_dir: Path, results: Mapping[str, Any]) -> list[str]:
     if len(horizons) > 1:  # (a) success vs horizon, with / without refinement
         fig, ax = plt.subplots(figsize=(5.5, 3.8))
         for tau in taus:
-            sel = sorted(_select(rows, refine=True, refine_steps=k0, tau=tau, **fixed), key=lambda r: r["horizon"])
-            ax.plot([r["horizon"] for r in sel], [r["success_rate"] for r in sel], "o-", label=f"URFlow tau={tau}")
+            sel = sorted(_select(rows, refine=True, refine_steps=k0, tau=tau, **fixed),
+                         key=lambda r: r["horizon"])
+            ax.plot([r["horizon"] for r in sel], [r["success_rate"] for r in sel], "o-",
+                    label=f"URFlow tau={tau}")
         sel = sorted(_select(rows, refine=False, **fixed), key=lambda r: r["horizon"])
         if sel:
-            ax.plot([r["horizon"] for r in sel], [r["success_rate"] for r in sel], "s--", color="k", label="no refinement")
+            ax.plot([r["horizon"] for r in sel], [r["success_rate"] for r in sel], "s--", color="k",
+                    label="no refinement")
         ax.set_xlabel("rollout horizon (max episode steps)")
         ax.set_ylabel("success rate")
         ax.set_ylim(-0.02, 1.02)
@@ -355,8 +396,10 @@ def make_plots(out_dir: Path, results: Mapping[str, Any]) -> list[str]:
     if len(taus) > 1:  # (b) activation rate vs tau, per horizon
         fig, ax = plt.subplots(figsize=(5.5, 3.8))
         for h in horizons:
-            sel = sorted(_select(rows, refine=True, refine_steps=k0, horizon=h, **fixed), key=lambda r: r["tau"])
-            ax.plot([r["tau"] for r in sel], [r["activation_rate"] for r in sel], "o-", label=f"horizon {h}")
+            sel = sorted(_select(rows, refine=True, refine_steps=k0, horizon=h, **fixed),
+                         key=lambda r: r["tau"])
+            ax.plot([r["tau"] for r in sel], [r["activation_rate"] for r in sel], "o-",
+                    label=f"horizon {h}")
         ax.set_xlabel("tau (log-variance threshold)")
         ax.set_ylabel("refinement activation rate\n(fraction of chunk entries refined)")
         ax.set_title(f"activation vs tau ({note})", fontsize=9)
@@ -383,12 +426,14 @@ def make_plots(out_dir: Path, results: Mapping[str, Any]) -> list[str]:
         ax.set_title(f"success rate ({note})", fontsize=9)
         fig.colorbar(im, ax=ax)
         save(fig, "heatmap_tau_horizon.png")
-    for dim, label in (("refine_steps", "K (refinement iterations)"), ("flow_steps", "N (Euler steps)"),
+    for dim, label in (("refine_steps", "K (refinement iterations)"),
+                       ("flow_steps", "N (Euler steps)"),
                        ("replan_interval", "replan interval")):
         values = list(dict.fromkeys(r[dim] for r in rows if r["refine"] == first["refine"]))
         if len(values) < 2:
             continue
-        keep = {k: v for k, v in dict(fixed, horizon=first["horizon"], tau=first["tau"], refine_steps=first["refine_steps"]).items() if k != dim}
+        keep = {k: v for k, v in dict(fixed, horizon=first["horizon"], tau=first["tau"],
+                                      refine_steps=first["refine_steps"]).items() if k != dim}
         sel = [r for r in _select(rows, refine=first["refine"], **keep)]
         fig, ax = plt.subplots(figsize=(5, 3.5))
         xs = [str(r[dim]) for r in sel]
@@ -436,8 +481,8 @@ def run_calibration(cfg: DictConfig, actor, payload: Mapping[str, Any]) -> dict[
     keys = [tuple(k) for k in spec["image_keys"].values()] + [tuple(spec["state_key"])]
     c = cfg.calibration
     metrics = calibration.evaluate_calibration(
-        actor, dataset, keys, holdout_episodes=int(c.holdout_episodes), num_samples=int(c.num_samples),
-        draws=int(c.draws), seed=int(c.seed), num_bins=int(c.bins),
+        actor, dataset, keys, holdout_episodes=int(c.holdout_episodes),
+        num_samples=int(c.num_samples), draws=int(c.draws), seed=int(c.seed), num_bins=int(c.bins),
     )
     # train.py trains on every episode of its dataset: the "held-out" tail of that dataset was seen
     metrics["in_training_data"] = in_training
@@ -455,10 +500,12 @@ def evaluate_checkpoint(cfg: DictConfig) -> dict[str, Any]:
     train_cfg = payload["config"]
     base = base_config(train_cfg, cfg, out_dir)
     tasks = utils.resolve_tasks(base)
-    actor_base = {"flow_steps": actor.flow_steps, "refine_steps": actor.refine_steps, "tau": actor.refine_tau}
+    actor_base = {"flow_steps": actor.flow_steps, "refine_steps": actor.refine_steps,
+                  "tau": actor.refine_tau}
     runs = sweep_runs(cfg, actor, base)
-    log.info("checkpoint %s (step %d): %d evaluation runs x %d tasks x %d episodes", payload.get("_path"),
-             payload["step"], len(runs), len(tasks), base.eval.episodes_per_task)
+    log.info("checkpoint %s (step %d): %d evaluation runs x %d tasks x %d episodes",
+             payload.get("_path"), payload["step"], len(runs), len(tasks),
+             base.eval.episodes_per_task)
     rows = []
     t0 = time.perf_counter()
     for i, setting in enumerate(runs):
@@ -483,7 +530,9 @@ def evaluate_checkpoint(cfg: DictConfig) -> dict[str, Any]:
     }
     primary = [i for i, r in enumerate(rows) if _is_base(r, actor_base, train_cfg)]
     results["primary_run"] = primary[0] if primary else 0
-    results["train_time_comparison"] = train_time_comparison(rows, actor_base, train_cfg, payload, run_dir, base, tasks)
+    results["train_time_comparison"] = train_time_comparison(
+        rows, actor_base, train_cfg, payload, run_dir, base, tasks
+    )
     if cfg.calibration.enabled and actor.config.use_urflow:
         results["calibration"] = run_calibration(cfg, actor, payload)
     write_outputs(out_dir, results)

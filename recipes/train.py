@@ -77,7 +77,9 @@ class Trainer:
         self.loss = utils.make_loss(cfg, self.actor)
         self.optim, self.sched = utils.make_optimizer(cfg, self.actor)
         self.ema = make_ema(self.actor, float(cfg.train.ema_decay))
-        self.ckpt = CheckpointManager(self.out_dir / "checkpoints", keep=int(cfg.train.keep_checkpoints))
+        self.ckpt = CheckpointManager(
+            self.out_dir / "checkpoints", keep=int(cfg.train.keep_checkpoints)
+        )
         self.logger = utils.make_logger(cfg) if self.is_main else None
         self.step = 0
         self.history: list[dict] = []
@@ -107,7 +109,9 @@ class Trainer:
     def _resume(self) -> None:
         payload = self.ckpt.load_latest(map_location=self.device)
         if payload is None:
-            log.info("resume=true but no checkpoint in %s: starting from scratch", self.ckpt.directory)
+            log.info(
+                "resume=true but no checkpoint in %s: starting from scratch", self.ckpt.directory
+            )
             return
         self.actor.load_state_dict(payload["actor"])
         self.ema.load_state_dict(payload["ema"])
@@ -145,7 +149,8 @@ class Trainer:
             # forward(), where DDP arms its reducer (see sureflow_rl/training/distributed.py)
             dist_utils.all_reduce_gradients(self.actor.parameters())
         grad_norm = torch.nn.utils.clip_grad_norm_(
-            self.actor.parameters(), float(cfg.optim.grad_clip) if cfg.optim.grad_clip else float("inf")
+            self.actor.parameters(),
+            float(cfg.optim.grad_clip) if cfg.optim.grad_clip else float("inf"),
         )
         self.optim.step()
         return losses.detach(), grad_norm.detach()
@@ -154,8 +159,8 @@ class Trainer:
         cfg = self.cfg
         total_steps = int(cfg.train.steps)
         self.actor.train()
-        bar = tqdm(range(self.step, total_steps), initial=self.step, total=total_steps, desc="train",
-                   dynamic_ncols=True, disable=not self.is_main)
+        bar = tqdm(range(self.step, total_steps), initial=self.step, total=total_steps,
+                   desc="train", dynamic_ncols=True, disable=not self.is_main)
         t_log, n_log = time.perf_counter(), 0
         for _ in bar:
             batch = self.rb.sample().to(self.device)
@@ -169,26 +174,31 @@ class Trainer:
             if self.step % int(cfg.train.log_every) == 0 or self.step == total_steps:
                 dt = time.perf_counter() - t_log
                 row = {k: float(v) for k, v in losses.items()}
-                row.update(step=self.step, grad_norm=float(grad_norm), lr=self.sched.get_last_lr()[0],
+                row.update(step=self.step, grad_norm=float(grad_norm),
+                           lr=self.sched.get_last_lr()[0],
                            samples_per_s=n_log / max(dt, 1e-9))
                 self.history.append(row)
                 if self.logger is not None:
                     for k, v in row.items():
                         if k != "step":
                             self.logger.log_scalar(f"train/{k}", v, step=self.step)
-                bar.set_postfix(fm=f"{row['loss_flow_matching']:.3f}", s_max=f"{row['logvar_max']:.2f}",
+                bar.set_postfix(fm=f"{row['loss_flow_matching']:.3f}",
+                                s_max=f"{row['logvar_max']:.2f}",
                                 sps=f"{row['samples_per_s']:.0f}")
                 t_log, n_log = time.perf_counter(), 0
             if self.is_main and cfg.train.ckpt_every and self.step % int(cfg.train.ckpt_every) == 0:
                 self.ckpt.save(self.step, self.state())
             if (self.is_main and cfg.train.eval_every and self.step % int(cfg.train.eval_every) == 0
                     and self.step < total_steps):
-                res = utils.evaluate_actor(self.ema.module, cfg, self.tasks, episodes=min(5, cfg.eval.episodes_per_task))
+                res = utils.evaluate_actor(self.ema.module, cfg, self.tasks,
+                                           episodes=min(5, cfg.eval.episodes_per_task))
                 if self.logger is not None:
                     self.logger.log_scalar("eval/success_rate", res.success_rate, step=self.step)
                 self.actor.train()
-        if self.is_main and (not self.ckpt.checkpoints()
-                             or not self.ckpt.checkpoints()[-1].name.endswith(f"{self.step:09d}.pt")):
+        if self.is_main and (
+            not self.ckpt.checkpoints()
+            or not self.ckpt.checkpoints()[-1].name.endswith(f"{self.step:09d}.pt")
+        ):
             self.ckpt.save(self.step, self.state())
 
     # ------------------------------------------------------------------ evaluation
@@ -197,7 +207,8 @@ class Trainer:
         policy = self.ema.module
         t0 = time.perf_counter()
         on = utils.evaluate_actor(policy, cfg, self.tasks, refine=True)
-        off = utils.evaluate_actor(policy, cfg, self.tasks, refine=False) if cfg.eval.compare_refinement else None
+        off = (utils.evaluate_actor(policy, cfg, self.tasks, refine=False)
+               if cfg.eval.compare_refinement else None)
         eval_time = time.perf_counter() - t0
         tasks = {}
         for name in self.tasks:
@@ -229,7 +240,8 @@ def write_outputs(out_dir: Path, results: dict, history: list[dict]) -> None:
     with open(out_dir / "results.csv", "w") as f:
         f.write("task,success_rate,success_rate_no_refine,episodes\n")
         for name, r in results["tasks"].items():
-            f.write(f"{name},{r['success_rate']:.4f},{r.get('success_rate_no_refine', float('nan')):.4f},{r['episodes']}\n")
+            f.write(f"{name},{r['success_rate']:.4f},"
+                    f"{r.get('success_rate_no_refine', float('nan')):.4f},{r['episodes']}\n")
     import matplotlib
 
     matplotlib.use("Agg")
@@ -270,9 +282,11 @@ def format_table(results: dict) -> str:
     lines = [f"{'task':28s} {'SR (refine)':>12s} {'SR (no refine)':>15s} {'episodes':>9s}"]
     for name, r in results["tasks"].items():
         off = r.get("success_rate_no_refine")
-        lines.append(f"{name:28s} {r['success_rate']:12.2f} {'' if off is None else f'{off:.2f}':>15s} {r['episodes']:9d}")
+        lines.append(f"{name:28s} {r['success_rate']:12.2f} "
+                     f"{'' if off is None else f'{off:.2f}':>15s} {r['episodes']:9d}")
     off = results.get("mean_success_rate_no_refine")
-    lines.append(f"{'mean':28s} {results['mean_success_rate']:12.3f} {'' if off is None else f'{off:.3f}':>15s}")
+    lines.append(f"{'mean':28s} {results['mean_success_rate']:12.3f} "
+                 f"{'' if off is None else f'{off:.3f}':>15s}")
     return "\n".join(lines)
 
 
@@ -290,7 +304,8 @@ def main(cfg: DictConfig) -> None:
     results["wall_time_s"] = time.perf_counter() - t_start
     write_outputs(trainer.out_dir, results, trainer.history)
     print(format_table(results))
-    print(f"wall time {results['wall_time_s']:.0f} s (training {train_time:.0f} s); results in {trainer.out_dir}")
+    print(f"wall time {results['wall_time_s']:.0f} s (training {train_time:.0f} s); "
+          f"results in {trainer.out_dir}")
     dist_utils.cleanup()
 
 

@@ -17,7 +17,11 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from sureflow_rl.data import DemonstrationDataset, compute_normalization_stats, make_demo_replay_buffer
+from sureflow_rl.data import (
+    DemonstrationDataset,
+    compute_normalization_stats,
+    make_demo_replay_buffer,
+)
 from sureflow_rl.modules import SUREFlowActor, SUREFlowConfig, make_task_encoder
 
 log = logging.getLogger("sureflow_rl.recipes")
@@ -140,12 +144,16 @@ def policy_spec(cfg: DictConfig, dataset: DemonstrationDataset) -> dict[str, Any
     action_dim = int(data.get("action").shape[-1])
     if cfg.state_only:
         if STATE_ONLY_KEY not in data.keys(True, True):
-            raise ConfigError(f"state_only=true needs {STATE_ONLY_KEY} in the dataset {dataset.path}.")
+            raise ConfigError(
+                f"state_only=true needs {STATE_ONLY_KEY} in the dataset {dataset.path}."
+            )
         state_key = STATE_ONLY_KEY
         cameras: list[str] = []
     else:
         state_key = ("observation", "state")
-        cameras = [c for c in ("image", "wrist_image") if ("observation", c) in data.keys(True, True)]
+        cameras = [
+            c for c in ("image", "wrist_image") if ("observation", c) in data.keys(True, True)
+        ]
         if not cameras:
             raise ConfigError(f"No camera images in {dataset.path}; use state_only=true.")
     state_dim = int(data.get(state_key).shape[-1])
@@ -163,7 +171,10 @@ def policy_spec(cfg: DictConfig, dataset: DemonstrationDataset) -> dict[str, Any
     kind = cfg.model.task_encoder
     enc_kwargs = _container(cfg.model.task_encoder_kwargs)
     if kind == "learned":
-        enc_kwargs = {"vocabulary": list(dataset.instruction_list), "embedding_dim": net_cfg.task_embedding_dim}
+        enc_kwargs = {
+            "vocabulary": list(dataset.instruction_list),
+            "embedding_dim": net_cfg.task_embedding_dim,
+        }
     return {
         "config": net_cfg.to_dict(),
         "task_encoder": {"kind": kind, "kwargs": enc_kwargs},
@@ -224,7 +235,9 @@ def make_loss(cfg: DictConfig, actor: SUREFlowActor):
         lambda_u=float(cfg.loss.lambda_u),
         warmup_steps=int(cfg.loss.warmup_steps),
         ramp_steps=int(cfg.loss.ramp_steps),
-        generator=torch.Generator(device=next(actor.parameters()).device).manual_seed(int(cfg.seed) + 1),
+        generator=torch.Generator(device=next(actor.parameters()).device).manual_seed(
+            int(cfg.seed) + 1
+        ),
     )
 
 
@@ -268,7 +281,9 @@ def make_logger(cfg: DictConfig):
     kwargs = {}
     if backend == "wandb":
         kwargs["project"] = cfg.logger.project
-    return get_logger(backend, logger_name=str(Path(cfg.out_dir) / "logs"), experiment_name="train", **kwargs)
+    return get_logger(
+        backend, logger_name=str(Path(cfg.out_dir) / "logs"), experiment_name="train", **kwargs
+    )
 
 
 # ---------------------------------------------------------------------------- evaluation
@@ -410,7 +425,9 @@ def load_policy(
         payload = load_checkpoint(path, map_location=device)
     actor = actor_from_spec(payload["policy_spec"])
     if use_ema:
-        state = {k[len("module."):]: v for k, v in payload["ema"].items() if k.startswith("module.")}
+        state = {
+            k[len("module."):]: v for k, v in payload["ema"].items() if k.startswith("module.")
+        }
     else:
         state = payload["actor"]
     actor.load_state_dict(state)
