@@ -51,3 +51,40 @@ def _hdf5_example_files(request, doctest_namespace, tmp_path_factory):
         libero_dir = tmp_path_factory.mktemp("libero_spatial")
         _write_libero_demo_file(str(libero_dir / "open_the_drawer_demo.hdf5"))
         doctest_namespace["libero_dir"] = str(libero_dir)
+
+
+def _write_demo_datasets(root) -> None:
+    """``<root>/reach`` and ``<root>/push``: single-task datasets of 2 episodes x 20 steps (8x8
+    images, 4-d state and actions), standing in for collected demonstrations."""
+    import torch
+    from tensordict import TensorDict
+
+    from sureflow_rl.data import DemonstrationWriter
+
+    g = torch.Generator().manual_seed(0)
+    for task in ("reach", "push"):
+        meta = {"simulator": "toy", "tasks": [task], "instructions": {task: f"{task} the goal"}}
+        with DemonstrationWriter(root / task, meta) as writer:
+            for _ in range(2):
+                episode = TensorDict({
+                    "observation": {
+                        "image": torch.randint(0, 256, (20, 3, 8, 8), dtype=torch.uint8,
+                                               generator=g),
+                        "state": torch.randn(20, 4, generator=g),
+                    },
+                    "action": torch.rand(20, 4, generator=g) * 2 - 1,
+                }, batch_size=[20])
+                writer.add_episode(episode, task=task)
+
+
+@pytest.fixture(autouse=True)
+def _demo_example_datasets(request, doctest_namespace, tmp_path_factory):
+    """``demo_dir`` for the examples of :mod:`sureflow_rl.data.storage` and
+    :mod:`sureflow_rl.data.replay_buffer` (see :func:`_write_demo_datasets`)."""
+    name = request.node.name
+    wanted = name.startswith(("sureflow_rl.data.storage", "sureflow_rl.data.replay_buffer"))
+    if wanted and "demo_dir" not in doctest_namespace:
+        root = tmp_path_factory.mktemp("demos")
+        _write_demo_datasets(root)
+        doctest_namespace["demo_dir"] = str(root)
+

@@ -26,9 +26,11 @@ a precomputed per-step ``episode_end_index`` map over the (small, in-RAM) action
 memory-mapped images.
 
 Examples:
-    >>> rb = make_demo_replay_buffer(ds, batch_size=64, chunk=16, seed=0)  # doctest: +SKIP
-    >>> batch = rb.sample()  # doctest: +SKIP
-    >>> batch["vla_action", "chunk"].shape, batch["action_is_pad"].shape  # doctest: +SKIP
+    >>> from sureflow_rl.data import DemonstrationDataset
+    >>> ds = DemonstrationDataset.load(f"{demo_dir}/reach")  # demo_dir: see sureflow_rl/conftest.py
+    >>> rb = make_demo_replay_buffer(ds, batch_size=64, chunk=16, seed=0)
+    >>> batch = rb.sample()
+    >>> batch["vla_action", "chunk"].shape, batch["action_is_pad"].shape
     (torch.Size([64, 16, 4]), torch.Size([64, 16]))
 """
 from __future__ import annotations
@@ -281,8 +283,9 @@ def compute_normalization_stats(
     accepts per entry.
 
     Examples:
-        >>> stats = compute_normalization_stats(ds)  # doctest: +SKIP
-        >>> stats["action"]["min"].shape  # doctest: +SKIP
+        >>> from sureflow_rl.data import DemonstrationDataset
+        >>> stats = compute_normalization_stats(DemonstrationDataset.load(f"{demo_dir}/reach"))
+        >>> stats["action"]["min"].shape
         torch.Size([4])
     """
     if isinstance(dataset_or_buffer, DemonstrationDataset):

@@ -459,9 +459,11 @@ class DemonstrationDataset:
             the episode each step belongs to (what the chunk sampler clamps to).
 
     Examples:
-        >>> ds = DemonstrationDataset.load("/tmp/demos")  # doctest: +SKIP
-        >>> ds.data["observation", "image"].shape  # doctest: +SKIP
-        torch.Size([N, 3, 64, 64])
+        >>> ds = DemonstrationDataset.load(f"{demo_dir}/reach")  # demo_dir: see conftest.py
+        >>> ds.tasks, ds.num_episodes, len(ds)
+        (['reach'], 2, 40)
+        >>> ds.data["observation", "image"].shape
+        torch.Size([40, 3, 8, 8])
     """
 
     def __init__(self, path: Path, data: TensorDictBase, metadata: dict[str, Any]) -> None:
@@ -653,12 +655,11 @@ class DemonstrationDataset:
                 simulators or instructions (the message names the datasets).
 
         Examples:
-            >>> a = DemonstrationDataset.load("/tmp/demos/reach")  # doctest: +SKIP
-            >>> b = DemonstrationDataset.load("/tmp/demos/push")  # doctest: +SKIP
-            >>> ds = DemonstrationDataset.concatenate(
-            ...     [b, a], tasks=["reach", "push"])  # doctest: +SKIP
-            >>> ds.tasks, ds.episode_task_ids.unique().tolist()  # doctest: +SKIP
-            (['reach', 'push'], [0, 1])
+            >>> a = DemonstrationDataset.load(f"{demo_dir}/reach")
+            >>> b = DemonstrationDataset.load(f"{demo_dir}/push")
+            >>> ds = DemonstrationDataset.concatenate([b, a], tasks=["reach", "push"])
+            >>> ds.tasks, ds.episode_task_ids.tolist()
+            (['reach', 'push'], [1, 1, 0, 0])
         """
         datasets = list(datasets)
         if not datasets:
