@@ -30,6 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import utils  # noqa: E402
 
+from sureflow_rl.collectors.statistics import compare_evaluations  # noqa: E402
 from sureflow_rl.training import CheckpointManager, make_ema  # noqa: E402
 from sureflow_rl.training import distributed as dist_utils  # noqa: E402
 from sureflow_rl.training.checkpoint import rng_state, set_rng_state  # noqa: E402
@@ -229,9 +230,14 @@ class Trainer:
             "eval_time_s": eval_time,
             "policy": self.spec,
         }
+        # per-episode outcomes (seeds, successes, lengths) of both settings, and their paired
+        # comparison: the same episode seeds, so refinement on vs off is a paired test
+        results["episodes"] = {"refine": on.to_dict()["per_task"]}
         if off is not None:
             results["mean_success_rate_no_refine"] = off.success_rate
             results["groups_no_refine"] = off.group_success_rates()
+            results["episodes"]["no_refine"] = off.to_dict()["per_task"]
+            results["refinement_comparison"] = compare_evaluations(on, off)
         return results
 
 
@@ -287,6 +293,14 @@ def format_table(results: dict) -> str:
     off = results.get("mean_success_rate_no_refine")
     lines.append(f"{'mean':28s} {results['mean_success_rate']:12.3f} "
                  f"{'' if off is None else f'{off:.3f}':>15s}")
+    cmp = results.get("refinement_comparison")
+    if cmp is not None:
+        o = cmp["overall"]
+        lines.append(
+            f"refinement on - off: {o['difference']:+.3f} (95% CI {o['difference_ci'][0]:+.3f} "
+            f"to {o['difference_ci'][1]:+.3f}, paired over {o['n']} episodes; discordant "
+            f"{o['discordant'][0]} / {o['discordant'][1]}, exact McNemar p = {o['mcnemar_p']:.3g})"
+        )
     return "\n".join(lines)
 
 
