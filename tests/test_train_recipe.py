@@ -157,6 +157,13 @@ def test_train_py_smoke_writes_results(tmp_path):
     assert (tmp_path / "run" / "success.png").exists()
     assert (tmp_path / "run" / "results.csv").exists()
     assert "reach-v3" in proc.stdout
+    # per-episode outcomes of both settings on the same seeds, and their paired comparison
+    on, off = (results["episodes"][k]["reach-v3"] for k in ("refine", "no_refine"))
+    assert on["seeds"] == off["seeds"] and len(on["successes"]) == 2
+    cmp = results["refinement_comparison"]["overall"]
+    assert cmp["n"] == 2 and cmp["rate_a"] == task["success_rate"]
+    assert cmp["rate_b"] == task["success_rate_no_refine"]
+    assert results["noise"] == "random" and "paired over 2 episodes" in proc.stdout
 
 
 def test_make_dataset_shares_the_demonstration_cache(tmp_path):
