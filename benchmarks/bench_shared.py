@@ -11,7 +11,8 @@ that of ``fixed``.
 Also, where the loaded step's time goes: the profiler's self CPU time of PyTorch's operators
 (``aten::*``) against the rest of the step (the fused kernels, called through ctypes, and Python),
 idle and loaded, at the fixed thread count; and (full mode) the same fixed / adaptive comparison
-with the PyTorch scan (``SUREFLOW_SCAN_BACKEND=torch``, the fallback without a compiler).
+with the PyTorch scan (``SUREFLOW_SCAN_BACKEND=torch``, the fallback without a compiler), and the
+process-wide alternative, ``OMP_WAIT_POLICY=PASSIVE``, idle and loaded, each in a fresh process.
 
 Usage::
 
@@ -103,6 +104,45 @@ def steps_per_s(step, threads: int, steps: int, adaptive: bool, settle: int) -> 
     return out
 
 
+_CHILD = """
+import sys, time
+sys.path.insert(0, {here!r})
+import bench_shared
+from sureflow_rl.modules import SUREFlowConfig
+step = bench_shared._step_fn(SUREFlowConfig.preset({preset!r}), {batch})
+step()
+t0 = time.perf_counter()
+for _ in range({steps}):
+    step()
+print({steps} / (time.perf_counter() - t0))
+"""
+
+
+def wait_policy_steps_per_s(preset: str, batch: int, steps: int, policy: str | None) -> float:
+    """Fixed-thread steps/s in a fresh process with ``OMP_WAIT_POLICY=policy`` (``None``: unset):
+    the wait policy is read once, when OpenMP starts, so it needs its own process."""
+    env = dict(os.environ)
+    env.pop("OMP_WAIT_POLICY", None)
+    if policy is not None:
+        env["OMP_WAIT_POLICY"] = policy
+    code = _CHILD.format(here=os.path.dirname(os.path.abspath(__file__)), preset=preset,
+                         batch=batch, steps=steps)
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         check=True)
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+def _wait_policies(preset: str, batch: int, steps: int) -> dict:
+    res = {}
+    for load in ("idle", "loaded"):
+        with competitor() if load == "loaded" else contextlib.nullcontext():
+            for name, policy in (("default", None), ("passive", "PASSIVE")):
+                res[f"{load}_{name}"] = wait_policy_steps_per_s(preset, batch, steps, policy)
+    res["passive_idle_over_default_idle"] = res["idle_passive"] / res["idle_default"]
+    res["passive_loaded_over_default_idle"] = res["loaded_passive"] / res["idle_default"]
+    return res
+
+
 def time_split(step, threads: int) -> dict:
     """One profiled step: PyTorch operators' self CPU time against the rest of the wall time."""
     from torch.profiler import ProfilerActivity, profile
@@ -161,6 +201,8 @@ def run(quick: bool = False, tiny: bool = False) -> dict:
     if not quick and not tiny:
         with _scan_backend("torch"):
             res["torch_scan"] = _compare(_step_fn(cfg, batch), threads, steps // 2, settle)
+        # the process-wide alternative: OpenMP threads that sleep at once at a barrier
+        res["wait_policy"] = _wait_policies(res["preset"], batch, steps)
     torch.set_num_threads(threads)
     res["seconds"] = time.perf_counter() - t_start
     return res
@@ -182,6 +224,13 @@ def print_table(res: dict) -> None:
               f"loaded adaptive {r['loaded_adaptive']['steps_per_s']:6.2f} "
               f"(x{r['adaptive_loaded_over_idle']:.2f}, {r['loaded_adaptive']['threads_end']} "
               f"threads); adaptive idle / fixed idle x{r['adaptive_idle_over_fixed_idle']:.2f}")
+    if "wait_policy" in res:
+        w = res["wait_policy"]
+        print(f"  OMP_WAIT_POLICY (fixed threads, own process): idle default "
+              f"{w['idle_default']:.2f}, idle PASSIVE {w['idle_passive']:.2f} "
+              f"(x{w['passive_idle_over_default_idle']:.2f}); loaded default "
+              f"{w['loaded_default']:.2f}, loaded PASSIVE {w['loaded_passive']:.2f} "
+              f"(x{w['passive_loaded_over_default_idle']:.2f} of idle default)")
     for name in ("split_idle", "split_loaded"):
         s = res[name]
         print(f"  {name:<12} step {1e3 * s['step_s']:7.1f} ms: aten ops {1e3 * s['aten_s']:7.1f} "

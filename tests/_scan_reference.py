@@ -33,3 +33,17 @@ def ref_scan(u, delta, A, B, C, D=None, z=None, delta_bias=None, delta_softplus=
         out = out * F.silu(z)
     out = out.to(dtype_in)
     return (out, x) if return_last_state else out
+
+
+def node_names(t):
+    """Names of all autograd nodes reachable from ``t.grad_fn`` (which implementation ran)."""
+    seen, stack, names = set(), [t.grad_fn], []
+    while stack:
+        fn = stack.pop()
+        if fn is None or fn in seen:
+            continue
+        seen.add(fn)
+        names.append(type(fn).__name__)
+        stack.extend(f for f, _ in fn.next_functions)
+    return names
+

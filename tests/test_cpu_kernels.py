@@ -21,6 +21,7 @@ from sureflow_rl.modules import _cpu_ext
 from sureflow_rl.modules import selective_scan as ss
 from sureflow_rl.modules.causal_conv1d import CausalConv1dFused, causal_conv1d_fn, causal_conv1d_ref
 from sureflow_rl.modules.mamba import Mamba, MambaBackbone
+from _scan_reference import node_names as _node_names  # noqa: E402
 from _scan_reference import ref_scan  # noqa: E402  (tests/ is on sys.path)
 from sureflow_rl.modules.selective_scan import (
     fused_scan_available,
@@ -127,19 +128,6 @@ def _compare(got, want, tol):
             _close(g1[k], g2[k], tol)
         except AssertionError as err:
             raise AssertionError(f"gradient of {k}: {err}") from None
-
-
-def _node_names(t):
-    """Names of all autograd nodes reachable from ``t.grad_fn``."""
-    seen, stack, names = set(), [t.grad_fn], []
-    while stack:
-        fn = stack.pop()
-        if fn is None or fn in seen:
-            continue
-        seen.add(fn)
-        names.append(type(fn).__name__)
-        stack.extend(f for f, _ in fn.next_functions)
-    return names
 
 
 # --- fused scan vs the PyTorch scan (float32) --------------------------------------------------

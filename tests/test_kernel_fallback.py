@@ -15,6 +15,7 @@ import weakref
 import pytest
 import torch
 
+from _scan_reference import node_names as _node_names  # noqa: E402
 from _scan_reference import ref_scan  # noqa: E402  (tests/ is on sys.path)
 from sureflow_rl.modules import _cpu_ext
 from sureflow_rl.modules.causal_conv1d import causal_conv1d_fn, causal_conv1d_ref
@@ -62,19 +63,6 @@ def _conv_args(seed=0):
     g = torch.Generator().manual_seed(seed)
     x = torch.randn(2, 20, 6, generator=g).requires_grad_()
     return x, torch.randn(20, 4, generator=g), torch.randn(20, generator=g)
-
-
-def _node_names(t):
-    """Names of all autograd nodes reachable from ``t.grad_fn``."""
-    seen, stack, names = set(), [t.grad_fn], []
-    while stack:
-        fn = stack.pop()
-        if fn is None or fn in seen:
-            continue
-        seen.add(fn)
-        names.append(type(fn).__name__)
-        stack.extend(f for f, _ in fn.next_functions)
-    return names
 
 
 def test_build_failure_auto_falls_back(monkeypatch, tmp_path, fresh_ext, caplog):

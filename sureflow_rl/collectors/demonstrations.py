@@ -903,6 +903,51 @@ def _trajectory_attempt(traj: TensorDictBase, task: str) -> int:
     return int(attempt[0])
 
 
+def _attempts_in_order(
+    collector: Collector,
+    task: str,
+    num_envs: int,
+    max_attempts: int,
+    require_success: bool,
+    stats: TaskCollectionStats,
+) -> Iterator[TensorDictBase | None]:
+    """Yields the collector's episodes in attempt order: the trajectory of attempt ``0, 1, ...``
+    when it is kept, ``None`` when it failed (adds every trajectory's steps to
+    ``stats.env_steps``).
+
+    Trajectories finish out of attempt order across env copies (copy ``k`` runs attempts
+    ``k, k + num_envs, ...``): they are buffered by attempt and the completed prefix is yielded,
+    so which episodes are kept does not depend on ``num_envs``. Only kept trajectories are held.
+    """
+    pending: dict[int, TensorDictBase | None] = {}
+    last: dict[int, int] = {}
+    next_attempt = 0
+    for traj in collector:
+        stats.env_steps += traj.shape[0]
+        attempt = _trajectory_attempt(traj, task)
+        worker = attempt % num_envs
+        expected = last.get(worker, worker - num_envs) + num_envs
+        if attempt != expected:
+            raise RuntimeError(
+                f"collect_demonstrations: env copy {worker} of task {task!r} finished "
+                f"attempt {attempt}, expected {expected} (an episode was lost)."
+            )
+        last[worker] = attempt
+        if attempt >= max_attempts:
+            continue
+        success = traj.get(("next", "success"), None)
+        if require_success and success is None:
+            raise KeyError(
+                f"collect_demonstrations: task {task!r} emits no ('next', 'success') "
+                "entry; pass require_success=False to keep every episode."
+            )
+        ok = (not require_success) or bool(success.any())
+        pending[attempt] = traj.clone() if ok else None
+        while next_attempt in pending:
+            yield pending.pop(next_attempt)
+            next_attempt += 1
+
+
 def _collect_task(
     task: str,
     request: Mapping[str, Any],
@@ -965,52 +1010,23 @@ def _collect_task(
                 exploration_type=ExplorationType.DETERMINISTIC,
                 auto_register_policy_transforms=False,
             )
-            # Trajectories finish out of attempt order across env copies: buffer them by attempt
-            # (None for a failed one) and consume the completed prefix, so that which episodes are
-            # kept does not depend on num_envs. Only kept trajectories are held in RAM.
-            pending: dict[int, TensorDictBase | None] = {}
-            last: dict[int, int] = {}
-            next_attempt = 0
-            finished = False
-            for traj in collector:
-                stats.env_steps += traj.shape[0]
-                attempt = _trajectory_attempt(traj, task)
-                worker = attempt % num_envs
-                expected = last.get(worker, worker - num_envs) + num_envs
-                if attempt != expected:
-                    raise RuntimeError(
-                        f"collect_demonstrations: env copy {worker} of task {task!r} finished "
-                        f"attempt {attempt}, expected {expected} (an episode was lost)."
-                    )
-                last[worker] = attempt
-                if attempt >= max_attempts:
-                    continue
-                success = traj.get(("next", "success"), None)
-                if require_success and success is None:
-                    raise KeyError(
-                        f"collect_demonstrations: task {task!r} emits no ('next', 'success') "
-                        "entry; pass require_success=False to keep every episode."
-                    )
-                ok = (not require_success) or bool(success.any())
-                pending[attempt] = traj.clone() if ok else None
-                while next_attempt in pending and not finished:
-                    kept = pending.pop(next_attempt)
-                    next_attempt += 1
-                    stats.attempts += 1
-                    if kept is not None:
-                        writer.add_episode(kept, task, instruction=_first_instruction(kept))
-                        stats.successes += 1
-                        stats.steps += kept.shape[0]
-                        if not cameras:
-                            cameras = _cameras(kept)
-                        if bar is not None:
-                            bar.update(1)
-                    else:
-                        writer.record_failures(task)
-                    finished = stats.successes >= demos or stats.attempts >= max_attempts
+            for kept in _attempts_in_order(
+                collector, task, num_envs, max_attempts, require_success, stats
+            ):
+                stats.attempts += 1
+                if kept is not None:
+                    writer.add_episode(kept, task, instruction=_first_instruction(kept))
+                    stats.successes += 1
+                    stats.steps += kept.shape[0]
+                    if not cameras:
+                        cameras = _cameras(kept)
+                    if bar is not None:
+                        bar.update(1)
+                else:
+                    writer.record_failures(task)
                 if bar is not None:
                     bar.set_postfix(task=task, attempts=stats.attempts, ok=stats.successes)
-                if finished:
+                if stats.successes >= demos or stats.attempts >= max_attempts:
                     break
         finally:
             if collector is not None:
