@@ -748,17 +748,6 @@ def test_dispatch_takes_fused_path(monkeypatch):
         assert "CausalConv1dFusedBackward" in type(causal_conv1d_fn(x, w, bb).grad_fn).__name__
 
 
-@pytest.fixture
-def fresh_ext(monkeypatch, tmp_path):
-    """_cpu_ext with no loaded library / remembered error and an empty cache (all restored)."""
-    monkeypatch.setattr(_cpu_ext, "_LIB", None)
-    monkeypatch.setattr(_cpu_ext, "_ERROR", None)
-    monkeypatch.setattr(_cpu_ext, "_WARNED_FALLBACK", False)
-    cache = tmp_path / "cache"
-    monkeypatch.setenv("SUREFLOW_CACHE_DIR", str(cache))
-    return cache
-
-
 def test_build_cache(fresh_ext):
     """A fresh cache gets exactly one library; a second build finds it and compiles nothing."""
     lib = _cpu_ext.load_fused_scan()

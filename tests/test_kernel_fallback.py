@@ -27,18 +27,6 @@ from sureflow_rl.modules.selective_scan import (
 )
 
 
-@pytest.fixture
-def fresh_ext(monkeypatch, tmp_path):
-    """_cpu_ext with no loaded library / remembered error and an empty cache (all restored)."""
-    monkeypatch.delenv("SUREFLOW_SCAN_BACKEND", raising=False)
-    monkeypatch.setattr(_cpu_ext, "_LIB", None)
-    monkeypatch.setattr(_cpu_ext, "_ERROR", None)
-    monkeypatch.setattr(_cpu_ext, "_WARNED_FALLBACK", False)
-    cache = tmp_path / "cache"
-    monkeypatch.setenv("SUREFLOW_CACHE_DIR", str(cache))
-    return cache
-
-
 def _failing_compiler(tmp_path):
     path = tmp_path / "bad-cxx"
     path.write_text(
