@@ -5,18 +5,18 @@ per-round ratios: ``_timing.compare_ms``) of one Mamba mixer (d_model 256,
 d_state 64, expand 2, batch 64, L in {16, 64}) with three scan implementations, run side by side:
 
 * ``ours``: the mixer's own path,
-  :func:`sureflow_rl.modules.selective_scan.selective_scan_dt_proj_fn`, i.e. the fused C++
-  kernel (``dt_proj`` included) with its own backward (``sureflow_rl/csrc``) when it builds,
-* ``ours_torch``: :func:`~sureflow_rl.modules.selective_scan.selective_scan_fn` with
-  ``SUREFLOW_SCAN_BACKEND=torch`` (the pure-PyTorch scan with a hand-written backward; the
-  implementation before the fused kernel),
+  :func:`sureflow_rl.ops.selective_scan_dt_proj_fn`, i.e. the fused C++
+  kernel (``dt_proj`` included) with its own backward (``sureflow_rl/ops/csrc``) when it builds,
+* ``ours_torch``: :func:`~sureflow_rl.ops.selective_scan_fn` with
+  ``SUREFLOW_KERNEL_BACKEND=torch`` (the pure-PyTorch scan with a hand-written backward; the
+  fallback without a C++ compiler),
 * ``loop``: a plain eager per-step autograd loop (``exp(dt_t A)`` per step, no [B, L, D, N]),
 * ``mambapy``: ``mambapy.pscan`` (Blelloch parallel scan over materialized [B, L, D, N] tensors),
 
 plus a training step of a paper-size :class:`MambaBackbone` (d 256, 5 layers, d_state 64,
 d_intermediate 256) vs an ``nn.TransformerEncoder`` of equal width/depth (8 heads,
 dim_feedforward 256 = d_intermediate, pre-norm, GELU, dropout 0) on a [64, 15, 256] sequence:
-``mamba_ms`` (fused kernels), ``mamba_torch_ms`` (PyTorch scan and ``nn.Conv1d``, before),
+``mamba_ms`` (fused kernels), ``mamba_torch_ms`` (PyTorch scan and ``F.conv1d``),
 ``mamba_noscan_ms`` (a lower bound: the scan replaced by ``u * silu(z)``, so only the
 projections, convolution, norms and MLPs remain), and B=1 inference latency of both backbones
 (the rollout case). The other scans get ``delta`` from ``dt_proj`` through ``F.linear``.
@@ -37,10 +37,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from sureflow_rl.modules import _cpu_ext
 from sureflow_rl.modules import mamba as mamba_mod
 from sureflow_rl.modules.mamba import Mamba, MambaBackbone
-from sureflow_rl.modules.selective_scan import selective_scan_fn
+from sureflow_rl.ops import cpu_kernels_available, selective_scan_fn
 
 try:
     from ._timing import compare_ms, time_ms
@@ -100,20 +99,20 @@ def noscan(u, delta, A, B, C, D=None, z=None, delta_bias=None, delta_softplus=Fa
 
 @contextlib.contextmanager
 def _backend(name: str):
-    """Sets ``SUREFLOW_SCAN_BACKEND`` (read on every call) for the duration."""
-    old = os.environ.get("SUREFLOW_SCAN_BACKEND")
-    os.environ["SUREFLOW_SCAN_BACKEND"] = name
+    """Sets ``SUREFLOW_KERNEL_BACKEND`` (read on every call) for the duration."""
+    old = os.environ.get("SUREFLOW_KERNEL_BACKEND")
+    os.environ["SUREFLOW_KERNEL_BACKEND"] = name
     try:
         yield
     finally:
         if old is None:
-            del os.environ["SUREFLOW_SCAN_BACKEND"]
+            del os.environ["SUREFLOW_KERNEL_BACKEND"]
         else:
-            os.environ["SUREFLOW_SCAN_BACKEND"] = old
+            os.environ["SUREFLOW_KERNEL_BACKEND"] = old
 
 
 def _in_context(step, scan_fn, backend: str):
-    """``step`` run with ``scan_fn`` as the mixer's scan and ``SUREFLOW_SCAN_BACKEND=backend``."""
+    """``step`` run with ``scan_fn`` as the mixer's scan and ``SUREFLOW_KERNEL_BACKEND=backend``."""
 
     def run():
         with _use_scan(scan_fn), _backend(backend):
@@ -126,7 +125,7 @@ def _in_context(step, scan_fn, backend: str):
 def _use_scan(fn):
     """Runs the mixer's scan through ``fn`` (``selective_scan_fn``'s signature, ``delta`` from
     ``dt_proj`` with ``F.linear``); ``None`` keeps the library's own path (the fused kernel with
-    ``dt_proj`` inside, :func:`~sureflow_rl.modules.selective_scan.selective_scan_dt_proj_fn`)."""
+    ``dt_proj`` inside, :func:`~sureflow_rl.ops.selective_scan_dt_proj_fn`)."""
     if fn is None:
         yield
         return
@@ -178,7 +177,7 @@ def run(quick: bool = False) -> dict:
         results["note"] = (
             "mambapy not installed (pip install sureflow_rl[bench]): mambapy_ms skipped"
         )
-    results["fused_kernels"] = _cpu_ext.fused_kernels_available()
+    results["fused_kernels"] = cpu_kernels_available()
     for seqlen in (16, 64):
         x = torch.randn(batch, seqlen, d_model)
         row = {"L": seqlen}

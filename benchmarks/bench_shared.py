@@ -11,7 +11,7 @@ that of ``fixed``.
 Also, where the loaded step's time goes: the profiler's self CPU time of PyTorch's operators
 (``aten::*``) against the rest of the step (the fused kernels, called through ctypes, and Python),
 idle and loaded, at the fixed thread count; and (full mode) the same fixed / adaptive comparison
-with the PyTorch scan (``SUREFLOW_SCAN_BACKEND=torch``, the fallback without a compiler), and the
+with the PyTorch scan (``SUREFLOW_KERNEL_BACKEND=torch``, the fallback without a compiler), and the
 process-wide alternative, ``OMP_WAIT_POLICY=PASSIVE``, idle and loaded, each in a fresh process.
 
 Usage::
@@ -53,16 +53,16 @@ def competitor():
 
 @contextlib.contextmanager
 def _scan_backend(name: str | None):
-    saved = os.environ.get("SUREFLOW_SCAN_BACKEND")
+    saved = os.environ.get("SUREFLOW_KERNEL_BACKEND")
     if name is not None:
-        os.environ["SUREFLOW_SCAN_BACKEND"] = name
+        os.environ["SUREFLOW_KERNEL_BACKEND"] = name
     try:
         yield
     finally:
         if saved is None:
-            os.environ.pop("SUREFLOW_SCAN_BACKEND", None)
+            os.environ.pop("SUREFLOW_KERNEL_BACKEND", None)
         else:
-            os.environ["SUREFLOW_SCAN_BACKEND"] = saved
+            os.environ["SUREFLOW_KERNEL_BACKEND"] = saved
 
 
 def _step_fn(cfg: SUREFlowConfig, batch: int):

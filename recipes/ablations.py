@@ -32,18 +32,14 @@ from __future__ import annotations
 
 import json
 import logging
-import sys
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import hydra
+import utils  # recipes/utils.py: the script's directory is on sys.path
 from omegaconf import DictConfig, OmegaConf
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-import utils  # noqa: E402
 
 log = logging.getLogger("sureflow_rl.ablations")
 
@@ -133,7 +129,7 @@ def train_run(name: str, train_cfg: DictConfig, out_dir: Path, reuse: bool) -> d
 
 def eval_refine_steps(full: Mapping[str, Any], ks: Sequence[int]) -> list[dict[str, Any]]:
     """Table IV K rows: the full model evaluated with K refinement iterations (same seeds)."""
-    actor, payload = utils.load_policy(full["run_dir"])
+    actor, payload = utils.load_trained_policy(full["run_dir"])
     cfg = OmegaConf.create(payload["config"])
     tasks = utils.resolve_tasks(cfg)
     rows = []

@@ -68,6 +68,7 @@ eval:
   replan_interval: null # null: execute whole chunks open loop
   noise: random         # initial noise: random (z ~ N(0, I) as in the paper, seeded per episode)
                         # | deterministic (z = 0)
+  enabled: true         # false: train and write the policy only, no final evaluation
   compare_refinement: true
   video: false
   compile_velocity: false # torch.compile the velocity field for evaluation (SUREFlowActor.compile_velocity)

@@ -1,7 +1,9 @@
-"""Evaluate a saved SUREFlow checkpoint: sampler sweeps, horizon / tau analyses, calibration.
+"""Evaluate a trained SUREFlow policy: sampler sweeps, horizon / tau analyses, calibration.
 
     # reproduces train.py's final eval
     python recipes/eval.py checkpoint=outputs/main
+    python recipes/eval.py checkpoint=outputs/main/policy          # a saved-policy directory
+    python recipes/eval.py checkpoint=outputs/main/checkpoints/ckpt_000001500.pt
     python recipes/eval.py checkpoint=outputs/main 'tasks=[reach-v3]' episodes=50
     # paper analyses (a), (b), (c)
     python recipes/eval.py checkpoint=outputs/main 'sweep.tau=[0.6,0.8,0.9]' \
@@ -11,8 +13,10 @@
     # LIBERO-PRO
     python recipes/eval.py --config-name configs/libero_pro_eval checkpoint=outputs/libero
 
-The policy and its normalization come from the checkpoint (``utils.load_policy``: the EMA
-weights and the normalizer buffers fitted at training time; nothing is recomputed from data).
+``checkpoint`` is a saved-policy directory (``sureflow_rl.load_policy``; its metadata holds the
+training config), a run directory or a training checkpoint (``sureflow_rl.policy_from_checkpoint``:
+the EMA weights unless ``use_ema=false``). The policy and its normalization come from there (the
+normalizer buffers fitted at training time; nothing is recomputed from data).
 Every run goes through ``utils.evaluate_actor`` -- the function ``train.py`` uses for its final
 evaluation -- with the checkpoint's training config as the base: with the defaults (same seed,
 episodes, horizon, sampler) the success rate is the train-time one, and ``results.json`` records
@@ -26,7 +30,8 @@ group, refinement activation rate and log-variance statistics, calibration), ``r
 line per run and task), ``table.md`` (Table I / II-shaped summaries) and PNG plots:
 ``success_per_task.png``, ``success_vs_horizon.png`` (a), ``activation_vs_tau.png`` (b),
 ``heatmap_tau_horizon.png`` (c), ``success_vs_<K|flow_steps|replan_interval>.png`` and
-``reliability.png`` (log-variance calibration, ``recipes/calibration.py``). See docs/evaluation.md.
+``reliability.png`` (log-variance calibration, ``sureflow_rl.objectives.calibration``). See
+docs/evaluation.md and docs/policy.md.
 """
 from __future__ import annotations
 
@@ -35,7 +40,6 @@ import itertools
 import json
 import logging
 import math
-import sys
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -43,12 +47,11 @@ from typing import Any
 
 import hydra
 import torch
+import utils  # recipes/utils.py: the script's directory is on sys.path
 from omegaconf import DictConfig, OmegaConf
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-import calibration  # noqa: E402
-import utils  # noqa: E402
+from sureflow_rl.objectives import calibration
+from sureflow_rl.training import PolicySpec
 
 log = logging.getLogger("sureflow_rl.eval")
 
@@ -70,11 +73,14 @@ def _list(value: Any, default: Any) -> list:
 
 
 def run_dir_of(checkpoint: str | Path) -> Path:
-    """The training run directory of a checkpoint file / checkpoints dir / run dir."""
+    """The training run directory of a checkpoint file / checkpoints dir / run dir, or of the
+    saved policy train.py writes to ``<run dir>/policy`` (another saved policy: itself)."""
     path = Path(checkpoint)
     if path.is_file():
         path = path.parent
     if path.name == "checkpoints":
+        path = path.parent
+    if (path / "config.json").is_file() and (path.parent / "results.json").is_file():
         path = path.parent
     return path
 
@@ -477,8 +483,8 @@ def run_calibration(cfg: DictConfig, actor, payload: Mapping[str, Any]) -> dict[
             )
         dataset = DemonstrationDataset.load(directory)
         in_training = Path(directory).resolve() == Path(train_dir).resolve()
-    spec = payload["policy_spec"]
-    keys = [tuple(k) for k in spec["image_keys"].values()] + [tuple(spec["state_key"])]
+    spec = PolicySpec.from_dict(payload["policy_spec"])
+    keys = [*spec.image_keys.values(), spec.state_key]
     c = cfg.calibration
     metrics = calibration.evaluate_calibration(
         actor, dataset, keys, holdout_episodes=int(c.holdout_episodes),
@@ -494,7 +500,9 @@ def evaluate_checkpoint(cfg: DictConfig) -> dict[str, Any]:
     if cfg.num_threads:
         torch.set_num_threads(int(cfg.num_threads))
     device = utils.resolve_device(cfg.device)
-    actor, payload = utils.load_policy(cfg.checkpoint, use_ema=bool(cfg.use_ema), device=device)
+    actor, payload = utils.load_trained_policy(
+        cfg.checkpoint, use_ema=bool(cfg.use_ema), device=device
+    )
     run_dir = run_dir_of(cfg.checkpoint)
     out_dir = Path(cfg.out_dir) if cfg.out_dir else run_dir / "eval"
     train_cfg = payload["config"]

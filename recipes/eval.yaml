@@ -8,7 +8,7 @@ defaults:
   - _self_
   - override hydra/job_logging: stdout
 
-checkpoint: ???         # a ckpt_<step>.pt file, or a run / checkpoints directory (newest valid one)
+checkpoint: ???         # a saved-policy dir, a ckpt_<step>.pt file, or a run / checkpoints dir (newest)
 out_dir: null           # null: <run dir>/eval; gets results.json, results.csv, table.md, *.png
 device: cpu             # cpu | cuda | auto
 use_ema: true           # the EMA weights are what train.py evaluates

@@ -8,49 +8,36 @@
     torchrun --nnodes=2 --node_rank=0 --nproc_per_node=8 --rdzv_backend=c10d \
         --rdzv_endpoint=HOST:29500 recipes/train.py ...      # multi-node (docs/scale_out.md)
 
-Writes under ``out_dir``: ``checkpoints/ckpt_<step>.pt`` (atomic; model, EMA, optimizer,
-scheduler, normalization, config, RNG and sampler state), ``logs/`` (TorchRL logger),
-``results.json``, ``results.csv`` and PNG plots.
+Writes under ``out_dir``: ``checkpoints/ckpt_<step>.pt`` (atomic training checkpoints: model,
+EMA, optimizer, scheduler, normalization, config, RNG and sampler state; docs/policy.md),
+``policy/`` (the trained EMA policy as a saved-policy directory: ``sureflow_rl.load_policy``),
+``logs/`` (TorchRL logger), ``results.json``, ``results.csv`` and PNG plots.
 """
 from __future__ import annotations
 
 import contextlib
 import json
 import logging
-import sys
 import time
 from pathlib import Path
 
 import hydra
 import torch
+import utils  # recipes/utils.py: the script's directory is on sys.path
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-import utils  # noqa: E402
-
-from sureflow_rl.collectors.statistics import compare_evaluations  # noqa: E402
-from sureflow_rl.training import CheckpointManager, make_ema  # noqa: E402
-from sureflow_rl.training import distributed as dist_utils  # noqa: E402
-from sureflow_rl.training.checkpoint import rng_state, set_rng_state  # noqa: E402
+from sureflow_rl.collectors.statistics import compare_evaluations
+from sureflow_rl.training import (
+    CheckpointManager,
+    make_ema,
+    restore_training_state,
+    save_policy,
+    training_state,
+)
+from sureflow_rl.training import distributed as dist_utils
 
 log = logging.getLogger("sureflow_rl.train")
-
-
-def _sampler_state(rb) -> dict:
-    rng = getattr(rb, "_rng", None) or getattr(rb, "_init_generator", None)
-    return {
-        "rng": rng.get_state() if rng is not None else None,
-        "sampler": rb._sampler.state_dict(),
-    }
-
-
-def _load_sampler_state(rb, state: dict) -> None:
-    rng = getattr(rb, "_rng", None) or getattr(rb, "_init_generator", None)
-    if state.get("rng") is not None and rng is not None:
-        rng.set_state(state["rng"])
-    rb._sampler.load_state_dict(state["sampler"])
 
 
 class Trainer:
@@ -73,9 +60,12 @@ class Trainer:
         with dist_utils.main_process_first():  # rank 0 collects / imports the demos first
             self.dataset = utils.make_dataset(cfg, self.tasks)
         self.actor, self.spec = utils.make_actor(cfg, self.dataset, self.device)
-        dist_utils.broadcast_parameters(self.actor)  # same seed already; made explicit as DDP does
-        self.rb = utils.make_replay_buffer(cfg, self.dataset, self.spec)
+        self.rb, self.rb_generator = utils.make_replay_buffer(cfg, self.dataset, self.spec)
         self.loss = utils.make_loss(cfg, self.actor)
+        # DDP wraps the loss module (it holds the actor's parameters, convert_to_functional):
+        # construction broadcasts rank 0's weights, backward() averages the gradients
+        self.loss_ddp = (dist_utils.wrap_ddp(self.loss, self.device) if self.distributed
+                         else self.loss)
         self.optim, self.sched = utils.make_optimizer(cfg, self.actor)
         self.ema = make_ema(self.actor, float(cfg.train.ema_decay))
         self.ckpt = CheckpointManager(
@@ -92,20 +82,24 @@ class Trainer:
             dist_utils.assert_same_on_all_ranks(self.step, "resumed step")
 
     # ------------------------------------------------------------------ state
+    def _stateful(self) -> dict:
+        return {"actor": self.actor, "ema": self.ema, "optimizer": self.optim,
+                "scheduler": self.sched, "loss": self.loss}
+
+    def _generators(self) -> dict:
+        return {"loss": self.loss.generator, "replay_buffer": self.rb_generator}
+
     def state(self) -> dict:
-        return {
-            "actor": self.actor.state_dict(),
-            "ema": self.ema.state_dict(),
-            "optimizer": self.optim.state_dict(),
-            "scheduler": self.sched.state_dict(),
-            "loss": self.loss.state_dict(),
-            "loss_rng": self.loss.generator.get_state(),
-            "replay_buffer": _sampler_state(self.rb),
-            "rng": rng_state(),
-            "policy_spec": self.spec,
-            "config": OmegaConf.to_container(self.cfg, resolve=True),
-            "history": self.history,
-        }
+        """The training checkpoint (``sureflow_rl.training.training_state``)."""
+        return training_state(
+            self.step,
+            stateful=self._stateful(),
+            generators=self._generators(),
+            replay_buffer=self.rb,
+            policy_spec=self.spec.to_dict(),
+            config=OmegaConf.to_container(self.cfg, resolve=True),
+            history=self.history,
+        )
 
     def _resume(self) -> None:
         payload = self.ckpt.load_latest(map_location=self.device)
@@ -114,17 +108,20 @@ class Trainer:
                 "resume=true but no checkpoint in %s: starting from scratch", self.ckpt.directory
             )
             return
-        self.actor.load_state_dict(payload["actor"])
-        self.ema.load_state_dict(payload["ema"])
-        self.optim.load_state_dict(payload["optimizer"])
-        self.sched.load_state_dict(payload["scheduler"])
-        self.loss.load_state_dict(payload["loss"])
-        self.loss.generator.set_state(payload["loss_rng"])
-        _load_sampler_state(self.rb, payload["replay_buffer"])
-        set_rng_state(payload["rng"])
+        self.step = restore_training_state(
+            payload, stateful=self._stateful(), generators=self._generators(),
+            replay_buffer=self.rb,
+        )
         self.history = list(payload.get("history", []))
-        self.step = int(payload["step"])
         log.info("resumed from %s at step %d", payload["_path"], self.step)
+
+    def save_policy(self) -> Path:
+        """Writes the EMA policy (what ``evaluate`` runs) to ``out_dir/policy/``."""
+        return save_policy(
+            self.ema.module, self.out_dir / "policy", spec=self.spec,
+            metadata={"step": self.step, "use_ema": True,
+                      "config": OmegaConf.to_container(self.cfg, resolve=True)},
+        )
 
     # ------------------------------------------------------------------ training
     def _update(self, batch):
@@ -134,21 +131,17 @@ class Trainer:
         noise = (dist_utils.shard_random(self.loss.generator) if self.distributed
                  else contextlib.nullcontext())
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=amp), noise:
-            losses = self.loss(batch)
+            losses = self.loss_ddp(batch)
             total = losses["loss_flow_matching"] + losses["loss_uncertainty"]
         if self.distributed:
             # the losses are means over this rank's valid (non-padded) chunk entries: reweight so
             # that the rank-averaged gradient is the gradient of the global-batch mean
-            pad = batch.get(self.loss.tensor_keys.action_is_pad, None)
+            pad_key = self.loss.tensor_keys.pad_mask
+            pad = batch.get(pad_key, None) if pad_key is not None else None
             n_valid = (~pad).sum() if pad is not None else batch.numel() * self.actor.config.chunk
             total = total * dist_utils.shard_loss_weight(n_valid).to(total.device)
         self.optim.zero_grad(set_to_none=True)
-        total.backward()
-        if self.distributed:
-            # gradient all-reduce by hand, not DistributedDataParallel: the loss calls the actor
-            # through actor.encode / actor.velocity (TensorDictModule submodules), never through
-            # forward(), where DDP arms its reducer (see sureflow_rl/training/distributed.py)
-            dist_utils.all_reduce_gradients(self.actor.parameters())
+        total.backward()  # under DDP: the gradients are averaged over the ranks here
         grad_norm = torch.nn.utils.clip_grad_norm_(
             self.actor.parameters(),
             float(cfg.optim.grad_clip) if cfg.optim.grad_clip else float("inf"),
@@ -201,6 +194,8 @@ class Trainer:
             or not self.ckpt.checkpoints()[-1].name.endswith(f"{self.step:09d}.pt")
         ):
             self.ckpt.save(self.step, self.state())
+        if self.is_main:
+            self.save_policy()
 
     # ------------------------------------------------------------------ evaluation
     def evaluate(self, train_time: float) -> dict:
@@ -228,7 +223,7 @@ class Trainer:
             "train_steps": self.step,
             "train_time_s": train_time,
             "eval_time_s": eval_time,
-            "policy": self.spec,
+            "policy": self.spec.to_dict(),
         }
         # per-episode outcomes (seeds, successes, lengths) of both settings, and their paired
         # comparison: the same episode seeds, so refinement on vs off is a paired test
@@ -312,6 +307,11 @@ def main(cfg: DictConfig) -> None:
     trainer.train()
     train_time = time.perf_counter() - t_train
     if not trainer.is_main:  # DDP: rank 0 evaluates and writes the results
+        dist_utils.cleanup()
+        return
+    if not cfg.eval.get("enabled", True):
+        print(f"trained {trainer.step} steps in {train_time:.0f} s (eval.enabled=false: no "
+              f"evaluation); policy in {trainer.out_dir / 'policy'}")
         dist_utils.cleanup()
         return
     results = trainer.evaluate(train_time)

@@ -1,16 +1,17 @@
 """Builders for the SUREFlow training / evaluation recipes (TorchRL sota-implementations layout).
 
 ``make_dataset``, ``make_replay_buffer``, ``make_actor``, ``make_loss``, ``make_optimizer``,
-``make_logger``, ``make_eval_policy`` and ``evaluate_actor`` take the hydra config; the policy
-spec (``policy_spec`` / ``actor_from_spec``) is what a checkpoint stores so that ``eval.py``
-rebuilds the exact policy, normalization included, without touching the training data.
+``make_logger``, ``make_eval_policy`` and ``evaluate_actor`` take the hydra config and call the
+package's public API; the policy description, the saved-policy format and the training checkpoint
+schema live in the package (``sureflow_rl.PolicySpec``, ``save_policy`` / ``load_policy``,
+``sureflow_rl.training.training_state``).
 """
 from __future__ import annotations
 
 import difflib
 import logging
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -19,14 +20,17 @@ from omegaconf import DictConfig, OmegaConf
 
 from sureflow_rl.data import (
     DemonstrationDataset,
-    compute_normalization_stats,
     make_demo_replay_buffer,
 )
-from sureflow_rl.modules import SUREFlowActor, SUREFlowConfig, make_task_encoder
+from sureflow_rl.modules import SUREFlowActor
+from sureflow_rl.training import (
+    PolicySpec,
+    load_policy,
+    policy_from_checkpoint,
+    read_policy_config,
+)
 
 log = logging.getLogger("sureflow_rl.recipes")
-
-STATE_ONLY_KEY = ("observation", "env_obs")
 
 
 class ConfigError(ValueError):
@@ -132,99 +136,52 @@ def make_dataset(cfg: DictConfig, tasks: Sequence[str]) -> DemonstrationDataset:
     raise ConfigError(f"dataset.source={source!r}; valid: scripted, hdf5, dir.")
 
 
-def _shortest_episode(dataset: DemonstrationDataset) -> int:
-    return min(s.stop - s.start for s in dataset.episode_slices())
-
-
 # ---------------------------------------------------------------------------- policy
-def policy_spec(cfg: DictConfig, dataset: DemonstrationDataset) -> dict[str, Any]:
-    """Everything needed to rebuild the actor: network config, task encoder, keys."""
-    overrides = _container(cfg.model.overrides)
-    data = dataset.data
-    action_dim = int(data.get("action").shape[-1])
-    if cfg.state_only:
-        if STATE_ONLY_KEY not in data.keys(True, True):
-            raise ConfigError(
-                f"state_only=true needs {STATE_ONLY_KEY} in the dataset {dataset.path}."
-            )
-        state_key = STATE_ONLY_KEY
-        cameras: list[str] = []
-    else:
-        state_key = ("observation", "state")
-        cameras = [
-            c for c in ("image", "wrist_image") if ("observation", c) in data.keys(True, True)
-        ]
-        if not cameras:
-            raise ConfigError(f"No camera images in {dataset.path}; use state_only=true.")
-    state_dim = int(data.get(state_key).shape[-1])
-    fields = dict(action_dim=action_dim, state_dim=state_dim, cameras=tuple(cameras))
-    if cameras:
-        fields["image_size"] = int(data.get(("observation", cameras[0])).shape[-1])
-    fields.update(overrides)
-    net_cfg = SUREFlowConfig.preset(cfg.model.preset, **fields)
-    shortest = _shortest_episode(dataset)
-    if net_cfg.chunk > shortest:
-        raise ConfigError(
-            f"model chunk={net_cfg.chunk} is longer than the shortest demonstration ({shortest} "
-            f"steps) in {dataset.path}: every chunk of that episode would be mostly padding."
+def policy_spec(cfg: DictConfig, dataset: DemonstrationDataset) -> PolicySpec:
+    """The :class:`~sureflow_rl.PolicySpec` of ``cfg.model`` / ``cfg.state_only`` on ``dataset``."""
+    try:
+        return PolicySpec.from_dataset(
+            dataset,
+            preset=cfg.model.preset,
+            task_encoder=cfg.model.task_encoder,
+            task_encoder_kwargs=_container(cfg.model.task_encoder_kwargs),
+            state_only=bool(cfg.state_only),
+            overrides=_container(cfg.model.overrides),
         )
-    kind = cfg.model.task_encoder
-    enc_kwargs = _container(cfg.model.task_encoder_kwargs)
-    if kind == "learned":
-        enc_kwargs = {
-            "vocabulary": list(dataset.instruction_list),
-            "embedding_dim": net_cfg.task_embedding_dim,
-        }
-    return {
-        "config": net_cfg.to_dict(),
-        "task_encoder": {"kind": kind, "kwargs": enc_kwargs},
-        "state_key": list(state_key),
-        "image_keys": {c: ["observation", c] for c in cameras},
-    }
-
-
-def actor_from_spec(spec: Mapping[str, Any]) -> SUREFlowActor:
-    """Builds an (unfitted, untrained) actor from :func:`policy_spec`'s output."""
-    net_cfg = SUREFlowConfig.from_dict(dict(spec["config"]))
-    encoder = None
-    if net_cfg.use_language:
-        enc = spec["task_encoder"]
-        encoder = make_task_encoder(enc["kind"], **enc["kwargs"])
-        if encoder.embedding_dim != net_cfg.task_embedding_dim:
-            net_cfg = net_cfg.replace(task_embedding_dim=encoder.embedding_dim)
-    return SUREFlowActor(
-        net_cfg,
-        task_encoder=encoder,
-        image_keys={c: tuple(k) for c, k in spec["image_keys"].items()},
-        state_key=tuple(spec["state_key"]),
-    )
+    except ValueError as err:
+        raise ConfigError(f"model / state_only: {err}") from err
 
 
 def make_actor(cfg: DictConfig, dataset: DemonstrationDataset, device: torch.device):
     """The actor, its normalization fitted on the dataset (stored in the actor's buffers)."""
     spec = policy_spec(cfg, dataset)
-    actor = actor_from_spec(spec)
-    state_key = tuple(spec["state_key"])
-    stats = compute_normalization_stats(dataset, keys=(("action",), state_key))
-    actor.fit_normalization({"action": stats["action"], state_key: stats[".".join(state_key)]})
+    actor = spec.build()
+    actor.fit_normalization(spec.normalization_stats(dataset))
     return actor.to(device), spec
 
 
-def make_replay_buffer(cfg: DictConfig, dataset: DemonstrationDataset, spec: Mapping[str, Any]):
-    keys = [tuple(k) for k in spec["image_keys"].values()] + [tuple(spec["state_key"])]
+def make_replay_buffer(cfg: DictConfig, dataset: DemonstrationDataset, spec: PolicySpec):
+    """The replay buffer and the ``torch.Generator`` it samples with (seeded ``cfg.seed``).
+
+    The generator is returned for the training checkpoint (TorchRL has ``set_rng`` but no
+    getter); it draws the same stream as ``make_demo_replay_buffer(seed=cfg.seed)``.
+    """
+    from sureflow_rl.training.distributed import shard_replay_buffer
+
+    keys = [*spec.image_keys.values(), spec.state_key]
     rb = make_demo_replay_buffer(
         dataset,
         batch_size=int(cfg.train.batch_size),
-        chunk=int(spec["config"]["chunk"]),
-        seed=int(cfg.seed),
+        chunk=int(spec.config.chunk),
         observation_keys=keys,
         in_memory=bool(cfg.dataset.in_memory),
     )
     # DDP (a no-op in a single process): train.batch_size is the per-rank batch; every rank draws
     # the global batch of world_size * batch_size with the same seeded generator and keeps its slice
-    from sureflow_rl.training.distributed import shard_replay_buffer
-
-    return shard_replay_buffer(rb)
+    rb = shard_replay_buffer(rb)
+    generator = torch.Generator().manual_seed(int(cfg.seed))
+    rb.set_rng(generator)
+    return rb, generator
 
 
 def make_loss(cfg: DictConfig, actor: SUREFlowActor):
@@ -399,36 +356,36 @@ def set_threads(cfg: DictConfig):
     return None
 
 
-# ---------------------------------------------------------------------------- checkpoints
-def load_policy(
-    checkpoint: str | os.PathLike, *, use_ema: bool = True, device: str | torch.device = "cpu"
+# ---------------------------------------------------------------------------- policies
+def load_trained_policy(
+    path: str | os.PathLike, *, use_ema: bool = True, device: str | torch.device = "cpu"
 ) -> tuple[SUREFlowActor, dict[str, Any]]:
-    """Rebuilds the trained actor from a checkpoint (its normalization statistics included).
+    """The actor of a saved-policy directory, a run directory or a training checkpoint.
 
-    Args:
-        checkpoint: a ``ckpt_<step>.pt`` file, or a run/checkpoint directory (newest valid one).
-        use_ema: load the EMA weights (what the training recipe evaluates) instead of the raw ones.
-        device: where to put the actor.
+    A saved policy (``config.json``) loads with :func:`~sureflow_rl.load_policy`; its metadata
+    (written by train.py / ``export_policy``) gives the training config and step. A run directory
+    or a ``ckpt_<step>.pt`` loads the (newest) training checkpoint with
+    :func:`~sureflow_rl.policy_from_checkpoint` (``use_ema`` picks the weights).
 
     Returns:
-        ``(actor in eval mode, checkpoint payload)``.
+        ``(actor in eval mode, payload)``: ``payload`` has ``config`` (the training config),
+        ``step``, ``policy_spec`` and ``_path``.
     """
-    from sureflow_rl.training import CheckpointManager, load_checkpoint
-
-    path = Path(checkpoint)
-    if path.is_dir():
-        directory = path / "checkpoints" if (path / "checkpoints").is_dir() else path
-        payload = CheckpointManager(directory).load_latest(map_location=device)
-        if payload is None:
-            raise FileNotFoundError(f"No readable checkpoint in {directory}.")
-    else:
-        payload = load_checkpoint(path, map_location=device)
-    actor = actor_from_spec(payload["policy_spec"])
-    if use_ema:
-        state = {
-            k[len("module."):]: v for k, v in payload["ema"].items() if k.startswith("module.")
-        }
-    else:
-        state = payload["actor"]
-    actor.load_state_dict(state)
-    return actor.to(device).eval(), payload
+    p = Path(path)
+    if (p / "config.json").is_file():
+        if not use_ema:
+            raise ConfigError(
+                f"use_ema=false: {p} is a saved policy (one set of weights); give the run "
+                "directory or a checkpoint to evaluate the raw weights."
+            )
+        actor = load_policy(p, device=device)
+        meta = read_policy_config(p).get("metadata") or {}
+        if not meta.get("config"):
+            raise ConfigError(
+                f"{p / 'config.json'} has no metadata.config (the training config the "
+                "evaluation starts from): evaluate the run directory or checkpoint instead."
+            )
+        payload = {"config": meta["config"], "step": int(meta.get("step", -1)),
+                   "policy_spec": PolicySpec.from_actor(actor).to_dict(), "_path": str(p)}
+        return actor, payload
+    return policy_from_checkpoint(p, use_ema=use_ema, device=device)

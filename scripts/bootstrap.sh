@@ -21,6 +21,6 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
 fi
 # Build the fused CPU kernels now (about 3 s, cached per machine under ~/.cache/sureflow_rl) so
 # the first training step does not; a failure here is reported but not fatal (the PyTorch
-# implementations are used then, see sureflow_rl/modules/_cpu_ext.py).
-.venv/bin/python -c "import torch; from sureflow_rl.modules import _cpu_ext; _cpu_ext.load_fused_scan()" \
+# implementations are used then, see sureflow_rl/ops/_cpu_build.py).
+.venv/bin/python -c "import torch; from sureflow_rl.ops import load_cpu_kernels; load_cpu_kernels()" \
   || echo "warning: building the fused CPU kernels failed; falling back to the PyTorch scan" >&2

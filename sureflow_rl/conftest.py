@@ -55,20 +55,21 @@ def _hdf5_example_files(request, doctest_namespace, tmp_path_factory):
 
 def _write_demo_datasets(root) -> None:
     """``<root>/reach`` and ``<root>/push``: single-task datasets of 2 episodes x 20 steps (8x8
-    images, 4-d state and actions), standing in for collected demonstrations."""
+    images, 4-d state and actions), standing in for collected demonstrations; ``<root>/pick``:
+    the same with 32x32 images (the smallest a policy's image encoder takes)."""
     import torch
     from tensordict import TensorDict
 
     from sureflow_rl.data import DemonstrationWriter
 
     g = torch.Generator().manual_seed(0)
-    for task in ("reach", "push"):
+    for task, hw in (("reach", 8), ("push", 8), ("pick", 32)):
         meta = {"simulator": "toy", "tasks": [task], "instructions": {task: f"{task} the goal"}}
         with DemonstrationWriter(root / task, meta) as writer:
             for _ in range(2):
                 episode = TensorDict({
                     "observation": {
-                        "image": torch.randint(0, 256, (20, 3, 8, 8), dtype=torch.uint8,
+                        "image": torch.randint(0, 256, (20, 3, hw, hw), dtype=torch.uint8,
                                                generator=g),
                         "state": torch.randn(20, 4, generator=g),
                     },
@@ -79,10 +80,14 @@ def _write_demo_datasets(root) -> None:
 
 @pytest.fixture(autouse=True)
 def _demo_example_datasets(request, doctest_namespace, tmp_path_factory):
-    """``demo_dir`` for the examples of :mod:`sureflow_rl.data.storage` and
-    :mod:`sureflow_rl.data.replay_buffer` (see :func:`_write_demo_datasets`)."""
+    """``demo_dir`` for the examples of :mod:`sureflow_rl` (the package docstring),
+    :mod:`sureflow_rl.data.storage`, :mod:`sureflow_rl.data.replay_buffer` and
+    :mod:`sureflow_rl.training.saved_policy` (see :func:`_write_demo_datasets`)."""
     name = request.node.name
-    wanted = name.startswith(("sureflow_rl.data.storage", "sureflow_rl.data.replay_buffer"))
+    wanted = name == "sureflow_rl" or name.startswith(
+        ("sureflow_rl.data.storage", "sureflow_rl.data.replay_buffer",
+         "sureflow_rl.training.saved_policy")
+    )
     if wanted and "demo_dir" not in doctest_namespace:
         root = tmp_path_factory.mktemp("demos")
         _write_demo_datasets(root)

@@ -25,14 +25,14 @@ def _seed():
 
 @pytest.fixture
 def fresh_ext(monkeypatch, tmp_path):
-    """``sureflow_rl.modules._cpu_ext`` with no loaded library, no remembered build failure, the
+    """``sureflow_rl.ops._cpu_build`` with no loaded library, no remembered build failure, the
     default backend and an empty kernel cache (all restored after the test); returns the cache."""
-    from sureflow_rl.modules import _cpu_ext
+    from sureflow_rl.ops import _cpu_build
 
-    monkeypatch.delenv("SUREFLOW_SCAN_BACKEND", raising=False)
-    monkeypatch.setattr(_cpu_ext, "_LIB", None)
-    monkeypatch.setattr(_cpu_ext, "_ERROR", None)
-    monkeypatch.setattr(_cpu_ext, "_WARNED_FALLBACK", False)
+    monkeypatch.delenv("SUREFLOW_KERNEL_BACKEND", raising=False)
+    monkeypatch.setattr(_cpu_build, "_LIB", None)
+    monkeypatch.setattr(_cpu_build, "_ERROR", None)
+    monkeypatch.setattr(_cpu_build, "_WARNED_FALLBACK", False)
     cache = tmp_path / "cache"
     monkeypatch.setenv("SUREFLOW_CACHE_DIR", str(cache))
     return cache

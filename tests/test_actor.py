@@ -167,9 +167,9 @@ def test_configurable_keys():
         cfg,
         image_keys={"agentview": ("pixels", "agent")},
         state_key=("obs", "proprio"),
-        chunk_key="my_chunk",
+        action_chunk_key="my_chunk",
         action_key=("agent", "action"),
-        stats_key=("info", "urflow"),
+        refinement_key=("info", "urflow"),
     ).eval()
     td = TensorDict({
         ("pixels", "agent"): torch.zeros(3, 3, 32, 32, dtype=torch.uint8),

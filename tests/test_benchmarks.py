@@ -1,8 +1,15 @@
-"""benchmarks/: every section runs at tiny sizes and reports positive float figures."""
+"""benchmarks/: every section runs at tiny sizes and reports positive float figures.
+
+The benchmark scripts run as scripts (a subprocess per run, ``benchmarks/`` on its own
+``sys.path`` as for any script); ``_timing``'s functions are loaded from their file.
+"""
 from __future__ import annotations
 
+import importlib.util
 import json
 import math
+import os
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -10,10 +17,28 @@ from pathlib import Path
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+_BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 
-import _timing  # noqa: E402
-import run as bench_run  # noqa: E402
+
+def _load_timing():
+    spec = importlib.util.spec_from_file_location("_bench_timing", _BENCH / "_timing.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+_timing = _load_timing()
+
+
+def _script(name: str, *args: str, tmp_path: Path) -> dict:
+    """Runs ``benchmarks/<name>`` with ``args`` and ``--json``; returns the JSON it wrote."""
+    out = tmp_path / f"{Path(name).stem}.json"
+    # a shared CI machine: one thread keeps the tiny runs fast and predictable
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, str(_BENCH / name), *args, "--json", str(out)],
+                          capture_output=True, text=True, env=env, cwd=tmp_path, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    return json.loads(out.read_text())
 
 
 @pytest.fixture(autouse=True)
@@ -55,9 +80,8 @@ def test_machine_info():
 
 
 def test_inference_tiny(tmp_path):
-    res = bench_run.main(["--tiny", "--sections", "inference", "--json", str(tmp_path / "r.json")])
-    inf = json.loads((tmp_path / "r.json").read_text())["inference"]
-    assert inf == json.loads(json.dumps(res["inference"]))
+    res = _script("run.py", "--tiny", "--sections", "inference", tmp_path=tmp_path)
+    inf = res["inference"]
     _check(inf, [
         "chunk_ms_b1", "chunk_ms_b16", "encode_ms", "flow_ms", "refine_ms",
         "encode_ms_b16", "flow_ms_b16", "refine_ms_b16",
@@ -71,20 +95,16 @@ def test_inference_tiny(tmp_path):
     assert "machine" in res and res["seconds"]["inference"] > 0
 
 
-def test_train_tiny():
-    import bench_train
-
-    res = bench_train.run(tiny=True)
+def test_train_tiny(tmp_path):
+    res = _script("bench_train.py", "--tiny", tmp_path=tmp_path)
     for name in ("paper", "cpu"):
         _check(res[name], ["step_ms", "samples_per_s"])
     _check(res["paper_fwd_bwd"], ["forward_ms", "backward_ms", "backward_over_forward"])
 
 
-def test_env_tiny():
+def test_env_tiny(tmp_path):
     pytest.importorskip("metaworld")
-    import bench_env
-
-    res = bench_env.run(tiny=True, parallel=False)
+    res = _script("bench_env.py", "--tiny", "--no-parallel", tmp_path=tmp_path)
     for name in ("single", "serial2", "policy_serial2"):
         _check(res[name], ["frames_per_s", "batch_steps_per_s"])
     assert res["serial2"]["batch"] == 2
@@ -92,38 +112,34 @@ def test_env_tiny():
 
 
 @pytest.mark.slow
-def test_env_parallel_tiny():
+def test_env_parallel_tiny(tmp_path):
     pytest.importorskip("metaworld")
-    import bench_env
-
-    res = bench_env.run(tiny=True, parallel=True)
+    res = _script("bench_env.py", "--tiny", tmp_path=tmp_path)
     _check(res["parallel2"], ["frames_per_s", "batch_steps_per_s", "start_s"])
     _check(res, ["parallel_over_serial2"])
 
 
 @pytest.mark.slow
-def test_scan_section_quick():
-    res = bench_run.run_all(quick=True, sections=["scan"])
+def test_scan_section_quick(tmp_path):
+    res = _script("run.py", "--quick", "--sections", "scan", tmp_path=tmp_path)
     assert res["scan"] and "backbone" in res
     for row in res["scan"]:
         _check(row, ["ours_ms", "loop_ms", "loop_over_ours"])
     _check(res["backbone"], ["mamba_ms", "transformer_ms", "mamba_over_transformer"])
-    bench_run.print_table(res)
 
 
-def test_unknown_section_raises():
-    with pytest.raises(ValueError, match="bogus"):
-        bench_run.run_all(sections=["bogus"])
+def test_unknown_section_rejected(tmp_path):
+    proc = subprocess.run([sys.executable, str(_BENCH / "run.py"), "--sections", "bogus"],
+                          capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    assert proc.returncode != 0 and "bogus" in proc.stderr, proc.stderr
+    assert not list(tmp_path.iterdir())  # nothing ran, no results written
 
 
-def test_shared_tiny():
-    import bench_shared
-
-    res = bench_shared.run(tiny=True)
+def test_shared_tiny(tmp_path):
+    res = _script("bench_shared.py", "--tiny", tmp_path=tmp_path)
     for name in ("idle_fixed", "idle_adaptive", "loaded_fixed", "loaded_adaptive"):
         _check(res["fused"][name], ["steps_per_s"])
     assert res["fused"]["loaded_adaptive"]["probes"], "the tuner never finished a probe"
     _check(res["fused"], ["fixed_loaded_over_idle", "adaptive_loaded_over_idle"])
     for name in ("split_idle", "split_loaded"):
         _check(res[name], ["step_s", "aten_s"])
-    bench_shared.print_table(res)

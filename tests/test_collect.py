@@ -338,3 +338,43 @@ def test_metaworld_same_demonstrations_for_any_num_envs(tmp_path, pixels):
         for n in (1, 2)
     ]
     _assert_equal(_leaves(runs[0].dataset()), _leaves(runs[1].dataset()))
+
+
+# -- the request as a dataclass; the cache keys of existing caches ----------------------------
+def test_cache_entry_names_are_stable():
+    """The digests name entries already on disk: a refactoring that changes them orphans every
+    existing cache (the values were computed by the flat-argument implementation)."""
+    from sureflow_rl.collectors import CollectionRequest
+    from sureflow_rl.collectors.demonstrations import _entry_path
+
+    def name(request, task):
+        return _entry_path(Path("root"), request.task_request(task)).relative_to("root").as_posix()
+
+    state = CollectionRequest("metaworld", 1, pixels=False, max_episode_steps=100)
+    assert name(state, "reach-v3") == "metaworld/reach-v3/state_1demos_seed0_e9d62787958c21cf"
+    px = CollectionRequest("metaworld", 1, image_size=32, max_episode_steps=60,
+                           stop_after_success=2)
+    assert name(px, "reach-v3") == "metaworld/reach-v3/px32_1demos_seed0_2de98d15636498b0"
+    rand = CollectionRequest("toy", 3, policy="random", require_success=False,
+                             stop_after_success=None, max_episode_steps=7, env_kwargs={"x": 1})
+    assert name(rand, "a") == "toy/a/px64_3demos_seed0_a9e3efbe19edd880"
+
+
+def test_collect_request_equals_the_flat_call(tmp_path):
+    from sureflow_rl.collectors import CollectionOptions, CollectionRequest, collect_request
+
+    request = CollectionRequest("toy", 2, seed=4, policy="random", require_success=False,
+                                stop_after_success=None, env_kwargs={"x": 1}, env_factory=toy_env)
+    options = CollectionOptions(num_envs=2, parallel=False, progress=False)
+    summary = collect_request(request, ["a"], tmp_path, options)
+    entry = Path(summary.per_task["a"].path)
+    assert entry.parent == tmp_path / "toy" / "a"
+    assert DemonstrationDataset.load(entry).metadata["request"] == request.task_request("a")
+    flat = collect_demonstrations("toy", ["a"], 2, tmp_path, seed=4, num_envs=1, progress=False,
+                                  policy="random", require_success=False, stop_after_success=None,
+                                  env_kwargs={"x": 1}, env_factory=toy_env)
+    assert flat.reused and flat.per_task["a"].path == str(entry)  # same key: the same entry
+    with pytest.raises(ValueError, match="demos_per_task"):
+        CollectionRequest("toy", 0)
+    with pytest.raises(ValueError, match="num_envs"):
+        CollectionOptions(num_envs=0)

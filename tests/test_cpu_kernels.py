@@ -1,34 +1,37 @@
-"""Tests of the fused C++ CPU kernels (sureflow_rl/csrc) and their Python wrappers.
+"""Tests of the fused C++ CPU kernels (sureflow_rl/ops/csrc) and their Python wrappers.
 
-The fused selective scan (:func:`selective_scan_fused`) is checked against the pure-PyTorch scan
-(:func:`selective_scan_cpu`) and a plain sequential reference, across the kernel's code paths:
+The fused selective scan (``backend="fused"``) is checked against the pure-PyTorch scan
+(``backend="torch"``) and a plain sequential reference, across the kernel's code paths:
 full 16-lane (float32) / 8-lane (float64) channel blocks and the scalar tail, state groups of 4
 and the N % 4 tail, B/C groups, arbitrary input strides, the OpenMP multi-thread path and its
 per-thread accumulators. Also: the causal conv1d kernel, backend selection
-(``SUREFLOW_SCAN_BACKEND``) and the build cache. Build failures and the PyTorch fallback:
-``test_kernel_fallback.py`` (runs without a compiler).
+(``SUREFLOW_KERNEL_BACKEND``), the build cache and the portable build. Build failures, the
+PyTorch fallback and the compiler flags: ``test_kernel_fallback.py`` (runs without a compiler).
 """
 from __future__ import annotations
 
 import os
 import shutil
+from functools import partial
 
 import pytest
 import torch
 import torch.nn.functional as F
 
-from sureflow_rl.modules import _cpu_ext
-from sureflow_rl.modules import selective_scan as ss
-from sureflow_rl.modules.causal_conv1d import CausalConv1dFused, causal_conv1d_fn, causal_conv1d_ref
+from _scan_reference import node_names as _node_names  # noqa: E402  (tests/ is on sys.path)
 from sureflow_rl.modules.mamba import Mamba, MambaBackbone
-from _scan_reference import node_names as _node_names  # noqa: E402
-from _scan_reference import ref_scan  # noqa: E402  (tests/ is on sys.path)
-from sureflow_rl.modules.selective_scan import (
-    fused_scan_available,
-    selective_scan_cpu,
-    selective_scan_fn,
-    selective_scan_fused,
+from sureflow_rl.ops import _cpu_build, cpu_kernels_available, selective_scan_fn
+from sureflow_rl.ops import selective_scan_interface as ss
+from sureflow_rl.ops.causal_conv1d_interface import (
+    CausalConv1dFused,
+    causal_conv1d_fn,
+    causal_conv1d_fn_pair,
 )
+from sureflow_rl.ops.reference import causal_conv1d_ref, selective_scan_ref
+
+# the two CPU implementations, whatever SUREFLOW_KERNEL_BACKEND says
+scan_fused = partial(selective_scan_fn, backend="fused")
+scan_torch = partial(selective_scan_fn, backend="torch")
 
 
 def _have_compiler() -> bool:
@@ -43,7 +46,7 @@ pytestmark = pytest.mark.skipif(not _have_compiler(), reason="needs a C++ compil
 
 @pytest.fixture(autouse=True)
 def _default_backend(monkeypatch):
-    monkeypatch.delenv("SUREFLOW_SCAN_BACKEND", raising=False)
+    monkeypatch.delenv("SUREFLOW_KERNEL_BACKEND", raising=False)
     yield
 
 
@@ -149,8 +152,8 @@ SHAPES = [
 def test_fused_matches_torch_scan(shape, variant):
     d, n, groups, b_groups = shape
     ins = _inputs(b=2, d=d, seqlen=9, n=n, groups=groups, b_groups=b_groups)
-    got = _run(selective_scan_fused, ins, variant, last_state=True)
-    want = _run(selective_scan_cpu, ins, variant, last_state=True)
+    got = _run(scan_fused, ins, variant, last_state=True)
+    want = _run(scan_torch, ins, variant, last_state=True)
     _compare(got, want, 1e-5)
 
 
@@ -160,15 +163,15 @@ def test_fused_without_last_state_grad(shape):
     """dlast = None path (only ``out`` in the loss), and a loss on last_state only (dout = None)."""
     d, n, groups, _ = shape
     ins = _inputs(b=3, d=d, seqlen=11, n=n, groups=groups, seed=3)
-    _compare(_run(selective_scan_fused, ins, "all", last_state=False),
-             _run(selective_scan_cpu, ins, "all", last_state=False), 1e-5)
+    _compare(_run(scan_fused, ins, "all", last_state=False),
+             _run(scan_torch, ins, "all", last_state=False), 1e-5)
     args, kwargs, names = _split(ins, "all")
     tensors = [ins[k] for k in names]
     g_f = torch.autograd.grad(
-        selective_scan_fused(*args, **kwargs, return_last_state=True)[1].square().sum(), tensors,
+        scan_fused(*args, **kwargs, return_last_state=True)[1].square().sum(), tensors,
         allow_unused=True)
     g_r = torch.autograd.grad(
-        selective_scan_cpu(*args, **kwargs, return_last_state=True)[1].square().sum(), tensors,
+        scan_torch(*args, **kwargs, return_last_state=True)[1].square().sum(), tensors,
         allow_unused=True)
     for name, a, b in zip(names, g_f, g_r):
         if b is None or a is None:  # z / D do not reach last_state
@@ -182,16 +185,16 @@ def test_fused_matches_sequential_reference_and_edge_sizes():
     """Against the plain sequential loop; batch 1 and seqlen 1 (no t > 0 step in the backward)."""
     for b, seqlen in ((1, 13), (2, 1)):
         ins = _inputs(b=b, d=21, seqlen=seqlen, n=7, seed=5)
-        _compare(_run(selective_scan_fused, ins, "all", last_state=True),
-                 _run(ref_scan, ins, "all", last_state=True), 1e-5)
+        _compare(_run(scan_fused, ins, "all", last_state=True),
+                 _run(selective_scan_ref, ins, "all", last_state=True), 1e-5)
 
 
 def test_fused_bfloat16_inputs():
     """Low-precision inputs compute in float32 like the PyTorch scan; grads keep input dtypes."""
     ins = {k: v.detach().to(torch.bfloat16).requires_grad_() for k, v in
            _inputs(b=2, d=24, seqlen=8, n=6, seed=6).items()}
-    (o1, l1), g1 = _run(selective_scan_fused, ins, "all", last_state=True)
-    (o2, l2), g2 = _run(selective_scan_cpu, ins, "all", last_state=True)
+    (o1, l1), g1 = _run(scan_fused, ins, "all", last_state=True)
+    (o2, l2), g2 = _run(scan_torch, ins, "all", last_state=True)
     assert o1.dtype == torch.bfloat16 and l1.dtype == l2.dtype
     _close(o1.float(), o2.float(), 1e-2)
     _close(l1, l2, 1e-4)
@@ -234,8 +237,8 @@ def test_fused_non_contiguous_inputs():
         assert torch.equal(views["u"], base["u"])
         ref = {k: v.clone().requires_grad_() for k, v in base.items()}
         try:
-            _compare(_run(selective_scan_fused, views, "all", last_state=True),
-                     _run(selective_scan_cpu, ref, "all", last_state=True), 1e-5)
+            _compare(_run(scan_fused, views, "all", last_state=True),
+                     _run(scan_torch, ref, "all", last_state=True), 1e-5)
         except AssertionError as err:
             raise AssertionError(f"layout {name}: {err}") from None
 
@@ -246,12 +249,12 @@ def test_fused_non_contiguous_inputs():
     u_e, dt_e = u1.expand(b, d, seqlen), dt1.expand(b, d, seqlen)
     assert u_e.stride(0) == 0 and dt_e.stride(2) == 0
     A, Bm, Cm = (base[k].clone().requires_grad_() for k in ("A", "B", "C"))
-    out, last = selective_scan_fused(u_e, dt_e, A, Bm, Cm, return_last_state=True)
+    out, last = scan_fused(u_e, dt_e, A, Bm, Cm, return_last_state=True)
     g = torch.autograd.grad(out.sum() + last.sum(), [u1, dt1, A, Bm, Cm])
     u_c, dt_c = u_e.detach().contiguous(), dt_e.detach().contiguous()
     A2, B2, C2 = (base[k].clone().requires_grad_() for k in ("A", "B", "C"))
     u2, dt2 = u_c.clone().requires_grad_(), dt_c.clone().requires_grad_()
-    out_r, last_r = selective_scan_cpu(u2, dt2, A2, B2, C2, return_last_state=True)
+    out_r, last_r = scan_torch(u2, dt2, A2, B2, C2, return_last_state=True)
     g_r = torch.autograd.grad(out_r.sum() + last_r.sum(), [u2, dt2, A2, B2, C2])
     _close(out, out_r)
     _close(last, last_r)
@@ -269,8 +272,8 @@ def test_fused_gradcheck_float64(d, n, groups):
     ins = _inputs(b=2, d=d, seqlen=4, n=n, groups=groups, dtype=torch.float64, seed=8)
 
     def f(u, delta, A, B, C, D, z, delta_bias):
-        return selective_scan_fused(u, delta, A, B, C, D, z, delta_bias, delta_softplus=True,
-                                    return_last_state=True)
+        return scan_fused(u, delta, A, B, C, D, z, delta_bias, delta_softplus=True,
+                          return_last_state=True)
 
     assert torch.autograd.gradcheck(f, [ins[k] for k in SCAN_KEYS])
 
@@ -278,10 +281,10 @@ def test_fused_gradcheck_float64(d, n, groups):
 @pytest.mark.parametrize("variant", ["plain", "all"])
 def test_fused_float64_matches_reference(variant):
     ins = _inputs(b=2, d=37, seqlen=12, n=6, groups=None, dtype=torch.float64, seed=9)
-    got = _run(selective_scan_fused, ins, variant, last_state=True)
+    got = _run(scan_fused, ins, variant, last_state=True)
     assert got[0][0].dtype == torch.float64 and got[0][1].dtype == torch.float64
-    _compare(got, _run(ref_scan, ins, variant, last_state=True), 1e-10)
-    _compare(got, _run(selective_scan_cpu, ins, variant, last_state=True), 1e-10)
+    _compare(got, _run(selective_scan_ref, ins, variant, last_state=True), 1e-10)
+    _compare(got, _run(scan_torch, ins, variant, last_state=True), 1e-10)
 
 
 # --- multi-thread path -------------------------------------------------------------------------
@@ -299,7 +302,7 @@ def _mt_run(nthreads, seed=10):
     args = ss._scan_args(u.detach(), u.detach(), None, True, ins["A"].detach().t().contiguous(),
                          None, None, None, None, 1)
     assert args.nthreads == nthreads  # the size is above the parallel threshold
-    return _run(selective_scan_fused, ins, "all", last_state=True), ins
+    return _run(scan_fused, ins, "all", last_state=True), ins
 
 
 def test_fused_multithread_matches_single_thread(threads):
@@ -315,7 +318,7 @@ def test_fused_multithread_matches_single_thread(threads):
             raise AssertionError(f"gradient of {k}: {err}") from None
     # and the 2-thread result is right (not just self-consistent)
     torch.set_num_threads(2)
-    _compare((o2, g2), _run(selective_scan_cpu, ins, "all", last_state=True), 1e-5)
+    _compare((o2, g2), _run(scan_torch, ins, "all", last_state=True), 1e-5)
 
 
 def test_fused_multithread_deterministic(threads):
@@ -352,7 +355,7 @@ def _dt_proj_run(fn, ins, dt, weight, leaves, seed=5):
 
 def _dt_proj_reference(u, dt, weight, A, B, C, D, z, delta_bias, delta_softplus):
     delta = F.linear(dt, weight).transpose(1, 2)
-    return selective_scan_cpu(u, delta, A, B, C, D, z, delta_bias, delta_softplus)
+    return scan_torch(u, delta, A, B, C, D, z, delta_bias, delta_softplus)
 
 
 @pytest.mark.parametrize("dtype,d", [(torch.float32, 48), (torch.float32, 20),
@@ -411,7 +414,7 @@ def test_dt_proj_fused_multithread(threads):
 
 
 def test_dt_proj_groups_and_other_backends_take_the_explicit_path(monkeypatch):
-    """B / C with groups, or SUREFLOW_SCAN_BACKEND=torch: delta through F.linear, same values."""
+    """B / C with groups, or SUREFLOW_KERNEL_BACKEND=torch: delta through F.linear, same values."""
     ins, x_dbl, dt, weight = _dt_proj_case(2, 16, 6, 4, 3, groups=2)
     leaves = [x_dbl, weight]
     out, grads = _dt_proj_run(ss.selective_scan_dt_proj_fn, ins, dt, weight, leaves)
@@ -419,10 +422,10 @@ def test_dt_proj_groups_and_other_backends_take_the_explicit_path(monkeypatch):
     _close(out.detach(), ref.detach())
     for a, r in zip(grads, ref_grads):
         _close(a, r)
-    monkeypatch.setenv("SUREFLOW_SCAN_BACKEND", "torch")
+    monkeypatch.setenv("SUREFLOW_KERNEL_BACKEND", "torch")
     ins, x_dbl, dt, weight = _dt_proj_case(2, 16, 6, 4, 3)
     out = ss.selective_scan_dt_proj_fn(ins["u"], dt, weight, ins["A"], ins["B"], ins["C"])
-    assert "SelectiveScanCPUBackward" in type(out.grad_fn).__name__
+    assert "SelectiveScanTorchBackward" in type(out.grad_fn).__name__
 
 
 def test_dt_proj_bad_shapes_raise():
@@ -449,8 +452,8 @@ def test_fused_exp_saturation(magnitude):
     with torch.no_grad():
         ins["A"].fill_(-magnitude)
         ins["delta"].abs_().add_(1.0)  # dt >= 1, no softplus below
-    out, last = selective_scan_fused(ins["u"], ins["delta"], ins["A"], ins["B"], ins["C"],
-                                     ins["D"], return_last_state=True)
+    out, last = scan_fused(ins["u"], ins["delta"], ins["A"], ins["B"], ins["C"],
+                           ins["D"], return_last_state=True)
     assert torch.isfinite(out).all(), f"{(~torch.isfinite(out)).sum()} non-finite outputs"
     assert torch.isfinite(last).all()
     # exp(dt A) = 0: h_t = dt_t u_t B_t, so y_t = dt_t u_t <B_t, C_t> + D u_t
@@ -464,8 +467,8 @@ def test_fused_exp_saturation(magnitude):
     grads = torch.autograd.grad(loss, [ins[k] for k in names])
     for k, g in zip(names, grads):
         assert torch.isfinite(g).all(), f"gradient of {k} is not finite"
-    out_r, last_r = selective_scan_cpu(ins["u"], ins["delta"], ins["A"], ins["B"], ins["C"],
-                                       ins["D"], return_last_state=True)
+    out_r, last_r = scan_torch(ins["u"], ins["delta"], ins["A"], ins["B"], ins["C"],
+                               ins["D"], return_last_state=True)
     grads_r = torch.autograd.grad(out_r.square().sum() + last_r.square().sum(),
                                   [ins[k] for k in names])
     for k, g, gr in zip(names, grads, grads_r):
@@ -481,9 +484,9 @@ def test_no_grad_calls_skip_autograd_and_match():
     ins, x_dbl, dt, weight = _dt_proj_case(2, 20, 6, 4, 3)
     x, w, bb = _conv_case(2, 20, 6, 4, "channel_last", True)
     calls = {
-        "scan": lambda: selective_scan_fused(ins["u"], ins["delta"], ins["A"], ins["B"],
-                                             ins["C"], ins["D"], ins["z"], ins["delta_bias"],
-                                             True),
+        "scan": lambda: scan_fused(ins["u"], ins["delta"], ins["A"], ins["B"],
+                                   ins["C"], ins["D"], ins["z"], ins["delta_bias"],
+                                   True),
         "dt_proj": lambda: ss.selective_scan_dt_proj_fn(ins["u"], dt, weight, ins["A"],
                                                         ins["B"], ins["C"], ins["D"], ins["z"],
                                                         ins["delta_bias"], True),
@@ -513,7 +516,7 @@ def test_fused_exp_accuracy():
     delta = torch.ones(1, d, 2)
     Bm = torch.tensor([1.0, 0.0]).expand(1, 1, 2).contiguous()
     Cm = torch.ones(1, 1, 2)
-    _, last = selective_scan_fused(u, delta, grid[:, None], Bm, Cm, return_last_state=True)
+    _, last = scan_fused(u, delta, grid[:, None], Bm, Cm, return_last_state=True)
     got = last[0, :, 0].double()
     ref = grid.double().exp()
     normal = grid > -87.0
@@ -531,8 +534,8 @@ def test_fused_kernels_restore_the_fp_environment(threads):
     thread and its OpenMP workers, which the kernels share) still produces denormals."""
     torch.set_num_threads(2)
     ins = _inputs(b=4, d=64, seqlen=16, n=16)
-    out = selective_scan_fused(ins["u"], ins["delta"], ins["A"], ins["B"], ins["C"], ins["D"],
-                               ins["z"], ins["delta_bias"], delta_softplus=True)
+    out = scan_fused(ins["u"], ins["delta"], ins["A"], ins["B"], ins["C"], ins["D"],
+                     ins["z"], ins["delta_bias"], delta_softplus=True)
     out.square().sum().backward()
     causal_conv1d_fn(torch.randn(4, 64, 300), torch.randn(64, 4), None, "silu")
     tiny = torch.full((1 << 21,), 1e-39)  # a denormal; large enough for torch to use its threads
@@ -551,8 +554,8 @@ def test_fused_softplus_over_its_whole_range(dtype):
         ins["delta"].copy_(grid.expand(2, 20, 12))
         ins["delta_bias"].zero_()
         ins["A"].mul_(0.05)  # keep exp(dt A) away from 0 at dt ~ 35 so every path is exercised
-    _compare(_run(selective_scan_fused, ins, "all", last_state=True),
-             _run(selective_scan_cpu, ins, "all", last_state=True),
+    _compare(_run(scan_fused, ins, "all", last_state=True),
+             _run(scan_torch, ins, "all", last_state=True),
              1e-5 if dtype == torch.float32 else 1e-10)
 
 
@@ -563,8 +566,8 @@ def test_fused_nan_propagates():
     for d in (3, 18):  # a vector lane and a scalar-tail channel
         u = ins["u"].clone()
         u[1, d, 4] = float("nan")
-        out = selective_scan_fused(u, ins["delta"], ins["A"], ins["B"], ins["C"], ins["D"],
-                                   ins["z"], ins["delta_bias"], delta_softplus=True)
+        out = scan_fused(u, ins["delta"], ins["A"], ins["B"], ins["C"], ins["D"],
+                         ins["z"], ins["delta_bias"], delta_softplus=True)
         nan = torch.isnan(out)
         assert nan[1, d, 4:].all(), f"NaN at channel {d} swallowed: {out[1, d]}"
         expected = torch.zeros_like(nan)
@@ -573,7 +576,7 @@ def test_fused_nan_propagates():
     # a NaN in B reaches every channel of that batch row from that step on
     Bm = ins["B"].clone()
     Bm[0, 2, 5] = float("nan")
-    out = selective_scan_fused(ins["u"], ins["delta"], ins["A"], Bm, ins["C"])
+    out = scan_fused(ins["u"], ins["delta"], ins["A"], Bm, ins["C"])
     assert torch.isnan(out[0, :, 5:]).all()
     assert torch.isfinite(out[0, :, :5]).all() and torch.isfinite(out[1]).all()
 
@@ -633,7 +636,6 @@ def test_conv_fused_gradcheck_float64():
 def test_conv_pair_sums_both_gradients(activation, bias):
     """causal_conv1d_fn_pair: two aliases of one output whose gradients the kernel sums; the
     same as one output used twice, also with either consumer unused (float64 gradcheck)."""
-    from sureflow_rl.modules.causal_conv1d import causal_conv1d_fn_pair
 
     x, w, bb = _conv_case(2, 20, 7, 4, "channel_last", bias, dtype=torch.float64, seed=3)
     a, b = causal_conv1d_fn_pair(x, w, bb, activation)
@@ -689,15 +691,15 @@ def test_conv_bad_arguments_raise():
 def test_fused_scan_bad_arguments_raise():
     ins = {k: v.detach() for k, v in _inputs(d=16, n=4).items()}
     with pytest.raises(ValueError, match="delta shape"):
-        selective_scan_fused(ins["u"], ins["delta"][..., :-1], ins["A"], ins["B"], ins["C"])
+        scan_fused(ins["u"], ins["delta"][..., :-1], ins["A"], ins["B"], ins["C"])
     with pytest.raises(ValueError, match="B must"):
-        selective_scan_fused(ins["u"], ins["delta"], ins["A"], ins["B"][:, :-1], ins["C"])
+        scan_fused(ins["u"], ins["delta"], ins["A"], ins["B"][:, :-1], ins["C"])
     with pytest.raises(ValueError, match="C must"):  # 16 channels in 3 groups
-        selective_scan_fused(ins["u"], ins["delta"], ins["A"], ins["B"],
-                             ins["C"][:, None].expand(-1, 3, -1, -1))
+        scan_fused(ins["u"], ins["delta"], ins["A"], ins["B"],
+                   ins["C"][:, None].expand(-1, 3, -1, -1))
     with pytest.raises(ValueError, match="z shape"):
-        selective_scan_fused(ins["u"], ins["delta"], ins["A"], ins["B"], ins["C"],
-                             z=ins["z"][:1])
+        scan_fused(ins["u"], ins["delta"], ins["A"], ins["B"], ins["C"],
+                   z=ins["z"][:1])
 
 
 # --- backend selection and build failures ------------------------------------------------------
@@ -710,27 +712,27 @@ def _scan_args_small():
 
 def test_backend_torch(monkeypatch):
     ins, args, kwargs, names = _scan_args_small()
-    fused_out = selective_scan_fused(*args, **kwargs)
-    monkeypatch.setenv("SUREFLOW_SCAN_BACKEND", "torch")
-    assert _cpu_ext.scan_backend() == "torch"
-    assert not fused_scan_available()
+    fused_out = scan_fused(*args, **kwargs)
+    monkeypatch.setenv("SUREFLOW_KERNEL_BACKEND", "torch")
+    assert _cpu_build.kernel_backend() == "torch"
+    assert not cpu_kernels_available()
     out = selective_scan_fn(*args, **kwargs)
-    assert "SelectiveScanCPUBackward" in type(out.grad_fn).__name__
+    assert "SelectiveScanTorchBackward" in type(out.grad_fn).__name__
     _close(out, fused_out)
     x, w, bb = _conv_case(2, 20, 6, 4, "contiguous", True)
     y = causal_conv1d_fn(x, w, bb, "silu")
     assert "CausalConv1dFused" not in " ".join(_node_names(y))
     _close(y, causal_conv1d_ref(x, w, bb, "silu"))
-    monkeypatch.setenv("SUREFLOW_SCAN_BACKEND", " Torch ")  # stripped, case-insensitive
-    assert not fused_scan_available()
+    monkeypatch.setenv("SUREFLOW_KERNEL_BACKEND", " Torch ")  # stripped, case-insensitive
+    assert not cpu_kernels_available()
 
 
 def test_backend_invalid_raises(monkeypatch):
     ins, args, kwargs, _ = _scan_args_small()
-    monkeypatch.setenv("SUREFLOW_SCAN_BACKEND", "cuda")
-    with pytest.raises(ValueError, match="SUREFLOW_SCAN_BACKEND"):
-        fused_scan_available()
-    with pytest.raises(ValueError, match="SUREFLOW_SCAN_BACKEND.*'cuda'"):
+    monkeypatch.setenv("SUREFLOW_KERNEL_BACKEND", "cuda")
+    with pytest.raises(ValueError, match="SUREFLOW_KERNEL_BACKEND"):
+        cpu_kernels_available()
+    with pytest.raises(ValueError, match="SUREFLOW_KERNEL_BACKEND.*'cuda'"):
         selective_scan_fn(*args, **kwargs)
 
 
@@ -738,10 +740,10 @@ def test_dispatch_takes_fused_path(monkeypatch):
     ins, args, kwargs, _ = _scan_args_small()
     for backend in (None, "auto", "fused"):
         if backend is None:
-            monkeypatch.delenv("SUREFLOW_SCAN_BACKEND", raising=False)
+            monkeypatch.delenv("SUREFLOW_KERNEL_BACKEND", raising=False)
         else:
-            monkeypatch.setenv("SUREFLOW_SCAN_BACKEND", backend)
-        assert fused_scan_available()
+            monkeypatch.setenv("SUREFLOW_KERNEL_BACKEND", backend)
+        assert cpu_kernels_available()
         out = selective_scan_fn(*args, **kwargs)
         assert "SelectiveScanFusedBackward" in type(out.grad_fn).__name__, backend
         x, w, bb = _conv_case(2, 20, 6, 4, "contiguous", True)
@@ -750,35 +752,36 @@ def test_dispatch_takes_fused_path(monkeypatch):
 
 def test_build_cache(fresh_ext):
     """A fresh cache gets exactly one library; a second build finds it and compiles nothing."""
-    lib = _cpu_ext.load_fused_scan()
-    assert lib.sureflow_scan_abi_version() == _cpu_ext._ABI_VERSION
+    lib = _cpu_build.load_cpu_kernels()
+    assert lib.sureflow_scan_abi_version() == _cpu_build._ABI_VERSION
     out_dir = fresh_ext / "cpu_kernels"
     files = sorted(out_dir.iterdir())
     assert len(files) == 1 and files[0].suffix == ".so", files
     mtime = files[0].stat().st_mtime_ns
-    assert _cpu_ext.load_fused_scan() is lib
-    path = _cpu_ext._build(_cpu_ext._compiler())
+    assert _cpu_build.load_cpu_kernels() is lib
+    path = _cpu_build._build(_cpu_build._compiler())
     assert path == files[0]
     assert path.stat().st_mtime_ns == mtime
     assert sorted(out_dir.iterdir()) == files
     # the new copy of the library computes the same as the reference
     ins, args, kwargs, names = _scan_args_small()
-    out = selective_scan_fused(*args, **kwargs)
-    _close(out, ref_scan(*args, **kwargs))
+    out = scan_fused(*args, **kwargs)
+    _close(out, selective_scan_ref(*args, **kwargs))
 
 
-@pytest.mark.skipif("avx512f" not in _cpu_ext._cpu_flags(), reason="the default build is portable")
+@pytest.mark.skipif("avx512f" not in _cpu_build._cpu_flags(),
+                    reason="the default build is portable")
 def test_portable_vector_path_without_avx512(monkeypatch, fresh_ext):
     """The generic vector code (other ISAs) computes the same as the reference here too."""
     monkeypatch.setenv("SUREFLOW_CXXFLAGS", "-mno-avx512f")
-    lib = _cpu_ext.load_fused_scan()
-    assert lib.sureflow_scan_abi_version() == _cpu_ext._ABI_VERSION
+    lib = _cpu_build.load_cpu_kernels()
+    assert lib.sureflow_scan_abi_version() == _cpu_build._ABI_VERSION
     for d, n in ((37, 6), (64, 16)):
         ins = _inputs(b=2, d=d, n=n, seqlen=9)
         keys = ["u", "delta", "A", "B", "C", "D", "z", "delta_bias"]
         args = [ins[k] for k in keys]
-        out = selective_scan_fused(*args, delta_softplus=True)
-        ref = selective_scan_cpu(*args, delta_softplus=True)
+        out = scan_fused(*args, delta_softplus=True)
+        ref = scan_torch(*args, delta_softplus=True)
         _close(out, ref)
         w = torch.randn(out.shape)
         g = torch.autograd.grad((out * w).sum(), args)
@@ -787,6 +790,21 @@ def test_portable_vector_path_without_avx512(monkeypatch, fresh_ext):
             assert a.shape == b.shape, name
             _close(a, b)
     x, wgt = torch.randn(2, 37, 7), torch.randn(37, 4)
+    _close(causal_conv1d_fn(x, wgt, None, "silu"), causal_conv1d_ref(x, wgt, None, "silu"))
+
+
+def test_portable_build_without_x86_intrinsics_or_openmp(monkeypatch, fresh_ext, threads):
+    """The build of machines without x86 intrinsics or OpenMP (SUREFLOW_PORTABLE: no
+    <immintrin.h>, no MXCSR flush; -fno-openmp: the thread ranges run one after the other)
+    computes the same as the PyTorch scan, with the per-thread accumulators of 2 threads."""
+    monkeypatch.setenv("SUREFLOW_CXXFLAGS", "-DSUREFLOW_PORTABLE -mno-avx512f -fno-openmp")
+    lib = _cpu_build.load_cpu_kernels()
+    assert lib.sureflow_scan_abi_version() == _cpu_build._ABI_VERSION
+    torch.set_num_threads(2)
+    ins = _inputs(b=MT["b"], d=MT["d"], seqlen=MT["seqlen"], n=MT["n"])
+    _compare(_run(scan_fused, ins, "all", last_state=True),
+             _run(scan_torch, ins, "all", last_state=True), 1e-5)
+    x, wgt = torch.randn(4, 64, 300), torch.randn(64, 4)
     _close(causal_conv1d_fn(x, wgt, None, "silu"), causal_conv1d_ref(x, wgt, None, "silu"))
 
 
@@ -800,13 +818,13 @@ def test_mixer_fused_equals_torch(monkeypatch, d_model, d_state):
     params = [h, *m.parameters()]
     results = {}
     for backend in ("fused", "torch"):
-        monkeypatch.setenv("SUREFLOW_SCAN_BACKEND", backend)
+        monkeypatch.setenv("SUREFLOW_KERNEL_BACKEND", backend)
         out = m(h)
         names = " ".join(_node_names(out))
         if backend == "fused":
             assert "SelectiveScanFusedBackward" in names and "CausalConv1dFusedBackward" in names
         else:
-            assert "SelectiveScanCPUBackward" in names and "CausalConv1dFused" not in names
+            assert "SelectiveScanTorchBackward" in names and "CausalConv1dFused" not in names
         results[backend] = (out.detach(), torch.autograd.grad(out.square().sum(), params))
     (o_f, g_f), (o_t, g_t) = results["fused"], results["torch"]
     _close(o_f, o_t)

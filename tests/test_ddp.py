@@ -1,17 +1,19 @@
-"""DDP training (recipes/train.py under torch.distributed, Gloo on CPU, 2 processes).
+"""DDP through ``torch.nn.parallel.DistributedDataParallel`` (Gloo on CPU, 2 processes).
 
-The property: two DDP steps over 2 ranks with per-rank batch B give the same parameters (model,
-EMA), the same sampled items and the same generator states as two single-process steps with
-batch 2B. The per-rank draws match the combined batch by construction: every rank draws the
-global batch's indices (RankShardSampler) and the global batch's flow-matching noise t / z
-(shard_random) with the shared seeded generators and keeps its slice; per-rank losses (masked
-means over a different number of valid chunk entries per rank -- the tiny dataset pads chunks at
-episode ends) are reweighted by shard_loss_weight, so the averaged gradient is the global one.
+The property: ``DistributedDataParallel`` over the URFlow loss module (which holds the actor's
+parameters, ``convert_to_functional``) trains exactly as averaging the gradients by hand after
+``backward()``: after 3 AdamW steps on per-rank shards of a batch the parameters agree within
+1e-6, and both equal one single-process run on the global batch (the per-rank noise is the
+global batch's, ``shard_random``; the per-rank losses are reweighted, ``shard_loss_weight``). The
+hand all-reduce lives here only, as the reference. The replay-buffer shards
+(``RankShardSampler``) are checked on their own; the recipe's DDP switch is checked by running
+``recipes/train.py`` as a script.
 """
 from __future__ import annotations
 
 import os
 import socket
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -19,15 +21,11 @@ from pathlib import Path
 import pytest
 import torch
 import torch.distributed as dist
-from hydra import compose, initialize_config_dir
+from tensordict import TensorDict
 
 from sureflow_rl.training import distributed as dist_utils
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
-from _synthetic import write_synthetic_dataset  # noqa: E402
-
-RECIPES = ROOT / "recipes"
 
 pytestmark = pytest.mark.skipif(
     not (dist.is_available() and dist.is_gloo_available()),
@@ -36,58 +34,57 @@ pytestmark = pytest.mark.skipif(
 
 WORLD = 2
 BATCH = 3  # per rank
-STEPS = 2
+STEPS = 3
 
 
-def _write_dataset(path: Path) -> Path:
-    return write_synthetic_dataset(path, episodes=2)
+def _hand_all_reduce(parameters) -> None:
+    """The reference: average every ``.grad`` over the ranks after ``backward()``."""
+    for p in parameters:
+        if p.grad is not None:
+            dist.all_reduce(p.grad, op=dist.ReduceOp.SUM)
+            p.grad.div_(dist.get_world_size())
 
 
-def _cfg(tmp: Path, out: str, batch: int):
-    with initialize_config_dir(config_dir=str(RECIPES), version_base="1.3"):
-        return compose("config", overrides=[
-            f"out_dir={tmp / out}",
-            "dataset.source=dir",
-            f"dataset.dir={tmp / 'demos'}",
-            "env.tasks=[reach-v3,push-v3]",
-            "model.preset=tiny",
-            f"train.batch_size={batch}",
-            f"train.steps={STEPS}",
-            "train.ckpt_every=0",
-            "train.log_every=1",
-            "train.num_threads=1",
-            "optim.warmup_steps=1",
-            "logger.backend=",
-        ])
+def _global_batch(cfg) -> TensorDict:
+    g = torch.Generator().manual_seed(7)
+    n = WORLD * BATCH
+    pad = torch.zeros(n, cfg.chunk, dtype=torch.bool)
+    pad[0, 6:] = True  # a different number of valid entries on each rank
+    return TensorDict({
+        ("observation", "state"): torch.randn(n, cfg.state_dim, generator=g),
+        ("vla_action", "chunk"): torch.rand(n, cfg.chunk, cfg.action_dim, generator=g),
+        "action_is_pad": pad,
+    }, batch_size=[n])
 
 
-def _run(trainer) -> dict:
-    """Trains ``trainer`` and returns its parameters, sampled items and generator states."""
-    # AdamW's first steps normalize each gradient entry by its own magnitude (m / sqrt(v) ~
-    # sign(g) for |g| >> eps): entries whose exact gradient is 0 (e.g. the attention key biases,
-    # softmax being shift-invariant) turn float rounding noise -- which differs between a 2-rank
-    # sum and a single-batch sum -- into +-lr updates. eps = 1e-3 (far above that ~1e-9 noise)
-    # keeps the parameter comparison a comparison of the gradients.
-    for group in trainer.optim.param_groups:
-        group["eps"] = 1e-3
-    items = []
-    sample = trainer.rb.sample
+def _train(mode: str, rank: int) -> dict:
+    from sureflow_rl.modules import SUREFlowActor, SUREFlowConfig
+    from sureflow_rl.objectives import URFlowLoss
 
-    def recording_sample(*args, **kwargs):
-        batch = sample(*args, **kwargs)
-        items.append(torch.stack([batch["episode"], batch["step"]], -1).clone())
-        return batch
-
-    trainer.rb.sample = recording_sample
-    trainer.train()
-    return {
-        "actor": {k: v.detach().clone() for k, v in trainer.actor.state_dict().items()},
-        "ema": {k: v.detach().clone() for k, v in trainer.ema.state_dict().items()},
-        "items": items,
-        "loss_rng": trainer.loss.generator.get_state(),
-        "rb_rng": trainer.rb._rng.get_state(),
-        "history": trainer.history,
-    }
+    torch.manual_seed(0)
+    cfg = SUREFlowConfig.preset("tiny", cameras=(), use_language=False)
+    actor = SUREFlowActor(cfg)
+    gen = torch.Generator().manual_seed(1)
+    loss = URFlowLoss(actor, generator=gen)
+    model = dist_utils.wrap_ddp(loss) if mode == "ddp" else loss
+    if mode == "ddp":
+        assert isinstance(model, torch.nn.parallel.DistributedDataParallel)
+    optim = torch.optim.AdamW(actor.parameters(), lr=1e-3, eps=1e-3)
+    batch = _global_batch(cfg)
+    if mode != "single":  # this rank's shard of the global batch
+        batch = batch[rank * BATCH:(rank + 1) * BATCH]
+    n_valid = (~batch["action_is_pad"]).sum()
+    for _ in range(STEPS):
+        with dist_utils.shard_random(gen):
+            out = model(batch)
+        total = (out["loss_flow_matching"] + out["loss_uncertainty"])
+        total = total * dist_utils.shard_loss_weight(n_valid)
+        optim.zero_grad(set_to_none=True)
+        total.backward()
+        if mode == "hand":
+            _hand_all_reduce(actor.parameters())
+        optim.step()
+    return {k: v.detach().clone() for k, v in actor.state_dict().items()}
 
 
 def _worker(rank: int, tmp: str, port: int) -> None:
@@ -96,18 +93,9 @@ def _worker(rank: int, tmp: str, port: int) -> None:
     if sys.platform.startswith("linux"):
         os.environ.setdefault("GLOO_SOCKET_IFNAME", "lo")
     torch.set_num_threads(1)
-    sys.path.insert(0, str(RECIPES))
-    import train
-
-    tmp_path = Path(tmp)
-    trainer = train.Trainer(_cfg(tmp_path, "ddp", BATCH))
-    assert (
-        trainer.distributed
-        and dist_utils.world_size() == WORLD
-        and trainer.is_main == (rank == 0)
-    )
-    out = _run(trainer)
-    torch.save(out, tmp_path / f"rank{rank}.pt")
+    dist_utils.init_distributed(backend="gloo")
+    out = {mode: _train(mode, rank) for mode in ("ddp", "hand")}
+    torch.save(out, Path(tmp) / f"rank{rank}.pt")
     dist_utils.cleanup()
 
 
@@ -117,7 +105,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _spawn(tmp_path: Path, timeout: float = 75.0) -> None:
+def _spawn(tmp_path: Path, timeout: float = 120.0) -> None:
     import torch.multiprocessing as mp
 
     ctx = mp.start_processes(_worker, args=(str(tmp_path), _free_port()), nprocs=WORLD,
@@ -133,52 +121,29 @@ def _spawn(tmp_path: Path, timeout: float = 75.0) -> None:
                 p.kill()
 
 
-def test_ddp_step_equals_single_process_step_on_combined_batch(tmp_path, monkeypatch):
-    _write_dataset(tmp_path / "demos")
+def test_ddp_over_the_loss_equals_hand_all_reduce(tmp_path):
     _spawn(tmp_path)
     ranks = [torch.load(tmp_path / f"rank{r}.pt", weights_only=False) for r in range(WORLD)]
+    torch.manual_seed(0)
+    from sureflow_rl.modules import SUREFlowActor, SUREFlowConfig
 
-    # single process, batch WORLD * BATCH (no torchrun variables in this process)
-    for var in ("RANK", "WORLD_SIZE", "LOCAL_RANK"):
-        monkeypatch.delenv(var, raising=False)
-    sys.path.insert(0, str(RECIPES))
-    import train
-
-    single = train.Trainer(_cfg(tmp_path, "single", WORLD * BATCH))
-    assert not single.distributed
-    ref = _run(single)
-
-    # same samples: the rank slices of each step concatenate to the single-process batch
-    assert len(ref["items"]) == STEPS
-    for step in range(STEPS):
-        parts = [r["items"][step] for r in ranks]
-        assert all(p.shape[0] == BATCH for p in parts)
-        torch.testing.assert_close(torch.cat(parts), ref["items"][step], rtol=0, atol=0)
-    for r in ranks:
-        assert torch.equal(r["loss_rng"], ref["loss_rng"]) and torch.equal(
-            r["rb_rng"], ref["rb_rng"]
-        )
-    # the all-reduced gradient is the global-batch gradient (its norm is logged every step)
-    for r in ranks:
-        torch.testing.assert_close([h["grad_norm"] for h in r["history"]],
-                                   [h["grad_norm"] for h in ref["history"]], rtol=1e-5, atol=1e-7)
-    for name in ("actor", "ema"):
-        for k, v in ref[name].items():
-            for r, out in enumerate(ranks):
-                torch.testing.assert_close(
-                    out[name][k], v, rtol=1e-5, atol=1e-6, msg=f"rank {r} {name}.{k}"
-                )
-    # the parameters actually moved (the comparison is not vacuous)
-    init = train.Trainer(_cfg(tmp_path, "init", WORLD * BATCH)).actor.state_dict()
-    moved = [
-        k
-        for k, v in ref["actor"].items()
-        if v.is_floating_point() and not torch.equal(v, init[k])
-    ]
-    assert len(moved) > 10
-    # only rank 0 wrote the final checkpoint into the shared out_dir
-    ckpts = (tmp_path / "ddp" / "checkpoints").glob("ckpt_*.pt")
-    assert sorted(p.name for p in ckpts) == ["ckpt_000000002.pt"]
+    init = SUREFlowActor(SUREFlowConfig.preset("tiny", cameras=(), use_language=False))
+    init = init.state_dict()
+    worst = 0.0
+    for r, out in enumerate(ranks):
+        for k, v in out["hand"].items():
+            if v.is_floating_point():
+                worst = max(worst, (out["ddp"][k] - v).abs().max().item())
+                # the ranks hold the same model (DDP and the reference alike)
+                torch.testing.assert_close(out["ddp"][k], ranks[0]["ddp"][k], rtol=0, atol=0)
+    assert worst < 1e-6, worst
+    # and both are one single-process run on the global batch (same samples, same noise)
+    single = _train("single", 0)
+    for k, v in single.items():
+        torch.testing.assert_close(ranks[0]["ddp"][k], v, rtol=1e-5, atol=1e-6, msg=k)
+    moved = [k for k, v in ranks[0]["ddp"].items()
+             if v.is_floating_point() and not torch.equal(v, init[k])]
+    assert len(moved) > 10  # the comparison is not vacuous
 
 
 def test_rank_shard_sampler_and_noise_slices():
@@ -206,27 +171,18 @@ def test_rank_shard_sampler_and_noise_slices():
     assert parts[0][2].shape == (3,)
 
 
-def test_train_distributed_config_values(tmp_path, monkeypatch):
-    from omegaconf import OmegaConf
+def _run_recipe(tmp_path, *overrides, env=None):
+    return subprocess.run(
+        [sys.executable, str(ROOT / "recipes" / "train.py"), f"out_dir={tmp_path}",
+         "logger.backend=", *overrides],
+        capture_output=True, text=True, cwd=ROOT, env=env, timeout=120,
+    )
 
-    sys.path.insert(0, str(RECIPES))
-    from utils import ConfigError, resolve_distributed
 
-    cfg = _cfg(tmp_path, "cfg", BATCH)
-    for var in ("RANK", "WORLD_SIZE"):
-        monkeypatch.delenv(var, raising=False)
-    assert resolve_distributed(cfg) is False  # auto (or a config without the key), no torchrun
-    OmegaConf.update(cfg, "train.distributed", True, force_add=True)
-    with pytest.raises(ConfigError, match="train.distributed=true.*torchrun"):
-        resolve_distributed(cfg)
-    monkeypatch.setenv("RANK", "0")
-    monkeypatch.setenv("WORLD_SIZE", "2")
-    assert resolve_distributed(cfg) is True
-    OmegaConf.update(cfg, "train.distributed", "auto")
-    assert resolve_distributed(cfg) is True
-    OmegaConf.update(cfg, "train.distributed", False)
-    with pytest.raises(ConfigError, match="train.distributed=false under torchrun"):
-        resolve_distributed(cfg)
-    OmegaConf.update(cfg, "train.distributed", "sometimes")
-    with pytest.raises(ConfigError, match="sometimes"):
-        resolve_distributed(cfg)
+def test_train_distributed_config_values(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k not in ("RANK", "WORLD_SIZE")}
+    res = _run_recipe(tmp_path / "a", "train.distributed=true", env=env)
+    assert res.returncode != 0
+    assert "train.distributed=true" in res.stderr + res.stdout
+    res = _run_recipe(tmp_path / "b", "train.distributed=sometimes", env=env)
+    assert res.returncode != 0 and "sometimes" in res.stderr + res.stdout

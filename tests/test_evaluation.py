@@ -264,3 +264,34 @@ def test_policy_error_propagates_unchanged(num_envs, parallel):
     assert type(info.value) is RuntimeError  # not EvaluationError
     frames = [f.name for f in traceback.extract_tb(info.value.__traceback__)]
     assert frames[-1] == "_boom"
+
+
+# -- the policy as a saved-policy directory; the run as a dataclass ---------------------------
+def test_saved_policy_directory_evaluates_like_the_actor(tmp_path):
+    from sureflow_rl.collectors import SavedPolicy
+
+    training = pytest.importorskip("sureflow_rl.training")
+    if not hasattr(training, "save_policy"):
+        pytest.skip("sureflow_rl.training has no save_policy")
+    actor, policy = sureflow_policy()
+    training.save_policy(actor, tmp_path / "policy")
+    kw = dict(env_factory=recording_env, parallel=False)
+    ref = evaluate(policy, "toy", ["a"], 4, **kw).per_task["a"]
+    for source in (str(tmp_path / "policy"), tmp_path / "policy", SavedPolicy(tmp_path)):
+        r = evaluate(source, "toy", ["a"], 4, num_envs=2, **kw).per_task["a"]
+        assert (r.seeds, r.successes, r.lengths) == (ref.seeds, ref.successes, ref.lengths)
+    with pytest.raises(FileNotFoundError, match="nope"):
+        evaluate(str(tmp_path / "nope"), "toy", ["a"], 1, **kw)
+
+
+def test_evaluate_task_runs_one_task_of_a_run():
+    from sureflow_rl.collectors import EnvSpec, EvaluationRun, evaluate_task
+
+    run = EvaluationRun(oracle(), EnvSpec("toy", env_factory=toy_env), episodes=3, seed=2,
+                        num_envs=2, parallel=False, noise="deterministic")
+    one = evaluate_task(run, "b")
+    ref = evaluate(oracle(), "toy", ["b"], 3, seed=2, env_factory=toy_env,
+                   noise="deterministic").per_task["b"]
+    assert (one.seeds, one.successes, one.lengths) == (ref.seeds, ref.successes, ref.lengths)
+    with pytest.raises(ValueError, match="num_envs"):
+        EvaluationRun(oracle(), EnvSpec("toy"), episodes=1, num_envs=0)

@@ -2,7 +2,8 @@
 
 These tests need no C++ compiler: a fake compiler (a shell script that fails, or a path that does
 not exist) stands in for the machine without one, so they run everywhere, unlike
-``test_cpu_kernels.py``, which needs a real compiler.
+``test_cpu_kernels.py``, which needs a real compiler. Also the compiler flags chosen per machine
+and compiler (a pure function, checked for every platform on any machine).
 """
 from __future__ import annotations
 
@@ -15,16 +16,11 @@ import weakref
 import pytest
 import torch
 
-from _scan_reference import node_names as _node_names  # noqa: E402
-from _scan_reference import ref_scan  # noqa: E402  (tests/ is on sys.path)
-from sureflow_rl.modules import _cpu_ext
-from sureflow_rl.modules.causal_conv1d import causal_conv1d_fn, causal_conv1d_ref
+from _scan_reference import node_names as _node_names  # noqa: E402  (tests/ is on sys.path)
 from sureflow_rl.modules.mamba import Mamba
-from sureflow_rl.modules.selective_scan import (
-    fused_scan_available,
-    selective_scan_fn,
-    selective_scan_fused,
-)
+from sureflow_rl.ops import _cpu_build, cpu_kernels_available, selective_scan_fn
+from sureflow_rl.ops.causal_conv1d_interface import causal_conv1d_fn
+from sureflow_rl.ops.reference import causal_conv1d_ref, selective_scan_ref
 
 
 def _failing_compiler(tmp_path):
@@ -56,19 +52,19 @@ def _conv_args(seed=0):
 def test_build_failure_auto_falls_back(monkeypatch, tmp_path, fresh_ext, caplog):
     monkeypatch.setenv("CXX", str(_failing_compiler(tmp_path)))
     args, kwargs = _scan_args()
-    with caplog.at_level(logging.WARNING, logger=_cpu_ext.__name__):
-        assert not fused_scan_available()
-        assert not _cpu_ext.fused_kernels_available()  # remembered, warned once
+    with caplog.at_level(logging.WARNING, logger=_cpu_build.__name__):
+        assert not cpu_kernels_available()
+        assert not _cpu_build.cpu_kernels_available()  # remembered, warned once
     warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
     assert len(warnings) == 1, [r.getMessage() for r in warnings]
     assert "FAKE_ERROR_42" in warnings[0].getMessage()
-    assert "FAKE_ERROR_42" in _cpu_ext._ERROR
+    assert "FAKE_ERROR_42" in _cpu_build._ERROR
     # no half-built file left in the cache
     assert not list(fresh_ext.rglob("*.so")), list(fresh_ext.rglob("*"))
     # scan and conv still work, through torch
     out = selective_scan_fn(*args, **kwargs)
-    assert "SelectiveScanCPUBackward" in type(out.grad_fn).__name__
-    torch.testing.assert_close(out, ref_scan(*args, **kwargs), rtol=1e-5, atol=1e-5)
+    assert "SelectiveScanTorchBackward" in type(out.grad_fn).__name__
+    torch.testing.assert_close(out, selective_scan_ref(*args, **kwargs), rtol=1e-5, atol=1e-5)
     x, w, bb = _conv_args()
     y = causal_conv1d_fn(x, w, bb, "silu")
     assert "CausalConv1dFused" not in " ".join(_node_names(y))
@@ -82,17 +78,17 @@ def test_build_failure_fused_raises(monkeypatch, tmp_path, fresh_ext, cxx):
     if cxx == "/bin/false" and not os.path.exists("/bin/false"):
         pytest.skip("no /bin/false")
     monkeypatch.setenv("CXX", path)
-    monkeypatch.setenv("SUREFLOW_SCAN_BACKEND", "fused")
+    monkeypatch.setenv("SUREFLOW_KERNEL_BACKEND", "fused")
     match = {"failing": r"failed \(exit 3\)[\s\S]*FAKE_ERROR_42",
              "/bin/false": r"failed \(exit 1\)", "missing": "no C\\+\\+ compiler found"}[cxx]
-    with pytest.raises(_cpu_ext.FusedScanUnavailable, match=match):
-        fused_scan_available()
+    with pytest.raises(_cpu_build.CPUKernelsUnavailable, match=match):
+        cpu_kernels_available()
     args, kwargs = _scan_args()
-    with pytest.raises(_cpu_ext.FusedScanUnavailable, match=match):  # remembered
+    with pytest.raises(_cpu_build.CPUKernelsUnavailable, match=match):  # remembered
         selective_scan_fn(*args, **kwargs)
-    with pytest.raises(_cpu_ext.FusedScanUnavailable, match=match):
-        selective_scan_fused(*args, **kwargs)
-    with pytest.raises(_cpu_ext.FusedScanUnavailable, match=match):
+    with pytest.raises(_cpu_build.CPUKernelsUnavailable, match=match):
+        selective_scan_fn(*args, **kwargs, backend="fused")
+    with pytest.raises(_cpu_build.CPUKernelsUnavailable, match=match):
         causal_conv1d_fn(*_conv_args())
     assert not list(fresh_ext.rglob("*.so"))
 
@@ -102,14 +98,14 @@ def test_remembered_failure_keeps_no_caller_alive(monkeypatch, tmp_path, fresh_e
     """Every availability check after a failed build must leave no reference to its callers'
     frames: the caller's input is freed once the caller drops it (no growing traceback)."""
     monkeypatch.setenv("CXX", str(tmp_path / "no-such-c++"))
-    monkeypatch.setenv("SUREFLOW_SCAN_BACKEND", backend)
+    monkeypatch.setenv("SUREFLOW_KERNEL_BACKEND", backend)
     mixer = Mamba(16, d_state=4).eval()
 
     def call(x):
         try:
             with torch.no_grad():
                 mixer(x)
-        except _cpu_ext.FusedScanUnavailable:
+        except _cpu_build.CPUKernelsUnavailable:
             assert backend == "fused"
 
     for _ in range(3):  # the first call fails the build; the later ones hit the remembered error
@@ -119,13 +115,67 @@ def test_remembered_failure_keeps_no_caller_alive(monkeypatch, tmp_path, fresh_e
         del x
         assert alive() is None  # freed by reference counting alone, before any gc pass
     gc.collect()
-    with pytest.raises(_cpu_ext.FusedScanUnavailable):
-        _cpu_ext.load_fused_scan()
+    with pytest.raises(_cpu_build.CPUKernelsUnavailable):
+        _cpu_build.load_cpu_kernels()
     # each raise is a fresh exception: its traceback holds only this raise's frames
     try:
-        _cpu_ext.load_fused_scan()
-    except _cpu_ext.FusedScanUnavailable as err:
+        _cpu_build.load_cpu_kernels()
+    except _cpu_build.CPUKernelsUnavailable as err:
         depth, tb = 0, err.__traceback__
         while tb is not None:
             depth, tb = depth + 1, tb.tb_next
         assert depth <= 2, depth
+
+
+def test_build_failure_message_names_compiler_flags_and_error(monkeypatch, tmp_path, fresh_ext):
+    """The remembered reason of a failed build: the compiler, the full flags, the first error."""
+    cxx = _failing_compiler(tmp_path)
+    monkeypatch.setenv("CXX", str(cxx))
+    monkeypatch.setenv("SUREFLOW_CXXFLAGS", "-DEXTRA_FLAG_7")
+    with pytest.raises(_cpu_build.CPUKernelsUnavailable) as info:
+        _cpu_build.load_cpu_kernels()
+    message = str(info.value)
+    assert f"compiler: {cxx}" in message
+    flags_line = next(line for line in message.splitlines() if line.startswith("flags: "))
+    assert flags_line.split()[1:] == _cpu_build._flags("")
+    assert "-DEXTRA_FLAG_7" in flags_line
+    assert message.endswith("first error lines:\nfatal: bad-cxx cannot compile (FAKE_ERROR_42)")
+
+
+# --- compiler flags per machine and compiler ----------------------------------------------------
+
+_X86 = ["-O3", "-march=native", "-mprefer-vector-width=512", "-funroll-loops", "-std=c++17",
+        "-shared", "-fPIC", "-fopenmp", "-fno-math-errno"]
+_ARM = ["-O3", "-mcpu=native", "-funroll-loops", "-std=c++17", "-shared", "-fPIC", "-fopenmp",
+        "-fno-math-errno"]
+_BASE = ["-O3", "-funroll-loops", "-std=c++17", "-shared", "-fPIC"]
+
+
+@pytest.mark.parametrize("machine,compiler,libomp,want", [
+    ("x86_64", "gcc", None, _X86),
+    ("x86_64", "clang", None, _X86),
+    ("AMD64", "unknown", None, _X86),
+    ("aarch64", "gcc", None, _ARM),
+    ("aarch64", "clang", None, _ARM),
+    ("arm64", "apple-clang", None, [*_BASE, "-fno-math-errno"]),
+    ("arm64", "apple-clang", "/opt/homebrew/opt/libomp",
+     [*_BASE, "-Xpreprocessor", "-fopenmp", "-I/opt/homebrew/opt/libomp/include",
+      "-fno-math-errno", "-L/opt/homebrew/opt/libomp/lib", "-lomp"]),
+    ("x86_64", "apple-clang", None,
+     ["-O3", "-march=native", "-mprefer-vector-width=512", *_BASE[1:], "-fno-math-errno"]),
+    ("ppc64le", "gcc", None, [*_BASE, "-fopenmp", "-fno-math-errno"]),
+])
+def test_compile_flags(machine, compiler, libomp, want):
+    assert _cpu_build.compile_flags(machine, compiler, libomp) == want
+
+
+@pytest.mark.parametrize("version,want", [
+    ("g++ (Debian 12.2.0-14+deb12u1) 12.2.0\nCopyright (C) 2022 Free Software Foundation", "gcc"),
+    ("c++ (GCC) 13.2.1 20231011 (Red Hat 13.2.1-4)", "gcc"),
+    ("Debian clang version 14.0.6\nTarget: aarch64-unknown-linux-gnu", "clang"),
+    ("Apple clang version 15.0.0 (clang-1500.3.9.4)\nTarget: arm64-apple-darwin23.4.0",
+     "apple-clang"),
+    ("", "unknown"),
+])
+def test_compiler_id(version, want):
+    assert _cpu_build.compiler_id(version) == want

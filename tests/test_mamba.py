@@ -2,15 +2,16 @@
 from __future__ import annotations
 
 import math
+from functools import partial
 
 import pytest
 import torch
 import torch.nn.functional as F
 
 from sureflow_rl.modules.mamba import Mamba, MambaBackbone
-from sureflow_rl.modules.selective_scan import selective_scan_cpu, selective_scan_fn
+from sureflow_rl.ops import selective_scan_fn
+from sureflow_rl.ops.reference import selective_scan_ref
 
-from _scan_reference import ref_scan  # noqa: E402  (tests/ is on sys.path)
 
 
 def _inputs(b=3, d=8, seqlen=7, n=5, groups=None, dtype=torch.float32, seed=0):
@@ -52,7 +53,7 @@ def test_scan_matches_sequential_reference(variant, last_state, groups):
     kwargs = {k: ins[k] for k in ("D", "z", "delta_bias") if v.get(k)}
     kwargs["delta_softplus"] = v.get("delta_softplus", False)
     args = [ins[k] for k in ("u", "delta", "A", "B", "C")]
-    out_ref = ref_scan(*args, **kwargs, return_last_state=last_state)
+    out_ref = selective_scan_ref(*args, **kwargs, return_last_state=last_state)
     out = selective_scan_fn(*args, **kwargs, return_last_state=last_state)
     w = torch.randn(out_ref[0].shape if last_state else out_ref.shape)
     if last_state:
@@ -88,7 +89,7 @@ def test_scan_no_grad_path_and_long_sequence():
     args = [ins[k].detach() for k in ("u", "delta", "A", "B", "C", "D", "z", "delta_bias")]
     with torch.no_grad():
         out, last = selective_scan_fn(*args, delta_softplus=True, return_last_state=True)
-        ref, ref_last = ref_scan(*args, delta_softplus=True, return_last_state=True)
+        ref, ref_last = selective_scan_ref(*args, delta_softplus=True, return_last_state=True)
     _close(out, ref)
     _close(last, ref_last)
 
@@ -104,7 +105,7 @@ def test_scan_workspace_reuse_safe_with_retain_graph():
         selective_scan_fn(*[other[k] for k in keys], delta_softplus=True).sum().backward()
     (g2,) = torch.autograd.grad(out.square().sum(), [ins["u"]])
     torch.testing.assert_close(g1, g2, rtol=0, atol=0)
-    ref = ref_scan(*[ins[k] for k in keys], delta_softplus=True)
+    ref = selective_scan_ref(*[ins[k] for k in keys], delta_softplus=True)
     (g_ref,) = torch.autograd.grad(ref.square().sum(), [ins["u"]])
     _close(g1, g_ref)
 
@@ -115,17 +116,29 @@ def test_scan_non_contiguous_inputs_and_batch_one():
     u_nc = ins["u"].transpose(1, 2).contiguous().transpose(1, 2)
     args = dict(D=ins["D"], z=ins["z"], delta_bias=ins["delta_bias"], delta_softplus=True)
     out = selective_scan_fn(u_nc, ins["delta"], A_nc, ins["B"], ins["C"], **args)
-    _close(out, ref_scan(ins["u"], ins["delta"], ins["A"], ins["B"], ins["C"], **args))
+    _close(out, selective_scan_ref(ins["u"], ins["delta"], ins["A"], ins["B"], ins["C"], **args))
 
 
 def test_scan_bad_shapes_raise():
     ins = {k: v.detach() for k, v in _inputs().items()}
+    scan = partial(selective_scan_fn, backend="torch")
     with pytest.raises(ValueError, match="delta shape"):
-        selective_scan_cpu(ins["u"], ins["delta"][:, :, :-1], ins["A"], ins["B"], ins["C"])
+        scan(ins["u"], ins["delta"][:, :, :-1], ins["A"], ins["B"], ins["C"])
     with pytest.raises(ValueError, match="B must be"):
-        selective_scan_cpu(ins["u"], ins["delta"], ins["A"], ins["B"][:, :-1], ins["C"])
+        scan(ins["u"], ins["delta"], ins["A"], ins["B"][:, :-1], ins["C"])
     with pytest.raises(ValueError, match="A must be"):
-        selective_scan_cpu(ins["u"], ins["delta"], ins["A"][:-1], ins["B"], ins["C"])
+        scan(ins["u"], ins["delta"], ins["A"][:-1], ins["B"], ins["C"])
+
+
+def test_scan_backend_argument_checked():
+    """An unknown ``backend``, and the fused CPU kernel on non-CPU tensors, raise ValueError."""
+    ins = {k: v.detach() for k, v in _inputs().items()}
+    args = [ins[k] for k in ("u", "delta", "A", "B", "C")]
+    with pytest.raises(ValueError, match="backend must be one of.*'cuda'"):
+        selective_scan_fn(*args, backend="cuda")
+    meta = [t.to("meta") for t in args]
+    with pytest.raises(ValueError, match=r"needs CPU tensors, got tensors on \['meta'\]"):
+        selective_scan_fn(*meta, backend="fused")
 
 
 # --- Mamba mixer -------------------------------------------------------------------------------
@@ -190,8 +203,8 @@ def _ref_mixer(m: Mamba, h):
     dt = (m.dt_proj.weight @ dt.t()).reshape(-1, h.shape[0], seqlen).permute(1, 0, 2)
     B = B.reshape(h.shape[0], seqlen, -1).permute(0, 2, 1)
     C = C.reshape(h.shape[0], seqlen, -1).permute(0, 2, 1)
-    y = ref_scan(x, dt, A, B, C, m.D.float(), z=z, delta_bias=m.dt_proj.bias.float(),
-                 delta_softplus=True)
+    y = selective_scan_ref(x, dt, A, B, C, m.D.float(), z=z, delta_bias=m.dt_proj.bias.float(),
+                           delta_softplus=True)
     return m.out_proj(y.permute(0, 2, 1))
 
 
@@ -346,7 +359,7 @@ def test_cuda_kernel_matches_cpu_scan():
     keys = ["u", "delta", "A", "B", "C", "D", "z", "delta_bias"]
     cpu = [ins[k].clone().requires_grad_() for k in keys]
     gpu = [ins[k].cuda().requires_grad_() for k in keys]
-    out_c = selective_scan_cpu(*cpu, delta_softplus=True)
+    out_c = selective_scan_fn(*cpu, delta_softplus=True, backend="torch")
     out_g = selective_scan_fn(*gpu, delta_softplus=True)
     _close(out_g.cpu(), out_c)
     w = torch.randn(out_c.shape)

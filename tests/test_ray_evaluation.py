@@ -106,3 +106,37 @@ def test_ray_sureflow_noise_matches_local_evaluation(local_ray):
         assert on_ray.to_dict()["noise"] == noise
         outcomes[noise] = r.lengths
     assert outcomes["random"] != outcomes["deterministic"]
+
+
+def test_ray_loads_a_saved_policy_directory_in_the_workers(local_ray, tmp_path):
+    """A path is shipped to the workers, each loads it with sureflow_rl.training.load_policy:
+    the outcomes of the in-memory actor."""
+    training = pytest.importorskip("sureflow_rl.training")
+    if not hasattr(training, "save_policy"):
+        pytest.skip("sureflow_rl.training has no save_policy")
+    import torch
+    from torchrl.envs import StepCounter, TransformedEnv
+    from torchrl.envs.custom import ToyVLAEnv
+    from torchrl.envs.custom.vla import _DEFAULT_INSTRUCTION
+    from torchrl.modules import MultiStepActorWrapper
+
+    from sureflow_rl.collectors import SavedPolicy
+    from sureflow_rl.modules import LearnedTaskEncoder, SUREFlowActor, SUREFlowConfig
+
+    def env_factory(task, seed):  # a closure: Ray pickles it by value
+        env = ToyVLAEnv(action_dim=2, state_dim=4, success_steps=1, success_tol=0.5,
+                        image_shape=(3, 32, 32), seed=seed)
+        return TransformedEnv(env, StepCounter(max_steps=8))
+
+    torch.manual_seed(0)
+    cfg = SUREFlowConfig.preset("tiny", cameras=("image",), action_dim=2, state_dim=4, chunk=4,
+                                flow_steps=3)
+    actor = SUREFlowActor(cfg, task_encoder=LearnedTaskEncoder([_DEFAULT_INSTRUCTION],
+                                                          cfg.task_embedding_dim)).eval()
+    training.save_policy(actor, tmp_path / "policy")
+    kw = dict(seed=0, max_steps=8, env_factory=env_factory)
+    local = evaluate(MultiStepActorWrapper(actor, n_steps=cfg.chunk), "toy", ["a"], 4,
+                     num_envs=2, parallel=False, **kw).per_task["a"]
+    for source in (str(tmp_path / "policy"), SavedPolicy(tmp_path / "policy")):
+        r = evaluate_on_ray(source, "toy", ["a"], 4, num_workers=2, **kw).per_task["a"]
+        assert (r.seeds, r.successes, r.lengths) == (local.seeds, local.successes, local.lengths)

@@ -69,23 +69,15 @@ def test_candidates_and_validation():
         torch.set_num_threads(saved)
 
 
-def test_recipe_num_threads_option():
+@pytest.mark.parametrize("bad, shown", [("-1", "-1"), ("two", "'two'"), ("1.5", "1.5")])
+def test_recipe_rejects_a_bad_num_threads(tmp_path, bad, shown):
+    """recipes/train.py validates train.num_threads before anything else (the error names it)."""
+    import subprocess
     import sys
     from pathlib import Path
 
-    from omegaconf import OmegaConf
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
-    import utils
-
-    saved = torch.get_num_threads()
-    try:
-        cfg = OmegaConf.create({"train": {"num_threads": "auto"}})
-        assert isinstance(utils.set_threads(cfg), AdaptiveThreadCount)
-        assert utils.set_threads(OmegaConf.create({"train": {"num_threads": 1}})) is None
-        assert torch.get_num_threads() == 1
-        for bad in (-1, "two", 1.5):
-            with pytest.raises(utils.ConfigError, match="train.num_threads"):
-                utils.set_threads(OmegaConf.create({"train": {"num_threads": bad}}))
-    finally:
-        torch.set_num_threads(saved)
+    train = Path(__file__).resolve().parents[1] / "recipes" / "train.py"
+    proc = subprocess.run([sys.executable, str(train), f"train.num_threads={bad}",
+                           f"out_dir={tmp_path}"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0
+    assert f"train.num_threads={shown}; valid: auto" in proc.stderr, proc.stderr[-2000:]

@@ -1,121 +1,109 @@
-"""recipes/train.py: smoke run, exact resume, corrupt checkpoints, config errors."""
+"""recipes/train.py, run as a script: checkpoints, the saved policy, exact resume, corrupt
+checkpoints, config errors, the smoke run; and the demonstration cache it relies on."""
 from __future__ import annotations
 
 import json
-import logging
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
+from _synthetic import write_synthetic_dataset
 
+from sureflow_rl import export_policy, load_policy
+from sureflow_rl.training import load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
-from _synthetic import write_synthetic_dataset  # noqa: E402
-
-RECIPES = ROOT / "recipes"
-sys.path.insert(0, str(RECIPES))
+TRAIN = ROOT / "recipes" / "train.py"
 
 
-def _write_dataset(path: Path) -> Path:
-    return write_synthetic_dataset(path, episodes=3)
+def _train(tmp: Path, out: Path, *overrides: str, check: bool = True):
+    """``python recipes/train.py`` on the synthetic dataset (tiny model, no final evaluation)."""
+    cmd = [
+        sys.executable, str(TRAIN),
+        f"out_dir={out}", "dataset.source=dir", f"dataset.dir={tmp / 'demos'}",
+        "env.tasks=[reach-v3,push-v3]", "model.preset=tiny", "train.batch_size=4",
+        "train.log_every=2", "train.num_threads=1", "optim.warmup_steps=2", "logger.backend=",
+        "eval.enabled=false", *overrides,
+    ]
+    proc = subprocess.run(cmd, cwd=ROOT, env=dict(os.environ, MUJOCO_GL="egl"),
+                          capture_output=True, text=True, timeout=300)
+    if check:
+        assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc
 
 
-def _cfg(tmp_path: Path, *overrides: str):
-    with initialize_config_dir(config_dir=str(RECIPES), version_base="1.3"):
-        return compose("config", overrides=[
-            f"out_dir={tmp_path / 'run'}",
-            "dataset.source=dir",
-            f"dataset.dir={tmp_path / 'demos'}",
-            "env.tasks=[reach-v3,push-v3]",
-            "model.preset=tiny",
-            "train.batch_size=4",
-            "train.log_every=2",
-            "train.num_threads=1",
-            "optim.warmup_steps=2",
-            *overrides,
-        ])
+STEPS = ("train.steps=6", "train.ckpt_every=3", "train.keep_checkpoints=3")
 
 
-@pytest.fixture
-def dataset_dir(tmp_path):
-    return _write_dataset(tmp_path / "demos")
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """A finished 6-step run with checkpoints at steps 3 and 6: (tmp dir, run dir)."""
+    tmp = tmp_path_factory.mktemp("train")
+    write_synthetic_dataset(tmp / "demos", episodes=3)
+    _train(tmp, tmp / "run", *STEPS)
+    return tmp, tmp / "run"
 
 
-def _params(module):
-    return {k: v.detach().clone() for k, v in module.state_dict().items()}
+def _ckpt(run_dir: Path, step: int) -> Path:
+    return run_dir / "checkpoints" / f"ckpt_{step:09d}.pt"
 
 
-def test_resume_is_exact(tmp_path, dataset_dir):
-    import train
-
-    full = train.Trainer(
-        _cfg(tmp_path, "train.steps=6", "train.ckpt_every=3", f"out_dir={tmp_path / 'a'}")
-    )
-    full.train()
-
-    cfg_b = _cfg(tmp_path, "train.steps=6", "train.ckpt_every=3", f"out_dir={tmp_path / 'b'}")
-    interrupted = train.Trainer(cfg_b)
-    calls = {"n": 0}
-    sample = interrupted.rb.sample
-
-    def crashing_sample(*a, **k):
-        calls["n"] += 1
-        if calls["n"] == 5:  # crash during step 5, after the step-3 checkpoint
-            raise KeyboardInterrupt
-        return sample(*a, **k)
-
-    interrupted.rb.sample = crashing_sample
-    with pytest.raises(KeyboardInterrupt):
-        interrupted.train()
-    resumed = train.Trainer(_cfg(tmp_path, "train.steps=6", "train.ckpt_every=3",
-                                 f"out_dir={tmp_path / 'b'}", "resume=true"))
-    assert resumed.step == 3
-    resumed.train()
-    pairs = ((full.actor, resumed.actor), (full.ema, resumed.ema))
-    for name, (pa, pb) in zip(("actor", "ema"), pairs):
-        a, b = _params(pa), _params(pb)
-        assert a.keys() == b.keys()
-        for k in a:
-            torch.testing.assert_close(a[k], b[k], rtol=1e-6, atol=1e-7, msg=f"{name}.{k}")
-    assert int(resumed.loss.step) == int(full.loss.step) == 6
+def _resume_copy(run, name: str) -> Path:
+    """A copy of the run directory, interrupted after its step-3 checkpoint."""
+    tmp, run_dir = run
+    copy = tmp / name
+    shutil.copytree(run_dir, copy)
+    _ckpt(copy, 6).unlink()
+    shutil.rmtree(copy / "policy")
+    return copy
 
 
-def test_corrupt_newest_checkpoint_falls_back(tmp_path, dataset_dir, caplog):
-    import train
-
-    cfg = _cfg(tmp_path, "train.steps=4", "train.ckpt_every=2")
-    train.Trainer(cfg).train()
-    ckpts = sorted((tmp_path / "run" / "checkpoints").glob("ckpt_*.pt"))
-    assert [p.name for p in ckpts] == ["ckpt_000000002.pt", "ckpt_000000004.pt"]
-    ckpts[-1].write_bytes(b"not a checkpoint")
-    with caplog.at_level(logging.ERROR):
-        resumed = train.Trainer(
-            _cfg(tmp_path, "train.steps=4", "train.ckpt_every=2", "resume=true")
-        )
-    assert resumed.step == 2
-    assert any("ckpt_000000004.pt" in r.getMessage() for r in caplog.records)
-
-
-def test_checkpoint_holds_everything(tmp_path, dataset_dir):
-    import train
-    from sureflow_rl.training import load_checkpoint
-
-    train.Trainer(_cfg(tmp_path, "train.steps=2", "train.ckpt_every=2")).train()
-    payload = load_checkpoint(tmp_path / "run" / "checkpoints" / "ckpt_000000002.pt")
-    for key in ("actor", "ema", "optimizer", "scheduler", "loss", "replay_buffer", "rng",
-                "policy_spec", "config", "step"):
+def test_checkpoint_holds_the_training_state(run):
+    _, run_dir = run
+    payload = torch.load(_ckpt(run_dir, 6), weights_only=True)  # tensors and plain types only
+    for key in ("actor", "ema", "optimizer", "scheduler", "loss", "generators", "replay_buffer",
+                "rng", "policy_spec", "config", "step", "format_version"):
         assert key in payload, key
+    assert set(payload["generators"]) == {"loss", "replay_buffer"}
     assert "action_normalizer.loc" in payload["actor"]
-    assert not list((tmp_path / "run" / "checkpoints").glob("*.tmp"))  # atomic: no leftovers
-    from utils import load_policy
+    assert not list((run_dir / "checkpoints").glob("*.tmp"))  # atomic: no leftovers
 
-    actor, _ = load_policy(tmp_path / "run")
-    assert bool(actor.action_normalizer.fitted)
+
+def test_run_writes_the_ema_policy(run):
+    tmp, run_dir = run
+    policy = load_policy(run_dir / "policy")
+    exported = load_policy(export_policy(_ckpt(run_dir, 6), tmp / "exported"))
+    for (ka, a), (kb, b) in zip(policy.state_dict().items(), exported.state_dict().items()):
+        assert ka == kb and torch.equal(a, b), ka
+    meta = json.loads((run_dir / "policy" / "config.json").read_text())["metadata"]
+    assert meta["step"] == 6 and meta["use_ema"] is True and meta["config"]["train"]["steps"] == 6
+
+
+def test_resume_is_exact(run):
+    tmp, run_dir = run
+    resumed = _resume_copy(run, "resumed")
+    proc = _train(tmp, resumed, *STEPS, "resume=true")
+    assert "at step 3" in proc.stdout + proc.stderr
+    full, again = load_checkpoint(_ckpt(run_dir, 6)), load_checkpoint(_ckpt(resumed, 6))
+    for name in ("actor", "ema", "optimizer", "loss"):
+        torch.testing.assert_close(again[name], full[name], rtol=1e-6, atol=1e-7, msg=name)
+    assert torch.equal(again["generators"]["replay_buffer"], full["generators"]["replay_buffer"])
+    assert [h["step"] for h in again["history"]] == [h["step"] for h in full["history"]]
+
+
+def test_corrupt_newest_checkpoint_falls_back(run):
+    tmp, run_dir = run
+    copy = tmp / "corrupt"
+    shutil.copytree(run_dir, copy)
+    _ckpt(copy, 6).write_bytes(b"not a checkpoint")
+    proc = _train(tmp, copy, *STEPS, "resume=true")
+    log = proc.stdout + proc.stderr
+    assert "Skipping corrupt checkpoint" in log and "ckpt_000000006.pt" in log
+    assert "at step 3" in log
 
 
 @pytest.mark.parametrize(
@@ -124,21 +112,22 @@ def test_checkpoint_holds_everything(tmp_path, dataset_dir):
         (["env.tasks=[pussh-v3]"], "pussh-v3.*push-v3"),
         (["dataset.source=hdf5", "dataset.hdf5_dir=/nonexistent/hdf5"], "hdf5_dir"),
         (["+model.overrides.chunk=40"], "chunk=40 is longer than the shortest demonstration"),
-        (["dataset.source=dir", "dataset.dir=/nonexistent/demos"], "does not exist"),
+        (["dataset.dir=/nonexistent/demos"], "does not exist"),
     ],
 )
-def test_bad_config_values(tmp_path, dataset_dir, overrides, match):
-    import train
-    from utils import ConfigError
+def test_bad_config_values(run, overrides, match):
+    import re
 
-    with pytest.raises(ConfigError, match=match):
-        train.Trainer(_cfg(tmp_path, "train.steps=1", *overrides))
+    tmp, _ = run
+    proc = _train(tmp, tmp / "bad", "train.steps=1", *overrides, check=False)
+    assert proc.returncode != 0
+    assert re.search(match, proc.stderr), proc.stderr[-2000:]
 
 
 def test_train_py_smoke_writes_results(tmp_path):
     env = dict(os.environ, MUJOCO_GL="egl")
     cmd = [
-        sys.executable, str(RECIPES / "train.py"),
+        sys.executable, str(TRAIN),
         "env.tasks=[reach-v3]", "dataset.demos_per_task=2", "dataset.num_envs=1",
         f"dataset.dir={tmp_path / 'demos'}", f"out_dir={tmp_path / 'run'}",
         "model.preset=tiny", "env.image_size=32", "train.steps=4", "train.batch_size=4",
@@ -156,6 +145,7 @@ def test_train_py_smoke_writes_results(tmp_path):
         assert isinstance(results[key], float)
     assert (tmp_path / "run" / "success.png").exists()
     assert (tmp_path / "run" / "results.csv").exists()
+    assert (tmp_path / "run" / "policy" / "model.safetensors").exists()
     assert "reach-v3" in proc.stdout
     # per-episode outcomes of both settings on the same seeds, and their paired comparison
     on, off = (results["episodes"][k]["reach-v3"] for k in ("refine", "no_refine"))
@@ -166,18 +156,18 @@ def test_train_py_smoke_writes_results(tmp_path):
     assert results["noise"] == "random" and "paired over 2 episodes" in proc.stdout
 
 
-def test_make_dataset_shares_the_demonstration_cache(tmp_path):
+def test_demonstration_cache_is_shared_across_task_lists(tmp_path):
     """dataset.dir is a per-task cache: a new task list reuses the cached tasks, never refuses."""
     pytest.importorskip("metaworld")
-    from utils import make_dataset
+    from sureflow_rl import collect_demonstrations
 
-    def cfg(tasks, *overrides):
-        return _cfg(tmp_path, "dataset.source=scripted", f"dataset.dir={tmp_path / 'cache'}",
-                    "state_only=true", "dataset.demos_per_task=1", "dataset.num_envs=1",
-                    f"env.tasks=[{','.join(tasks)}]", *overrides)
+    def collect(tasks, in_memory=True):
+        summary = collect_demonstrations("metaworld", tasks, 1, tmp_path / "cache", pixels=False,
+                                         num_envs=1, progress=False)
+        return summary.dataset(in_memory=in_memory)
 
-    one = make_dataset(cfg(["reach-v3"]), ["reach-v3"])
-    both = make_dataset(cfg(["button-press-v3", "reach-v3"]), ["button-press-v3", "reach-v3"])
+    one = collect(["reach-v3"])
+    both = collect(["button-press-v3", "reach-v3"])
     assert one.tasks == ["reach-v3"] and both.tasks == ["button-press-v3", "reach-v3"]
     assert both.episode_task_ids.tolist() == [0, 1]
     reach = both.episode_slices()[1]
@@ -187,9 +177,8 @@ def test_make_dataset_shares_the_demonstration_cache(tmp_path):
         assert torch.equal(one.data[key].as_subclass(torch.Tensor),
                            both.data[key][reach].as_subclass(torch.Tensor)), key
     assert both.instruction_list[1] == one.instruction_list[0]
-    # memory-mapped assembly (dataset.in_memory=false): same tensors
-    mapped = make_dataset(cfg(["button-press-v3", "reach-v3"], "dataset.in_memory=false"),
-                          ["button-press-v3", "reach-v3"])
+    # memory-mapped assembly: same tensors
+    mapped = collect(["button-press-v3", "reach-v3"], in_memory=False)
     for key in both.data.keys(True, True):
         assert torch.equal(both.data[key].as_subclass(torch.Tensor),
                            mapped.data[key].as_subclass(torch.Tensor)), key

@@ -97,7 +97,7 @@ def test_padding_excluded():
 def test_set_keys_nested():
     actor = make_actor()
     loss = URFlowLoss(actor)
-    loss.set_keys(action=("expert", "chunk"), action_is_pad=("expert", "is_pad"))
+    loss.set_keys(action=("expert", "chunk"), pad_mask=("expert", "is_pad"))
     data = make_batch(actor.config)
     data["expert", "chunk"] = data.pop(("vla_action", "chunk"))
     data["expert", "is_pad"] = data.pop("action_is_pad")
@@ -110,14 +110,16 @@ def test_set_keys_nested():
 
 def test_bad_chunk_errors():
     actor = make_actor()
-    loss = URFlowLoss(actor)
+    loss = URFlowLoss(actor, check_values=True)
     data = make_batch(actor.config)
     data["vla_action", "chunk"] = torch.zeros(4, 5, 7)
     with pytest.raises(ValueError, match="chunk"):
         loss(data)
     data["vla_action", "chunk"] = torch.full((4, 10, 7), float("nan"))
-    with pytest.raises(ValueError, match="NaN"):
+    with pytest.raises(ValueError, match="non-finite values in action at key"):
         loss(data)
+    loss.check_values = False  # value checks are opt-in (a host sync): NaN flows through
+    assert loss(data)["loss_flow_matching"].isnan()
 
 
 def test_lambda_warmup_schedule_and_step_buffer():

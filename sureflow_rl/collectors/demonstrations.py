@@ -21,8 +21,14 @@ copies finished past that point are dropped). This keeps TorchRL's ``Collector``
 partial resets of batched envs, trajectory assembly): the seeding happens inside each env copy at
 its own resets, so the order in which the collector steps, resets and yields does not matter.
 
+The request is a :class:`CollectionRequest` (what to collect: simulator, rendering, seed,
+stopping rule, policy, env options) and the run a :class:`CollectionOptions` (how: env copies,
+backend, timeouts); :func:`collect_request` takes both, :func:`collect_demonstrations` their
+fields as arguments.
+
 **Cache**: ``out_dir`` is a cache root holding one dataset per task, keyed by everything that
-changes its content (:data:`_TASK_REQUEST_FIELDS`; not the task list, not ``num_envs``)::
+changes its content (:meth:`CollectionRequest.task_request`, the fields of
+:data:`_TASK_REQUEST_FIELDS`; not the task list, not the :class:`CollectionOptions`)::
 
     <out_dir>/<simulator>/<task>/<px64|state>_<demos>demos_seed<seed>_<digest>/
 
@@ -76,10 +82,13 @@ from sureflow_rl.data.storage import (
 logger = logging.getLogger(__name__)
 
 __all__ = [
+    "CollectionOptions",
+    "CollectionRequest",
     "CollectionSummary",
     "StopAfterSuccess",
     "TaskCollectionStats",
     "collect_demonstrations",
+    "collect_request",
     "make_collection_policy",
     "task_seed",
 ]
@@ -731,6 +740,151 @@ def _torch_process_state() -> Iterator[None]:
         torch.set_rng_state(rng)
 
 
+@dataclass(frozen=True)
+class CollectionRequest:
+    """What :func:`collect_request` collects for every task: the options that decide its data.
+
+    Every field but ``env_factory`` goes into the per-task cache key (:meth:`task_request`,
+    module docstring), so two requests with equal fields share their cache entries. Values are
+    normalized on construction (``int`` / ``bool`` / ``float``, ``env_kwargs`` copied to a dict).
+
+    Args:
+        simulator: ``"metaworld"``, ``"robosuite"`` or ``"dm_control"`` (passed to
+            :func:`sureflow_rl.envs.make_env`; with ``env_factory``, any string naming the env
+            family: it is part of the cache key).
+        demos_per_task: episodes kept per task (>= 1).
+        pixels / image_size: env rendering options.
+        seed: base seed; attempt ``i`` of ``task`` is seeded with :func:`task_seed`
+            ``(seed, task, i)``.
+        stop_after_success: truncate episodes this many steps after the first success
+            (``None``: run to the env's own end, e.g. 500 steps in Meta-World).
+        require_success: keep only episodes that succeed at some step (``False`` keeps every
+            episode, e.g. for ``policy="random"`` on dm_control, which has no success notion).
+        policy: ``"expert"`` (``sureflow_rl.collectors.experts.make_expert``), ``"random"``, or a
+            callable ``(task, env) -> policy`` (its module + qualified name is part of the key).
+        max_episode_steps: episode length passed to ``make_env`` (``None``: the env's default).
+        env_kwargs: extra ``make_env`` options (cameras...), part of the cache key.
+        max_attempts_factor: stop a task after ``max_attempts_factor * demos_per_task`` attempts.
+        env_factory: ``(task, seed) -> EnvBase`` replacing ``make_env`` (tests, custom envs; not
+            part of the key). Must be picklable for ``ParallelEnv``; ``env.set_seed`` must fix
+            the next episode.
+
+    Examples:
+        >>> request = CollectionRequest("metaworld", 10, pixels=False)
+        >>> key = request.task_request("reach-v3")
+        >>> key["task"], key["demos_per_task"], key["policy"], request.max_attempts
+        ('reach-v3', 10, 'expert', 30)
+    """
+
+    simulator: str
+    demos_per_task: int
+    pixels: bool = True
+    image_size: int = 64
+    seed: int = 0
+    stop_after_success: int | None = 10
+    require_success: bool = True
+    policy: str | Callable[[str, EnvBase], Any] = "expert"
+    max_episode_steps: int | None = None
+    env_kwargs: Mapping[str, Any] = field(default_factory=dict)
+    max_attempts_factor: float = 3
+    env_factory: Callable[[str, int], EnvBase] | None = field(default=None, compare=False)
+
+    def __post_init__(self) -> None:
+        if int(self.demos_per_task) < 1:
+            raise ValueError(f"demos_per_task must be >= 1, got {self.demos_per_task}.")
+        normalized = {
+            "simulator": str(self.simulator),
+            "demos_per_task": int(self.demos_per_task),
+            "pixels": bool(self.pixels),
+            "image_size": int(self.image_size),
+            "seed": int(self.seed),
+            "stop_after_success": _optional_int(self.stop_after_success),
+            "require_success": bool(self.require_success),
+            "max_episode_steps": _optional_int(self.max_episode_steps),
+            "env_kwargs": dict(self.env_kwargs or {}),
+            "max_attempts_factor": float(self.max_attempts_factor),
+        }
+        for name, value in normalized.items():
+            object.__setattr__(self, name, value)  # frozen: normalize once, here
+
+    @property
+    def max_attempts(self) -> int:
+        """Attempts after which a task stops, whatever it kept (at least ``demos_per_task``)."""
+        return max(self.demos_per_task, int(round(self.max_attempts_factor * self.demos_per_task)))
+
+    def task_request(self, task: str) -> dict[str, Any]:
+        """The cache key of ``task``: the fields of :data:`_TASK_REQUEST_FIELDS`, in that order.
+
+        Its JSON digest names the task's cache entry, and it is stored in the entry's metadata
+        (``"request"``).
+        """
+        values = {
+            "cache_version": _CACHE_VERSION,
+            "simulator": self.simulator,
+            "task": str(task),
+            "pixels": self.pixels,
+            "image_size": self.image_size,
+            "demos_per_task": self.demos_per_task,
+            "seed": self.seed,
+            "stop_after_success": self.stop_after_success,
+            "require_success": self.require_success,
+            "policy": _policy_name(self.policy),
+            "max_episode_steps": self.max_episode_steps,
+            "env_kwargs": dict(self.env_kwargs),
+            "max_attempts_factor": self.max_attempts_factor,
+        }
+        return {k: values[k] for k in _TASK_REQUEST_FIELDS}
+
+    def env_maker(self, task: str) -> Callable[[int], EnvBase]:
+        """``seed -> EnvBase``: one env copy of ``task`` (``make_env`` or ``env_factory``)."""
+        if self.env_factory is not None:
+            return functools.partial(self.env_factory, task)
+        # the rendering options override env_kwargs entries of the same name
+        kwargs = {**self.env_kwargs, "pixels": self.pixels, "image_size": self.image_size}
+        if self.max_episode_steps is not None:
+            kwargs["max_episode_steps"] = self.max_episode_steps
+        return functools.partial(_make_default_env, self.simulator, task, **kwargs)
+
+
+@dataclass(frozen=True)
+class CollectionOptions:
+    """How :func:`collect_request` runs: none of it changes the demonstrations or the cache key.
+
+    Args:
+        num_envs: env copies stepped together (``ParallelEnv`` when ``parallel`` else
+            ``SerialEnv``; 1: a plain env).
+        parallel: ``ParallelEnv`` (one process per copy) rather than ``SerialEnv``.
+        mp_start_method: ``ParallelEnv`` start method (``None``: TorchRL's default ``"spawn"``;
+            ``"fork"`` starts workers ~50x faster on CPU-only machines, but deadlocked with
+            MuJoCo rendering (``pixels=True``) in our measurements: keep the default for images).
+        step_timeout: seconds a ``ParallelEnv`` waits for a worker before failing.
+        frames_per_poll: env steps per env copy between the collector's trajectory checks.
+        overwrite: redo the requested tasks' cache entries even when they are complete.
+        progress: show a tqdm bar.
+
+    Examples:
+        >>> CollectionOptions(num_envs=4, parallel=False).num_envs
+        4
+    """
+
+    num_envs: int = 1
+    parallel: bool = True
+    mp_start_method: str | None = None
+    step_timeout: float = 300.0
+    frames_per_poll: int = 16
+    overwrite: bool = False
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if int(self.num_envs) < 1:
+            raise ValueError(f"num_envs must be >= 1, got {self.num_envs}.")
+        object.__setattr__(self, "num_envs", int(self.num_envs))
+
+
+def _optional_int(value: int | None) -> int | None:
+    return None if value is None else int(value)
+
+
 def collect_demonstrations(
     simulator: str,
     tasks: Sequence[str],
@@ -757,41 +911,29 @@ def collect_demonstrations(
 ) -> CollectionSummary:
     """Collect (or reuse from the cache) ``demos_per_task`` successful episodes per task.
 
+    The flat form of :func:`collect_request`: the arguments are the fields of a
+    :class:`CollectionRequest` (what is collected: ``simulator``, ``demos_per_task``,
+    ``pixels``, ``image_size``, ``seed``, ``max_attempts_factor``, ``stop_after_success``,
+    ``require_success``, ``policy``, ``max_episode_steps``, ``env_kwargs``, ``env_factory``)
+    and of a :class:`CollectionOptions` (how: ``num_envs``, ``parallel``, ``mp_start_method``,
+    ``step_timeout``, ``frames_per_poll``, ``overwrite``, ``progress``), documented there.
+
     Args:
-        simulator: ``"metaworld"``, ``"robosuite"`` or ``"dm_control"`` (passed to
-            :func:`sureflow_rl.envs.make_env`; any string naming the env family when
-            ``env_factory`` is given: it is part of the cache key).
+        simulator: see :class:`CollectionRequest`.
         tasks: task names (the order of the assembled dataset, see
             :meth:`CollectionSummary.dataset`).
         demos_per_task: episodes kept per task.
         out_dir: the cache root: one dataset per task under
             ``<out_dir>/<simulator>/<task>/<request>/`` (module docstring).
-        pixels / image_size: env rendering options.
-        seed: base seed; attempt ``i`` of ``task`` is seeded with :func:`task_seed`
-            ``(seed, task, i)``.
-        num_envs: env copies stepped together (``ParallelEnv`` when ``parallel`` else
-            ``SerialEnv``; 1: a plain env). Does not change the demonstrations.
-        max_attempts_factor: stop a task after ``max_attempts_factor * demos_per_task`` attempts
-            (it then has fewer demos: logged as a warning and visible in the summary/metadata).
-        progress: show a tqdm bar.
+        pixels / image_size / seed / max_attempts_factor: see :class:`CollectionRequest`.
+        num_envs / progress: see :class:`CollectionOptions` (``num_envs`` does not change the
+            demonstrations).
 
     Keyword Args:
-        stop_after_success: truncate episodes this many steps after the first success
-            (``None``: run to the env's own end, e.g. 500 steps in Meta-World).
-        require_success: keep only episodes that succeed at some step (``False`` keeps every
-            episode, e.g. for ``policy="random"`` on dm_control, which has no success notion).
-        policy: ``"expert"`` (``sureflow_rl.collectors.experts.make_expert``), ``"random"``, or a
-            callable ``(task, env) -> policy`` (its module + qualified name is part of the key).
-        max_episode_steps: episode length passed to ``make_env`` (``None``: the env's default).
-        env_kwargs: extra ``make_env`` options (cameras...), part of the cache key.
-        env_factory: ``(task, seed) -> EnvBase`` replacing ``make_env`` (tests, custom envs).
-            Must be picklable for ``ParallelEnv``; ``env.set_seed`` must fix the next episode.
-        overwrite: redo the requested tasks' cache entries even when they are complete.
-        frames_per_poll: env steps per env copy between the collector's trajectory checks.
-        mp_start_method: ``ParallelEnv`` start method (``None``: TorchRL's default ``"spawn"``;
-            ``"fork"`` starts workers ~50x faster on CPU-only machines, but deadlocked with
-            MuJoCo rendering (``pixels=True``) in our measurements: keep the default for images).
-        step_timeout: seconds a ``ParallelEnv`` waits for a worker before failing.
+        stop_after_success / require_success / policy / max_episode_steps / env_kwargs /
+            env_factory: see :class:`CollectionRequest`.
+        parallel / overwrite / frames_per_poll / mp_start_method / step_timeout: see
+            :class:`CollectionOptions`.
 
     Returns:
         a :class:`CollectionSummary` (per task: counts, cache entry, whether it was reused);
@@ -808,64 +950,48 @@ def collect_demonstrations(
         >>> print(summary.table())  # doctest: +SKIP
         >>> ds = summary.dataset()  # doctest: +SKIP
     """
-    if demos_per_task < 1:
-        raise ValueError(f"demos_per_task must be >= 1, got {demos_per_task}.")
-    if num_envs < 1:
-        raise ValueError(f"num_envs must be >= 1, got {num_envs}.")
-    if not tasks:
-        raise ValueError("tasks is empty.")
-    tasks = [str(t) for t in tasks]
-    if len(set(tasks)) != len(tasks):
-        raise ValueError(f"tasks has duplicates: {tasks}.")
-    env_kwargs = dict(env_kwargs or {})
+    request = CollectionRequest(
+        simulator, demos_per_task, pixels=pixels, image_size=image_size, seed=seed,
+        stop_after_success=stop_after_success, require_success=require_success, policy=policy,
+        max_episode_steps=max_episode_steps, env_kwargs=env_kwargs or {},
+        max_attempts_factor=max_attempts_factor, env_factory=env_factory,
+    )
+    options = CollectionOptions(
+        num_envs=num_envs, parallel=parallel, mp_start_method=mp_start_method,
+        step_timeout=step_timeout, frames_per_poll=frames_per_poll, overwrite=overwrite,
+        progress=progress,
+    )
+    return collect_request(request, tasks, out_dir, options)
+
+
+def collect_request(
+    request: CollectionRequest,
+    tasks: Sequence[str],
+    out_dir: str | os.PathLike,
+    options: CollectionOptions | None = None,
+) -> CollectionSummary:
+    """Collect (or reuse from the cache under ``out_dir``) ``request`` for every task.
+
+    Same as :func:`collect_demonstrations`, with the request and the run options as
+    :class:`CollectionRequest` / :class:`CollectionOptions` (default options: one env, a
+    progress bar).
+
+    Examples:
+        >>> request = CollectionRequest("metaworld", 2, pixels=False)
+        >>> summary = collect_request(request, ["reach-v3"], "/tmp/demos",
+        ...                           CollectionOptions(progress=False))  # doctest: +SKIP
+        >>> summary.per_task["reach-v3"].successes  # doctest: +SKIP
+        2
+    """
+    options = CollectionOptions() if options is None else options
+    tasks = _task_list(tasks)
     root = Path(out_dir)
-    base_request = {
-        "cache_version": _CACHE_VERSION,
-        "simulator": str(simulator),
-        "pixels": bool(pixels),
-        "image_size": int(image_size),
-        "demos_per_task": int(demos_per_task),
-        "seed": int(seed),
-        "stop_after_success": None if stop_after_success is None else int(stop_after_success),
-        "require_success": bool(require_success),
-        "policy": _policy_name(policy),
-        "max_episode_steps": None if max_episode_steps is None else int(max_episode_steps),
-        "env_kwargs": env_kwargs,
-        "max_attempts_factor": float(max_attempts_factor),
-    }
-    make_kwargs = dict(env_kwargs)
-    if env_factory is None:
-        make_kwargs.update(pixels=bool(pixels), image_size=int(image_size))
-        if max_episode_steps is not None:
-            make_kwargs["max_episode_steps"] = int(max_episode_steps)
-    max_attempts = max(demos_per_task, int(round(max_attempts_factor * demos_per_task)))
     summary = CollectionSummary(str(root))
-
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=len(tasks) * demos_per_task, desc=f"collect {simulator}", unit="demo")
+    bar = _progress_bar(options, len(tasks) * request.demos_per_task, request.simulator)
     try:
         with _torch_process_state():
             for task in tasks:
-                request = {**base_request, "task": task}
-                request = {k: request[k] for k in _TASK_REQUEST_FIELDS}
-                entry = _entry_path(root, request)
-                if not overwrite and dataset_status(entry) not in ("missing", "empty"):
-                    stats = _stats_from_entry(_load_entry(entry, request), task)
-                    logger.info("Task %s: reusing the cached demonstrations at %s.", task, entry)
-                else:
-                    if env_factory is None:
-                        make = functools.partial(_make_default_env, simulator, task, **make_kwargs)
-                    else:
-                        make = functools.partial(env_factory, task)
-                    stats = _collect_task(
-                        task, request, entry, make, policy,
-                        num_envs=num_envs, parallel=parallel, mp_start_method=mp_start_method,
-                        step_timeout=step_timeout, frames_per_poll=frames_per_poll,
-                        max_attempts=max_attempts, overwrite=overwrite, bar=bar,
-                    )
+                stats = _collect_or_reuse(request, task, root, options, bar)
                 summary.per_task[task] = stats
                 if bar is not None and stats.reused:
                     bar.update(stats.successes)
@@ -879,6 +1005,36 @@ def collect_demonstrations(
             f"{root}:\n{summary.table()}"
         )
     return summary
+
+
+def _task_list(tasks: Sequence[str]) -> list[str]:
+    if not tasks:
+        raise ValueError("tasks is empty.")
+    tasks = [str(t) for t in tasks]
+    if len(set(tasks)) != len(tasks):
+        raise ValueError(f"tasks has duplicates: {tasks}.")
+    return tasks
+
+
+def _progress_bar(options: CollectionOptions, total: int, simulator: str):
+    if not options.progress:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=f"collect {simulator}", unit="demo")
+
+
+def _collect_or_reuse(
+    request: CollectionRequest, task: str, root: Path, options: CollectionOptions, bar
+) -> TaskCollectionStats:
+    """The stats of ``task``: read from its complete cache entry, or collected into it."""
+    key = request.task_request(task)
+    entry = _entry_path(root, key)
+    if not options.overwrite and dataset_status(entry) not in ("missing", "empty"):
+        stats = _stats_from_entry(_load_entry(entry, key), task)
+        logger.info("Task %s: reusing the cached demonstrations at %s.", task, entry)
+        return stats
+    return _collect_task(request, task, entry, options, bar)
 
 
 def _make_batched_env(fns, *, parallel: bool, mp_start_method, step_timeout: float) -> EnvBase:
@@ -949,101 +1105,21 @@ def _attempts_in_order(
 
 
 def _collect_task(
+    request: CollectionRequest,
     task: str,
-    request: Mapping[str, Any],
     entry: Path,
-    make: Callable[[int], EnvBase],
-    policy: str | Callable[[str, EnvBase], Any],
-    *,
-    num_envs: int,
-    parallel: bool,
-    mp_start_method: str | None,
-    step_timeout: float,
-    frames_per_poll: int,
-    max_attempts: int,
-    overwrite: bool,
+    options: CollectionOptions,
     bar,
 ) -> TaskCollectionStats:
     """Collect one task into a temporary sibling of ``entry``, then move it into place."""
-    seed = int(request["seed"])
-    demos = int(request["demos_per_task"])
-    require_success = bool(request["require_success"])
+    key = request.task_request(task)
     created = _makedirs(entry.parent)
     tmp = _tmp_sibling(entry)
-    metadata = {
-        "simulator": request["simulator"],
-        "tasks": [task],
-        "instructions": {},
-        "pixels": request["pixels"],
-        "image_size": [request["image_size"]] * 2 if request["pixels"] else None,
-        "seed": seed,
-        "request": dict(request),
-    }
-    stats = TaskCollectionStats()
     published = False
     try:
-        writer = DemonstrationWriter(tmp, metadata)
-        fns = [
-            functools.partial(
-                _worker_env, make, task, seed=seed, worker=k, num_workers=num_envs,
-                stop_after_success=request["stop_after_success"],
-            )
-            for k in range(num_envs)
-        ]
-        cameras: list[str] = []
-        t0 = time.perf_counter()
-        env = _make_batched_env(
-            fns, parallel=parallel, mp_start_method=mp_start_method, step_timeout=step_timeout
-        )
-        collector = None
-        try:
-            task_policy = make_collection_policy(
-                policy, request["simulator"], task, env, seed
-            )
-            collector = Collector(
-                env,
-                task_policy,
-                frames_per_batch=num_envs * int(frames_per_poll),
-                total_frames=-1,
-                trajs_per_batch=1,
-                traj_format="cat",
-                exploration_type=ExplorationType.DETERMINISTIC,
-                auto_register_policy_transforms=False,
-            )
-            for kept in _attempts_in_order(
-                collector, task, num_envs, max_attempts, require_success, stats
-            ):
-                stats.attempts += 1
-                if kept is not None:
-                    writer.add_episode(kept, task, instruction=_first_instruction(kept))
-                    stats.successes += 1
-                    stats.steps += kept.shape[0]
-                    if not cameras:
-                        cameras = _cameras(kept)
-                    if bar is not None:
-                        bar.update(1)
-                else:
-                    writer.record_failures(task)
-                if bar is not None:
-                    bar.set_postfix(task=task, attempts=stats.attempts, ok=stats.successes)
-                if stats.successes >= demos or stats.attempts >= max_attempts:
-                    break
-        finally:
-            if collector is not None:
-                collector.shutdown()
-            if not env.is_closed:
-                env.close()
-        stats.time_s = time.perf_counter() - t0
-        if stats.successes < demos:
-            logger.warning(
-                "Task %s: only %d/%d successful demos after %d attempts.",
-                task, stats.successes, demos, stats.attempts,
-            )
-        logger.info(
-            "Task %s: %d demos, %d attempts, %d env steps in %.1fs (%.1f steps/s)",
-            task, stats.successes, stats.attempts, stats.env_steps, stats.time_s,
-            stats.steps_per_s,
-        )
+        writer = DemonstrationWriter(tmp, _entry_metadata(key, task))
+        stats, cameras = _run_task(request, task, options, writer, bar)
+        _log_task(task, stats, request.demos_per_task)
         if writer.num_episodes == 0:
             # nothing to cache: the task is re-attempted (with the same seeds) by the next call
             return stats
@@ -1051,26 +1127,145 @@ def _collect_task(
             task: {
                 "env_steps": stats.env_steps,
                 "time_s": stats.time_s,
-                "seeds": [task_seed(seed, task, i) for i in range(stats.attempts)],
+                "seeds": [task_seed(request.seed, task, i) for i in range(stats.attempts)],
             }
         }
         writer.metadata["cameras"] = cameras
-        writer.metadata["num_envs"] = int(num_envs)
+        writer.metadata["num_envs"] = options.num_envs
         writer.close()
-        if overwrite:
-            _replace_entry(tmp, entry)
-        elif not _rename_into_place(tmp, entry):
-            logger.info("Task %s: another process cached %s first: reusing it.", task, entry)
-            reused = _stats_from_entry(_load_entry(entry, request), task)
-            reused.reused = False  # collected here too (identical demonstrations), kept theirs
-            reused.env_steps, reused.time_s = stats.env_steps, stats.time_s
-            stats = reused
+        stats = _publish_entry(tmp, entry, key, task, stats, options.overwrite)
         published = True
-        _write_cache_marker(entry.parents[2])
-        stats.path = str(entry)
         return stats
     finally:
         if tmp.exists():
             shutil.rmtree(tmp)
         if not published:
             _remove_if_empty(created)
+
+
+def _entry_metadata(key: Mapping[str, Any], task: str) -> dict[str, Any]:
+    return {
+        "simulator": key["simulator"],
+        "tasks": [task],
+        "instructions": {},
+        "pixels": key["pixels"],
+        "image_size": [key["image_size"]] * 2 if key["pixels"] else None,
+        "seed": int(key["seed"]),
+        "request": dict(key),
+    }
+
+
+def _run_task(
+    request: CollectionRequest,
+    task: str,
+    options: CollectionOptions,
+    writer: DemonstrationWriter,
+    bar,
+) -> tuple[TaskCollectionStats, list[str]]:
+    """Run the collector on ``task``'s env copies until the stopping rule; write kept episodes.
+
+    Returns the stats (with ``time_s``) and the cameras of the kept episodes.
+    """
+    num_envs = options.num_envs
+    make = request.env_maker(task)
+    fns = [
+        functools.partial(
+            _worker_env, make, task, seed=request.seed, worker=k, num_workers=num_envs,
+            stop_after_success=request.stop_after_success,
+        )
+        for k in range(num_envs)
+    ]
+    stats = TaskCollectionStats()
+    t0 = time.perf_counter()
+    env = _make_batched_env(
+        fns, parallel=options.parallel, mp_start_method=options.mp_start_method,
+        step_timeout=options.step_timeout,
+    )
+    collector = None
+    try:
+        policy = make_collection_policy(
+            request.policy, request.simulator, task, env, request.seed
+        )
+        collector = Collector(
+            env,
+            policy,
+            frames_per_batch=num_envs * int(options.frames_per_poll),
+            total_frames=-1,
+            trajs_per_batch=1,
+            traj_format="cat",
+            exploration_type=ExplorationType.DETERMINISTIC,
+            auto_register_policy_transforms=False,
+        )
+        episodes = _attempts_in_order(
+            collector, task, num_envs, request.max_attempts, request.require_success, stats
+        )
+        cameras = _write_attempts(episodes, request, task, writer, stats, bar)
+    finally:
+        if collector is not None:
+            collector.shutdown()
+        if not env.is_closed:
+            env.close()
+    stats.time_s = time.perf_counter() - t0
+    return stats, cameras
+
+
+def _write_attempts(
+    episodes: Iterator[TensorDictBase | None],
+    request: CollectionRequest,
+    task: str,
+    writer: DemonstrationWriter,
+    stats: TaskCollectionStats,
+    bar,
+) -> list[str]:
+    """Write the kept episodes, count the failed ones, until the stopping rule; the cameras."""
+    cameras: list[str] = []
+    for kept in episodes:
+        stats.attempts += 1
+        if kept is not None:
+            writer.add_episode(kept, task, instruction=_first_instruction(kept))
+            stats.successes += 1
+            stats.steps += kept.shape[0]
+            cameras = cameras or _cameras(kept)
+            if bar is not None:
+                bar.update(1)
+        else:
+            writer.record_failures(task)
+        if bar is not None:
+            bar.set_postfix(task=task, attempts=stats.attempts, ok=stats.successes)
+        if stats.successes >= request.demos_per_task or stats.attempts >= request.max_attempts:
+            break
+    return cameras
+
+
+def _log_task(task: str, stats: TaskCollectionStats, demos: int) -> None:
+    if stats.successes < demos:
+        logger.warning(
+            "Task %s: only %d/%d successful demos after %d attempts.",
+            task, stats.successes, demos, stats.attempts,
+        )
+    logger.info(
+        "Task %s: %d demos, %d attempts, %d env steps in %.1fs (%.1f steps/s)",
+        task, stats.successes, stats.attempts, stats.env_steps, stats.time_s, stats.steps_per_s,
+    )
+
+
+def _publish_entry(
+    tmp: Path,
+    entry: Path,
+    key: Mapping[str, Any],
+    task: str,
+    stats: TaskCollectionStats,
+    overwrite: bool,
+) -> TaskCollectionStats:
+    """Move the written ``tmp`` to ``entry`` (atomically); a lost race reuses the winner's."""
+    if overwrite:
+        _replace_entry(tmp, entry)
+    elif not _rename_into_place(tmp, entry):
+        logger.info("Task %s: another process cached %s first: reusing it.", task, entry)
+        reused = _stats_from_entry(_load_entry(entry, key), task)
+        reused.reused = False  # collected here too (identical demonstrations), kept theirs
+        reused.env_steps, reused.time_s = stats.env_steps, stats.time_s
+        stats = reused
+    _write_cache_marker(entry.parents[2])
+    stats.path = str(entry)
+    return stats

@@ -24,7 +24,11 @@ that its noise, if any, is not seeded per episode. ``"deterministic"`` runs unde
 Why not :class:`torchrl.collectors.Evaluator`: it aggregates reward / length metrics of a batch of
 trajectories on one env factory, without per-episode seeds, per-task success rates or a
 per-worker crash report; the loop here is a plain ``env.rollout`` per wave (TorchRL's partial
-steps keep finished workers idle until the whole wave is done).
+steps keep finished workers idle until the whole wave is done). The env copies, the policy
+resolution, the wave and the outcome are :mod:`sureflow_rl.collectors.episodes`' (shared with
+the Ray harness); :func:`evaluate` groups its arguments in an :class:`EvaluationRun` and runs
+:func:`evaluate_task` per task. ``video_dir`` saves episodes as mp4 files
+(:mod:`sureflow_rl.collectors.video`).
 
 Failures: an exception raised by the policy propagates unchanged (same object, its traceback
 intact): the policy runs inside a thin recorder that tells its exceptions apart from the env's.
@@ -36,7 +40,7 @@ for a worker (TorchRL's ``BATCHED_PIPE_TIMEOUT``), so an evaluation never hangs.
 """
 from __future__ import annotations
 
-import functools
+import dataclasses
 import json
 import logging
 import math
@@ -49,32 +53,42 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import torch
 import torch.nn as nn
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.envs import EnvBase, ParallelEnv, SerialEnv, TransformedEnv
-from torchrl.envs.transforms import Compose, InitTracker
-from torchrl.envs.utils import ExplorationType, set_exploration_type
+from tensordict.utils import NestedKey
+from torchrl.envs import EnvBase
 
+from sureflow_rl.collectors.episodes import (
+    NOISE_MODES,
+    EnvSpec,
+    PolicySource,
+    episode_outcome,
+    noise_modules,
+    resolve_policy,
+    run_wave,
+    task_env,
+)
 from sureflow_rl.collectors.seeding import name_seed
+from sureflow_rl.collectors.video import EpisodeVideos
 
 logger = logging.getLogger(__name__)
 
 __all__ = [
+    "NOISE_MODES",
     "EvaluationError",
     "EvaluationResult",
+    "EvaluationRun",
     "TaskEvaluation",
     "episode_seed",
     "evaluate",
+    "evaluate_task",
+    "evaluation_groups",
     "noise_seed",
 ]
 
 # Exceptions torchrl's batched envs raise when a worker dies, hangs or its pipe breaks.
 _WORKER_ERRORS = (RuntimeError, EOFError, BrokenPipeError, ConnectionError, TimeoutError)
-
-# evaluate(noise=...) -> the exploration type the policy runs under
-NOISE_MODES = {"random": ExplorationType.RANDOM, "deterministic": ExplorationType.DETERMINISTIC}
 
 
 class EvaluationError(RuntimeError):
@@ -214,62 +228,41 @@ class EvaluationResult:
         path.write_text(json.dumps(self.to_dict(), indent=2))
 
 
-# -- worker-side helpers (module level: picklable for ParallelEnv) -------------------------------
-def _seed_for_wave(env: EnvBase, seeds: Sequence[int], worker_index: int) -> int:
-    """Called in every worker with the wave's seed list: each seeds itself with its own entry."""
-    s = int(seeds[worker_index])
-    env.set_seed(s)
-    return s
+# -- one task's evaluation ---------------------------------------------------------------------
+@dataclass(frozen=True)
+class EvaluationRun:
+    """What :func:`evaluate` runs for every task: the policy, the envs, the episodes, the noise.
 
+    Built by :func:`evaluate` from its arguments (documented there); :func:`evaluate_task` runs
+    it on one task.
 
-def _make_worker_env(
-    factory: Callable[..., EnvBase],
-    task: str,
-    worker_index: int,
-    kwargs: Mapping[str, Any],
-    stop_on_success: bool = True,
-) -> EnvBase:
-    env = factory(task, **kwargs)
-    if stop_on_success:
-        from sureflow_rl.collectors.demonstrations import _add_stop
+    Examples:
+        >>> from torchrl.envs.custom import ToyVLAEnv
+        >>> make = lambda task, seed: ToyVLAEnv(action_dim=2, state_dim=4, success_steps=1)
+        >>> spec = EnvSpec("toy", env_factory=make, max_steps=5)
+        >>> run = EvaluationRun("random", spec, episodes=2, noise="deterministic")
+        >>> evaluate_task(run, "a").seeds == [episode_seed(0, "a", i) for i in range(2)]
+        True
+    """
 
-        env = _add_stop(env, 0)
-    # Attribute calls on a ParallelEnv / SerialEnv are dispatched to every worker's env: this is
-    # how each worker gets its episode seed without rebuilding the workers for every wave.
-    # Set on the innermost env: TransformedEnv(TransformedEnv(x)) flattens to x and forwards unknown
-    # attributes to its base env.
-    target = env.base_env if isinstance(env, TransformedEnv) else env
-    while isinstance(target, TransformedEnv):
-        target = target.base_env
-    seeder = functools.partial(_seed_for_wave, env, worker_index=worker_index)
-    object.__setattr__(target, "sureflow_seed_wave", seeder)
-    return env
+    policy: PolicySource
+    env: EnvSpec
+    episodes: int
+    seed: int = 0
+    num_envs: int = 1
+    parallel: bool = True
+    step_timeout: float = 300.0
+    mp_start_method: str | None = None
+    noise: str = "random"
+    videos: EpisodeVideos | None = None
 
-
-def _default_factory(task: str, *, simulator: str, **kwargs) -> EnvBase:
-    from sureflow_rl.envs import make_env
-
-    return make_env(simulator, task, **kwargs)
-
-
-def _custom_factory(task: str, *, env_factory: Callable[[str, int], EnvBase]) -> EnvBase:
-    return env_factory(task, 0)
-
-
-def _resolve_policy(policy_or_factory, simulator: str, task: str, env: EnvBase):
-    if isinstance(policy_or_factory, str):
-        from sureflow_rl.collectors.demonstrations import make_collection_policy
-
-        return make_collection_policy(policy_or_factory, simulator, task, env)
-    if isinstance(policy_or_factory, nn.Module):
-        return policy_or_factory
-    if callable(policy_or_factory):
-        return policy_or_factory(task, env)
-    raise TypeError(
-        "evaluate expects a policy (nn.Module / TensorDictModule), a factory "
-        "(task, env) -> policy, "
-        f"or 'expert' / 'random'; got {type(policy_or_factory).__name__}."
-    )
+    def __post_init__(self) -> None:
+        if self.episodes < 1:
+            raise ValueError(f"episodes_per_task must be >= 1, got {self.episodes}.")
+        if self.num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {self.num_envs}.")
+        if self.noise not in NOISE_MODES:
+            raise ValueError(f"noise must be one of {sorted(NOISE_MODES)}, got {self.noise!r}.")
 
 
 class _PolicyCall(TensorDictModuleBase):
@@ -301,37 +294,8 @@ class _PolicyCall(TensorDictModuleBase):
             raise
 
 
-def _noise_modules(policy: Any) -> list[nn.Module]:
-    """The modules of ``policy`` with per-row noise seeding (``seed_noise`` + ``noise_row_key``)."""
-    if not isinstance(policy, nn.Module):
-        return []
-    found = [m for m in policy.modules() if callable(getattr(m, "seed_noise", None))]
-    for m in found:
-        if not hasattr(m, "noise_row_key"):
-            raise TypeError(
-                f"evaluate: {type(m).__name__} has seed_noise() but no noise_row_key: the "
-                "per-episode noise protocol needs both (see SUREFlowActor.seed_noise)."
-            )
-    return found
-
-
-def _episode_outcome(rollout: TensorDictBase) -> tuple[list[bool], list[int]]:
-    """Success-at-any-step and length of each row of a [B, T] rollout (steps after done ignored)."""
-    done = rollout.get(("next", "done")).reshape(*rollout.shape[:2], -1).any(-1)
-    T = done.shape[1]
-    t = torch.arange(T).expand_as(done)
-    first_done = torch.where(done, t, torch.full_like(t, T - 1)).min(-1).values
-    valid = t <= first_done.unsqueeze(-1)
-    success = rollout.get(("next", "success"), None)
-    if success is None:
-        raise KeyError("evaluate: the env emits no ('next', 'success') entry.")
-    success = success.reshape(*rollout.shape[:2], -1).any(-1)
-    ok = (success & valid).any(-1)
-    return ok.tolist(), (first_done + 1).tolist()
-
-
 def evaluate(
-    policy_or_factory: nn.Module | Callable[[str, EnvBase], Any] | str,
+    policy_or_factory: PolicySource,
     simulator: str,
     tasks: Sequence[str],
     episodes_per_task: int,
@@ -349,14 +313,18 @@ def evaluate(
     mp_start_method: str | None = None,
     progress: bool = False,
     noise: str = "random",
+    video_episodes: int = 1,
+    video_key: NestedKey | None = None,
 ) -> EvaluationResult:
     """Evaluate a policy on ``tasks``: success rate (success at any step), mean episode length.
 
     Args:
         policy_or_factory: a policy (any ``nn.Module`` called on the env's tensordict and
             writing ``"action"``, e.g. a ``MultiStepActorWrapper``; used for every task), a
-            factory ``(task, env) -> policy`` (a non-Module callable), or ``"expert"`` /
-            ``"random"``.
+            factory ``(task, env) -> policy`` (a non-Module callable), ``"expert"`` /
+            ``"random"``, or a saved-policy directory (any other string or path, or a
+            :class:`~sureflow_rl.collectors.episodes.SavedPolicy`: the actor of
+            :func:`sureflow_rl.training.load_policy`, executing whole chunks).
         simulator: passed to :func:`sureflow_rl.envs.make_env`.
         tasks: task names.
         episodes_per_task: episodes per task; episode ``i`` of task ``t`` is seeded with
@@ -366,8 +334,10 @@ def evaluate(
         parallel: ``ParallelEnv`` (one process per copy) when ``num_envs > 1``, else ``SerialEnv``.
         max_steps: episode step cap (passed to ``make_env`` as ``max_episode_steps`` and used as
             the rollout length; ``None``: the env's own limit, with a 10 000-step safety cap).
-        video_dir: record the first wave of every task with TorchRL's ``VideoRecorder`` into a
-            ``CSVLogger`` there (``mp4`` when torchvision is installed, else ``pt`` tensors).
+        video_dir: save the first ``video_episodes`` episodes of every task as mp4 files in
+            ``<video_dir>/eval/videos/<task>_seed<episode seed>_<episode>.mp4`` (TorchRL's
+            ``VideoRecorder`` into :class:`~sureflow_rl.collectors.video.Mp4Logger`; needs
+            ``imageio-ffmpeg``), frames from the policy's camera (see ``video_key``).
         env_kwargs: extra ``make_env`` options (``pixels``, ``image_size``...).
 
     Keyword Args:
@@ -391,10 +361,16 @@ def evaluate(
             its ``noise_row_key``: each episode's noise depends on its seed only, not on
             ``num_envs``. ``"deterministic"``: ``ExplorationType.DETERMINISTIC`` (``z = 0``).
             Recorded in the result (``noise``).
+        video_episodes: episodes per task saved with ``video_dir`` (episodes ``0 ..
+            video_episodes - 1``: the same files for any ``num_envs``).
+        video_key: the image entry recorded (``None``: the first image entry the policy reads,
+            else ``("observation", "image")``).
 
     Raises:
         EvaluationError: a worker crashed, hung or raised; the message names task and seeds.
         ValueError: an unknown ``noise``, ``episodes_per_task`` or ``num_envs`` < 1.
+        KeyError: ``video_dir`` is set and the rollout holds no camera image at the key.
+        ImportError: ``video_dir`` is set and ``imageio-ffmpeg`` is not installed.
 
     Warns:
         UserWarning: ``noise="random"`` with a policy (or a factory's policy; not ``"expert"``
@@ -409,44 +385,29 @@ def evaluate(
         ...                   env_kwargs={"pixels": False})  # doctest: +SKIP
         >>> print(result.table())  # doctest: +SKIP
     """
-    if episodes_per_task < 1:
-        raise ValueError(f"episodes_per_task must be >= 1, got {episodes_per_task}.")
-    if num_envs < 1:
-        raise ValueError(f"num_envs must be >= 1, got {num_envs}.")
-    if noise not in NOISE_MODES:
-        raise ValueError(f"noise must be one of {sorted(NOISE_MODES)}, got {noise!r}.")
+    run = EvaluationRun(
+        policy_or_factory,
+        EnvSpec(str(simulator), env_kwargs or {}, max_steps=max_steps, env_factory=env_factory,
+                stop_on_success=bool(stop_on_success)),
+        episodes=int(episodes_per_task), seed=int(seed), num_envs=int(num_envs),
+        parallel=bool(parallel), step_timeout=float(step_timeout), mp_start_method=mp_start_method,
+        noise=noise,
+    )
+    if video_dir is not None:  # once the arguments are checked: the logger creates directories
+        run = dataclasses.replace(run, videos=EpisodeVideos(video_dir, video_episodes, video_key))
     tasks = [str(t) for t in tasks]
-    env_kwargs = dict(env_kwargs or {})
-    if env_factory is None:
-        if max_steps is not None:
-            env_kwargs.setdefault("max_episode_steps", int(max_steps))
-        factory = functools.partial(_default_factory, simulator=simulator)
-        worker_kwargs: dict[str, Any] = env_kwargs
-    else:
-        factory = _custom_factory
-        worker_kwargs = {"env_factory": env_factory}
-    if groups is None and str(simulator).lower().replace("-", "").replace("_", "") == "metaworld":
-        from sureflow_rl.envs import METAWORLD_GROUPS
-
-        groups = METAWORLD_GROUPS
     result = EvaluationResult(
-        str(simulator), groups={g: list(m) for g, m in (groups or {}).items()}, seed=int(seed),
+        str(simulator), groups=evaluation_groups(simulator, groups), seed=int(seed),
         num_envs=int(num_envs), noise=noise,
     )
-    rollout_steps = int(max_steps) if max_steps is not None else 10_000
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=len(tasks) * episodes_per_task, desc="evaluate", unit="ep")
+        bar = tqdm(total=len(tasks) * run.episodes, desc="evaluate", unit="ep")
     try:
         for task in tasks:
-            result.per_task[task] = _evaluate_task(
-                policy_or_factory, simulator, task, episodes_per_task, seed, num_envs,
-                parallel, factory, worker_kwargs, rollout_steps, video_dir, step_timeout, bar,
-                stop_on_success, mp_start_method, noise,
-            )
-            r = result.per_task[task]
+            r = result.per_task[task] = evaluate_task(run, task, bar)
             logger.info(
                 "eval %s: success %.1f%% over %d episodes (mean length %.1f, %.1fs)",
                 task, 100 * r.success_rate, len(r.successes), r.mean_length, r.time_s,
@@ -457,133 +418,55 @@ def evaluate(
     return result
 
 
-def _build_env(
-    factory, task, worker_kwargs, num_envs, parallel, step_timeout, stop_on_success,
-    mp_start_method=None,
-) -> EnvBase:
-    fns = [
-        functools.partial(_make_worker_env, factory, task, k, worker_kwargs, stop_on_success)
-        for k in range(num_envs)
-    ]
-    # A single copy still runs inside a (in-process) SerialEnv: batched execution is what
-    # chunk-executing policies such as MultiStepActorWrapper need.
-    if parallel and num_envs > 1:
-        env = ParallelEnv(
-            num_envs, fns, mp_start_method=mp_start_method,
-            shutdown_timeout=min(10.0, float(step_timeout)),
-        )
-        env.start()
-        env.BATCHED_PIPE_TIMEOUT = float(step_timeout)
-        return env
-    env = SerialEnv(num_envs, fns)
-    env.start()  # attribute dispatch (the per-worker seeding) needs started workers
-    return env
+def evaluation_groups(
+    simulator: str, groups: Mapping[str, Sequence[str]] | None = None
+) -> dict[str, list[str]]:
+    """``groups`` as lists; Meta-World's difficulty groups when ``None`` (``simulator`` is
+    Meta-World), else none.
+
+    Examples:
+        >>> evaluation_groups("toy", {"all": ("a", "b")})
+        {'all': ['a', 'b']}
+    """
+    if groups is None and str(simulator).lower().replace("-", "").replace("_", "") == "metaworld":
+        from sureflow_rl.envs import METAWORLD_GROUPS
+
+        groups = METAWORLD_GROUPS
+    return {g: list(m) for g, m in (groups or {}).items()}
 
 
-def _evaluate_task(
-    policy_or_factory, simulator, task, episodes, seed, num_envs, parallel, factory,
-    worker_kwargs, rollout_steps, video_dir, step_timeout, bar, stop_on_success,
-    mp_start_method=None, noise="random",
-) -> TaskEvaluation:
+def evaluate_task(run: EvaluationRun, task: str, bar=None) -> TaskEvaluation:
+    """The episodes of ``run`` on ``task``, in waves of ``run.num_envs`` (module docstring).
+
+    Raises:
+        EvaluationError: a worker crashed, hung or raised (names the task and seeds).
+    """
     out = TaskEvaluation(task)
     t0 = time.perf_counter()
     env: EnvBase | None = None
-    seeds: list[int] = []
     seeded: list[nn.Module] = []
     try:
-        try:
-            env = _build_env(
-                factory, task, worker_kwargs, num_envs, parallel, step_timeout, stop_on_success,
-                mp_start_method,
-            )
-            # a TransformedEnv at the top (for the VideoRecorder); MultiStepActorWrapper & co. need
-            # a batched env with InitTracker (they reset their action queue on is_init)
-            if not isinstance(env, TransformedEnv):
-                env = TransformedEnv(env)
-            if "is_init" not in env.observation_spec.keys():
-                env.append_transform(InitTracker())
-        except _WORKER_ERRORS as err:
-            raise EvaluationError(
-                f"evaluate: building the env(s) of task {task!r} failed: {err}", task, []
-            ) from err
-        recorder = None
-        if video_dir is not None:
-            recorder = _add_video_recorder(env, video_dir, task)
-        policy = _resolve_policy(policy_or_factory, simulator, task, env)
-        if noise == "random":
-            seeded = _noise_modules(policy)
-            if not seeded and not isinstance(policy_or_factory, str):
-                warnings.warn(
-                    "evaluate(noise='random'): no module of the policy offers per-episode noise "
-                    "seeding (seed_noise() and noise_row_key, as SUREFlowActor): noise it samples "
-                    "under ExplorationType.RANDOM is not seeded per episode, so its outcomes may "
-                    "depend on num_envs and on the episode order. Pass noise='deterministic' for "
-                    "a policy that samples nothing.",
-                    UserWarning,
-                    stacklevel=3,
-                )
-        row_keys = list(dict.fromkeys(m.noise_row_key for m in seeded))
+        env = _open_env(run, task)
+        policy = resolve_policy(run.policy, run.env.simulator, task, env)
+        seeded = _seeded_modules(run, policy)
         policy_call = _PolicyCall(policy)
-        n_waves = -(-episodes // num_envs)
-        for w in range(n_waves):
+        for w in range(-(-run.episodes // run.num_envs)):
             # every row runs an episode, also the rows past ``episodes`` in the last wave (their
             # outcome is dropped): each row keeps its own seeds, whatever the others do
-            episode_ids = [w * num_envs + k for k in range(num_envs)]
-            seeds = [episode_seed(seed, task, i) for i in episode_ids]
-            if seeded:
-                noise_seeds = [noise_seed(seed, task, i) for i in episode_ids]
-                for m in seeded:
-                    m.seed_noise(noise_seeds)
-            policy_call.error = None
-            try:
-                env.sureflow_seed_wave(seeds)
-                with set_exploration_type(NOISE_MODES[noise]), torch.no_grad():
-                    td = env.reset()
-                    for key in row_keys:  # kept at the root by step_mdp: every step carries it
-                        td.set(key, torch.arange(num_envs).reshape(td.batch_size))
-                    rollout = env.rollout(
-                        rollout_steps,
-                        policy_call,
-                        tensordict=td,
-                        auto_reset=False,
-                        break_when_any_done=False,
-                        break_when_all_done=True,
-                    )
-            except _WORKER_ERRORS as err:
-                if policy_call.error is not None:
-                    raise  # the policy's own exception, unchanged
-                # TorchRL's dead-worker RuntimeError names the worker in its text only ("Cannot
-                # proceed, worker 1 dead."): its processes are shut down before it is raised
-                culprit = ""
-                match = re.search(r"worker (\d+)", str(err))
-                if match is not None and int(match.group(1)) < len(seeds):
-                    k = int(match.group(1))
-                    culprit = f" (worker {k}: episode {episode_ids[k]}, seed {seeds[k]})"
-                raise EvaluationError(
-                    f"evaluate: task {task!r}, episodes {episode_ids} with seeds {seeds} failed"
-                    f"{culprit}: {type(err).__name__}: {err}",
-                    task,
-                    seeds,
-                ) from err
-            if rollout.batch_dims == 1:
-                rollout = rollout.unsqueeze(0)
-            ok, lengths = _episode_outcome(rollout)
+            episode_ids = [w * run.num_envs + k for k in range(run.num_envs)]
+            rollout, seeds = _run_wave(run, task, env, policy_call, episode_ids, seeded)
+            ok, lengths = episode_outcome(rollout)
             for k, i in enumerate(episode_ids):
-                if i >= episodes:
+                if i >= run.episodes:
                     continue
                 out.seeds.append(seeds[k])
                 out.successes.append(bool(ok[k]))
                 out.lengths.append(int(lengths[k]))
                 if bar is not None:
                     bar.update(1)
-            if recorder is not None:
-                recorder.dump()  # the first wave only: then drop the recorder
-                transforms = env.transform
-                if isinstance(transforms, Compose):
-                    transforms.pop([i for i, t in enumerate(transforms) if t is recorder][0])
-                else:
-                    recorder.skip = 10**12
-                recorder = None
+            if run.videos is not None:
+                ids = [i if i < run.episodes else None for i in episode_ids]
+                run.videos.record(task, rollout, ids, seeds, lengths, policy)
     finally:
         for m in seeded:  # leave the policy as it came
             m.seed_noise(None)
@@ -596,18 +479,67 @@ def _evaluate_task(
     return out
 
 
-def _add_video_recorder(env: TransformedEnv, video_dir, task: str):
-    from torchrl.record import CSVLogger, VideoRecorder
-
+def _open_env(run: EvaluationRun, task: str) -> EnvBase:
     try:
-        import torchvision  # noqa: F401
+        return task_env(
+            run.env, task, run.num_envs, parallel=run.parallel, step_timeout=run.step_timeout,
+            mp_start_method=run.mp_start_method,
+        )
+    except _WORKER_ERRORS as err:
+        raise EvaluationError(
+            f"evaluate: building the env(s) of task {task!r} failed: {err}", task, []
+        ) from err
 
-        fmt = "mp4"
-    except ImportError:
-        fmt = "pt"
-    csv_logger = CSVLogger(exp_name="eval", log_dir=str(video_dir), video_format=fmt)
-    recorder = VideoRecorder(
-        csv_logger, tag=task, in_keys=[("observation", "image")], make_grid=False
-    )
-    env.append_transform(recorder)
-    return recorder
+
+def _seeded_modules(run: EvaluationRun, policy: Any) -> list[nn.Module]:
+    """The policy's modules whose noise is seeded per episode (``noise="random"`` only)."""
+    if run.noise != "random":
+        return []
+    seeded = noise_modules(policy)
+    if not seeded and not (isinstance(run.policy, str) and run.policy in ("expert", "random")):
+        warnings.warn(
+            "evaluate(noise='random'): no module of the policy offers per-episode noise "
+            "seeding (seed_noise() and noise_row_key, as SUREFlowActor): noise it samples "
+            "under ExplorationType.RANDOM is not seeded per episode, so its outcomes may "
+            "depend on num_envs and on the episode order. Pass noise='deterministic' for "
+            "a policy that samples nothing.",
+            UserWarning,
+            stacklevel=4,
+        )
+    return seeded
+
+
+def _run_wave(
+    run: EvaluationRun,
+    task: str,
+    env: EnvBase,
+    policy_call: _PolicyCall,
+    episode_ids: Sequence[int],
+    seeded: Sequence[nn.Module],
+) -> tuple[TensorDictBase, list[int]]:
+    """:func:`run_wave` on ``episode_ids``; a worker failure becomes an :class:`EvaluationError`."""
+    seeds = [episode_seed(run.seed, task, i) for i in episode_ids]
+    noise_seeds = [noise_seed(run.seed, task, i) for i in episode_ids]
+    policy_call.error = None
+    try:
+        rollout = run_wave(
+            env, policy_call, seeds, noise_seeds, seeded=seeded, noise=run.noise,
+            steps=run.env.rollout_steps,
+        )
+    except _WORKER_ERRORS as err:
+        if policy_call.error is not None:
+            raise  # the policy's own exception, unchanged
+        # TorchRL's dead-worker RuntimeError names the worker in its text only ("Cannot
+        # proceed, worker 1 dead."): its processes are shut down before it is raised
+        culprit = ""
+        match = re.search(r"worker (\d+)", str(err))
+        if match is not None and int(match.group(1)) < len(seeds):
+            k = int(match.group(1))
+            culprit = f" (worker {k}: episode {episode_ids[k]}, seed {seeds[k]})"
+        raise EvaluationError(
+            f"evaluate: task {task!r}, episodes {list(episode_ids)} with seeds {seeds} failed"
+            f"{culprit}: {type(err).__name__}: {err}",
+            task,
+            seeds,
+        ) from err
+    return rollout, seeds

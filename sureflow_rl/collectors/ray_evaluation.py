@@ -13,8 +13,13 @@ Why not TorchRL's Ray tooling directly: :class:`torchrl.collectors.Evaluator` (`
 runs *one* ``RayEvalWorker`` actor that rolls out one env factory and reports reward / length
 metrics -- no per-episode seeds, no per-task success, no fan-out over workers; and
 :class:`torchrl.collectors.distributed.RayCollector` yields fixed-size batches of frames for
-training (no episode boundaries per seed). The per-episode loop here is a plain ``env.rollout``
-like ``evaluate``'s.
+training (no episode boundaries per seed). The episode is ``evaluate``'s own
+(:mod:`sureflow_rl.collectors.episodes`: the same env copy, policy resolution, noise seeding and
+outcome), run as a wave of one row.
+
+The policy can be a saved-policy directory (a path): it travels as a path and every actor loads
+it once with :func:`sureflow_rl.training.load_policy` (the directory must be readable on every
+node); a module is pickled to every actor; a factory is called inside each actor.
 
 Determinism: each episode re-seeds its env and torch's global RNG with its episode seed before
 the reset, so the outcomes do not depend on ``num_workers`` or on which actor ran the episode.
@@ -25,7 +30,7 @@ SUREFlow actor the outcomes therefore equal :func:`~sureflow_rl.collectors.evalu
 a policy keeping its own random state across episodes (e.g. ``"random"``, which draws from its
 own generator) gives different -- still seeded -- samples than ``evaluate``'s wave order does.
 
-Install Ray with ``pip install ray`` (not a dependency of ``sureflow_rl``).
+Install Ray with ``pip install "sureflow_rl[ray]"`` (or ``pip install ray``; not a core dependency).
 
 Examples:
     >>> import ray  # doctest: +SKIP
@@ -36,25 +41,32 @@ Examples:
 """
 from __future__ import annotations
 
-import functools
 import importlib.util
 import logging
+import os
 import time
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import torch
-import torch.nn as nn
-from torchrl.envs import EnvBase, SerialEnv, TransformedEnv
-from torchrl.envs.transforms import InitTracker
-from torchrl.envs.utils import set_exploration_type
+from torchrl.envs import EnvBase
 
-from sureflow_rl.collectors.evaluation import (
+from sureflow_rl.collectors.episodes import (
     NOISE_MODES,
+    EnvSpec,
+    PolicySource,
+    episode_outcome,
+    is_policy_source,
+    noise_modules,
+    resolve_policy,
+    run_wave,
+    task_env,
+)
+from sureflow_rl.collectors.evaluation import (
     EvaluationResult,
     TaskEvaluation,
-    _noise_modules,
     episode_seed,
+    evaluation_groups,
     noise_seed,
 )
 
@@ -63,8 +75,6 @@ logger = logging.getLogger(__name__)
 __all__ = ["evaluate_on_ray"]
 
 _has_ray = importlib.util.find_spec("ray") is not None
-
-PolicySource = nn.Module | Callable[[str, EnvBase], Any] | str
 
 
 def _require_ray():
@@ -78,92 +88,49 @@ def _require_ray():
 
 
 class _EpisodeRunner:
-    """Body of the Ray actor: caches an env and a policy per task, runs seeded episodes."""
+    """Body of the Ray actor: caches an env and a policy per task, runs seeded episodes.
+
+    The env, the policy and the episode are :mod:`sureflow_rl.collectors.episodes`' (as in
+    ``evaluate``), with one env copy: each episode is a wave of one row.
+    """
 
     def __init__(
         self,
         policy: PolicySource,
-        simulator: str,
-        env_kwargs: Mapping[str, Any],
-        env_factory: Callable[[str, int], EnvBase] | None,
-        max_steps: int | None,
-        stop_on_success: bool,
-        num_threads: int,
+        env: EnvSpec,
         noise: str = "random",
+        num_threads: int = 1,
     ) -> None:
-        import os
-
         os.environ.setdefault("MUJOCO_GL", "egl")
         if num_threads > 0:
             torch.set_num_threads(num_threads)
         self.policy = policy
-        self.simulator = simulator
-        self.env_kwargs = dict(env_kwargs)
-        self.env_factory = env_factory
-        self.max_steps = max_steps
-        self.stop_on_success = stop_on_success
+        self.env = env
         self.noise = noise
         self._cache: dict[str, tuple[EnvBase, Any]] = {}
 
-    def _make_env(self, task: str) -> EnvBase:
-        if self.env_factory is not None:
-            env = self.env_factory(task, 0)
-        else:
-            from sureflow_rl.envs import make_env
-
-            kwargs = dict(self.env_kwargs)
-            if self.max_steps is not None:
-                kwargs.setdefault("max_episode_steps", int(self.max_steps))
-            env = make_env(self.simulator, task, **kwargs)
-        if self.stop_on_success:
-            # the transform evaluate() uses (StopAfterSuccess(0)): same episode ends, same lengths
-            from sureflow_rl.collectors.demonstrations import _add_stop
-
-            env = _add_stop(env, 0)
-        return env
-
     def _env_and_policy(self, task: str) -> tuple[EnvBase, Any]:
-        if task in self._cache:
-            return self._cache[task]
-        # one in-process copy in a SerialEnv, as evaluate() runs it: chunk-executing policies
-        # (MultiStepActorWrapper) need the batch dimension
-        env = TransformedEnv(SerialEnv(1, [functools.partial(self._make_env, task)]))
-        if "is_init" not in env.observation_spec.keys():  # MultiStepActorWrapper resets on is_init
-            env.append_transform(InitTracker())
-        if isinstance(self.policy, str):
-            from sureflow_rl.collectors.demonstrations import make_collection_policy
-
-            policy = make_collection_policy(self.policy, self.simulator, task, env)
-        elif isinstance(self.policy, nn.Module):
-            policy = self.policy
-        else:
-            policy = self.policy(task, env)
-        self._cache[task] = (env, policy)
-        return env, policy
+        if task not in self._cache:
+            env = task_env(self.env, task)
+            self._cache[task] = (env, resolve_policy(self.policy, self.env.simulator, task, env))
+        return self._cache[task]
 
     def run(self, task: str, episode_seed_: int, noise_seed_: int) -> tuple[bool, int, float]:
         """One episode: ``(success at any step, length, seconds)``."""
-        from sureflow_rl.collectors.evaluation import _episode_outcome
-
         t0 = time.perf_counter()
         env, policy = self._env_and_policy(task)
-        seeded = _noise_modules(policy) if self.noise == "random" else []
-        for m in seeded:  # one env, one row: the episode's noise generator is row 0's
-            m.seed_noise([int(noise_seed_)])
-        env.set_seed(int(episode_seed_))
+        seeded = noise_modules(policy) if self.noise == "random" else []
+        # a policy drawing from torch's global RNG gets the same draws on any actor
         torch.manual_seed(int(episode_seed_))
-        steps = int(self.max_steps) if self.max_steps is not None else 10_000
         try:
-            with set_exploration_type(NOISE_MODES[self.noise]), torch.no_grad():
-                td = env.reset()
-                for key in dict.fromkeys(m.noise_row_key for m in seeded):
-                    td.set(key, torch.zeros(td.batch_size, dtype=torch.long))
-                rollout = env.rollout(steps, policy, tensordict=td, auto_reset=False,
-                                      break_when_any_done=True)
+            rollout = run_wave(
+                env, policy, [episode_seed_], [noise_seed_], seeded=seeded, noise=self.noise,
+                steps=self.env.rollout_steps,
+            )
         finally:
             for m in seeded:
                 m.seed_noise(None)
-        ok, lengths = _episode_outcome(rollout.unsqueeze(0) if rollout.batch_dims == 1 else rollout)
+        ok, lengths = episode_outcome(rollout)
         return bool(ok[0]), int(lengths[0]), time.perf_counter() - t0
 
     def close(self) -> None:
@@ -196,10 +163,14 @@ def evaluate_on_ray(
     """Evaluates a policy on ``tasks`` with ``num_workers`` Ray actors (see the module docstring).
 
     Args:
-        policy_factory: a factory ``(task, env) -> policy`` called inside each worker (picklable:
-            a module-level function or ``functools.partial``; e.g. one that loads a checkpoint with
-            ``recipes/utils.load_policy``), a policy ``nn.Module`` (pickled to every worker), or
-            ``"expert"`` / ``"random"``.
+        policy_factory: a saved-policy directory (a path, or any string but ``"expert"`` /
+            ``"random"``; or a :class:`~sureflow_rl.collectors.episodes.SavedPolicy` to set
+            ``replan_interval`` / ``device``): each worker loads it with
+            :func:`sureflow_rl.training.load_policy` once and runs it in a
+            ``MultiStepActorWrapper`` (the path must exist on every worker's machine); a factory
+            ``(task, env) -> policy`` called inside each worker (picklable: a module-level
+            function or ``functools.partial``); a policy ``nn.Module`` (pickled to every
+            worker); or ``"expert"`` / ``"random"``.
         simulator: passed to :func:`sureflow_rl.envs.make_env`.
         tasks: task names; episode ``i`` of task ``t`` gets ``episode_seed(seed, t, i)``.
         episodes_per_task: episodes per task (>= 1).
@@ -241,10 +212,10 @@ def evaluate_on_ray(
         raise ValueError(f"num_workers must be >= 1, got {num_workers}.")
     if noise not in NOISE_MODES:
         raise ValueError(f"noise must be one of {sorted(NOISE_MODES)}, got {noise!r}.")
-    if not (isinstance(policy_factory, (str, nn.Module)) or callable(policy_factory)):
+    if not is_policy_source(policy_factory):
         raise TypeError(
-            "evaluate_on_ray expects a policy nn.Module, a factory (task, env) -> policy, or "
-            f"'expert' / 'random'; got {type(policy_factory).__name__}."
+            "evaluate_on_ray expects a policy nn.Module, a factory (task, env) -> policy, a "
+            f"saved-policy directory, or 'expert' / 'random'; got {type(policy_factory).__name__}."
         )
     ray = _require_ray()
     from ray.util import ActorPool
@@ -252,21 +223,17 @@ def evaluate_on_ray(
     if not ray.is_initialized():
         ray.init(address=ray_address)
     tasks = [str(t) for t in tasks]
-    if groups is None and str(simulator).lower().replace("-", "").replace("_", "") == "metaworld":
-        from sureflow_rl.envs import METAWORLD_GROUPS
-
-        groups = METAWORLD_GROUPS
     result = EvaluationResult(
-        str(simulator), groups={g: list(m) for g, m in (groups or {}).items()}, seed=int(seed),
+        str(simulator), groups=evaluation_groups(simulator, groups), seed=int(seed),
         num_envs=int(num_workers), noise=noise,
     )
     jobs = [(j, task, i) for j, task in enumerate(tasks) for i in range(episodes_per_task)]
     n_actors = min(int(num_workers), len(jobs))
     Runner = ray.remote(num_cpus=num_cpus_per_worker, num_gpus=num_gpus_per_worker)(_EpisodeRunner)
+    env = EnvSpec(str(simulator), env_kwargs or {}, max_steps=max_steps, env_factory=env_factory,
+                  stop_on_success=bool(stop_on_success))
     actors = [
-        Runner.remote(policy_factory, str(simulator), dict(env_kwargs or {}), env_factory,
-                      max_steps, bool(stop_on_success), int(worker_threads), noise)
-        for _ in range(n_actors)
+        Runner.remote(policy_factory, env, noise, int(worker_threads)) for _ in range(n_actors)
     ]
     bar = None
     if progress:

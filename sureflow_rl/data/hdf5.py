@@ -50,6 +50,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from tensordict import NestedKey, TensorDict
+from torchrl.data.vla import ACTION_KEY, IMAGE_KEY, OBSERVATION_KEY, STATE_KEY
 
 _has_h5py = importlib.util.find_spec("h5py") is not None
 
@@ -70,16 +71,16 @@ SourceKey = Union[str, tuple[str, ...]]
 #: LIBERO's obs names -> our keys. A tuple of sources is concatenated along the last dim
 #: (9-d proprio: 7 joint positions + 2 gripper finger positions, matching ``make_libero_env``).
 LIBERO_KEY_MAP: dict[SourceKey, NestedKey] = {
-    "agentview_rgb": ("observation", "image"),
-    "eye_in_hand_rgb": ("observation", "wrist_image"),
-    ("joint_states", "gripper_states"): ("observation", "state"),
+    "agentview_rgb": IMAGE_KEY,
+    "eye_in_hand_rgb": (OBSERVATION_KEY, "wrist_image"),
+    ("joint_states", "gripper_states"): STATE_KEY,
 }
 
 #: robomimic / robosuite obs names -> our keys (robomimic image datasets).
 ROBOMIMIC_KEY_MAP: dict[SourceKey, NestedKey] = {
-    "agentview_image": ("observation", "image"),
-    "robot0_eye_in_hand_image": ("observation", "wrist_image"),
-    ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos"): ("observation", "state"),
+    "agentview_image": IMAGE_KEY,
+    "robot0_eye_in_hand_image": (OBSERVATION_KEY, "wrist_image"),
+    ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos"): STATE_KEY,
 }
 
 _DEMO_RE = re.compile(r"^demo_(\d+)$")
@@ -229,7 +230,7 @@ def _read_instruction(f, path: Path, instruction) -> str:
         info = json.loads(raw) if isinstance(raw, str) else dict(raw)
     except (json.JSONDecodeError, TypeError, ValueError) as err:
         raise ValueError(f"{path}: data.attrs['problem_info'] is not valid JSON: {err}") from err
-    text = info.get("language_instruction")
+    text = info.get("language_instruction")  # LIBERO's problem_info field, not a TensorDict key
     if not isinstance(text, str) or not text.strip():
         raise ValueError(
             f"{path}: data.attrs['problem_info'] has no non-empty 'language_instruction'."
@@ -382,7 +383,7 @@ def _read_episode(
         else:
             parts = [np.asarray(obs[s][()], dtype=np.float32).reshape(length, -1) for s in sources]
             td.set(dst, torch.from_numpy(np.concatenate(parts, axis=-1)))
-    td.set("action", torch.from_numpy(np.asarray(grp[action_key][()], dtype=np.float32)))
+    td.set(ACTION_KEY, torch.from_numpy(np.asarray(grp[action_key][()], dtype=np.float32)))
     if "rewards" in grp:
         reward = np.asarray(grp["rewards"][()], np.float32).reshape(length, 1)
         td.set(("next", "reward"), torch.from_numpy(reward))

@@ -48,6 +48,14 @@ from torchrl.data import (
     TensorDictReplayBuffer,
     TensorStorage,
 )
+from torchrl.data.vla import (
+    ACTION_CHUNK_KEY,
+    ACTION_IS_PAD_KEY,
+    ACTION_KEY,
+    INSTRUCTION_KEY,
+    OBSERVATION_KEY,
+    STATE_KEY,
+)
 from torchrl.envs.transforms import Transform
 
 from sureflow_rl.data.storage import DemonstrationDataset, key_to_str
@@ -60,10 +68,10 @@ __all__ = [
     "make_demo_replay_buffer",
 ]
 
-_CHUNK_KEY = ("vla_action", "chunk")
-_PAD_KEY = "action_is_pad"
+_CHUNK_KEY = ACTION_CHUNK_KEY
+_PAD_KEY = ACTION_IS_PAD_KEY
 _OBS_PAD_KEY = "observation_is_pad"
-_LANG_KEY = "language_instruction"
+_LANG_KEY = INSTRUCTION_KEY
 
 
 def _as_key(key: NestedKey | Sequence[str]) -> NestedKey:
@@ -97,7 +105,7 @@ class DemoChunkTransform(Transform):
         history: int = 1,
         observation_keys: Sequence[NestedKey] | None = None,
         *,
-        action_key: NestedKey = "action",
+        action_key: NestedKey = ACTION_KEY,
         chunk_key: NestedKey = _CHUNK_KEY,
         pad_key: NestedKey = _PAD_KEY,
         observation_pad_key: NestedKey = _OBS_PAD_KEY,
@@ -128,7 +136,7 @@ class DemoChunkTransform(Transform):
             keys = observation_keys
             if keys is None:
                 keys = [
-                    ("observation", k) for k in dataset.data.get("observation").keys()
+                    (OBSERVATION_KEY, k) for k in dataset.data.get(OBSERVATION_KEY).keys()
                 ]
             self._obs_source = dataset.data.select(*keys, strict=True).apply(
                 lambda x: x.as_subclass(torch.Tensor)
@@ -219,7 +227,9 @@ def make_demo_replay_buffer(
         a ``TensorDictReplayBuffer`` (its ``dataset`` attribute is the source dataset).
     """
     if observation_keys is None:
-        observation_keys = [("observation", k) for k in dataset.data.get("observation").keys()]
+        observation_keys = [
+            (OBSERVATION_KEY, k) for k in dataset.data.get(OBSERVATION_KEY).keys()
+        ]
     observation_keys = [_as_key(k) for k in observation_keys]
     present = set(dataset.data.keys(include_nested=True, leaves_only=True))
     for key in [*observation_keys, *extra_keys]:
@@ -228,7 +238,7 @@ def make_demo_replay_buffer(
                 f"make_demo_replay_buffer: key {key!r} is not in the dataset {dataset.path} "
                 f"(keys: {sorted(key_to_str(k) for k in present)})."
             )
-    base_keys = ["action", "episode", "step", "task_id", *[_as_key(k) for k in extra_keys]]
+    base_keys = [ACTION_KEY, "episode", "step", "task_id", *[_as_key(k) for k in extra_keys]]
     # with history, the transform gathers the observation frames itself (no wasted frame read)
     storage_keys = base_keys + (list(observation_keys) if history == 1 else [])
     td = dataset.data.select(*storage_keys, strict=True)
@@ -270,7 +280,7 @@ def make_demo_replay_buffer(
 
 def compute_normalization_stats(
     dataset_or_buffer: DemonstrationDataset | ReplayBuffer | TensorDictBase,
-    keys: Sequence[NestedKey] = (("action",), ("observation", "state")),
+    keys: Sequence[NestedKey] = ((ACTION_KEY,), STATE_KEY),
     *,
     chunk_size: int = 1 << 16,
 ) -> dict[str, dict[str, torch.Tensor]]:

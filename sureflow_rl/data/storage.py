@@ -44,6 +44,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import TensorStorage
+from torchrl.data.vla import ACTION_KEY, OBSERVATION_KEY
 
 logger = logging.getLogger(__name__)
 
@@ -72,8 +73,8 @@ _EPISODES_TMP = ".episodes"
 # Entries of an episode that are stored. Everything else (root done flags, which duplicate the
 # previous step's ("next", ...) ones, ``is_init``, collector bookkeeping, the next observation,
 # which is the following step's observation, non-tensor data such as the instruction) is dropped.
-_ROOT_PREFIXES = ("observation",)
-_ROOT_KEYS = ("action", "success")
+_ROOT_PREFIXES = (OBSERVATION_KEY,)
+_ROOT_KEYS = (ACTION_KEY, "success")
 _NEXT_KEYS = ("done", "terminated", "truncated", "reward", "success")
 _INDEX_KEYS = ("episode", "step", "task_id")
 
@@ -304,7 +305,7 @@ class DemonstrationWriter:
                 "add_episode expects a non-empty TensorDict of batch size [T], got "
                 f"batch_size={tuple(td_episode.shape)}."
             )
-        if "action" not in td_episode.keys():
+        if ACTION_KEY not in td_episode.keys():
             raise KeyError("add_episode: the episode has no 'action' entry.")
         task_id = self._task_id(task)
         if instruction is not None:

@@ -1,6 +1,7 @@
 """Simulator envs with the SUREFlow / TorchRL VLA key schema.
 
 One factory, :func:`make_env`, for every simulator (Meta-World, robosuite, dm_control, LIBERO).
+Meta-World and robosuite envs are :class:`~sureflow_rl.envs.base.SimulatorEnv` subclasses.
 See ``docs/envs.md`` for keys, cameras, options and measured speeds.
 """
 from __future__ import annotations
@@ -17,6 +18,7 @@ from sureflow_rl.envs._common import (
     WRIST_IMAGE_KEY,
     LanguageInstruction,
 )
+from sureflow_rl.envs.base import SimulatorEnv, with_schema_transforms
 from sureflow_rl.envs.metaworld import (
     METAWORLD_GROUPS,
     METAWORLD_INSTRUCTIONS,
@@ -125,7 +127,9 @@ __all__ = [
     "METAWORLD_TASKS",
     "MetaWorldEnv",
     "SIMULATORS",
+    "SimulatorEnv",
     "list_tasks",
     "make_env",
     "make_metaworld_env",
+    "with_schema_transforms",
 ]

@@ -1,14 +1,14 @@
 """Shared helpers of the simulator envs.
 
-Key schema, fast MuJoCo rendering, image orientation and task lookup. Everything
-simulator-specific lives in :mod:`sureflow_rl.envs.metaworld`, :mod:`sureflow_rl.envs.robosuite`
-and :mod:`sureflow_rl.envs.dm_control`; this module only holds what they share.
+Key schema, fast MuJoCo rendering, image orientation, task lookup and the language-instruction
+transform. The base class of the simulator envs is :class:`sureflow_rl.envs.base.SimulatorEnv`;
+everything simulator-specific lives in :mod:`sureflow_rl.envs.metaworld`,
+:mod:`sureflow_rl.envs.robosuite` and :mod:`sureflow_rl.envs.dm_control`.
 """
 from __future__ import annotations
 
 import atexit
 import difflib
-import logging
 import os
 import weakref
 from collections.abc import Sequence
@@ -22,19 +22,16 @@ import numpy as np
 import torch
 from tensordict import NonTensorData, TensorDictBase
 from torchrl.data import Composite, NonTensor
+from torchrl.data.vla import ACTION_KEY, IMAGE_KEY, INSTRUCTION_KEY, OBSERVATION_KEY, STATE_KEY
 from torchrl.envs.transforms import Transform
 
-logger = logging.getLogger(__name__)
-
-# TorchRL VLA key schema (docs/CONTRIBUTING.md).
-IMAGE_KEY = ("observation", "image")
-WRIST_IMAGE_KEY = ("observation", "wrist_image")
-STATE_KEY = ("observation", "state")
-OBJECT_STATE_KEY = ("observation", "object_state")
-ENV_OBS_KEY = ("observation", "env_obs")
-LANGUAGE_KEY = "language_instruction"
+# TorchRL VLA key schema (docs/CONTRIBUTING.md): torchrl.data.vla names the keys it defines; the
+# others sit next to them under "observation".
+WRIST_IMAGE_KEY = (OBSERVATION_KEY, "wrist_image")
+OBJECT_STATE_KEY = (OBSERVATION_KEY, "object_state")
+ENV_OBS_KEY = (OBSERVATION_KEY, "env_obs")
+LANGUAGE_KEY = INSTRUCTION_KEY
 SUCCESS_KEY = "success"
-ACTION_KEY = "action"
 
 #: How a raw rendered frame must be re-oriented to be upright.
 #: ``"none"``: already upright; ``"flipud"``: bottom-up row order (OpenGL buffers, robosuite's own
@@ -301,3 +298,26 @@ class LanguageInstruction(Transform):
             example_data=self.instruction,
         )
         return observation_spec
+
+
+__all__ = [
+    "ACTION_KEY",
+    "ENV_OBS_KEY",
+    "IMAGE_KEY",
+    "INSTRUCTION_KEY",
+    "LANGUAGE_KEY",
+    "OBJECT_STATE_KEY",
+    "OBSERVATION_KEY",
+    "STATE_KEY",
+    "SUCCESS_KEY",
+    "WRIST_IMAGE_KEY",
+    "LanguageInstruction",
+    "MujocoCameraRenderer",
+    "Orientation",
+    "apply_fast_render_settings",
+    "camera_names",
+    "camera_orientation",
+    "check_task_name",
+    "disable_shadows_and_reflections",
+    "upright_image",
+]

@@ -4,7 +4,9 @@ Pipeline (TorchRL transforms): ``DoubleToFloat`` → ``CatTensors`` (the observa
 flattened, into ``("observation", "env_obs")`` and ``("observation", "state")``) →
 ``PermuteTransform`` + ``RenameTransform`` (``"pixels"`` [H, W, 3] → ``("observation", "image")``
 uint8 [3, H, W]) → ``StepCounter`` / ``InitTracker`` →
-:class:`~sureflow_rl.envs._common.LanguageInstruction` → :class:`RewardThresholdSuccess`.
+:class:`~sureflow_rl.envs._common.LanguageInstruction` (the stack of
+:func:`~sureflow_rl.envs.base.with_schema_transforms`, shared with the other envs) →
+:class:`RewardThresholdSuccess`.
 
 dm_control has no wrist camera (the SUREFlow wrist branch must be disabled), and suite tasks define
 no success: ``"success"`` is False unless ``success_threshold`` is given (success = ``reward >=
@@ -16,19 +18,15 @@ here.
 from __future__ import annotations
 
 import importlib.util
-import logging
 
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Categorical, Composite
 from torchrl.envs import (
     CatTensors,
-    Compose,
     DoubleToFloat,
-    InitTracker,
     PermuteTransform,
     RenameTransform,
-    StepCounter,
     TransformedEnv,
 )
 from torchrl.envs.transforms import Transform
@@ -38,13 +36,11 @@ from sureflow_rl.envs._common import (
     IMAGE_KEY,
     STATE_KEY,
     SUCCESS_KEY,
-    LanguageInstruction,
     apply_fast_render_settings,
     check_task_name,
     disable_shadows_and_reflections,
 )
-
-logger = logging.getLogger(__name__)
+from sureflow_rl.envs.base import check_episode_steps, with_schema_transforms
 
 _has_dm_control = importlib.util.find_spec("dm_control") is not None
 
@@ -253,27 +249,20 @@ def make_dm_control_env(
             RenameTransform(in_keys=["pixels"], out_keys=[IMAGE_KEY]),
         ]
     if max_episode_steps is not None:
-        if int(max_episode_steps) < 1:
-            raise ValueError(
-                f"max_episode_steps must be a positive int, got {max_episode_steps!r}."
-            )
-        transforms.append(StepCounter(max_steps=int(max_episode_steps)))
-    else:
-        transforms.append(StepCounter())
+        max_episode_steps = check_episode_steps(max_episode_steps)
     if instruction is None:
         instruction = _TASK_INSTRUCTIONS.get(
             (domain, task_name), DM_CONTROL_INSTRUCTIONS.get(domain)
         )
         instruction = instruction or f"solve {domain} {task_name}"
-    transforms += [
-        InitTracker(),
-        LanguageInstruction(instruction),
-        RewardThresholdSuccess(success_threshold),
-    ]
-    env = TransformedEnv(base, Compose(*transforms))
-    if seed is not None:
-        env.set_seed(seed)
-    return env
+    return with_schema_transforms(
+        base,
+        instruction,
+        max_steps=max_episode_steps,
+        seed=seed,
+        before=transforms,
+        after=[RewardThresholdSuccess(success_threshold)],
+    )
 
 
 __all__ = [

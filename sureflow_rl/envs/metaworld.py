@@ -1,6 +1,6 @@
 """Meta-World (v3, Sawyer) as a TorchRL env with the SUREFlow key schema.
 
-The base :class:`MetaWorldEnv` is a custom :class:`~torchrl.envs.EnvBase` around the
+The base :class:`MetaWorldEnv` is a :class:`~sureflow_rl.envs.base.SimulatorEnv` around the
 goal-observable Meta-World task class (goal and object pose re-sampled at every reset from the
 env's seeded RNG, the usual protocol of imitation-learning papers on Meta-World). We do not go
 through ``gym.make`` + ``GymWrapper`` because (i) the MT1 observation space declares ``[0, 0]``
@@ -13,24 +13,14 @@ fast settings. :func:`make_metaworld_env` adds TorchRL transforms:
 from __future__ import annotations
 
 import importlib.util
-import logging
 from collections.abc import Sequence
 
 import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
-from torchrl.envs import Compose, EnvBase, InitTracker, StepCounter, TransformedEnv
+from torchrl.envs import TransformedEnv
 
-from sureflow_rl.envs._common import (
-    SUCCESS_KEY,
-    LanguageInstruction,
-    MujocoCameraRenderer,
-    Orientation,
-    check_task_name,
-)
-
-logger = logging.getLogger(__name__)
+from sureflow_rl.envs._common import check_task_name
+from sureflow_rl.envs.base import SimulatorEnv, check_episode_steps, with_schema_transforms
 
 _has_metaworld = importlib.util.find_spec("metaworld") is not None
 
@@ -155,7 +145,7 @@ def normalize_metaworld_task(task: str) -> str:
     return check_task_name("metaworld", name, METAWORLD_TASKS)
 
 
-class MetaWorldEnv(EnvBase):
+class MetaWorldEnv(SimulatorEnv):
     """A single Meta-World v3 task as a TorchRL env.
 
     A base env without an episode limit: see :func:`make_metaworld_env`.
@@ -164,18 +154,16 @@ class MetaWorldEnv(EnvBase):
     optionally ``("observation", "object_state")`` (objects pos+quat and goal, float32 [17]),
     ``("observation", "image")`` / ``("observation", "wrist_image")`` (uint8 [3, H, W], upright)
     when ``pixels=True``, ``"success"`` (bool [1]), ``"reward"``, ``"done"``, ``"terminated"``,
-    ``"truncated"``.
+    ``"truncated"``; packing and specs are :class:`~sureflow_rl.envs.base.SimulatorEnv`'s.
 
     Args:
         task: Meta-World task name (``"push-v3"``; ``"push"`` is accepted).
-        pixels: render the two cameras.
-        image_size: square image resolution.
         camera: agent-view camera (``"corner"``, rotated upright).
         wrist_camera: wrist camera (``"gripperPOV"``); ``None`` to render only the agent view.
-        object_state: also emit the privileged object state.
-        terminate_on_success: set ``terminated`` when the task succeeds.
         seed: initial seed (otherwise call :meth:`set_seed`).
-        device: device of the output tensordicts.
+        **options: the :class:`~sureflow_rl.envs.base.SimulatorEnv` options (``pixels``,
+            ``image_size``, ``camera_orientations``, ``object_state``, ``terminate_on_success``,
+            ``device``).
 
     Examples:
         >>> env = MetaWorldEnv("reach-v3", pixels=False, seed=0)
@@ -187,19 +175,14 @@ class MetaWorldEnv(EnvBase):
         self,
         task: str,
         *,
-        pixels: bool = True,
-        image_size: int = 128,
         camera: str = "corner",
         wrist_camera: str | None = "gripperPOV",
-        camera_orientations: dict[str, Orientation] | None = None,
-        object_state: bool = False,
-        terminate_on_success: bool = False,
         seed: int | None = None,
-        device: torch.device | str = "cpu",
+        **options,
     ) -> None:
         _require_metaworld()
         self.task = normalize_metaworld_task(task)
-        super().__init__(device=device, batch_size=torch.Size([]))
+        super().__init__(camera=camera, wrist_camera=wrist_camera, **options)
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
 
         env_cls = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{self.task}-goal-observable"]
@@ -210,77 +193,23 @@ class MetaWorldEnv(EnvBase):
         self._env.seeded_rand_vec = True
         # Episode length is enforced by StepCounter; Meta-World would raise past max_path_length.
         self._env.max_path_length = np.iinfo(np.int64).max
-        self.pixels = bool(pixels)
-        self.image_size = int(image_size)
-        self.camera = camera
-        self.wrist_camera = wrist_camera
-        self.object_state = bool(object_state)
-        self.terminate_on_success = bool(terminate_on_success)
-        self._renderer = None
-        if self.pixels:
-            cams = [camera] + ([wrist_camera] if wrist_camera is not None else [])
-            self._renderer = MujocoCameraRenderer(
-                self._env.model,
-                self._env.data,
-                cams,
-                self.image_size,
-                orientations=camera_orientations,
-            )
-        self._make_specs()
-        if seed is not None:
-            self.set_seed(seed)
-
-    # -- specs -------------------------------------------------------------------------------------
-    def _make_specs(self) -> None:
-        obs = {
-            "state": Unbounded(shape=(4,), dtype=torch.float32, device=self.device),
-            "env_obs": Unbounded(
-                shape=(METAWORLD_OBS_DIM,), dtype=torch.float32, device=self.device
-            ),
-        }
-        if self.object_state:
-            obs["object_state"] = Unbounded(
-                shape=(METAWORLD_OBJECT_STATE_DIM,), dtype=torch.float32, device=self.device
-            )
-        if self.pixels:
-            img = Bounded(
-                low=0, high=255, shape=(3, self.image_size, self.image_size), dtype=torch.uint8,
-                device=self.device,
-            )
-            obs["image"] = img
-            if self.wrist_camera is not None:
-                obs["wrist_image"] = img.clone()
-        self.observation_spec = Composite(
-            observation=Composite(obs, device=self.device),
-            success=Categorical(2, shape=(1,), dtype=torch.bool, device=self.device),
-            device=self.device,
-        )
-        self.action_spec = Bounded(
-            low=-1.0, high=1.0, shape=(4,), dtype=torch.float32, device=self.device
-        )
-        self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=self.device)
-        self.done_spec = Composite(
-            done=Categorical(2, shape=(1,), dtype=torch.bool, device=self.device),
-            terminated=Categorical(2, shape=(1,), dtype=torch.bool, device=self.device),
-            truncated=Categorical(2, shape=(1,), dtype=torch.bool, device=self.device),
-            device=self.device,
+        self._start_renderer(self._env.model, self._env.data)
+        self._init_specs(
+            state_dim=_STATE_SLICE.stop - _STATE_SLICE.start,
+            env_obs_dim=METAWORLD_OBS_DIM,
+            action_dim=4,
+            object_state_dim=METAWORLD_OBJECT_STATE_DIM,
+            seed=seed,
         )
 
-    # -- helpers -----------------------------------------------------------------------------------
-    def _observation(self, raw: np.ndarray) -> TensorDict:
+    def _vectors(self, raw: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         raw32 = torch.as_tensor(np.asarray(raw, dtype=np.float32))
-        obs = {"state": raw32[_STATE_SLICE].clone(), "env_obs": raw32}
-        if self.object_state:
-            obs["object_state"] = torch.cat([raw32[s] for s in _OBJECT_SLICES])
-        if self._renderer is not None:
-            frames = self._renderer.render()
-            obs["image"] = frames[self.camera]
-            if self.wrist_camera is not None:
-                obs["wrist_image"] = frames[self.wrist_camera]
-        return TensorDict(obs, batch_size=[])
+        return raw32[_STATE_SLICE].clone(), raw32
 
-    # -- EnvBase API -------------------------------------------------------------------------------
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+    def _object_state(self, raw: np.ndarray, env_obs: torch.Tensor) -> torch.Tensor:
+        return torch.cat([env_obs[s] for s in _OBJECT_SLICES])
+
+    def _reset_simulator(self) -> tuple[np.ndarray, bool]:
         raw, _ = self._env.reset()
         if self._renderer is not None:
             import mujoco
@@ -289,37 +218,11 @@ class MetaWorldEnv(EnvBase):
             # reads: without this the reset frame shows some bodies where the previous episode
             # left them (an episode's first image then depended on the env's history)
             mujoco.mj_forward(self._env.model, self._env.data)
-        false = torch.zeros(1, dtype=torch.bool)
-        out = TensorDict(
-            {
-                "observation": self._observation(raw),
-                SUCCESS_KEY: false.clone(),
-                "done": false.clone(),
-                "terminated": false.clone(),
-                "truncated": false.clone(),
-            },
-            batch_size=[],
-        )
-        return out.to(self.device) if self.device != out.device else out
+        return raw, False
 
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get("action").detach().cpu().numpy().astype(np.float32)
+    def _step_simulator(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, bool]:
         raw, reward, terminated, truncated, info = self._env.step(action)
-        success = bool(info.get("success", 0.0))
-        terminated = bool(terminated) or (self.terminate_on_success and success)
-        truncated = bool(truncated)
-        out = TensorDict(
-            {
-                "observation": self._observation(raw),
-                "reward": torch.tensor([float(reward)], dtype=torch.float32),
-                SUCCESS_KEY: torch.tensor([success]),
-                "done": torch.tensor([terminated or truncated]),
-                "terminated": torch.tensor([terminated]),
-                "truncated": torch.tensor([truncated]),
-            },
-            batch_size=[],
-        )
-        return out.to(self.device) if self.device != out.device else out
+        return raw, reward, terminated, truncated, bool(info.get("success", 0.0))
 
     def _set_seed(self, seed: int | None) -> None:
         if seed is None:
@@ -328,46 +231,31 @@ class MetaWorldEnv(EnvBase):
         # the action / observation / goal spaces.
         self._env.seed(int(seed))
 
-    def close(self, *, raise_if_closed: bool = True) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
-        self._env.close()
-        super().close(raise_if_closed=raise_if_closed)
-
 
 def make_metaworld_env(
     task: str,
     *,
-    pixels: bool = True,
-    image_size: int = 128,
-    camera: str = "corner",
-    wrist_camera: str | None = "gripperPOV",
-    camera_orientations: dict[str, Orientation] | None = None,
-    object_state: bool = False,
     max_episode_steps: int = METAWORLD_MAX_EPISODE_STEPS,
-    terminate_on_success: bool = False,
     instruction: str | None = None,
     seed: int | None = None,
-    device: torch.device | str = "cpu",
+    **options,
 ) -> TransformedEnv:
     """Meta-World task with the SUREFlow keys, episode limit and language instruction.
 
     Args:
         task: Meta-World task name, e.g. ``"push-v3"`` (see :data:`METAWORLD_TASKS`).
-        pixels: emit ``("observation", "image")`` and ``("observation", "wrist_image")``.
-        image_size: square image resolution (default 128).
-        camera: agent-view camera (default ``"corner"``; any of topview, corner..corner4,
-            behindGripper).
-        wrist_camera: wrist camera (default ``"gripperPOV"``), ``None`` for none.
-        camera_orientations: override the automatic upright fix per camera (``"none"`` /
-            ``"flipud"`` / ``"rot180"``).
-        object_state: emit ``("observation", "object_state")`` (objects pos+quat, goal: 17-d).
         max_episode_steps: episode length (``truncated`` after this many steps; Meta-World: 500).
-        terminate_on_success: end the episode (``terminated``) at the first success.
         instruction: override the task's instruction (:data:`METAWORLD_INSTRUCTIONS`).
         seed: seed the env.
-        device: output device.
+        **options: :class:`MetaWorldEnv` options: ``pixels`` (default True: emit
+            ``("observation", "image")`` and ``("observation", "wrist_image")``), ``image_size``
+            (square, default 128), ``camera`` (default ``"corner"``; any of topview,
+            corner..corner4, behindGripper), ``wrist_camera`` (default ``"gripperPOV"``, ``None``
+            for none), ``camera_orientations`` (override the automatic upright fix per camera:
+            ``"none"`` / ``"flipud"`` / ``"rot180"``), ``object_state`` (emit
+            ``("observation", "object_state")``: objects pos+quat, goal, 17-d),
+            ``terminate_on_success`` (end the episode, ``terminated``, at the first success),
+            ``device``.
 
     Examples:
         >>> from torchrl.envs.utils import check_env_specs
@@ -377,31 +265,10 @@ def make_metaworld_env(
         >>> td["observation", "image"].shape, td["language_instruction"]
         (torch.Size([3, 64, 64]), 'push the puck to the goal')
     """
-    if max_episode_steps is None or int(max_episode_steps) < 1:
-        raise ValueError(f"max_episode_steps must be a positive int, got {max_episode_steps!r}.")
-    base = MetaWorldEnv(
-        task,
-        pixels=pixels,
-        image_size=image_size,
-        camera=camera,
-        wrist_camera=wrist_camera,
-        camera_orientations=camera_orientations,
-        object_state=object_state,
-        terminate_on_success=terminate_on_success,
-        device=device,
-    )
+    max_episode_steps = check_episode_steps(max_episode_steps)
+    base = MetaWorldEnv(task, **options)
     instruction = METAWORLD_INSTRUCTIONS[base.task] if instruction is None else instruction
-    env = TransformedEnv(
-        base,
-        Compose(
-            StepCounter(max_steps=int(max_episode_steps)),
-            InitTracker(),
-            LanguageInstruction(instruction),
-        ),
-    )
-    if seed is not None:
-        env.set_seed(seed)
-    return env
+    return with_schema_transforms(base, instruction, max_steps=max_episode_steps, seed=seed)
 
 
 def list_metaworld_tasks(group: str | None = None) -> list[str]:

@@ -1,6 +1,6 @@
 """robosuite (1.5, Panda + OSC_POSE) as a TorchRL env with the SUREFlow key schema.
 
-:class:`RobosuiteEnv` is a custom :class:`~torchrl.envs.EnvBase`: TorchRL has no robosuite
+:class:`RobosuiteEnv` is a :class:`~sureflow_rl.envs.base.SimulatorEnv`: TorchRL has no robosuite
 wrapper, and robosuite's own gym wrapper flattens every observation into one vector. Cameras are
 rendered by :class:`~sureflow_rl.envs._common.MujocoCameraRenderer` straight from robosuite's
 ``MjModel`` with the fast settings (robosuite's renderer keeps MSAA, shadows and reflections, and
@@ -11,24 +11,14 @@ enforced by TorchRL's :class:`~torchrl.envs.StepCounter` (robosuite runs with
 from __future__ import annotations
 
 import importlib.util
-import logging
 from collections.abc import Sequence
 
 import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
-from torchrl.envs import Compose, EnvBase, InitTracker, StepCounter, TransformedEnv
+from torchrl.envs import TransformedEnv
 
-from sureflow_rl.envs._common import (
-    SUCCESS_KEY,
-    LanguageInstruction,
-    MujocoCameraRenderer,
-    Orientation,
-    check_task_name,
-)
-
-logger = logging.getLogger(__name__)
+from sureflow_rl.envs._common import check_task_name
+from sureflow_rl.envs.base import SimulatorEnv, check_episode_steps, with_schema_transforms
 
 _has_robosuite = importlib.util.find_spec("robosuite") is not None
 
@@ -58,6 +48,7 @@ ROBOSUITE_INSTRUCTIONS: dict[str, str] = {
 #: Proprio (``("observation", "state")``, 9-d): robot0 eef position, eef quaternion (xyzw),
 #: gripper qpos.
 ROBOSUITE_STATE_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+_STATE_DIM = 9
 #: ``("observation", "env_obs")`` = state keys, then robosuite's ``object-state``, then these.
 ROBOSUITE_EXTRA_KEYS = ("robot0_joint_pos", "robot0_joint_vel", "robot0_gripper_qvel")
 ROBOSUITE_DEFAULT_HORIZON = {"Lift": 200, "Stack": 300}
@@ -82,7 +73,7 @@ def list_robosuite_tasks() -> list[str]:
     return sorted(ROBOSUITE_INSTRUCTIONS)
 
 
-class RobosuiteEnv(EnvBase):
+class RobosuiteEnv(SimulatorEnv):
     """A robosuite task (Panda, OSC_POSE) as a TorchRL base env.
 
     No horizon here: see :func:`make_robosuite_env`. Emits ``("observation", "state")`` (float32
@@ -90,24 +81,24 @@ class RobosuiteEnv(EnvBase):
     object-state, joint pos/vel, gripper qvel — what the scripted experts read), optionally
     ``("observation", "object_state")``, and with ``pixels=True`` ``("observation", "image")``
     (agentview) and ``("observation", "wrist_image")`` (robot0_eye_in_hand), uint8 [3, H, W],
-    upright. ``"success"`` is ``env._check_success()``.
+    upright. ``"success"`` is ``env._check_success()``. Packing and specs are
+    :class:`~sureflow_rl.envs.base.SimulatorEnv`'s.
 
     Args:
         task: robosuite env name (``"Lift"``, ``"Stack"``, ...).
         robots: robot name(s) (default ``"Panda"``).
         controller: arm controller type (default ``"OSC_POSE"``, delta actions in [-1, 1]).
-        pixels: render the cameras.
-        image_size: square image size.
         camera: agent-view camera (``"agentview"``).
         wrist_camera: wrist camera (``"robot0_eye_in_hand"``), ``None`` for none.
-        object_state: emit ``("observation", "object_state")``.
         control_freq: control frequency (Hz).
         reward_shaping: dense reward.
-        terminate_on_success: set ``terminated`` on success.
         seed: seed.
-        device: output device.
-        **suite_kwargs: forwarded to ``robosuite.make``.
+        **kwargs: the :class:`~sureflow_rl.envs.base.SimulatorEnv` options (``pixels``,
+            ``image_size``, ``camera_orientations``, ``object_state``, ``terminate_on_success``,
+            ``device``); the others are forwarded to ``robosuite.make``.
     """
+
+    action_dtype = np.float64
 
     def __init__(
         self,
@@ -115,25 +106,20 @@ class RobosuiteEnv(EnvBase):
         *,
         robots: str | Sequence[str] = "Panda",
         controller: str = "OSC_POSE",
-        pixels: bool = True,
-        image_size: int = 128,
         camera: str = "agentview",
         wrist_camera: str | None = "robot0_eye_in_hand",
-        camera_orientations: dict[str, Orientation] | None = None,
-        object_state: bool = False,
         control_freq: int = 20,
         reward_shaping: bool = False,
-        terminate_on_success: bool = False,
         seed: int | None = None,
-        device: torch.device | str = "cpu",
-        **suite_kwargs,
+        **kwargs,
     ) -> None:
         _require_robosuite()
         import robosuite
         from robosuite.controllers import load_composite_controller_config
 
         self.task = check_task_name("robosuite", task, list_robosuite_tasks())
-        super().__init__(device=device, batch_size=torch.Size([]))
+        options, suite_kwargs = self.split_options(kwargs)
+        super().__init__(camera=camera, wrist_camera=wrist_camera, **options)
         robot_list = [robots] if isinstance(robots, str) else list(robots)
         # The robot's own default composite config (Panda: BASIC with one OSC_POSE arm, nothing
         # else: the generic "BASIC" file also declares torso/head/legs parts and warns about each
@@ -158,33 +144,21 @@ class RobosuiteEnv(EnvBase):
             seed=seed,
             **suite_kwargs,
         )
-        self.pixels = bool(pixels)
-        self.image_size = int(image_size)
-        self.camera = camera
-        self.wrist_camera = wrist_camera
-        self.object_state = bool(object_state)
-        self.terminate_on_success = bool(terminate_on_success)
         raw = self._env.reset()
         self._obj_dim = int(np.asarray(raw.get("object-state", np.zeros(0))).shape[-1])
-        self._renderer = None
-        if self.pixels:
-            cams = [camera] + ([wrist_camera] if wrist_camera is not None else [])
-            self._renderer = MujocoCameraRenderer(
-                self._env.sim.model._model,
-                self._env.sim.data._data,
-                cams,
-                self.image_size,
-                orientations=camera_orientations,
-                hidden_geom_groups=(0,),  # collision meshes, as robosuite's own renderer
-            )
-        low, high = self._env.action_spec
-        self._action_dim = int(np.asarray(low).shape[-1])
-        self._env_obs_dim = int(self._env_obs(raw).shape[-1])
-        self._make_specs()
-        if seed is not None:
-            self.set_seed(seed)
+        # collision meshes (group 0) hidden, as robosuite's own renderer does
+        self._start_renderer(
+            self._env.sim.model._model, self._env.sim.data._data, hidden_geom_groups=(0,)
+        )
+        low, _ = self._env.action_spec
+        self._init_specs(
+            state_dim=_STATE_DIM,
+            env_obs_dim=int(self._env_obs(raw).shape[-1]),
+            action_dim=int(np.asarray(low).shape[-1]),
+            object_state_dim=self._obj_dim,
+            seed=seed,
+        )
 
-    # -- helpers -----------------------------------------------------------------------------------
     @staticmethod
     def _cat(raw: dict, keys: Sequence[str]) -> np.ndarray:
         missing = [k for k in keys if k not in raw]
@@ -198,82 +172,20 @@ class RobosuiteEnv(EnvBase):
             [self._cat(raw, ROBOSUITE_STATE_KEYS), obj, self._cat(raw, ROBOSUITE_EXTRA_KEYS)]
         )
 
-    def _observation(self, raw: dict) -> TensorDict:
+    def _vectors(self, raw: dict) -> tuple[torch.Tensor, torch.Tensor]:
         env_obs = torch.from_numpy(self._env_obs(raw))
-        obs = {"state": env_obs[:9].clone(), "env_obs": env_obs}
-        if self.object_state:
-            obs["object_state"] = env_obs[9 : 9 + self._obj_dim].clone()
-        if self._renderer is not None:
-            frames = self._renderer.render()
-            obs["image"] = frames[self.camera]
-            if self.wrist_camera is not None:
-                obs["wrist_image"] = frames[self.wrist_camera]
-        return TensorDict(obs, batch_size=[])
+        return env_obs[:_STATE_DIM].clone(), env_obs
 
-    def _make_specs(self) -> None:
-        d = self.device
-        obs = {
-            "state": Unbounded(shape=(9,), dtype=torch.float32, device=d),
-            "env_obs": Unbounded(shape=(self._env_obs_dim,), dtype=torch.float32, device=d),
-        }
-        if self.object_state:
-            obs["object_state"] = Unbounded(shape=(self._obj_dim,), dtype=torch.float32, device=d)
-        if self.pixels:
-            img = Bounded(
-                0, 255, shape=(3, self.image_size, self.image_size), dtype=torch.uint8, device=d
-            )
-            obs["image"] = img
-            if self.wrist_camera is not None:
-                obs["wrist_image"] = img.clone()
-        self.observation_spec = Composite(
-            observation=Composite(obs, device=d),
-            success=Categorical(2, shape=(1,), dtype=torch.bool, device=d),
-            device=d,
-        )
-        self.action_spec = Bounded(
-            -1.0, 1.0, shape=(self._action_dim,), dtype=torch.float32, device=d
-        )
-        self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=d)
-        self.done_spec = Composite(
-            done=Categorical(2, shape=(1,), dtype=torch.bool, device=d),
-            terminated=Categorical(2, shape=(1,), dtype=torch.bool, device=d),
-            truncated=Categorical(2, shape=(1,), dtype=torch.bool, device=d),
-            device=d,
-        )
+    def _object_state(self, raw: dict, env_obs: torch.Tensor) -> torch.Tensor:
+        return env_obs[_STATE_DIM : _STATE_DIM + self._obj_dim].clone()
 
-    # -- EnvBase API -------------------------------------------------------------------------------
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        raw = self._env.reset()
-        false = torch.zeros(1, dtype=torch.bool)
-        out = TensorDict(
-            {
-                "observation": self._observation(raw),
-                SUCCESS_KEY: torch.tensor([bool(self._env._check_success())]),
-                "done": false.clone(),
-                "terminated": false.clone(),
-                "truncated": false.clone(),
-            },
-            batch_size=[],
-        )
-        return out.to(self.device) if self.device != out.device else out
+    def _reset_simulator(self) -> tuple[dict, bool]:
+        return self._env.reset(), bool(self._env._check_success())
 
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get("action").detach().cpu().numpy().astype(np.float64)
+    def _step_simulator(self, action: np.ndarray) -> tuple[dict, float, bool, bool, bool]:
         raw, reward, _, _ = self._env.step(action)
-        success = bool(self._env._check_success())
-        terminated = self.terminate_on_success and success
-        out = TensorDict(
-            {
-                "observation": self._observation(raw),
-                "reward": torch.tensor([float(reward)], dtype=torch.float32),
-                SUCCESS_KEY: torch.tensor([success]),
-                "done": torch.tensor([terminated]),
-                "terminated": torch.tensor([terminated]),
-                "truncated": torch.zeros(1, dtype=torch.bool),
-            },
-            batch_size=[],
-        )
-        return out.to(self.device) if self.device != out.device else out
+        # ignore_done=True: robosuite never ends an episode itself
+        return raw, reward, False, False, bool(self._env._check_success())
 
     def _set_seed(self, seed: int | None) -> None:
         if seed is None:
@@ -281,48 +193,31 @@ class RobosuiteEnv(EnvBase):
         # The placement samplers and robot.reset hold a reference to env.rng: reseed it in place.
         self._env.rng.bit_generator.state = np.random.default_rng(int(seed)).bit_generator.state
 
-    def close(self, *, raise_if_closed: bool = True) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
-        self._env.close()
-        super().close(raise_if_closed=raise_if_closed)
-
 
 def make_robosuite_env(
     task: str,
     *,
-    pixels: bool = True,
-    image_size: int = 128,
-    camera: str = "agentview",
-    wrist_camera: str | None = "robot0_eye_in_hand",
-    object_state: bool = False,
     horizon: int | None = None,
     max_episode_steps: int | None = None,
-    robots: str | Sequence[str] = "Panda",
-    controller: str = "OSC_POSE",
     instruction: str | None = None,
     seed: int | None = None,
-    device: torch.device | str = "cpu",
     **kwargs,
 ) -> TransformedEnv:
     """robosuite task with the SUREFlow keys, horizon (``StepCounter``) and instruction.
 
     Args:
         task: robosuite env name (``"Lift"``, ``"Stack"``, ...).
-        pixels: emit agentview / eye-in-hand images.
-        image_size: square image size (default 128).
-        camera: agent camera (``agentview``; also frontview, birdview, sideview, robot0_robotview).
-        wrist_camera: wrist camera (``robot0_eye_in_hand``).
-        object_state: emit ``("observation", "object_state")`` (robosuite ``object-state``).
         horizon: episode length (default: Lift 200, Stack 300, others 500); ``max_episode_steps``
             is an alias.
-        robots: robot (default Panda).
-        controller: arm controller (default OSC_POSE).
+        max_episode_steps: alias of ``horizon``.
         instruction: override the instruction of :data:`ROBOSUITE_INSTRUCTIONS`.
         seed: seed.
-        device: output device.
-        **kwargs: forwarded to :class:`RobosuiteEnv` / ``robosuite.make``.
+        **kwargs: forwarded to :class:`RobosuiteEnv` / ``robosuite.make``: ``pixels`` (default
+            True: agentview / eye-in-hand images), ``image_size`` (square, default 128),
+            ``camera`` (``agentview``; also frontview, birdview, sideview, robot0_robotview),
+            ``wrist_camera`` (``robot0_eye_in_hand``), ``object_state`` (emit
+            ``("observation", "object_state")``: robosuite ``object-state``), ``robots``
+            (default Panda), ``controller`` (default OSC_POSE), ``device``, ...
 
     Examples:
         >>> env = make_robosuite_env("Lift", image_size=64, seed=0)
@@ -332,27 +227,10 @@ def make_robosuite_env(
     if horizon is not None and max_episode_steps is not None and horizon != max_episode_steps:
         raise ValueError(f"horizon={horizon} and max_episode_steps={max_episode_steps} disagree.")
     horizon = horizon if horizon is not None else max_episode_steps
-    base = RobosuiteEnv(
-        task,
-        robots=robots,
-        controller=controller,
-        pixels=pixels,
-        image_size=image_size,
-        camera=camera,
-        wrist_camera=wrist_camera,
-        object_state=object_state,
-        device=device,
-        **kwargs,
-    )
-    horizon = ROBOSUITE_DEFAULT_HORIZON.get(base.task, 500) if horizon is None else int(horizon)
-    if horizon < 1:
-        raise ValueError(f"horizon must be a positive int, got {horizon}.")
+    base = RobosuiteEnv(task, **kwargs)
+    if horizon is None:
+        horizon = ROBOSUITE_DEFAULT_HORIZON.get(base.task, 500)
+    horizon = check_episode_steps(horizon, "horizon")
     if instruction is None:
         instruction = ROBOSUITE_INSTRUCTIONS.get(base.task, f"solve the {base.task} task")
-    env = TransformedEnv(
-        base,
-        Compose(StepCounter(max_steps=horizon), InitTracker(), LanguageInstruction(instruction)),
-    )
-    if seed is not None:
-        env.set_seed(seed)
-    return env
+    return with_schema_transforms(base, instruction, max_steps=horizon, seed=seed)

@@ -20,7 +20,6 @@ from .network import ActionDecoder, ContextStack, FlowTokenizer, SUREFlowNetwork
 from .normalization import Normalizer
 from .resnet_gn import ResNet18GN
 from .sampling import euler_sample, urflow_refine
-from .selective_scan import selective_scan_dt_proj_fn, selective_scan_fn
 from .time_embedding import TimeEmbedding
 
 __all__ = [
@@ -46,7 +45,5 @@ __all__ = [
     "URFlowHeads",
     "euler_sample",
     "make_task_encoder",
-    "selective_scan_dt_proj_fn",
-    "selective_scan_fn",
     "urflow_refine",
 ]

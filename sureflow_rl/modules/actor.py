@@ -1,8 +1,10 @@
 """SUREFlowActor: the TensorDict policy that samples action chunks (Euler + URFlow refinement)."""
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 
 import torch
 from torch import nn
@@ -10,6 +12,15 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from tensordict.nn.probabilistic import InteractionType, interaction_type
 from tensordict.utils import NestedKey, unravel_key
+from torchrl.data import Composite, Unbounded
+from torchrl.data.vla import (
+    ACTION_CHUNK_KEY,
+    ACTION_KEY,
+    IMAGE_KEY,
+    INSTRUCTION_KEY,
+    OBSERVATION_KEY,
+    STATE_KEY,
+)
 
 from .config import SUREFlowConfig
 from .network import SUREFlowNetwork
@@ -34,37 +45,74 @@ def _k(*names: str) -> tuple[str, ...]:
     return (_PREFIX, *names)
 
 
-def _draws_noise() -> bool:
-    """Whether the current interaction type samples ``z`` (RANDOM) or starts from ``z = 0``."""
+def _draws_noise(default: InteractionType = InteractionType.RANDOM) -> bool:
+    """Whether the current interaction type samples ``z`` (RANDOM) or starts from ``z = 0``.
+
+    ``default`` applies when no interaction type is set (the actor's
+    ``default_interaction_type``).
+    """
     mode = interaction_type()
+    if mode is None:
+        mode = default
     return mode not in (InteractionType.DETERMINISTIC, InteractionType.MODE, InteractionType.MEAN)
+
+
+_STATS = ("fraction", "logvar_min", "logvar_mean", "logvar_max")
+
+
+def _as_key(value) -> NestedKey:
+    # keys saved through JSON come back as lists: a nested key is a tuple of strings
+    if isinstance(value, list):
+        value = tuple(value)
+    return unravel_key(value)
+
+
+_KEY_CLASSES: dict[tuple[str, ...], type] = {}
+
+
+def _rebuild_accepted_keys(cameras: tuple[str, ...], values: dict):
+    """Unpickles the ``_AcceptedKeys`` of an actor with extra cameras."""
+    return SUREFlowActor._make_accepted_keys(cameras)(**values)
 
 
 class SUREFlowActor(TensorDictModuleBase):
     """SUREFlow policy as a TorchRL actor.
 
-    Reads the observation (DESIGN.md §2 keys, all configurable), encodes it once
-    (:attr:`observation_encoder`, a ``TensorDictSequential`` of one ``TensorDictModule`` per
-    encoder), integrates ``N`` Euler steps of the velocity field (:attr:`velocity_field`, a
-    ``TensorDictSequential`` tokenizer -> backbone -> MGAD -> heads) from ``t=1`` (noise) to
-    ``t=0``, applies the uncertainty-guided refinement of Alg. 1 and un-normalizes. Writes
-    the chunk at ``chunk_key`` (``[*B, H, action_dim]``), its first action at ``action_key``
-    and refinement statistics under ``stats_key`` (``fraction``: fraction of chunk entries
-    refined, averaged over the K iterations; ``logvar_min/mean/max`` of the predicted
-    log-variance of the generated chunk at ``t=0``).
+    Reads the observation (keys of :attr:`tensor_keys`, DESIGN.md §2 defaults from
+    ``torchrl.data.vla``), encodes it once (:attr:`observation_encoder`, a
+    ``TensorDictSequential`` of one ``TensorDictModule`` per encoder), integrates ``N`` Euler
+    steps of the velocity field (:attr:`velocity_field`, a ``TensorDictSequential`` tokenizer
+    -> backbone -> MGAD -> heads) from ``t=1`` (noise) to ``t=0``, applies the
+    uncertainty-guided refinement of Alg. 1 and un-normalizes. Writes the chunk at
+    ``tensor_keys.action_chunk`` (``[*B, H, action_dim]``), its first action at
+    ``tensor_keys.action`` and refinement statistics under ``tensor_keys.refinement``
+    (``fraction``: fraction of chunk entries refined, averaged over the K iterations;
+    ``logvar_min/mean/max`` of the predicted log-variance of the generated chunk at ``t=0``).
+    :attr:`spec` describes these outputs (a ``Composite``), so ``Collector`` and ``Evaluator``
+    read them from the spec instead of calling the policy once to discover them.
 
-    Noise follows :func:`tensordict.nn.interaction_type`: ``RANDOM`` (default) draws
-    ``z ~ N(0, I)`` (from ``generator`` when given: the same seed gives a bit-identical
-    chunk); ``DETERMINISTIC``/``MODE``/``MEAN`` start from ``z = 0`` as TorchRL's
-    ``DiffusionActor`` does. ``forward`` runs under ``torch.no_grad()`` (training goes through
-    :meth:`encode` and :meth:`velocity`, as :class:`~sureflow_rl.objectives.URFlowLoss` does).
+    Keys follow :class:`torchrl.modules.vla.VLAWrapperBase`: :attr:`tensor_keys` holds them
+    (fields ``image``, ``wrist_image`` -- one field per camera of ``config.cameras``, named
+    after the camera --, ``state``, ``instruction``, ``action``, ``action_chunk``,
+    ``refinement`` and ``noise_row``) and :meth:`set_keys` changes them after construction.
+    ``in_keys`` / ``out_keys`` follow; ``select_out_keys`` works as for any
+    ``TensorDictModuleBase``.
+
+    Noise follows :func:`tensordict.nn.interaction_type` (``default_interaction_type`` when
+    none is set): ``RANDOM`` draws ``z ~ N(0, I)`` (from ``generator`` when given: the same
+    seed gives a bit-identical chunk); ``DETERMINISTIC``/``MODE``/``MEAN`` start from ``z = 0``
+    as TorchRL's ``DiffusionActor`` does. As in ``DiffusionActor``, ``forward`` does not switch
+    gradients off: under grad mode the chunk is differentiable through the whole sampling chain
+    (e.g. for TorchRL's ``BCLoss``); collectors and evaluation call it under
+    ``torch.no_grad()``. Training with the flow-matching loss goes through :meth:`encode` and
+    :meth:`velocity`, as :class:`~sureflow_rl.objectives.URFlowLoss` does.
 
     Per-row noise (:meth:`seed_noise`): row ``i`` of a batch can draw its noise from its own
     generator, so that the chunks of one episode do not depend on which other episodes share its
     batch -- nor on which rows a ``MultiStepActorWrapper`` passes on (it calls the actor on the
-    rows that re-plan only). The optional integer entry at ``noise_row_key`` (``[*B]``) tells
-    which generator each row uses; it travels with the rows through the wrapper's filtering.
-    This is the protocol :func:`~sureflow_rl.collectors.evaluation.evaluate` uses.
+    rows that re-plan only). The optional integer entry at ``tensor_keys.noise_row`` (``[*B]``)
+    tells which generator each row uses; it travels with the rows through the wrapper's
+    filtering. This is the protocol :func:`~sureflow_rl.collectors.evaluation.evaluate` uses.
 
     Works inside TorchRL as is: ``MultiStepActorWrapper(actor, n_steps=config.chunk)`` over a
     batched env with ``InitTracker``.
@@ -77,18 +125,23 @@ class SUREFlowActor(TensorDictModuleBase):
 
     Keyword Args:
         image_keys: camera name -> observation key (default ``("observation", <camera>)``).
-        state_key: proprio key. Defaults to ``("observation", "state")``.
-        instruction_key: language key. Defaults to ``"language_instruction"``.
-        chunk_key: output chunk key. Defaults to ``("vla_action", "chunk")``.
-        action_key: output first-action key. Defaults to ``"action"``.
-        stats_key: output refinement-statistics prefix. Defaults to ``"refinement"``.
+        state_key: proprio key. Defaults to ``torchrl.data.vla.STATE_KEY``.
+        instruction_key: language key. Defaults to ``torchrl.data.vla.INSTRUCTION_KEY``.
+        action_chunk_key: output chunk key. Defaults to ``torchrl.data.vla.ACTION_CHUNK_KEY``.
+        action_key: output first-action key. Defaults to ``torchrl.data.vla.ACTION_KEY``.
+        refinement_key: output refinement-statistics prefix. Defaults to ``"refinement"``.
+        noise_row_key: optional input entry (integer, ``[*B]``) naming the per-row generator of
+            each row (:meth:`seed_noise`). Defaults to ``"noise_row"``.
         action_normalization: ``"minmax"`` (default), ``"meanstd"`` or ``"identity"``.
         state_normalization: ``"meanstd"`` (default), ``"minmax"`` or ``"identity"``.
         backbone: a ``TensorDictModuleBase`` replacing the Mamba backbone in the velocity
             field (it must read ``backbone_in_key`` and write ``backbone_out_key``).
         generator: default ``torch.Generator`` for the initial noise.
-        noise_row_key: optional input entry (integer, ``[*B]``) naming the per-row generator of
-            each row (:meth:`seed_noise`). Defaults to ``"noise_row"``.
+        default_interaction_type: the noise mode when no interaction type is set. Defaults to
+            ``InteractionType.RANDOM``.
+        check_values: check that float images and the state are finite on every call (a
+            host synchronization; skipped inside ``torch.compile``). Shapes and dtypes are
+            always checked. Defaults to ``True``: the env needs the action on the host anyway.
 
     Examples:
         >>> from sureflow_rl.modules import SUREFlowConfig, SUREFlowActor, LearnedTaskEncoder
@@ -100,9 +153,48 @@ class SUREFlowActor(TensorDictModuleBase):
         ...     ("observation", "state"): torch.zeros(2, 9),
         ...     "language_instruction": ["lift", "lift"],
         ... }, batch_size=[2])
-        >>> actor(td)["vla_action", "chunk"].shape
+        >>> with torch.no_grad():
+        ...     actor(td)["vla_action", "chunk"].shape
         torch.Size([2, 10, 7])
+        >>> _ = actor.set_keys(action_chunk=("plan", "chunk"), refinement="urflow")
+        >>> actor.out_keys[:2]
+        [('plan', 'chunk'), 'action']
+        >>> actor.spec[("plan", "chunk")].shape
+        torch.Size([10, 7])
     """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable tensordict keys (field names follow ``VLAWrapperBase``).
+
+        A camera of ``config.cameras`` not named ``image`` or ``wrist_image`` gets a field of
+        its own name (added per actor).
+
+        Attributes:
+            image: the agent-view camera. Defaults to ``torchrl.data.vla.IMAGE_KEY``.
+            wrist_image: the wrist camera. Defaults to ``("observation", "wrist_image")``.
+            state: proprioception ``[*B, state_dim]``. Defaults to ``STATE_KEY``.
+            instruction: the language instruction. Defaults to ``INSTRUCTION_KEY``.
+            action: the first action of the chunk (output). Defaults to ``ACTION_KEY``.
+            action_chunk: the chunk ``[*B, H, action_dim]`` (output). Defaults to
+                ``ACTION_CHUNK_KEY``.
+            refinement: prefix of the refinement statistics (output). Defaults to
+                ``"refinement"``.
+            noise_row: optional integer input ``[*B]`` naming each row's generator
+                (:meth:`seed_noise`). Defaults to ``"noise_row"``.
+        """
+
+        image: NestedKey = IMAGE_KEY
+        wrist_image: NestedKey = (OBSERVATION_KEY, "wrist_image")
+        state: NestedKey = STATE_KEY
+        instruction: NestedKey = INSTRUCTION_KEY
+        action: NestedKey = ACTION_KEY
+        action_chunk: NestedKey = ACTION_CHUNK_KEY
+        refinement: NestedKey = "refinement"
+        noise_row: NestedKey = "noise_row"
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
 
     backbone_in_key: NestedKey = _k("tokens")
     backbone_out_key: NestedKey = _k("hidden")
@@ -114,16 +206,18 @@ class SUREFlowActor(TensorDictModuleBase):
         task_encoder: torch.nn.Module | None = None,
         *,
         image_keys: Mapping[str, NestedKey] | None = None,
-        state_key: NestedKey = ("observation", "state"),
-        instruction_key: NestedKey = "language_instruction",
-        chunk_key: NestedKey = ("vla_action", "chunk"),
-        action_key: NestedKey = "action",
-        stats_key: NestedKey = "refinement",
+        state_key: NestedKey = STATE_KEY,
+        instruction_key: NestedKey = INSTRUCTION_KEY,
+        action_chunk_key: NestedKey = ACTION_CHUNK_KEY,
+        action_key: NestedKey = ACTION_KEY,
+        refinement_key: NestedKey = "refinement",
+        noise_row_key: NestedKey = "noise_row",
         action_normalization: str = "minmax",
         state_normalization: str = "meanstd",
         backbone: TensorDictModuleBase | None = None,
         generator: torch.Generator | None = None,
-        noise_row_key: NestedKey = "noise_row",
+        default_interaction_type: InteractionType = InteractionType.RANDOM,
+        check_values: bool = True,
     ) -> None:
         super().__init__()
         self.config = config
@@ -142,28 +236,44 @@ class SUREFlowActor(TensorDictModuleBase):
                     f"task_encoder.embedding_dim={emb_dim} but config.task_embedding_dim="
                     f"{config.task_embedding_dim}."
                 )
+        if not isinstance(default_interaction_type, InteractionType):
+            raise ValueError(
+                "default_interaction_type must be an InteractionType, got "
+                f"{default_interaction_type!r}."
+            )
+        self.default_interaction_type = default_interaction_type
+        self.check_values = bool(check_values)
+        # the actor checks its inputs itself (validate, under check_values): the encoders' own
+        # finite checks would be a second host synchronization per call
+        encoders = [getattr(self.network, "state_encoder", None)]
+        encoders += list(getattr(self.network, "image_encoders", {}).values())
+        for enc in encoders:
+            if enc is not None and hasattr(enc, "check_finite"):
+                enc.check_finite = False
         self.task_encoder = task_encoder if config.use_language else None
         if image_keys is None:
-            image_keys = {cam: ("observation", cam) for cam in config.cameras}
+            image_keys = {cam: (OBSERVATION_KEY, cam) for cam in config.cameras}
         missing = [cam for cam in config.cameras if cam not in image_keys]
         if missing:
             raise ValueError(
                 f"image_keys lacks cameras {missing}; config.cameras={config.cameras}."
             )
-        self.image_keys = {cam: unravel_key(image_keys[cam]) for cam in config.cameras}
-        self.state_key = unravel_key(state_key)
-        self.instruction_key = unravel_key(instruction_key)
-        self.chunk_key = unravel_key(chunk_key)
-        self.action_key = unravel_key(action_key)
-        self.stats_key = unravel_key(stats_key)
+        self._tensor_keys = self._make_accepted_keys(config.cameras)(
+            state=_as_key(state_key),
+            instruction=_as_key(instruction_key),
+            action=_as_key(action_key),
+            action_chunk=_as_key(action_chunk_key),
+            refinement=_as_key(refinement_key),
+            noise_row=_as_key(noise_row_key),
+            **{cam: _as_key(image_keys[cam]) for cam in config.cameras},
+        )
         self.action_normalizer = Normalizer(config.action_dim, action_normalization, name="action")
         self.state_normalizer = (
-            Normalizer(config.state_dim, state_normalization, name=str(self.state_key))
+            Normalizer(config.state_dim, state_normalization, name=str(self._tensor_keys.state))
             if config.use_proprio
             else None
         )
         self.generator = generator
-        self.noise_row_key = unravel_key(noise_row_key)
         # seed_noise: one seed per row, and its generator (made on the first draw, on the
         # device of that draw); None: no per-row generators
         self._row_seeds: list[int] | None = None
@@ -175,19 +285,123 @@ class SUREFlowActor(TensorDictModuleBase):
         self.refine_eta = config.refine_eta
         self.observation_encoder = self._build_observation_encoder()
         self.velocity_field = self._build_velocity_field(backbone)
-        self._stats_sum: dict[str, float] = {}
+        # running sums of the refinement statistics, kept on the device of the chunks so
+        # that accumulating them never waits for the device (refinement_summary() does)
+        self._stats_sum: dict[str, torch.Tensor] = {}
         self._stats_count = 0
+        self._update_keys()
+
+    @classmethod
+    def _make_accepted_keys(cls, cameras: Sequence[str]) -> type:
+        """``_AcceptedKeys`` plus one field per camera without a field of its own."""
+        base = cls._AcceptedKeys
+        fields = {f.name for f in dataclasses.fields(base)}
+        cams = {"image", "wrist_image"}
+        clash = [c for c in cameras if c in fields and c not in cams]
+        if clash:
+            raise ValueError(
+                f"camera names {clash} clash with the key fields {sorted(fields - cams)}."
+            )
+        extra = [c for c in cameras if c not in fields]
+        if not extra:
+            return base
+        # one class per camera set, so that the keys of two such actors compare equal
+        cached = _KEY_CLASSES.get(tuple(cameras))
+        if cached is not None:
+            return cached
+        return _KEY_CLASSES.setdefault(tuple(cameras), dataclasses.make_dataclass(
+            base.__name__,
+            [(c, NestedKey, dataclasses.field(default=(OBSERVATION_KEY, c))) for c in extra],
+            bases=(base,),
+            # a class made at run time cannot be pickled by name: rebuild it from the cameras
+            namespace={"__reduce__": lambda self: (
+                _rebuild_accepted_keys, (tuple(cameras), dataclasses.asdict(self))
+            )},
+        ))
+
+    # ------------------------------------------------------------------ keys
+    @property
+    def tensor_keys(self) -> _AcceptedKeys:
+        """The configurable keys (a dataclass; ``dataclasses.asdict`` gives ``set_keys``'s
+        keyword arguments)."""
+        return self._tensor_keys
+
+    @property
+    def noise_row_key(self) -> NestedKey:
+        """``tensor_keys.noise_row``: the entry the evaluation loops attach to re-planning rows."""
+        return self._tensor_keys.noise_row
+
+    def set_keys(self, **kwargs: NestedKey) -> SUREFlowActor:
+        """Sets the tensordict keys the actor reads and writes (fields of :attr:`tensor_keys`).
+
+        ``in_keys``, ``out_keys``, :attr:`spec` and the ``TensorDictModule`` stages of
+        :attr:`observation_encoder` follow; parameters are untouched. Lists are accepted for
+        nested keys (as JSON gives them back). Resets ``select_out_keys``.
+
+        Returns:
+            ``self``.
+
+        Raises:
+            ValueError: on a name that is not a field of :attr:`tensor_keys`.
+        """
+        names = [f.name for f in dataclasses.fields(self._tensor_keys)]
+        for name, value in kwargs.items():
+            if name not in names:
+                raise ValueError(f"{name!r} is not an accepted key; accepted keys are {names}.")
+            setattr(self._tensor_keys, name, _as_key(value))
+        if self.state_normalizer is not None:
+            self.state_normalizer.name = str(self._tensor_keys.state)
+        self.observation_encoder = self._build_observation_encoder()
+        self.reset_out_keys()  # a select_out_keys made with the old keys no longer applies
+        self._update_keys()
+        return self
+
+    def _image_keys(self) -> dict[str, NestedKey]:
+        return {cam: getattr(self._tensor_keys, cam) for cam in self.config.cameras}
+
+    def _stat_keys(self) -> dict[str, NestedKey]:
+        return {name: unravel_key((self._tensor_keys.refinement, name)) for name in _STATS}
+
+    def _update_keys(self) -> None:
+        keys = self._tensor_keys
+        in_keys: list[NestedKey] = list(self._image_keys().values())
+        if self.state_normalizer is not None:
+            in_keys.append(keys.state)
+        if self.task_encoder is not None:
+            in_keys.append(keys.instruction)
+        self.in_keys = in_keys
+        self.out_keys = [keys.action_chunk, keys.action, *self._stat_keys().values()]
+
+    @property
+    def spec(self) -> Composite:
+        """Spec of the outputs in :attr:`out_keys` (unbatched; the chunk is ``[H, A]``).
+
+        Actions are un-normalized into the dataset's range, which the actor does not bound:
+        the leaves are ``Unbounded``.
+        """
+        cfg = self.config
+        dev = self.action_normalizer.loc.device
+        leaves = {
+            self._tensor_keys.action_chunk: Unbounded((cfg.chunk, cfg.action_dim), device=dev),
+            self._tensor_keys.action: Unbounded((cfg.action_dim,), device=dev),
+            **{key: Unbounded((), device=dev) for key in self._stat_keys().values()},
+        }
+        spec = Composite(shape=())
+        for key in self.out_keys:
+            spec[key] = leaves[key]
+        return spec
 
     # ------------------------------------------------------------------ composition
     def _build_observation_encoder(self) -> TensorDictSequential:
         net = self.network
+        keys = self._tensor_keys
         modules: list[TensorDictModuleBase] = []
         token_keys: list[NestedKey] = []
         if self.task_encoder is not None:
             modules.append(
                 TensorDictModule(
                     self.task_encoder,
-                    in_keys=[self.instruction_key],
+                    in_keys=[keys.instruction],
                     out_keys=[_k("task_embedding")],
                 )
             )
@@ -199,7 +413,7 @@ class SUREFlowActor(TensorDictModuleBase):
                 )
             )
             token_keys.append(_k("token", "task"))
-        for cam, key in self.image_keys.items():
+        for cam, key in self._image_keys().items():
             modules.append(
                 TensorDictModule(
                     net.image_encoders[cam], in_keys=[key], out_keys=[_k("token", cam)]
@@ -209,7 +423,7 @@ class SUREFlowActor(TensorDictModuleBase):
         if self.state_normalizer is not None:
             modules.append(
                 TensorDictModule(
-                    self.state_normalizer, in_keys=[self.state_key], out_keys=[_k("state")]
+                    self.state_normalizer, in_keys=[keys.state], out_keys=[_k("state")]
                 )
             )
             modules.append(
@@ -245,27 +459,18 @@ class SUREFlowActor(TensorDictModuleBase):
             TensorDictModule(net.heads, in_keys=[_k("decoded")], out_keys=heads_out),
         )
 
-    # ------------------------------------------------------------------ keys
-    @property
-    def in_keys(self) -> list[NestedKey]:
-        keys: list[NestedKey] = list(self.image_keys.values())
-        if self.state_normalizer is not None:
-            keys.append(self.state_key)
-        if self.task_encoder is not None:
-            keys.append(self.instruction_key)
-        return keys
-
-    @property
-    def out_keys(self) -> list[NestedKey]:
-        stats = [
-            unravel_key((self.stats_key, name))
-            for name in ("fraction", "logvar_min", "logvar_mean", "logvar_max")
-        ]
-        return [self.chunk_key, self.action_key, *stats]
-
     # ------------------------------------------------------------------ validation
-    def validate(self, tensordict: TensorDictBase) -> None:
-        """Raises a ``KeyError``/``ValueError`` naming the offending key on bad input."""
+    def validate(self, tensordict: TensorDictBase, *, check_values: bool | None = None) -> None:
+        """Raises a ``KeyError``/``ValueError`` naming the offending key on bad input.
+
+        Keys, shapes and dtypes are always checked (free: no device work). Values (finite
+        float images and state) are checked when ``check_values`` (default:
+        :attr:`check_values`) and not inside ``torch.compile``: that check waits for the
+        device.
+        """
+        if check_values is None:
+            check_values = self.check_values
+        check_values = check_values and not torch.compiler.is_compiling()
         present = None
         for key in self.in_keys:
             if key not in tensordict.keys(include_nested=True):
@@ -274,7 +479,7 @@ class SUREFlowActor(TensorDictModuleBase):
                     f"SUREFlowActor: missing input key {key!r}; present keys: {present}."
                 )
         size = self.config.image_size
-        for cam, key in self.image_keys.items():
+        for key in self._image_keys().values():
             img = tensordict.get(key)
             if not (img.dtype == torch.uint8 or img.is_floating_point()):
                 raise ValueError(
@@ -286,23 +491,28 @@ class SUREFlowActor(TensorDictModuleBase):
                     f"Image {key!r} must have shape [*B, 3, {size}, {size}] (channel-first, the "
                     f"policy's resolution), got {tuple(img.shape)}."
                 )
-            if img.is_floating_point() and not torch.isfinite(img).all():
+            if check_values and img.is_floating_point() and not torch.isfinite(img).all():
                 raise ValueError(f"Image {key!r} contains NaN or inf.")
         if self.state_normalizer is not None:
-            state = tensordict.get(self.state_key)
+            state_key = self._tensor_keys.state
+            state = tensordict.get(state_key)
             if state.shape[-1] != self.config.state_dim:
                 raise ValueError(
-                    f"State {self.state_key!r} must have last dimension {self.config.state_dim}, "
+                    f"State {state_key!r} must have last dimension {self.config.state_dim}, "
                     f"got shape {tuple(state.shape)}."
                 )
-            if not torch.isfinite(state).all():
-                raise ValueError(f"State {self.state_key!r} contains NaN or inf.")
+            if check_values and not torch.isfinite(state).all():
+                raise ValueError(f"State {state_key!r} contains NaN or inf.")
 
     # ------------------------------------------------------------------ building blocks
     def encode(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """Context tokens ``[B, C, d]`` of a flat (1-D batch) observation tensordict."""
-        td = tensordict.select(*self.in_keys, strict=False).copy()
-        return self.observation_encoder(td).get(_k("context"))
+        """Context tokens ``[*B, C, d]`` of an observation tensordict of batch ``[*B]``."""
+        td = tensordict.select(*self.in_keys, strict=False)
+        batch_shape = td.batch_size
+        # the encoders take one batch dimension: [*B] -> [prod(B)] (and [] -> [1])
+        flat = td.reshape(-1) if len(batch_shape) != 1 else td.copy()
+        context = self.observation_encoder(flat).get(_k("context"))  # [prod(B), C, d]
+        return context.reshape(*batch_shape, *context.shape[1:])
 
     def velocity(
         self, x_t: torch.Tensor, t: torch.Tensor, context: torch.Tensor
@@ -316,7 +526,27 @@ class SUREFlowActor(TensorDictModuleBase):
         same as running the ``TensorDictSequential`` (tested), without building a TensorDict
         and writing every output through ``TensorDict.from_any`` on each of the 70+ sampler
         steps (measured ~15 % of a batch-1 step). Any other stage runs the TensorDict path.
+
+        Args:
+            x_t: ``[*B, H, A]`` point on the path.
+            t: ``[*B]`` flow time (or a scalar, broadcast).
+            context: ``[*B, C, d]`` from :meth:`encode`.
+
+        Returns:
+            ``(v_hat, s_hat)``, each ``[*B, H, A]`` (``s_hat`` is ``None`` without the
+            log-variance head).
         """
+        batch_shape = x_t.shape[:-2]
+        if len(batch_shape) != 1:
+            # the network takes one batch dimension: [*B, ...] -> [prod(B), ...] and back
+            t = t.expand(batch_shape).reshape(-1)
+            v, s = self.velocity(
+                x_t.reshape(-1, *x_t.shape[-2:]), t, context.reshape(-1, *context.shape[-2:])
+            )
+            return (
+                v.reshape(x_t.shape),
+                None if s is None else s.reshape(x_t.shape),
+            )
         batch = x_t.shape[0]
         if t.ndim == 0:
             t = t.expand(batch)
@@ -409,7 +639,7 @@ class SUREFlowActor(TensorDictModuleBase):
                 the generator of row ``rows[b]``, which advances by one chunk.
         """
         shape = (batch, self.config.chunk, self.config.action_dim)
-        if not _draws_noise():
+        if not _draws_noise(self.default_interaction_type):
             return torch.zeros(shape, device=device)
         if rows is not None:
             if len(rows) != batch:
@@ -430,8 +660,8 @@ class SUREFlowActor(TensorDictModuleBase):
         draws the chunk of each row from that row's generator, which advances only when that
         row's chunk is drawn: the chunks of a row depend on its seed and on how many chunks it
         drew, never on the other rows of the batch. A row's generator is named by the input
-        entry at :attr:`noise_row_key` (integer ``[*B]``); without that entry the batch must have
-        exactly ``len(seeds)`` rows, row ``i`` using generator ``i``. Deterministic interaction
+        entry at ``tensor_keys.noise_row`` (integer ``[*B]``); without that entry the batch must
+        have exactly ``len(seeds)`` rows, row ``i`` using generator ``i``. Deterministic interaction
         modes still start from ``z = 0``. ``seed_noise(None)`` removes the per-row generators
         (back to :attr:`generator`).
 
@@ -471,7 +701,8 @@ class SUREFlowActor(TensorDictModuleBase):
             raise RuntimeError("per-row noise requested but seed_noise() was not called.")
         if not 0 <= row < len(self._row_generators):
             raise IndexError(
-                f"SUREFlowActor: {self.noise_row_key!r} entry {row} is out of range for the "
+                f"SUREFlowActor: {self._tensor_keys.noise_row!r} entry {row} is out of range for "
+                "the "
                 f"{len(self._row_generators)} per-row generators set by seed_noise()."
             )
         gen = self._row_generators[row]
@@ -482,23 +713,23 @@ class SUREFlowActor(TensorDictModuleBase):
 
     def _noise_rows(self, flat: TensorDictBase) -> list[int]:
         """The per-row generator of each row of a flat input (see :meth:`seed_noise`)."""
-        rows = flat.get(self.noise_row_key, None)
+        key = self._tensor_keys.noise_row
+        rows = flat.get(key, None)
         if rows is None:
             if flat.shape[0] != len(self._row_generators):
                 raise ValueError(
                     f"SUREFlowActor: seed_noise() set {len(self._row_generators)} per-row "
                     f"generators but the input has {flat.shape[0]} rows and no "
-                    f"{self.noise_row_key!r} entry naming the generator of each row."
+                    f"{key!r} entry naming the generator of each row."
                 )
             return list(range(flat.shape[0]))
         if rows.is_floating_point() or rows.numel() != flat.shape[0]:
             raise ValueError(
-                f"SUREFlowActor: {self.noise_row_key!r} must hold one integer per row "
+                f"SUREFlowActor: {key!r} must hold one integer per row "
                 f"({flat.shape[0]}), got dtype {rows.dtype} and shape {tuple(rows.shape)}."
             )
         return [int(r) for r in rows.reshape(-1).tolist()]
 
-    @torch.no_grad()
     def sample(
         self,
         context: torch.Tensor,
@@ -511,6 +742,9 @@ class SUREFlowActor(TensorDictModuleBase):
         eta: float | None = None,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Samples a normalized chunk from encoded context (Euler integration + Alg. 1).
+
+        Differentiable under grad mode (as ``DiffusionActor``'s reverse chain); the statistics
+        are detached.
 
         Returns:
             ``(chunk [B, H, A] in normalized action space, stats)`` with per-sample
@@ -574,49 +808,64 @@ class SUREFlowActor(TensorDictModuleBase):
         generator: torch.Generator | None = None,
         **sample_kwargs,
     ) -> TensorDictBase:
-        with torch.no_grad():
-            return self._forward(tensordict, generator=generator, **sample_kwargs)
+        """Samples a chunk for every row of ``tensordict`` (batch ``[*B]``) and writes it.
 
-    def _forward(
-        self, tensordict: TensorDictBase, *, generator: torch.Generator | None, **sample_kwargs
-    ) -> TensorDictBase:
+        Keyword Args:
+            generator: draws the noise of this call (instead of :attr:`generator` / the
+                per-row generators).
+            **sample_kwargs: passed to :meth:`sample` (``noise``, ``flow_steps``,
+                ``refine_steps``, ``tau``, ``eta``).
+
+        Returns:
+            ``tensordict``, with the entries of :attr:`out_keys` written.
+        """
         self.validate(tensordict)
         batch_shape = tensordict.batch_size
+        # sampling runs on one batch dimension: [*B] -> [prod(B)] (and [] -> [1])
         flat = tensordict.reshape(-1) if len(batch_shape) != 1 else tensordict
-        if len(batch_shape) == 0:
-            flat = tensordict.unsqueeze(0)
-        context = self.encode(flat)
+        context = self.encode(flat)  # [prod(B), C, d]
         if (
             self._row_generators is not None
             and generator is None
             and sample_kwargs.get("noise") is None
-            and _draws_noise()
+            and _draws_noise(self.default_interaction_type)
         ):
             sample_kwargs["noise"] = self.initial_noise(
                 flat.shape[0], context.device, rows=self._noise_rows(flat)
             )
         chunk, stats = self.sample(context, generator=generator, **sample_kwargs)
         chunk = self.action_normalizer.unnormalize(chunk)
-        chunk = chunk.reshape(*batch_shape, *chunk.shape[1:])
-        tensordict.set(self.chunk_key, chunk)
-        tensordict.set(self.action_key, chunk[..., 0, :])
-        for name, value in stats.items():
-            tensordict.set(unravel_key((self.stats_key, name)), value.reshape(batch_shape))
+        chunk = chunk.reshape(*batch_shape, *chunk.shape[1:])  # [*B, H, A]
+        keys = self._tensor_keys
+        out_keys = self.out_keys
+        values = {keys.action_chunk: chunk, keys.action: chunk[..., 0, :]}
+        for name, key in self._stat_keys().items():
+            values[key] = stats[name].reshape(batch_shape)
+        for key in out_keys:
+            tensordict.set(key, values[key])
         self._accumulate(stats)
         return tensordict
 
     # ------------------------------------------------------------------ statistics
     def _accumulate(self, stats: Mapping[str, torch.Tensor]) -> None:
+        # sums stay on the device (no .item()): the host waits only in refinement_summary()
         n = next(iter(stats.values())).numel()
         for name, value in stats.items():
-            self._stats_sum[name] = self._stats_sum.get(name, 0.0) + float(value.double().sum())
+            total = value.detach().double().sum()
+            prev = self._stats_sum.get(name)
+            self._stats_sum[name] = total if prev is None else prev + total
         self._stats_count += n
 
     def refinement_summary(self) -> dict[str, float]:
-        """Mean refinement statistics over all chunks sampled since the last reset."""
+        """Mean refinement statistics over all chunks sampled since the last reset.
+
+        The one place the accumulated statistics are read back to the host.
+        """
         if not self._stats_count:
             return {}
-        return {name: total / self._stats_count for name, total in self._stats_sum.items()}
+        return {
+            name: float(total) / self._stats_count for name, total in self._stats_sum.items()
+        }
 
     def reset_refinement_summary(self) -> None:
         """Clears the statistics accumulated by :meth:`refinement_summary`."""
@@ -636,14 +885,15 @@ class SUREFlowActor(TensorDictModuleBase):
         for key, value in stats.items():
             key = unravel_key(tuple(key.split(".")) if isinstance(key, str) and "." in key else key)
             normalized[key] = value
-        if self.action_key not in normalized and "action" not in normalized:
+        action_key, state_key = self._tensor_keys.action, self._tensor_keys.state
+        if action_key not in normalized and ACTION_KEY not in normalized:
             raise KeyError(
-                f"Normalization statistics lack {self.action_key!r}; got {list(normalized)}."
+                f"Normalization statistics lack {action_key!r}; got {list(normalized)}."
             )
-        self.action_normalizer.fit(normalized.get(self.action_key, normalized.get("action")))
+        self.action_normalizer.fit(normalized.get(action_key, normalized.get(ACTION_KEY)))
         if self.state_normalizer is not None:
-            if self.state_key not in normalized:
+            if state_key not in normalized:
                 raise KeyError(
-                    f"Normalization statistics lack {self.state_key!r}; got {list(normalized)}."
+                    f"Normalization statistics lack {state_key!r}; got {list(normalized)}."
                 )
-            self.state_normalizer.fit(normalized[self.state_key])
+            self.state_normalizer.fit(normalized[state_key])

@@ -7,9 +7,9 @@ MixerModel`` without the token embedding (its input is already a ``[B, L, d_mode
 
 Written by hand because ``mamba_ssm`` only installs with CUDA (its modules import the CUDA kernels
 at import time), while SUREFlow trains and runs on CPU as well; on CUDA with ``mamba_ssm``
-installed the scan dispatches to its kernel (see :mod:`sureflow_rl.modules.selective_scan`). The
+installed the scan dispatches to its kernel (see :mod:`sureflow_rl.ops`). The
 non-fused path of ``mamba_ssm`` is reproduced (``nn.LayerNorm``/``nn.RMSNorm`` instead of the
-Triton fused add+norm, and :func:`~sureflow_rl.modules.causal_conv1d.causal_conv1d_fn`, which uses
+Triton fused add+norm, and :func:`~sureflow_rl.ops.causal_conv1d_fn`, which uses
 ``causal_conv1d`` on CUDA and a fused kernel on CPU), which is numerically the same model.
 """
 from __future__ import annotations
@@ -21,8 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from sureflow_rl.modules.causal_conv1d import causal_conv1d_fn_pair
-from sureflow_rl.modules.selective_scan import selective_scan_dt_proj_fn
+from sureflow_rl.ops import causal_conv1d_fn_pair, selective_scan_dt_proj_fn
 
 __all__ = ["Mamba", "GatedMLP", "Block", "MambaBackbone"]
 

@@ -3,6 +3,17 @@
 The authors' code recomputes min/max statistics from the dataset at evaluation time; here
 they are fitted once and stored as buffers, so a saved policy (state_dict / checkpoint)
 carries them and evaluation never touches the training data.
+
+The affine map is the one of TorchRL's ``ActionScaling`` (``loc``, ``scale``; minmax:
+``loc = (high + low) / 2``, ``scale = (high - low) / 2``), and :meth:`Normalizer.to_action_scaling`
+gives that transform with the fitted statistics (for an env or a replay buffer). The module
+itself is kept because ``ActionScaling.from_stats`` does not give the same numbers: it floors
+a constant dimension's scale at ``eps`` (un-normalizing then multiplies by ``eps``; here such a
+dimension gets ``scale = 1``), it has no ``"identity"`` mode and no state that tells whether it
+was fitted, its ``denormalize`` rounds ``y * scale`` before adding ``loc`` where
+:meth:`Normalizer.unnormalize` uses one fused ``addcmul`` (results differ in the last bits, and
+the published figures were produced with the latter), and the ``loc`` / ``scale`` / ``fitted``
+buffers are the saved-policy format.
 """
 from __future__ import annotations
 
@@ -10,6 +21,7 @@ from collections.abc import Mapping
 
 import torch
 from torch import nn
+from torchrl.envs.transforms import ActionScaling
 
 __all__ = ["Normalizer"]
 
@@ -113,6 +125,23 @@ class Normalizer(nn.Module):
         return torch.addcmul(self.loc.to(y.dtype), y, self.scale.to(y.dtype))
 
     forward = normalize
+
+    def to_action_scaling(self, **kwargs) -> ActionScaling:
+        """TorchRL's ``ActionScaling`` with these statistics (copies of ``loc`` / ``scale``).
+
+        Its ``normalize`` gives bitwise the numbers of :meth:`normalize`; its ``denormalize``
+        those of :meth:`unnormalize` up to float rounding (an unfused multiply-add).
+
+        Args:
+            **kwargs: passed to ``ActionScaling`` (``in_keys_inv``, ``in_keys``, ...).
+
+        Examples:
+            >>> norm = Normalizer(2, mode="minmax")
+            >>> norm.fit({"min": torch.tensor([0.0, -2.0]), "max": torch.tensor([1.0, 2.0])})
+            >>> norm.to_action_scaling(in_keys_inv=[]).normalize(torch.tensor([[1.0, 0.0]]))
+            tensor([[1., 0.]])
+        """
+        return ActionScaling(loc=self.loc.clone(), scale=self.scale.clone(), **kwargs)
 
     def extra_repr(self) -> str:
         return f"dim={self.dim}, mode={self.mode!r}, name={self.name!r}, fitted={bool(self.fitted)}"

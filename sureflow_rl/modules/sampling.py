@@ -80,7 +80,8 @@ def urflow_refine(
         if s0 is None:
             raise ValueError("URFlow refinement needs a log-variance head (config.use_urflow).")
         if k == 0:
-            flat = s0.reshape(batch, -1)
+            # statistics only: no gradient flows into them
+            flat = s0.detach().reshape(batch, -1)  # [B, H * A]
             stats = {
                 "logvar_min": flat.min(-1).values,
                 "logvar_mean": flat.mean(-1),
@@ -89,7 +90,7 @@ def urflow_refine(
         if n_iter == 0:
             break
         mask = s0 > tau
-        fraction += mask.reshape(batch, -1).float().mean(-1)
+        fraction = fraction + mask.reshape(batch, -1).float().mean(-1)  # [B]
         actions = torch.where(mask, actions - eta * v0, actions)
     stats["fraction"] = fraction / max(n_iter, 1)
     return actions, stats

@@ -5,7 +5,7 @@ process (rank) builds the same model from the same seed, samples a disjoint shar
 batch and averages its gradients with the others before the optimizer step, so one step over
 ``W`` ranks with per-rank batch ``B`` is one step on the global batch ``W * B``.
 
-What this module provides, and why it is written by hand:
+What this module provides (and, where it is written by hand, why):
 
 - :func:`init_distributed` -- ``torch.distributed.init_process_group`` from the torchrun
   environment variables (``RANK``, ``WORLD_SIZE``, ``LOCAL_RANK``, ``MASTER_ADDR``,
@@ -27,14 +27,14 @@ What this module provides, and why it is written by hand:
   entries of the batch; the number of valid entries differs between ranks, so the plain average
   of per-rank gradients is not the gradient of the global mean. Scaling rank ``r``'s loss by
   ``W * n_r / sum(n)`` makes the averaged gradient exactly the global-batch gradient.
-- :func:`all_reduce_gradients` -- averages ``.grad`` over ranks in flattened buckets after
-  ``backward()``. Why not ``torch.nn.parallel.DistributedDataParallel``: DDP arms its gradient
-  hooks only inside ``DDP.forward``, but the loss reaches the actor through
-  ``actor.encode`` / ``actor.velocity`` (TensorDictModule submodule calls, never
-  ``actor.forward``), and wrapping the loss module instead would make DDP walk TensorDict
-  inputs/outputs. One explicit all-reduce after ``backward`` is exact whatever the call path,
-  works with ``torch.compile`` and with parameters that get no gradient; it gives up DDP's
-  overlap of communication with the backward pass (negligible for the SUREFlow presets).
+- :func:`wrap_ddp` -- ``torch.nn.parallel.DistributedDataParallel`` over the **loss module**.
+  :class:`~sureflow_rl.objectives.URFlowLoss` holds the actor's parameters
+  (``convert_to_functional``: ``actor_network_params``, the actor's own tensors) and its
+  ``forward`` is the training computation, so DDP arms its gradient hooks in ``DDP.forward`` =
+  the loss forward and averages the gradients during ``backward()`` (bucketed, overlapped with
+  the backward pass). DDP passes a TensorDict input through untouched (it only moves inputs
+  when ``device_ids`` is set, and a TensorDict is not one of the containers it recurses into)
+  and, without ``find_unused_parameters``, does not look at the output.
 
 Examples:
     >>> from sureflow_rl.training import distributed as dist_utils
@@ -46,7 +46,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterator
 from datetime import timedelta
 from typing import Any
 
@@ -59,10 +59,8 @@ logger = logging.getLogger(__name__)
 
 __all__ = [
     "RankShardSampler",
-    "all_reduce_gradients",
     "assert_same_on_all_ranks",
     "barrier",
-    "broadcast_parameters",
     "cleanup",
     "init_distributed",
     "is_available",
@@ -76,6 +74,7 @@ __all__ = [
     "shard_random",
     "shard_replay_buffer",
     "world_size",
+    "wrap_ddp",
 ]
 
 _TORCHRUN_VARS = ("RANK", "WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT")
@@ -226,56 +225,43 @@ def cleanup() -> None:
 
 
 # ---------------------------------------------------------------------------- gradients
-@torch.no_grad()
-def broadcast_parameters(module: torch.nn.Module, src: int = 0) -> None:
-    """Copies ``src``'s parameters and buffers to every rank (what DDP does at construction)."""
-    if not is_initialized() or world_size() == 1:
-        return
-    for t in [*module.parameters(), *module.buffers()]:
-        dist.broadcast(t.data, src)
+def wrap_ddp(
+    loss_module: torch.nn.Module,
+    device: torch.device | str | None = None,
+    **ddp_kwargs: Any,
+) -> torch.nn.Module:
+    """``DistributedDataParallel`` over a loss module (returned as is without a process group).
 
+    Call the result like the loss (``ddp(batch)``); its gradients are averaged over the ranks
+    during ``backward()``. Construction broadcasts rank 0's parameters and buffers (the actor's
+    included: the loss holds them). The wrapped loss stays reachable as ``.module``.
 
-@torch.no_grad()
-def all_reduce_gradients(
-    parameters: Iterable[torch.nn.Parameter], bucket_mb: float = 25.0
-) -> None:
-    """Averages ``p.grad`` over ranks, in flattened buckets of about ``bucket_mb`` MB.
+    Args:
+        loss_module: a loss whose ``forward`` computes the training loss from the model's
+            parameters (e.g. :class:`~sureflow_rl.objectives.URFlowLoss`).
+        device: the per-rank device; a CUDA device becomes DDP's ``device_ids``.
+        **ddp_kwargs: passed to ``DistributedDataParallel`` (``find_unused_parameters``,
+            ``bucket_cap_mb``, ``static_graph``, ...).
 
-    Parameters whose ``grad`` is ``None`` are skipped (the same set on every rank: same model,
-    same code path), so the optimizer treats them exactly as in a single-process run.
+    Examples:
+        >>> loss = torch.nn.Linear(2, 1)
+        >>> wrap_ddp(loss) is loss  # no process group: nothing to wrap
+        True
     """
     if not is_initialized() or world_size() == 1:
-        return
-    grads = [p.grad for p in parameters if p.grad is not None]
-    buckets: dict[tuple, list[list[torch.Tensor]]] = {}
-    sizes: dict[tuple, int] = {}
-    limit = int(bucket_mb * 2**20)
-    for g in grads:
-        key = (g.device, g.dtype)
-        groups = buckets.setdefault(key, [[]])
-        nbytes = g.numel() * g.element_size()
-        if groups[-1] and sizes.get(key, 0) + nbytes > limit:
-            groups.append([])
-            sizes[key] = 0
-        groups[-1].append(g)
-        sizes[key] = sizes.get(key, 0) + nbytes
-    n = world_size()
-    for groups in buckets.values():
-        for group in groups:
-            flat = torch.cat([g.reshape(-1) for g in group])
-            dist.all_reduce(flat, op=dist.ReduceOp.SUM)
-            flat.div_(n)
-            offset = 0
-            for g in group:
-                g.copy_(flat[offset : offset + g.numel()].view_as(g))
-                offset += g.numel()
+        return loss_module
+    dev = None if device is None else torch.device(device)
+    if dev is not None and dev.type == "cuda":
+        ddp_kwargs.setdefault("device_ids", [dev.index if dev.index is not None else
+                                             torch.cuda.current_device()])
+    return torch.nn.parallel.DistributedDataParallel(loss_module, **ddp_kwargs)
 
 
 def shard_loss_weight(local_count: torch.Tensor | float) -> torch.Tensor:
     """``W * n_r / sum_r n_r``: turns per-rank masked means into the global-batch mean.
 
     Multiply rank ``r``'s loss (a mean over its ``n_r`` valid entries) by this before
-    ``backward()``; after :func:`all_reduce_gradients` (an average) the gradient equals the
+    ``backward()``; after DDP's gradient average (:func:`wrap_ddp`) the gradient equals the
     gradient of the mean over all ``sum_r n_r`` entries of the global batch.
     """
     count = torch.as_tensor(local_count, dtype=torch.float64).detach()

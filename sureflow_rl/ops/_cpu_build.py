@@ -1,4 +1,4 @@
-"""Builds and loads the fused CPU kernels of ``sureflow_rl/csrc``: the Mamba selective scan
+"""Builds and loads the fused CPU kernels of ``sureflow_rl/ops/csrc``: the Mamba selective scan
 (``selective_scan_cpu.cpp``) and the depthwise causal conv1d (``causal_conv1d_cpu.cpp``).
 
 The kernels are dependency-free C++ files (no torch headers), compiled with the system C++
@@ -11,19 +11,22 @@ ninja), against ~2 s here; and building at ``pip install`` time would need torch
 isolated build environment (a multi-GB CUDA download). ctypes releases the GIL during the
 call, and the kernel runs its own threads.
 
-The cache key covers the source, the compiler's version line, the flags and the CPU's feature
-flags (the build uses ``-march=native``), so a cache shared between machines never loads a binary
-built for another CPU. Builds are atomic (compile to a temporary name, then rename).
+The compiler flags depend on the machine and the compiler (:func:`compile_flags`). The cache key
+covers the sources, the compiler's version line, the flags and the CPU's feature flags (the build
+targets the host CPU), so a cache shared between machines never loads a binary built for another
+CPU. Builds are atomic (compile to a temporary name, then rename).
 
 Environment variables:
-    ``SUREFLOW_SCAN_BACKEND``: ``auto`` (default: the fused kernels when they build, else the
+    ``SUREFLOW_KERNEL_BACKEND``: ``auto`` (default: the fused kernels when they build, else the
         PyTorch implementations with a logged warning), ``fused`` (fail if they cannot be built)
         or ``torch`` (never build them).
     ``SUREFLOW_CACHE_DIR``: cache root (default ``$XDG_CACHE_HOME/sureflow_rl`` or
         ``~/.cache/sureflow_rl``).
     ``CXX``: the C++ compiler (default ``c++``, then ``g++``, ``clang++``).
-    ``SUREFLOW_CXXFLAGS``: extra compiler flags, appended (e.g. ``-mno-avx512f`` builds the
-        portable vector path; part of the cache key).
+    ``SUREFLOW_CXXFLAGS``: extra compiler flags, appended (part of the cache key); e.g.
+        ``-mno-avx512f`` builds the generic vector code on x86-64, ``-DSUREFLOW_PORTABLE`` also
+        leaves out every x86 intrinsic and ``-fno-openmp`` builds without OpenMP (what other
+        machines and compilers get).
 """
 from __future__ import annotations
 
@@ -41,10 +44,12 @@ from pathlib import Path
 import torch
 
 __all__ = [
-    "fused_kernels_available",
-    "scan_backend",
-    "load_fused_scan",
-    "FusedScanUnavailable",
+    "cpu_kernels_available",
+    "kernel_backend",
+    "load_cpu_kernels",
+    "compile_flags",
+    "compiler_id",
+    "CPUKernelsUnavailable",
     "ScanArgs",
     "ConvArgs",
     "Strides",
@@ -52,26 +57,17 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-_CSRC = Path(__file__).resolve().parent.parent / "csrc"
+CSRC = Path(__file__).resolve().parent / "csrc"
 _SOURCES = ("selective_scan_cpu.cpp", "causal_conv1d_cpu.cpp")
 _HEADERS = ("cpu_simd.h",)
 _ABI_VERSION = 6
-_FLAGS = [
-    "-O3",
-    "-march=native",
-    "-mprefer-vector-width=512",
-    "-funroll-loops",
-    "-std=c++17",
-    "-shared",
-    "-fPIC",
-    "-fopenmp",
-    "-fno-math-errno",
-]
 _BACKENDS = ("auto", "fused", "torch")
+# Homebrew's libomp (Apple clang ships no OpenMP runtime): Apple silicon, then Intel prefix
+_LIBOMP_PREFIXES = ("/opt/homebrew/opt/libomp", "/usr/local/opt/libomp")
 
 
-class FusedScanUnavailable(RuntimeError):
-    """The fused CPU scan could not be built or loaded (the message says why)."""
+class CPUKernelsUnavailable(RuntimeError):
+    """The fused CPU kernels could not be built or loaded (the message says why)."""
 
 
 class Strides(ctypes.Structure):
@@ -124,12 +120,80 @@ class ConvArgs(ctypes.Structure):
     ]
 
 
-def scan_backend() -> str:
-    """The requested CPU scan backend (``SUREFLOW_SCAN_BACKEND``), validated."""
-    value = os.environ.get("SUREFLOW_SCAN_BACKEND", "auto").strip().lower()
+def kernel_backend() -> str:
+    """The requested CPU kernel backend (``SUREFLOW_KERNEL_BACKEND``), validated.
+
+    Examples:
+        >>> kernel_backend() in ("auto", "fused", "torch")
+        True
+    """
+    value = os.environ.get("SUREFLOW_KERNEL_BACKEND", "auto").strip().lower()
     if value not in _BACKENDS:
-        raise ValueError(f"SUREFLOW_SCAN_BACKEND must be one of {_BACKENDS}, got {value!r}")
+        raise ValueError(f"SUREFLOW_KERNEL_BACKEND must be one of {_BACKENDS}, got {value!r}")
     return value
+
+
+def compiler_id(version_text: str) -> str:
+    """The compiler family from its ``--version`` output: ``"apple-clang"``, ``"clang"``,
+    ``"gcc"`` or ``"unknown"``.
+
+    Examples:
+        >>> compiler_id("Apple clang version 15.0.0 (clang-1500.3.9.4)")
+        'apple-clang'
+        >>> compiler_id("g++ (Debian 12.2.0-14) 12.2.0")
+        'gcc'
+    """
+    text = version_text.lower()
+    if "apple clang" in text or "apple llvm" in text:
+        return "apple-clang"
+    if "clang" in text:
+        return "clang"
+    if "g++" in text or "gcc" in text or "free software foundation" in text:
+        return "gcc"
+    return "unknown"
+
+
+def compile_flags(machine: str, compiler: str, libomp: str | None = None) -> list[str]:
+    """Compiler flags of the kernel build for a machine (``platform.machine()``) and a compiler
+    family (:func:`compiler_id`).
+
+    * x86-64 (GCC, clang, unknown): ``-march=native -mprefer-vector-width=512`` (AVX-512 where the
+      CPU has it: the kernels' vectors are 64 bytes) and ``-fopenmp``.
+    * AArch64 (GCC, clang): ``-mcpu=native`` and ``-fopenmp``; the portable vector path (the x86
+      flags do not exist there).
+    * Apple clang: no ``-fopenmp`` (Apple ships no OpenMP runtime); with Homebrew's libomp at
+      ``libomp`` (a prefix), ``-Xpreprocessor -fopenmp`` and ``-lomp``, else a build without
+      OpenMP (single-threaded kernels). No CPU flag on Apple silicon (its default target is the
+      host family); x86-64 Macs get the x86 flags.
+    * Other machines: no CPU flag (the compiler's default target), ``-fopenmp``.
+
+    Args:
+        machine: ``platform.machine()`` (``x86_64``, ``AMD64``, ``aarch64``, ``arm64``, ...).
+        compiler: ``"gcc"``, ``"clang"``, ``"apple-clang"`` or ``"unknown"``.
+        libomp: Homebrew libomp prefix (only used for Apple clang).
+
+    Examples:
+        >>> compile_flags("aarch64", "gcc")[:2]
+        ['-O3', '-mcpu=native']
+        >>> "-fopenmp" in compile_flags("arm64", "apple-clang")
+        False
+    """
+    machine = machine.lower()
+    if machine in ("x86_64", "amd64", "x64"):
+        target = ["-march=native", "-mprefer-vector-width=512"]
+    elif machine in ("aarch64", "arm64") and compiler != "apple-clang":
+        target = ["-mcpu=native"]
+    else:
+        target = []
+    if compiler != "apple-clang":
+        openmp, link = ["-fopenmp"], []
+    elif libomp:
+        openmp = ["-Xpreprocessor", "-fopenmp", f"-I{libomp}/include"]
+        link = [f"-L{libomp}/lib", "-lomp"]
+    else:
+        openmp, link = [], []
+    return ["-O3", *target, "-funroll-loops", "-std=c++17", "-shared", "-fPIC", *openmp,
+            "-fno-math-errno", *link]
 
 
 def _cache_root() -> Path:
@@ -145,9 +209,9 @@ def _compiler() -> str:
         path = shutil.which(cxx)
         if path:
             return path
-    raise FusedScanUnavailable(
+    raise CPUKernelsUnavailable(
         f"no C++ compiler found (tried {candidates}); install g++ or set CXX, or set "
-        "SUREFLOW_SCAN_BACKEND=torch"
+        "SUREFLOW_KERNEL_BACKEND=torch"
     )
 
 
@@ -162,22 +226,36 @@ def _cpu_flags() -> str:
     return platform.processor() or platform.machine()
 
 
-def _flags() -> list[str]:
-    return [*_FLAGS, *os.environ.get("SUREFLOW_CXXFLAGS", "").split()]
+def _libomp() -> str | None:
+    return next((p for p in _LIBOMP_PREFIXES if os.path.isfile(f"{p}/include/omp.h")), None)
+
+
+def _flags(version: str) -> list[str]:
+    compiler = compiler_id(version)
+    libomp = _libomp() if compiler == "apple-clang" else None
+    flags = compile_flags(platform.machine(), compiler, libomp)
+    return [*flags, *os.environ.get("SUREFLOW_CXXFLAGS", "").split()]
+
+
+def _first_errors(stderr: str, count: int = 12) -> str:
+    """The first ``count`` lines of a compiler's output from its first error on."""
+    lines = stderr.splitlines()
+    start = next((i for i, line in enumerate(lines) if "error" in line.lower()), 0)
+    return "\n".join(lines[start:start + count])
 
 
 def _build(cxx: str) -> Path:
-    files = [_CSRC / name for name in (*_SOURCES, *_HEADERS)]
+    files = [CSRC / name for name in (*_SOURCES, *_HEADERS)]
     missing = [str(f) for f in files if not f.is_file()]
     if missing:
-        raise FusedScanUnavailable(f"kernel sources {missing} are missing from the installation")
-    version = subprocess.run(
-        [cxx, "--version"], capture_output=True, text=True, check=False
-    ).stdout.splitlines()[:1]
+        raise CPUKernelsUnavailable(f"kernel sources {missing} are missing from the installation")
+    proc = subprocess.run([cxx, "--version"], capture_output=True, text=True, check=False)
+    version = "".join(proc.stdout.splitlines()[:1])
+    flags = _flags(proc.stdout)
     key = hashlib.sha256(
         b"\0".join(
             [f.read_bytes() for f in files]
-            + [" ".join(_flags()).encode(), "".join(version).encode(), _cpu_flags().encode(),
+            + [" ".join(flags).encode(), version.encode(), _cpu_flags().encode(),
                platform.machine().encode()]
         )
     ).hexdigest()[:16]
@@ -188,14 +266,16 @@ def _build(cxx: str) -> Path:
     out_dir.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=lib.stem + ".", suffix=".tmp.so", dir=out_dir)
     os.close(fd)
-    cmd = [cxx, *_flags(), *(str(_CSRC / name) for name in _SOURCES), "-o", tmp]
+    cmd = [cxx, *flags, *(str(CSRC / name) for name in _SOURCES), "-o", tmp]
     logger.info("building the fused CPU kernels: %s", " ".join(cmd))
     proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if proc.returncode != 0:
         os.unlink(tmp)
-        raise FusedScanUnavailable(
-            f"compiling {list(_SOURCES)} in {_CSRC} failed (exit {proc.returncode}):\n"
-            f"{proc.stderr[-4000:]}"
+        raise CPUKernelsUnavailable(
+            f"compiling {list(_SOURCES)} in {CSRC} failed (exit {proc.returncode})\n"
+            f"compiler: {cxx} ({version or 'no version line'}; {platform.machine()})\n"
+            f"flags: {' '.join(flags)}\n"
+            f"first error lines:\n{_first_errors(proc.stderr + proc.stdout)}"
         )
     os.replace(tmp, lib)  # atomic: concurrent builders each install a complete file
     return lib
@@ -209,18 +289,18 @@ _LIB: ctypes.CDLL | None = None
 _ERROR: str | None = None
 
 
-def load_fused_scan() -> ctypes.CDLL:
-    """Builds (once per machine) and loads the fused kernel library.
+def load_cpu_kernels() -> ctypes.CDLL:
+    """Builds (once per machine) and loads the fused CPU kernel library (scan and conv).
 
     Returns:
         The loaded library, with ``sureflow_scan_{fwd,bwd}`` / ``sureflow_conv_{fwd,bwd}`` typed.
 
     Raises:
-        FusedScanUnavailable: no compiler, a failed build, or an ABI mismatch (the reason is in
+        CPUKernelsUnavailable: no compiler, a failed build, or an ABI mismatch (the reason is in
             the message; the failure is remembered for the process).
 
     Examples:
-        >>> lib = load_fused_scan()
+        >>> lib = load_cpu_kernels()
         >>> lib.sureflow_scan_abi_version() == _ABI_VERSION
         True
     """
@@ -228,25 +308,25 @@ def load_fused_scan() -> ctypes.CDLL:
     if _LIB is not None:
         return _LIB
     if _ERROR is not None:
-        raise FusedScanUnavailable(_ERROR)  # a fresh exception: see _ERROR
+        raise CPUKernelsUnavailable(_ERROR)  # a fresh exception: see _ERROR
     with _LOCK:
         if _LIB is not None:
             return _LIB
         if _ERROR is not None:
-            raise FusedScanUnavailable(_ERROR)
+            raise CPUKernelsUnavailable(_ERROR)
         try:
             path = _build(_compiler())
             lib = ctypes.CDLL(str(path))
-        except FusedScanUnavailable as err:
+        except CPUKernelsUnavailable as err:
             _ERROR = str(err)
             raise
         except OSError as err:  # dlopen failure of a built file
             _ERROR = f"loading the fused kernel library failed: {err}"
-            raise FusedScanUnavailable(_ERROR) from err
+            raise CPUKernelsUnavailable(_ERROR) from err
         lib.sureflow_scan_abi_version.restype = ctypes.c_int64
         if lib.sureflow_scan_abi_version() != _ABI_VERSION:
             _ERROR = f"{path} has ABI {lib.sureflow_scan_abi_version()}, expected {_ABI_VERSION}"
-            raise FusedScanUnavailable(_ERROR)
+            raise CPUKernelsUnavailable(_ERROR)
         for name, struct in (
             ("sureflow_scan_fwd", ScanArgs), ("sureflow_scan_bwd", ScanArgs),
             ("sureflow_conv_fwd", ConvArgs), ("sureflow_conv_bwd", ConvArgs),
@@ -264,21 +344,25 @@ _WARNED_FALLBACK = False
 # evaluated once when torch.compile traces a caller (the lock, environment and file system are
 # not traceable), and a constant in the compiled graph
 @torch.compiler.assume_constant_result
-def fused_kernels_available() -> bool:
+def cpu_kernels_available() -> bool:
     """Whether CPU tensors go through the fused kernels (builds them on the first call).
 
-    ``False`` when ``SUREFLOW_SCAN_BACKEND=torch``, or (with ``auto``) when they cannot be built;
-    the reason is logged once as a warning. With ``fused`` a failed build raises.
+    ``False`` when ``SUREFLOW_KERNEL_BACKEND=torch``, or (with ``auto``) when they cannot be
+    built; the reason is logged once as a warning. With ``fused`` a failed build raises.
+
+    Examples:
+        >>> isinstance(cpu_kernels_available(), bool)
+        True
     """
     global _WARNED_FALLBACK
-    backend = scan_backend()
+    backend = kernel_backend()
     if backend == "torch":
         return False
     if _ERROR is not None and backend == "auto":
         return False  # known unavailable and already warned: no exception on the hot path
     try:
-        load_fused_scan()
-    except FusedScanUnavailable as err:
+        load_cpu_kernels()
+    except CPUKernelsUnavailable as err:
         if backend == "fused":
             raise
         if not _WARNED_FALLBACK:

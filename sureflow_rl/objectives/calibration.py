@@ -12,16 +12,17 @@ paper checks that ``exp(s_hat)`` *is* a calibrated variance; this module measure
   predicted variance: mean predicted variance vs mean observed ``r^2``).
 - :func:`heldout_indices` -- the held-out steps: every step of the LAST ``holdout_episodes``
   episodes (in storage order) of each task of a :class:`~sureflow_rl.data.DemonstrationDataset`.
-- :func:`collect_residuals` -- draws ``t ~ U(0, 1)`` and ``z ~ N(0, I)`` from a fixed
-  ``torch.Generator`` for sampled held-out chunks and returns ``r``, ``s`` and the valid mask
-  (padded chunk entries, ``action_is_pad``, are excluded as in the loss).
+- :func:`collect_residuals` -- the residuals of sampled held-out chunks, computed by
+  :meth:`URFlowLoss.flow_residuals <sureflow_rl.objectives.URFlowLoss.flow_residuals>` (the
+  loss's own interpolation and residual) with ``t`` and ``z`` drawn from a fixed
+  ``torch.Generator``; returns ``r``, ``s`` and the valid mask (padded chunk entries,
+  ``action_is_pad``, are excluded as in the loss).
 - :func:`evaluate_calibration` -- both together + :func:`plot_reliability`.
 
 Caveat (also in docs/evaluation.md): ``recipes/train.py`` trains on *every* episode of its
 dataset, so the last episodes of the training dataset were seen during training. For truly
-held-out chunks collect a second dataset with another seed and pass
-``calibration.dataset_dir=...`` to ``recipes/eval.py``; the output's ``in_training_data`` says which
-case a result is.
+held-out chunks collect a second dataset with another seed (``recipes/eval.py`` takes it as
+``calibration.dataset_dir=...`` and records ``in_training_data``).
 
 Why hand-written Spearman: a two-line rank transform (average ranks for ties) + Pearson in torch;
 scipy is not a dependency of the package.
@@ -36,7 +37,18 @@ from typing import Any
 
 import torch
 
-log = logging.getLogger("sureflow_rl.calibration")
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "IDEAL_COVERAGE",
+    "calibration_metrics",
+    "collect_residuals",
+    "evaluate_calibration",
+    "heldout_indices",
+    "plot_reliability",
+    "rankdata",
+    "spearman",
+]
 
 #: Probability mass of a Gaussian within 1 and 2 standard deviations.
 IDEAL_COVERAGE = {"1sigma": math.erf(1 / math.sqrt(2)), "2sigma": math.erf(2 / math.sqrt(2))}
@@ -188,7 +200,7 @@ def heldout_indices(dataset, holdout_episodes: int = 1) -> tuple[torch.Tensor, l
 
 @torch.no_grad()
 def collect_residuals(
-    actor,
+    policy,
     dataset,
     indices: torch.Tensor,
     observation_keys: Sequence,
@@ -202,9 +214,17 @@ def collect_residuals(
 
     ``num_samples`` steps are drawn without replacement from ``indices`` (all of them when fewer),
     each with ``draws`` independent ``(t, z)`` pairs; everything comes from one generator seeded
-    with ``seed``, so the result is reproducible. The expert chunk is normalized with the actor's
-    own (checkpointed) normalizer, like :class:`~sureflow_rl.objectives.URFlowLoss`. ``s`` is
-    clamped to the loss' ``[-logvar_clamp, logvar_clamp]``.
+    with ``seed``, so the result is reproducible. The residuals are those of the training
+    objective (:meth:`~sureflow_rl.objectives.URFlowLoss.flow_residuals`: the expert chunk
+    normalized with the actor's own normalizer, the same interpolation). ``s`` is clamped to the
+    loss' ``[-logvar_clamp, logvar_clamp]``.
+
+    Args:
+        policy: a :class:`~sureflow_rl.modules.SUREFlowActor` (wrapped in a default
+            :class:`~sureflow_rl.objectives.URFlowLoss`) or a ``URFlowLoss``.
+        dataset: a :class:`~sureflow_rl.data.DemonstrationDataset`.
+        indices: global step indices to draw chunks from (e.g. :func:`heldout_indices`).
+        observation_keys: the observation keys the actor reads.
 
     Returns:
         ``{"residual": [M, H, A], "logvar": [M, H, A], "mask": [M, H, 1] bool, "t": [M]}``.
@@ -212,8 +232,11 @@ def collect_residuals(
     from tensordict import TensorDict
 
     from sureflow_rl.data import DemoChunkTransform
+    from sureflow_rl.objectives.urflow import URFlowLoss
 
-    if not actor.config.use_urflow:
+    loss = policy if isinstance(policy, URFlowLoss) else URFlowLoss(policy)
+    config = loss.actor_network.config
+    if not config.use_urflow:
         raise ValueError(
             "calibration needs the log-variance head (model.overrides.use_urflow=true)."
         )
@@ -221,39 +244,37 @@ def collect_residuals(
         raise ValueError(
             f"calibration.draws and num_samples must be >= 1, got {draws}, {num_samples}."
         )
-    gen = torch.Generator().manual_seed(int(seed))
+    # the loss holds the actor's parameters (its actor_network is a parameter-less copy)
+    device = next(loss.parameters()).device
+    gen = torch.Generator(device=device).manual_seed(int(seed))
     if indices.numel() > num_samples:
-        indices = indices[torch.randperm(indices.numel(), generator=gen)[:num_samples]]
+        perm = torch.randperm(indices.numel(), generator=gen, device=device).cpu()
+        indices = indices[perm[:num_samples]]
     indices = indices.repeat_interleave(draws)
     keys = ["action", "episode", "step", "task_id", *[tuple(k) for k in observation_keys]]
     data = dataset.data.select(*keys, strict=True)
-    transform = DemoChunkTransform(dataset, int(actor.config.chunk))
-    device = next(actor.parameters()).device
-    clamp = float(actor.config.logvar_clamp)
-    actor.eval()
+    transform = DemoChunkTransform(dataset, int(config.chunk))
+    clamp = float(loss.logvar_clamp)
+    was_training = loss.training
+    loss.eval()  # no dropout in the actor's copy the loss runs
     out: dict[str, list[torch.Tensor]] = {"residual": [], "logvar": [], "mask": [], "t": []}
-    for start in range(0, indices.numel(), batch_size):
-        idx = indices[start : start + batch_size]
-        td = data[idx].apply(lambda x: x.as_subclass(torch.Tensor).clone())
-        td = TensorDict(dict(td.items()), batch_size=[idx.numel()])
-        td = transform(td).to(device)
-        a = actor.action_normalizer.normalize(td.get(("vla_action", "chunk")).float())
-        valid = ~td.get("action_is_pad").bool()
-        b = a.shape[0]
-        t = torch.rand(b, generator=gen).to(device)
-        z = torch.randn(a.shape, generator=gen).to(device)
-        t_ = t.view(b, 1, 1)
-        x_t = (1 - t_) * a + t_ * z
-        v_hat, s_hat = actor.velocity(x_t, t, actor.encode(td))
-        out["residual"].append((v_hat - (z - a)).cpu())
-        out["logvar"].append(s_hat.clamp(-clamp, clamp).cpu())
-        out["mask"].append(valid.unsqueeze(-1).cpu())
-        out["t"].append(t.cpu())
+    try:
+        for start in range(0, indices.numel(), batch_size):
+            idx = indices[start : start + batch_size]
+            td = data[idx].apply(lambda x: x.as_subclass(torch.Tensor).clone())
+            td = TensorDict(dict(td.items()), batch_size=[idx.numel()])
+            res = loss.flow_residuals(transform(td).to(device), generator=gen)
+            out["residual"].append(res["residual"].cpu())
+            out["logvar"].append(res["log_variance"].clamp(-clamp, clamp).cpu())
+            out["mask"].append(res["valid"].bool().unsqueeze(-1).cpu())
+            out["t"].append(res["t"].cpu())
+    finally:
+        loss.train(was_training)
     return {k: torch.cat(v) for k, v in out.items()}
 
 
 def evaluate_calibration(
-    actor,
+    policy,
     dataset,
     observation_keys: Sequence,
     *,
@@ -264,10 +285,14 @@ def evaluate_calibration(
     num_bins: int = 10,
     t_bins: int = 4,
 ) -> dict[str, Any]:
-    """:func:`calibration_metrics` on held-out chunks, overall and per ``t`` bin."""
+    """:func:`calibration_metrics` on held-out chunks, overall and per ``t`` bin.
+
+    ``policy`` and ``observation_keys`` as :func:`collect_residuals`; the held-out chunks are
+    :func:`heldout_indices`'s.
+    """
     idx, episodes = heldout_indices(dataset, holdout_episodes)
     res = collect_residuals(
-        actor, dataset, idx, observation_keys, num_samples=num_samples, draws=draws, seed=seed
+        policy, dataset, idx, observation_keys, num_samples=num_samples, draws=draws, seed=seed
     )
     metrics = calibration_metrics(res["residual"], res["logvar"], res["mask"], num_bins=num_bins)
     by_t = []

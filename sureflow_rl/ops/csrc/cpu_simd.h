@@ -8,10 +8,18 @@
 #include <cstdlib>
 #include <cstring>
 #include <new>
-#include <omp.h>
 #include <vector>
-#if defined(__SSE__) || defined(__x86_64__)
+#ifdef _OPENMP
+#include <omp.h>
+#endif
+// x86 intrinsics (the MXCSR denormal flush, the AVX-512 exp and reciprocal) where the compiler
+// has them; everything else is the portable vector-extension path. SUREFLOW_PORTABLE forces the
+// portable path on x86 too, so that it is built and tested on x86 machines.
+#if (defined(__SSE__) || defined(__x86_64__)) && !defined(SUREFLOW_PORTABLE)
+#define SUREFLOW_X86 1
 #include <immintrin.h>
+#else
+#define SUREFLOW_X86 0
 #endif
 
 namespace sureflow_simd {
@@ -140,7 +148,7 @@ inline int32_t round_bits_s(float& kf) {
 }
 
 // the AVX-512 2^x exp below needs AVX512DQ (vreduceps); other builds use exp_poly
-#if defined(__AVX512F__) && defined(__AVX512DQ__) && SUREFLOW_VEC_BYTES == 64
+#if SUREFLOW_X86 && defined(__AVX512F__) && defined(__AVX512DQ__) && SUREFLOW_VEC_BYTES == 64
 #define SUREFLOW_EXP2_AVX512 1
 #else
 #define SUREFLOW_EXP2_AVX512 0
@@ -212,7 +220,7 @@ inline void exp_scaled_many(v16f* x) {
 // non-scan time by ~10 %).
 // AVX-512: vrcp14ps (relative error 2^-14) and one Newton step, error ~1 ulp.
 inline v16f recip_12(v16f d) {
-#if defined(__AVX512F__) && SUREFLOW_VEC_BYTES == 64
+#if SUREFLOW_X86 && defined(__AVX512F__) && SUREFLOW_VEC_BYTES == 64
   const v16f r = (v16f)_mm512_rcp14_ps((__m512)d);
   return r + r * (1.0f - d * r);
 #else
@@ -329,14 +337,24 @@ struct VecOf<double> {
 // decaying through exp(dt A) ~ 1e-40 otherwise turn every multiply into a microcode assist
 // (measured, one thread: the scan forward at [64, 512, 15] x 64 with N(0, 1) deltas took 78 ms
 // without, 5.3 ms with the flush). Values below 1.2e-38 become 0, far below the kernels' tolerance.
+// On AArch64 the same through FPCR.FZ (bit 24), which flushes both inputs and results.
 class FlushDenormals {
  public:
-#if defined(__SSE__) || defined(__x86_64__)
+#if SUREFLOW_X86
   FlushDenormals() : saved_(_mm_getcsr()) { _mm_setcsr(saved_ | 0x8040); }
   ~FlushDenormals() { _mm_setcsr(saved_); }
 
  private:
   unsigned int saved_;
+#elif defined(__aarch64__)
+  FlushDenormals() {
+    asm volatile("mrs %0, fpcr" : "=r"(saved_));
+    asm volatile("msr fpcr, %0" : : "r"(saved_ | (uint64_t(1) << 24)));
+  }
+  ~FlushDenormals() { asm volatile("msr fpcr, %0" : : "r"(saved_)); }
+
+ private:
+  uint64_t saved_;
 #endif
 };
 
@@ -347,12 +365,18 @@ void parallel_ranges(int64_t n, int64_t nthreads, F fn) {
     fn(0, 0, n);
     return;
   }
+#ifdef _OPENMP
 #pragma omp parallel num_threads(static_cast<int>(nthreads))
   {
     FlushDenormals ftz;
     const int64_t t = omp_get_thread_num(), nt = omp_get_num_threads();
     fn(t, n * t / nt, n * (t + 1) / nt);
   }
+#else
+  // built without OpenMP (a compiler without it): the same ranges, one after the other
+  FlushDenormals ftz;
+  for (int64_t t = 0; t < nthreads; ++t) fn(t, n * t / nthreads, n * (t + 1) / nthreads);
+#endif
 }
 
 }  // namespace sureflow_simd

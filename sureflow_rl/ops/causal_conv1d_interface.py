@@ -1,50 +1,26 @@
 """Depthwise causal conv1d (Mamba's short convolution) with ``causal_conv1d``'s interface.
 
 :func:`causal_conv1d_fn` dispatches to the ``causal_conv1d`` CUDA kernel for CUDA tensors when
-that package is installed, to a fused C++ kernel with its own backward for CPU tensors
-(``sureflow_rl/csrc/causal_conv1d_cpu.cpp``, built with the fused selective scan, see
-:mod:`sureflow_rl.modules._cpu_ext`), and to :func:`causal_conv1d_ref` (a grouped ``F.conv1d``)
-everywhere else or with ``SUREFLOW_SCAN_BACKEND=torch``.
+that package is installed, to :class:`CausalConv1dFused`, a fused C++ kernel with its own backward,
+for CPU tensors (``sureflow_rl/ops/csrc/causal_conv1d_cpu.cpp``, built with the fused selective
+scan, see :mod:`sureflow_rl.ops._cpu_build`), and to
+:func:`~sureflow_rl.ops.reference.causal_conv1d_ref` (a grouped ``F.conv1d``) everywhere else or
+with ``SUREFLOW_KERNEL_BACKEND=torch``.
 """
 from __future__ import annotations
 
 import importlib.util
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
-from . import _cpu_ext
-from .selective_scan import _custom_op, _needs_grad, _op
+from ._common import custom_op, needs_grad, op
+from ._cpu_build import ConvArgs, cpu_kernels_available, load_cpu_kernels
+from .reference import _check_conv, causal_conv1d_ref
 
-__all__ = ["causal_conv1d_fn", "causal_conv1d_fn_pair", "causal_conv1d_ref", "CausalConv1dFused"]
+__all__ = ["causal_conv1d_fn", "causal_conv1d_fn_pair", "CausalConv1dFused"]
 
 _has_causal_conv1d = importlib.util.find_spec("causal_conv1d") is not None
-_ACTIVATIONS = (None, "silu", "swish")
-
-
-def _check(x: Tensor, weight: Tensor, bias: Tensor | None, activation: str | None) -> None:
-    if activation not in _ACTIVATIONS:
-        raise ValueError(f"activation must be one of {_ACTIVATIONS}, got {activation!r}")
-    if x.dim() != 3:
-        raise ValueError(f"x must be [batch, dim, seqlen], got shape {tuple(x.shape)}")
-    if weight.dim() != 2 or weight.shape[0] != x.shape[1]:
-        raise ValueError(
-            f"weight must be [dim={x.shape[1]}, width], got shape {tuple(weight.shape)}"
-        )
-    if bias is not None and bias.shape != (x.shape[1],):
-        raise ValueError(f"bias must be [dim={x.shape[1]}], got shape {tuple(bias.shape)}")
-
-
-def causal_conv1d_ref(
-    x: Tensor, weight: Tensor, bias: Tensor | None = None, activation: str | None = None
-) -> Tensor:
-    """Reference: ``silu(conv1d(x, weight, bias, padding=width - 1, groups=dim)[..., :seqlen])``."""
-    _check(x, weight, bias, activation)
-    seqlen, width = x.shape[-1], weight.shape[1]
-    out = F.conv1d(x, weight.unsqueeze(1), bias, padding=width - 1, groups=x.shape[1])
-    out = out[..., :seqlen]
-    return F.silu(out) if activation in ("silu", "swish") else out
 
 
 def _channel_contiguous(x: Tensor, dtype: torch.dtype) -> Tensor:
@@ -55,14 +31,14 @@ def _channel_contiguous(x: Tensor, dtype: torch.dtype) -> Tensor:
     return x
 
 
-@_custom_op("sureflow::causal_conv1d_fwd")
+@custom_op("sureflow::causal_conv1d_fwd")
 def _conv_fwd_op(x: Tensor, weight: Tensor, bias: Tensor | None, silu: bool) -> Tensor:
     """Fused forward on prepared inputs: [B, D, L] output stored as [B, L, D]."""
     batch, dim, seqlen = x.shape
     out = torch.empty(batch, seqlen, dim, dtype=x.dtype)
     args = _conv_args(x, weight, bias, silu)
     args.out = out.data_ptr()
-    _cpu_ext.load_fused_scan().sureflow_conv_fwd(args, int(x.dtype == torch.float64))
+    load_cpu_kernels().sureflow_conv_fwd(args, int(x.dtype == torch.float64))
     return out.transpose(1, 2)
 
 
@@ -72,7 +48,7 @@ def _(x, weight, bias, silu):
     return x.new_empty(batch, seqlen, dim).transpose(1, 2)
 
 
-@_custom_op("sureflow::causal_conv1d_bwd")
+@custom_op("sureflow::causal_conv1d_bwd")
 def _conv_bwd_op(
     x: Tensor, weight: Tensor, bias: Tensor | None, dout: Tensor, dout2: Tensor | None, silu: bool
 ) -> tuple[Tensor, Tensor, Tensor]:
@@ -88,7 +64,7 @@ def _conv_bwd_op(
         args.dout2, args.sd2b, args.sd2l = dout2.data_ptr(), dout2.stride(0), dout2.stride(2)
     args.dx, args.dw = dx.data_ptr(), dw.data_ptr()
     args.dbias = None if bias is None else db.data_ptr()
-    _cpu_ext.load_fused_scan().sureflow_conv_bwd(args, int(x.dtype == torch.float64))
+    load_cpu_kernels().sureflow_conv_bwd(args, int(x.dtype == torch.float64))
     return dx.transpose(1, 2), dw, db
 
 
@@ -119,7 +95,7 @@ class CausalConv1dFused(torch.autograd.Function):
         x_ = _channel_contiguous(x, cdtype)
         w_ = weight.to(cdtype).contiguous()
         b_ = None if bias is None else bias.to(cdtype).contiguous()
-        return _op(_conv_fwd_op)(x_, w_, b_, bool(silu)).to(x.dtype), (x_, w_, b_)
+        return op(_conv_fwd_op)(x_, w_, b_, bool(silu)).to(x.dtype), (x_, w_, b_)
 
     @staticmethod
     def forward(ctx, x, weight, bias, silu, pair=False):
@@ -140,7 +116,7 @@ class CausalConv1dFused(torch.autograd.Function):
             return None, None, None, None, None
         dout = _channel_contiguous(dout, x_.dtype)
         dout2 = None if dout2 is None else _channel_contiguous(dout2, x_.dtype)
-        dx, dw, db = _op(_conv_bwd_op)(x_, w_, b_, dout, dout2, bool(ctx.silu))
+        dx, dw, db = op(_conv_bwd_op)(x_, w_, b_, dout, dout2, bool(ctx.silu))
         x_dtype, w_dtype, b_dtype = ctx.dtypes
         return (
             dx.to(x_dtype),
@@ -151,11 +127,11 @@ class CausalConv1dFused(torch.autograd.Function):
         )
 
 
-def _conv_args(x: Tensor, w: Tensor, b: Tensor | None, silu: bool) -> _cpu_ext.ConvArgs:
+def _conv_args(x: Tensor, w: Tensor, b: Tensor | None, silu: bool) -> ConvArgs:
     batch, dim, seqlen = x.shape
     # below ~64K outputs one thread is faster than starting more
     nthreads = torch.get_num_threads() if batch * dim * seqlen >= (1 << 16) else 1
-    return _cpu_ext.ConvArgs(
+    return ConvArgs(
         batch=batch, dim=dim, seqlen=seqlen, width=w.shape[1], silu=int(silu),
         nthreads=nthreads, x=x.data_ptr(), sxb=x.stride(0), sxl=x.stride(2), w=w.data_ptr(),
         bias=None if b is None else b.data_ptr(),
@@ -183,15 +159,15 @@ def causal_conv1d_fn(
         >>> torch.allclose(out, causal_conv1d_ref(x, w, torch.zeros(8), "silu"), atol=1e-5)
         True
     """
-    _check(x, weight, bias, activation)
+    _check_conv(x, weight, bias, activation)
     if x.is_cuda and _has_causal_conv1d:
         from causal_conv1d import causal_conv1d_fn as _cuda_fn
 
         return _cuda_fn(x, weight, bias, activation=activation)
     tensors = (x, weight) if bias is None else (x, weight, bias)
-    if all(t.device.type == "cpu" for t in tensors) and _cpu_ext.fused_kernels_available():
+    if all(t.device.type == "cpu" for t in tensors) and cpu_kernels_available():
         silu = activation in ("silu", "swish")
-        if _needs_grad(tensors):
+        if needs_grad(tensors):
             return CausalConv1dFused.apply(x, weight, bias, silu)
         return CausalConv1dFused.run(x, weight, bias, silu)[0]
     return causal_conv1d_ref(x, weight, bias, activation)
@@ -214,10 +190,10 @@ def causal_conv1d_fn_pair(
         >>> torch.equal(a, b)
         True
     """
-    _check(x, weight, bias, activation)
+    _check_conv(x, weight, bias, activation)
     tensors = (x, weight) if bias is None else (x, weight, bias)
     cpu = all(t.device.type == "cpu" for t in tensors)
-    if cpu and _needs_grad(tensors) and _cpu_ext.fused_kernels_available():
+    if cpu and needs_grad(tensors) and cpu_kernels_available():
         return CausalConv1dFused.apply(x, weight, bias, activation in ("silu", "swish"), True)
     out = causal_conv1d_fn(x, weight, bias, activation)
     return out, out

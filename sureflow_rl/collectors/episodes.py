@@ -1,0 +1,323 @@
+"""The seeded evaluation episode, shared by :func:`~sureflow_rl.collectors.evaluation.evaluate`
+and :func:`~sureflow_rl.collectors.ray_evaluation.evaluate_on_ray`.
+
+Both harnesses build a task's env copies with :func:`task_env` from one :class:`EnvSpec`, get the
+task's policy with :func:`resolve_policy`, run a *wave* of episodes (one per env row, each row
+re-seeded with its episode's seed, the policy's noise seeded per row) with :func:`run_wave` and
+read each row's outcome with :func:`episode_outcome`; the episode therefore ends, succeeds and
+draws its noise the same way on a local ``SerialEnv`` / ``ParallelEnv`` and on a Ray actor.
+:class:`SavedPolicy` names a saved-policy directory as the policy, loaded where it runs.
+"""
+from __future__ import annotations
+
+import functools
+import os
+import platform
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn as nn
+from tensordict import TensorDictBase
+from torchrl.envs import EnvBase, ParallelEnv, SerialEnv, TransformedEnv
+from torchrl.envs.transforms import InitTracker
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+__all__ = [
+    "NOISE_MODES",
+    "EnvSpec",
+    "PolicySource",
+    "SavedPolicy",
+    "episode_outcome",
+    "noise_modules",
+    "resolve_policy",
+    "run_wave",
+    "task_env",
+]
+
+#: ``noise=`` of the harnesses -> the exploration type the policy runs under.
+NOISE_MODES = {"random": ExplorationType.RANDOM, "deterministic": ExplorationType.DETERMINISTIC}
+
+# Rollout length when no max_steps is given: the env's own limit ends the episode before it.
+DEFAULT_ROLLOUT_STEPS = 10_000
+
+#: What the harnesses accept as the policy: a module, a factory ``(task, env) -> policy``,
+#: ``"expert"`` / ``"random"``, or a saved-policy directory (a path, or :class:`SavedPolicy`).
+PolicySource = nn.Module | Callable[[str, EnvBase], Any] | str | os.PathLike
+
+_COLLECTION_POLICIES = ("expert", "random")
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """How an evaluation builds one env copy of a task (picklable for ``ParallelEnv`` / Ray).
+
+    Args:
+        simulator: passed to :func:`sureflow_rl.envs.make_env`.
+        env_kwargs: extra ``make_env`` options (``pixels``, ``image_size``...).
+        max_steps: episode step cap: ``make_env``'s ``max_episode_steps`` (unless ``env_kwargs``
+            sets it) and the rollout length (``None``: the env's own limit).
+        env_factory: ``(task, seed) -> EnvBase`` replacing ``make_env``; called with seed 0 (the
+            episodes are seeded through ``env.set_seed``).
+        stop_on_success: end an episode at its first success
+            (:class:`~sureflow_rl.collectors.StopAfterSuccess` ``(0)``).
+
+    Examples:
+        >>> from torchrl.envs.custom import ToyVLAEnv
+        >>> spec = EnvSpec("toy", env_factory=lambda task, seed: ToyVLAEnv(action_dim=2))
+        >>> env = spec.make("a")
+        >>> type(env.transform).__name__, spec.rollout_steps
+        ('StopAfterSuccess', 10000)
+    """
+
+    simulator: str
+    env_kwargs: Mapping[str, Any] = field(default_factory=dict)
+    max_steps: int | None = None
+    env_factory: Callable[[str, int], EnvBase] | None = None
+    stop_on_success: bool = True
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "env_kwargs", dict(self.env_kwargs or {}))
+
+    @property
+    def rollout_steps(self) -> int:
+        return int(self.max_steps) if self.max_steps is not None else DEFAULT_ROLLOUT_STEPS
+
+    def make(self, task: str) -> EnvBase:
+        """One env copy of ``task``, ended at its first success when ``stop_on_success``."""
+        if self.env_factory is not None:
+            env = self.env_factory(task, 0)
+        else:
+            from sureflow_rl.envs import make_env
+
+            kwargs = dict(self.env_kwargs)
+            if self.max_steps is not None:
+                kwargs.setdefault("max_episode_steps", int(self.max_steps))
+            env = make_env(self.simulator, task, **kwargs)
+        if self.stop_on_success:
+            from sureflow_rl.collectors.demonstrations import StopAfterSuccess
+
+            if isinstance(env, TransformedEnv):
+                env.append_transform(StopAfterSuccess(0))
+            else:
+                env = TransformedEnv(env, StopAfterSuccess(0))
+        return env
+
+
+def _seed_for_wave(env: EnvBase, seeds: Sequence[int], worker_index: int) -> int:
+    """Called in every worker with the wave's seed list: each seeds itself with its own entry."""
+    s = int(seeds[worker_index])
+    env.set_seed(s)
+    return s
+
+
+def _worker_env(spec: EnvSpec, task: str, worker_index: int) -> EnvBase:
+    env = spec.make(task)
+    # Attribute calls on a ParallelEnv / SerialEnv are dispatched to every worker's env: this is
+    # how each worker gets its episode seed without rebuilding the workers for every wave.
+    # Set on the innermost env: TransformedEnv(TransformedEnv(x)) flattens to x and forwards
+    # unknown attributes to its base env.
+    target = env
+    while isinstance(target, TransformedEnv):
+        target = target.base_env
+    seeder = functools.partial(_seed_for_wave, env, worker_index=worker_index)
+    object.__setattr__(target, "sureflow_seed_wave", seeder)
+    return env
+
+
+def task_env(
+    spec: EnvSpec,
+    task: str,
+    num_envs: int = 1,
+    *,
+    parallel: bool = False,
+    step_timeout: float = 300.0,
+    mp_start_method: str | None = None,
+) -> TransformedEnv:
+    """``num_envs`` copies of ``task`` as one batched env, ready for :func:`run_wave`.
+
+    A ``ParallelEnv`` (``parallel`` and ``num_envs > 1``) or an in-process ``SerialEnv`` -- also
+    for one copy: chunk-executing policies such as ``MultiStepActorWrapper`` need the batch
+    dimension -- under a ``TransformedEnv`` with ``InitTracker`` (those policies reset their
+    action queue on ``is_init``). ``step_timeout`` bounds the wait for a ``ParallelEnv`` worker.
+
+    Examples:
+        >>> from torchrl.envs.custom import ToyVLAEnv
+        >>> spec = EnvSpec("toy", env_factory=lambda task, seed: ToyVLAEnv(action_dim=2))
+        >>> env = task_env(spec, "a", num_envs=2)
+        >>> env.batch_size, "is_init" in env.observation_spec.keys()
+        (torch.Size([2]), True)
+        >>> env.close()
+    """
+    fns = [functools.partial(_worker_env, spec, task, k) for k in range(num_envs)]
+    if parallel and num_envs > 1:
+        batched = ParallelEnv(
+            num_envs, fns, mp_start_method=mp_start_method,
+            shutdown_timeout=min(10.0, float(step_timeout)),
+        )
+        batched.start()
+        batched.BATCHED_PIPE_TIMEOUT = float(step_timeout)
+    else:
+        batched = SerialEnv(num_envs, fns)
+        batched.start()  # attribute dispatch (the per-worker seeding) needs started workers
+    env = TransformedEnv(batched)
+    if "is_init" not in env.observation_spec.keys():
+        env.append_transform(InitTracker())
+    return env
+
+
+@dataclass
+class SavedPolicy:
+    """A saved-policy directory as the policy of an evaluation, loaded where it runs.
+
+    Called as a policy factory ``(task, env) -> policy``: the first call loads the actor with
+    :func:`sureflow_rl.training.load_policy` (on ``device``) and keeps it; every call returns it
+    inside a ``MultiStepActorWrapper`` executing ``actor.config.chunk`` actions per chunk
+    (re-planning every ``replan_interval`` actions when set). Pickling keeps the path only, so a
+    Ray actor or a worker process loads the files itself (the path must exist there).
+
+    Examples:
+        >>> policy = SavedPolicy("outputs/main/policy", replan_interval=5)
+        >>> policy.path
+        PosixPath('outputs/main/policy')
+    """
+
+    path: str | os.PathLike
+    replan_interval: int | None = None
+    device: str = "cpu"
+    _actor: Any = field(default=None, init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        self.path = Path(self.path)
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {**self.__dict__, "_actor": None}
+
+    def actor(self):
+        """The loaded :class:`~sureflow_rl.modules.SUREFlowActor` (loaded on the first call)."""
+        if self._actor is None:
+            if not self.path.exists():
+                raise FileNotFoundError(
+                    f"SavedPolicy: no saved policy at {self.path} on host {platform.node()}."
+                )
+            from sureflow_rl.training import load_policy
+
+            self._actor = load_policy(self.path, device=self.device)
+        return self._actor
+
+    def __call__(self, task: str, env: EnvBase):
+        from torchrl.modules import MultiStepActorWrapper
+
+        actor = self.actor()
+        return MultiStepActorWrapper(
+            actor, n_steps=actor.config.chunk, replan_interval=self.replan_interval
+        )
+
+
+def is_policy_source(source: Any) -> bool:
+    """Whether :func:`resolve_policy` accepts ``source``."""
+    return isinstance(source, (str, os.PathLike, nn.Module)) or callable(source)
+
+
+def resolve_policy(source: PolicySource, simulator: str, task: str, env: EnvBase):
+    """The policy of ``task`` on ``env`` from what the caller passed.
+
+    ``"expert"`` / ``"random"``: :func:`~sureflow_rl.collectors.make_collection_policy`; another
+    string or a path: a saved-policy directory (:class:`SavedPolicy`); an ``nn.Module``: itself
+    (the same object for every task); any other callable: ``source(task, env)``.
+
+    Raises:
+        TypeError: none of these.
+    """
+    if isinstance(source, str) and source in _COLLECTION_POLICIES:
+        from sureflow_rl.collectors.demonstrations import make_collection_policy
+
+        return make_collection_policy(source, simulator, task, env)
+    if isinstance(source, (str, os.PathLike)):
+        return SavedPolicy(source)(task, env)
+    if isinstance(source, nn.Module):
+        return source
+    if callable(source):
+        return source(task, env)
+    raise TypeError(
+        "expected a policy (nn.Module / TensorDictModule), a factory (task, env) -> policy, "
+        f"a saved-policy directory, or 'expert' / 'random'; got {type(source).__name__}."
+    )
+
+
+def noise_modules(policy: Any) -> list[nn.Module]:
+    """The modules of ``policy`` with per-row noise seeding (``seed_noise`` + ``noise_row_key``).
+
+    Raises:
+        TypeError: a module has ``seed_noise`` but no ``noise_row_key``.
+    """
+    if not isinstance(policy, nn.Module):
+        return []
+    found = [m for m in policy.modules() if callable(getattr(m, "seed_noise", None))]
+    for m in found:
+        if not hasattr(m, "noise_row_key"):
+            raise TypeError(
+                f"evaluate: {type(m).__name__} has seed_noise() but no noise_row_key: the "
+                "per-episode noise protocol needs both (see SUREFlowActor.seed_noise)."
+            )
+    return found
+
+
+def run_wave(
+    env: EnvBase,
+    policy: Callable[[TensorDictBase], TensorDictBase],
+    seeds: Sequence[int],
+    noise_seeds: Sequence[int],
+    *,
+    seeded: Sequence[nn.Module],
+    noise: str,
+    steps: int,
+) -> TensorDictBase:
+    """One episode per env row: row ``k`` seeded ``seeds[k]``, its noise ``noise_seeds[k]``.
+
+    ``env`` comes from :func:`task_env`; ``seeded`` are the policy's :func:`noise_modules` (empty
+    for ``noise="deterministic"`` or a policy without any): each gets one generator per row and
+    the row index at its ``noise_row_key``. Stops when every row is done or after ``steps``.
+
+    Returns:
+        the ``[B, T]`` rollout (rows that finished early repeat their last step).
+    """
+    if seeded:
+        for m in seeded:
+            m.seed_noise([int(s) for s in noise_seeds])
+    env.sureflow_seed_wave([int(s) for s in seeds])
+    with set_exploration_type(NOISE_MODES[noise]), torch.no_grad():
+        td = env.reset()
+        for key in dict.fromkeys(m.noise_row_key for m in seeded):
+            # kept at the root by step_mdp: every step carries it
+            td.set(key, torch.arange(len(seeds)).reshape(td.batch_size))
+        rollout = env.rollout(
+            steps,
+            policy,
+            tensordict=td,
+            auto_reset=False,
+            break_when_any_done=False,
+            break_when_all_done=True,
+        )
+    return rollout.unsqueeze(0) if rollout.batch_dims == 1 else rollout
+
+
+def episode_outcome(rollout: TensorDictBase) -> tuple[list[bool], list[int]]:
+    """Success-at-any-step and length of each row of a [B, T] rollout (steps after done ignored).
+
+    Raises:
+        KeyError: the rollout has no ``("next", "success")`` entry.
+    """
+    done = rollout.get(("next", "done")).reshape(*rollout.shape[:2], -1).any(-1)
+    T = done.shape[1]
+    t = torch.arange(T).expand_as(done)
+    first_done = torch.where(done, t, torch.full_like(t, T - 1)).min(-1).values
+    valid = t <= first_done.unsqueeze(-1)
+    success = rollout.get(("next", "success"), None)
+    if success is None:
+        raise KeyError("evaluate: the env emits no ('next', 'success') entry.")
+    success = success.reshape(*rollout.shape[:2], -1).any(-1)
+    ok = (success & valid).any(-1)
+    return ok.tolist(), (first_done + 1).tolist()
