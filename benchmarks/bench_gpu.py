@@ -31,6 +31,7 @@ import torch
 from tensordict import TensorDict
 
 from sureflow_rl import SUREFlowActor, SUREFlowConfig, URFlowLoss
+from sureflow_rl.data import synthetic_batch
 from sureflow_rl.modules import LearnedTaskEncoder
 from sureflow_rl.ops import selective_scan_fn, selective_scan_ref
 
@@ -56,19 +57,7 @@ def _time_ms(fn, device: torch.device, repeats: int) -> float:
 
 
 def _batch(cfg: SUREFlowConfig, batch: int, device: torch.device, seed: int = 0) -> TensorDict:
-    g = torch.Generator().manual_seed(seed)
-    size = cfg.image_size
-    data = {
-        ("observation", cam): torch.randint(0, 256, (batch, 3, size, size), dtype=torch.uint8,
-                                            generator=g)
-        for cam in cfg.cameras
-    }
-    data[("observation", "state")] = torch.randn(batch, cfg.state_dim, generator=g)
-    data["language_instruction"] = [TASKS[i % len(TASKS)] for i in range(batch)]
-    chunk = torch.tanh(data[("observation", "state")][:, : cfg.action_dim]).unsqueeze(1)
-    data[("vla_action", "chunk")] = chunk.expand(batch, cfg.chunk, cfg.action_dim).clone()
-    data["action_is_pad"] = torch.zeros(batch, cfg.chunk, dtype=torch.bool)
-    return TensorDict(data, batch_size=[batch]).to(device)
+    return synthetic_batch(cfg, batch, TASKS, torch.Generator().manual_seed(seed)).to(device)
 
 
 def _actor(preset: str, device: torch.device, seed: int = 0) -> SUREFlowActor:

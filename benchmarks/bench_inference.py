@@ -11,8 +11,8 @@ refinement; fewer flow steps in ``--quick`` mode, reported as ``flow_steps``):
   preset's flow steps (70 for the paper preset, also in ``--quick``: the target is defined there);
 * ``flow_step_ms`` (one ``actor.velocity`` call, which runs the velocity field's modules on
   tensors) vs ``network_forward_ms`` (one bare ``actor.network(x_t, t, ctx)``) at batch 1, side
-  by side with ``flow_step_tensordict_ms`` (the same stages through the ``TensorDictSequential``,
-  what ``actor.velocity`` did before; the before/after figure of that change);
+  by side with ``flow_step_tensordict_ms`` (the same stages through the ``TensorDictSequential``:
+  what the TensorDict dispatch costs over running the stages on tensors);
 * ``compile_s``, ``flow_step_compiled_ms``, ``compiled_over_network``, ``compiled_chunk_ms_b1``:
   after ``actor.compile_velocity()`` (``torch.compile`` of the velocity field, one graph), the
   first call's time (compilation; inductor's on-disk cache makes later processes faster), one

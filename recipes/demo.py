@@ -10,33 +10,15 @@ import argparse
 import time
 
 import torch
-from tensordict import TensorDict
 from tqdm import tqdm
 
+from sureflow_rl.data import synthetic_batch
 from sureflow_rl.modules import LearnedTaskEncoder, SUREFlowActor, SUREFlowConfig
 from sureflow_rl.objectives import URFlowLoss
 
 # CLIP ViT-B/32 (openai/clip-vit-base-patch32), all of it: text tower 63.2M + vision tower
 # 87.8M + projections. The paper's 179.1M counts this frozen model with the trainable policy.
 CLIP_VIT_B32_PARAMS = 151_277_313
-
-
-def synthetic_batch(
-    cfg: SUREFlowConfig, batch: int, tasks: list[str], g: torch.Generator
-) -> TensorDict:
-    data = {
-        ("observation", cam): torch.randint(
-            0, 256, (batch, 3, cfg.image_size, cfg.image_size), dtype=torch.uint8, generator=g
-        )
-        for cam in cfg.cameras
-    }
-    data[("observation", "state")] = torch.randn(batch, cfg.state_dim, generator=g)
-    data["language_instruction"] = [tasks[i % len(tasks)] for i in range(batch)]
-    # a chunk that depends on the state, so there is something to learn
-    chunk = torch.tanh(data[("observation", "state")][:, : cfg.action_dim]).unsqueeze(1)
-    data[("vla_action", "chunk")] = chunk.expand(batch, cfg.chunk, cfg.action_dim).clone()
-    data["action_is_pad"] = torch.zeros(batch, cfg.chunk, dtype=torch.bool)
-    return TensorDict(data, batch_size=[batch])
 
 
 def main() -> None:

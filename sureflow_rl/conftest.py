@@ -3,7 +3,7 @@
 Every module of the package is imported for collection. The optional dependencies are imported
 lazily (CONTRIBUTING: ``_has_<name>`` flags), so modules whose dependency is missing still
 collect: ``sureflow_rl.envs.libero`` (LIBERO lives in its own venv, ``scripts/libero_env.sh``) and
-the CUDA paths of ``sureflow_rl.modules`` (``mamba_ssm`` / ``causal_conv1d``). The examples that
+the CUDA paths of ``sureflow_rl.ops`` (``mamba_ssm`` / ``causal_conv1d``). The examples that
 need LIBERO's assets or CUDA are marked ``+SKIP``.
 """
 

@@ -10,6 +10,7 @@ import torch
 from tensordict import TensorDict
 
 from sureflow_rl import SUREFlowActor, SUREFlowConfig, URFlowLoss
+from sureflow_rl.data import synthetic_batch
 from sureflow_rl.modules import LearnedTaskEncoder
 from sureflow_rl.ops import selective_scan_fn, selective_scan_ref
 
@@ -27,14 +28,7 @@ def _actor(preset: str) -> SUREFlowActor:
 
 
 def _batch(cfg: SUREFlowConfig, n: int) -> TensorDict:
-    g = torch.Generator().manual_seed(0)
-    size = cfg.image_size
-    data = {("observation", c): torch.randint(0, 256, (n, 3, size, size), dtype=torch.uint8,
-                                              generator=g) for c in cfg.cameras}
-    data[("observation", "state")] = torch.randn(n, cfg.state_dim, generator=g)
-    data["language_instruction"] = [TASKS[i % 2] for i in range(n)]
-    data[("vla_action", "chunk")] = torch.rand(n, cfg.chunk, cfg.action_dim, generator=g) * 2 - 1
-    return TensorDict(data, batch_size=[n])
+    return synthetic_batch(cfg, n, TASKS, torch.Generator().manual_seed(0))
 
 
 def test_torch_scan_on_cuda_matches_cpu_reference():

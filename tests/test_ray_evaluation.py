@@ -73,18 +73,17 @@ def test_missing_ray_raises_importerror(monkeypatch):
         evaluate_on_ray("expert", "metaworld", TASKS, 1)
 
 
-def test_ray_sureflow_noise_matches_local_evaluation(local_ray):
-    """A SUREFlow actor samples z ~ N(0, I) seeded per episode: the same outcomes on Ray actors
-    (one episode at a time) as in evaluate()'s waves; noise="deterministic" reaches the workers."""
+def _toy_sureflow():
+    """A ToyVLAEnv factory and an untrained tiny SUREFlow actor for it (seeded)."""
     import torch
     from torchrl.envs import StepCounter, TransformedEnv
     from torchrl.envs.custom import ToyVLAEnv
     from torchrl.envs.custom.vla import _DEFAULT_INSTRUCTION
-    from torchrl.modules import MultiStepActorWrapper
 
     from sureflow_rl.modules import LearnedTaskEncoder, SUREFlowActor, SUREFlowConfig
 
-    def env_factory(task, seed):  # a loose tolerance: the outcome depends on the sampled actions
+    def env_factory(task, seed):  # a closure: Ray pickles it by value. A loose tolerance: the
+        # outcome depends on the sampled actions
         env = ToyVLAEnv(action_dim=2, state_dim=4, success_steps=1, success_tol=0.5,
                         image_shape=(3, 32, 32), seed=seed)
         return TransformedEnv(env, StepCounter(max_steps=8))
@@ -94,7 +93,16 @@ def test_ray_sureflow_noise_matches_local_evaluation(local_ray):
                                 flow_steps=3)
     actor = SUREFlowActor(cfg, task_encoder=LearnedTaskEncoder([_DEFAULT_INSTRUCTION],
                                                           cfg.task_embedding_dim)).eval()
-    policy = MultiStepActorWrapper(actor, n_steps=cfg.chunk)
+    return env_factory, actor
+
+
+def test_ray_sureflow_noise_matches_local_evaluation(local_ray):
+    """A SUREFlow actor samples z ~ N(0, I) seeded per episode: the same outcomes on Ray actors
+    (one episode at a time) as in evaluate()'s waves; noise="deterministic" reaches the workers."""
+    from torchrl.modules import MultiStepActorWrapper
+
+    env_factory, actor = _toy_sureflow()
+    policy = MultiStepActorWrapper(actor, n_steps=actor.config.chunk)
     kw = dict(seed=0, max_steps=8, env_factory=env_factory)
     outcomes = {}
     for noise in ("random", "deterministic"):
@@ -111,31 +119,15 @@ def test_ray_sureflow_noise_matches_local_evaluation(local_ray):
 def test_ray_loads_a_saved_policy_directory_in_the_workers(local_ray, tmp_path):
     """A path is shipped to the workers, each loads it with sureflow_rl.training.load_policy:
     the outcomes of the in-memory actor."""
-    training = pytest.importorskip("sureflow_rl.training")
-    if not hasattr(training, "save_policy"):
-        pytest.skip("sureflow_rl.training has no save_policy")
-    import torch
-    from torchrl.envs import StepCounter, TransformedEnv
-    from torchrl.envs.custom import ToyVLAEnv
-    from torchrl.envs.custom.vla import _DEFAULT_INSTRUCTION
     from torchrl.modules import MultiStepActorWrapper
 
     from sureflow_rl.collectors import SavedPolicy
-    from sureflow_rl.modules import LearnedTaskEncoder, SUREFlowActor, SUREFlowConfig
+    from sureflow_rl.training import save_policy
 
-    def env_factory(task, seed):  # a closure: Ray pickles it by value
-        env = ToyVLAEnv(action_dim=2, state_dim=4, success_steps=1, success_tol=0.5,
-                        image_shape=(3, 32, 32), seed=seed)
-        return TransformedEnv(env, StepCounter(max_steps=8))
-
-    torch.manual_seed(0)
-    cfg = SUREFlowConfig.preset("tiny", cameras=("image",), action_dim=2, state_dim=4, chunk=4,
-                                flow_steps=3)
-    actor = SUREFlowActor(cfg, task_encoder=LearnedTaskEncoder([_DEFAULT_INSTRUCTION],
-                                                          cfg.task_embedding_dim)).eval()
-    training.save_policy(actor, tmp_path / "policy")
+    env_factory, actor = _toy_sureflow()
+    save_policy(actor, tmp_path / "policy")
     kw = dict(seed=0, max_steps=8, env_factory=env_factory)
-    local = evaluate(MultiStepActorWrapper(actor, n_steps=cfg.chunk), "toy", ["a"], 4,
+    local = evaluate(MultiStepActorWrapper(actor, n_steps=actor.config.chunk), "toy", ["a"], 4,
                      num_envs=2, parallel=False, **kw).per_task["a"]
     for source in (str(tmp_path / "policy"), SavedPolicy(tmp_path / "policy")):
         r = evaluate_on_ray(source, "toy", ["a"], 4, num_workers=2, **kw).per_task["a"]

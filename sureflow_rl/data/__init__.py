@@ -17,6 +17,7 @@ from sureflow_rl.data.storage import (
     key_to_str,
     write_demonstrations,
 )
+from sureflow_rl.data.synthetic import synthetic_batch
 
 __all__ = [
     "DemoChunkTransform",
@@ -27,5 +28,6 @@ __all__ = [
     "dataset_status",
     "key_to_str",
     "make_demo_replay_buffer",
+    "synthetic_batch",
     "write_demonstrations",
 ]
