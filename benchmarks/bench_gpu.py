@@ -122,7 +122,7 @@ def _train_steps(actor, batch, steps: int, amp: bool) -> tuple[list[float], floa
         optim.zero_grad(set_to_none=True)
         total.backward()
         optim.step()
-        losses.append(float(out["loss_flow_matching"]))
+        losses.append(float(out["loss_flow_matching"].detach()))
     _sync(device)
     return losses, steps * batch.shape[0] / (time.perf_counter() - t0)
 
@@ -144,8 +144,7 @@ def bench_compiled_update(device: torch.device) -> dict:
     """``torch.compile`` of the whole update against eager over 3 steps (same seeds)."""
     batch = _batch(SUREFlowConfig.preset("tiny"), 8, device)
     base = _actor("tiny", device)
-    params = {}
-    timings = {}
+    params, losses, timings = {}, {}, {}
     for mode in ("eager", "compiled"):
         actor = copy.deepcopy(base).train()
         loss = URFlowLoss(actor, generator=torch.Generator(device).manual_seed(1))
@@ -161,13 +160,16 @@ def bench_compiled_update(device: torch.device) -> dict:
 
         step = torch.compile(update) if mode == "compiled" else update
         t0 = time.perf_counter()
-        for _ in range(3):
-            step(batch)
+        losses[mode] = torch.stack([step(batch) for _ in range(3)]).cpu()
         _sync(device)
         timings[mode] = time.perf_counter() - t0
         params[mode] = torch.cat([p.detach().flatten().cpu() for p in actor.parameters()])
-    return {"steps": 3, "max_abs_param_diff": float((params["eager"] - params["compiled"])
-                                                     .abs().max()),
+    # AdamW's first steps move every parameter by ~lr whatever the gradient's size, so a
+    # rounding difference in a near-zero gradient shows as ~lr in the parameters: the losses
+    # are the tighter comparison
+    return {"steps": 3, "losses_eager": losses["eager"].tolist(),
+            "max_abs_loss_diff": float((losses["eager"] - losses["compiled"]).abs().max()),
+            "max_abs_param_diff": float((params["eager"] - params["compiled"]).abs().max()),
             "compile_and_3_steps_s": timings["compiled"], "eager_3_steps_s": timings["eager"]}
 
 

@@ -13,7 +13,8 @@
 #                         benchmarks/gpu_wheelhouse.sh fills such a directory on a networked box)
 #   SUREFLOW_BUILD_MAMBA=1  also build mamba_ssm from the sdist/wheel in SUREFLOW_WHEELS (a
 #                         separate, timed step; the scan comparison uses it when it imports)
-#   GPU_CHECK_DEVICE=cpu  run the same steps on the CPU (checks this script where no GPU is lent)
+#   GPU_CHECK_DEVICE=cpu  run the same steps on the CPU (checks this script where no GPU is lent;
+#                         compiling on 2 cores takes ~6 min: GPU_CHECK_BENCH_TIMEOUT=900)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-benchmarks/results/gpu}
@@ -52,7 +53,7 @@ if [ "$device" = "cuda" ]; then
     --junitxml="$out/gpu_tests.xml" 2>&1 | tail -15 | tee -a "$out/gpu_check.log" || status=1
 fi
 log "2/3 bench_gpu.py"
-timeout 200 "$PY" benchmarks/bench_gpu.py --device "$device" --json "$out/bench_gpu.json" \
+timeout "${GPU_CHECK_BENCH_TIMEOUT:-240}" "$PY" benchmarks/bench_gpu.py --device "$device" --json "$out/bench_gpu.json" \
   ${GPU_CHECK_QUICK:+--quick} > "$out/bench_gpu.txt" 2>&1 || { status=1; tail -20 "$out/bench_gpu.txt"; }
 log "3/3 benchmarks/run.py --quick"
 if [ "$device" = "cuda" ]; then
