@@ -7,6 +7,8 @@ import pytest
 
 from sureflow_rl.collectors import EvaluationResult, TaskEvaluation
 from sureflow_rl.collectors.statistics import (
+    bootstrap_group_mean,
+    bootstrap_top_k,
     compare_evaluations,
     paired_comparison,
     wilson_interval,
@@ -71,3 +73,41 @@ def test_compare_evaluations_pools_tasks_and_checks_seeds():
     other = _result({"a": [True] * 4, "b": [True] * 4}, {"a": [1, 2, 3, 9], "b": seeds["b"]})
     with pytest.raises(ValueError, match="'a'.*not paired"):
         compare_evaluations(on, other)
+
+
+def test_bootstrap_group_mean_interval_covers_and_narrows_with_tasks():
+    few = bootstrap_group_mean([[1.0], [0.6], [0.9], [0.5]], seed=1)
+    many = bootstrap_group_mean([[1.0], [0.6], [0.9], [0.5]] * 8, seed=1)
+    assert few["mean"] == pytest.approx(0.75) == many["mean"]
+    for r in (few, many):
+        assert r["ci"][0] < r["mean"] < r["ci"][1]
+    assert many["ci"][1] - many["ci"][0] < (few["ci"][1] - few["ci"][0]) * 0.7
+    assert bootstrap_group_mean([[0.5], [0.5]])["ci"] == [0.5, 0.5]  # nothing varies
+
+
+def test_bootstrap_group_mean_resamples_seeds_within_tasks():
+    """Equal task means, seeds that disagree: the seed stage alone gives the interval width."""
+    agree = bootstrap_group_mean([[0.5, 0.5]] * 3, seed=0)
+    disagree = bootstrap_group_mean([[0.0, 1.0]] * 3, seed=0)
+    assert agree["ci"] == [0.5, 0.5] and agree["n_seeds"] == 2
+    assert disagree["mean"] == 0.5 and disagree["ci"][0] < 0.3 and disagree["ci"][1] > 0.7
+    assert bootstrap_group_mean([[0.0, 1.0]] * 3, seed=0) == disagree  # seeded
+    with pytest.raises(ValueError, match="task 1"):
+        bootstrap_group_mean([[0.5], [1.5]])
+
+
+def test_bootstrap_top_k_is_a_selected_maximum():
+    """Five evaluations of one 0.5-rate policy: the top-2 figure sits above the mean of all,
+    and its interval is that of the re-selected maximum, not of one evaluation."""
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    evals = [[list(rng.random(20) < 0.5) for _ in range(5)] for _ in range(6)]
+    all_mean = float(np.mean([[np.mean(e) for e in t] for t in evals]))
+    r = bootstrap_top_k(evals, k=2, seed=3)
+    assert r["mean"] > all_mean
+    assert r["ci"][0] < r["mean"] < r["ci"][1] and r["n_evaluations"] == 5 and r["k"] == 2
+    one = bootstrap_top_k(evals, k=5, seed=3)  # k = every evaluation: the plain mean
+    assert one["mean"] == pytest.approx(all_mean)
+    with pytest.raises(ValueError, match="task 0"):
+        bootstrap_top_k([[[True] * 20, [True] * 10]])

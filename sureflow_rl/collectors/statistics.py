@@ -10,6 +10,16 @@
   Wald interval when no pair is discordant) and the exact McNemar test (a two-sided binomial
   test on the discordant pairs).
 
+- :func:`bootstrap_group_mean`: the interval of a group's mean success rate (the mean over its
+  tasks of each task's mean over training seeds), by a two-stage percentile bootstrap: tasks
+  resampled with replacement, then each drawn task's seeds. The tasks of a group are the
+  population the figure speaks for, so they are resampled, not only the episodes.
+- :func:`bootstrap_top_k`: the DP3-style figure (per task, the mean of the ``k`` best of the
+  periodic evaluations, averaged over the group's tasks) with its bootstrap interval: tasks
+  resampled, and the episodes of every evaluation resampled, with the top ``k`` re-selected in
+  every draw. The figure is a selected maximum, so no closed-form interval applies; its point
+  value is biased upwards compared with the final-checkpoint figure.
+
 Why by hand: SciPy has neither a paired-proportion interval nor McNemar's test (statsmodels
 does, but is a large dependency for a few lines of closed-form arithmetic).
 
@@ -27,7 +37,15 @@ import math
 from collections.abc import Sequence
 from typing import Any
 
-__all__ = ["compare_evaluations", "paired_comparison", "wilson_interval"]
+import numpy as np
+
+__all__ = [
+    "bootstrap_group_mean",
+    "bootstrap_top_k",
+    "compare_evaluations",
+    "paired_comparison",
+    "wilson_interval",
+]
 
 _Z95 = 1.959963984540054
 
@@ -130,3 +148,145 @@ def compare_evaluations(a, b) -> dict[str, Any]:
         pooled_a += ra.successes
         pooled_b += rb.successes
     return {"overall": paired_comparison(pooled_a, pooled_b), "per_task": per_task}
+
+
+def _percentile_interval(draws: np.ndarray, level: float) -> list[float]:
+    alpha = (1.0 - level) / 2.0
+    lo, hi = np.quantile(draws, [alpha, 1.0 - alpha])
+    return [float(lo), float(hi)]
+
+
+def bootstrap_group_mean(
+    per_task: Sequence[Sequence[float]],
+    *,
+    n_boot: int = 10_000,
+    level: float = 0.95,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Mean over tasks of each task's mean over seeds, with a two-stage percentile bootstrap.
+
+    Args:
+        per_task: ``per_task[i]`` = task ``i``'s success rates, one per training seed (one
+            entry with a single seed).
+
+    Keyword Args:
+        n_boot: bootstrap draws.
+        level: interval coverage.
+        seed: of the bootstrap's generator (the interval is reproducible).
+
+    Returns:
+        ``{"mean", "ci", "n_tasks", "n_seeds", "method"}``; ``n_seeds`` is the smallest seed
+        count of a task.
+
+    Raises:
+        ValueError: no task, a task without values, or a rate outside ``[0, 1]``.
+
+    Examples:
+        >>> r = bootstrap_group_mean([[1.0], [0.9], [0.5], [0.8]])
+        >>> r["mean"], [round(x, 3) for x in r["ci"]]
+        (0.8, [0.6, 0.95])
+    """
+    if not per_task:
+        raise ValueError("bootstrap_group_mean: no tasks.")
+    rates = [np.asarray(list(t), dtype=float) for t in per_task]
+    for i, r in enumerate(rates):
+        if r.size == 0 or ((r < 0) | (r > 1)).any():
+            raise ValueError(
+                f"bootstrap_group_mean: task {i} has {r.tolist()}; want one or more rates in "
+                "[0, 1] (one per seed)."
+            )
+    rng = np.random.default_rng(seed)
+    n = len(rates)
+    tasks = rng.integers(0, n, size=(n_boot, n))  # [n_boot, n] drawn task indices
+    draws = np.zeros(n_boot)
+    for i, r in enumerate(rates):  # each draw of task i resamples its seeds
+        hits = tasks == i  # [n_boot, n]
+        count = int(hits.sum())
+        if count:
+            seeds = rng.integers(0, r.size, size=(count, r.size))
+            np.add.at(draws, np.nonzero(hits)[0], r[seeds].mean(axis=1))
+    draws /= n
+    return {
+        "mean": float(np.mean([r.mean() for r in rates])),
+        "ci": _percentile_interval(draws, level),
+        "n_tasks": n,
+        "n_seeds": int(min(r.size for r in rates)),
+        "method": f"percentile bootstrap over tasks and seeds ({n_boot} draws)",
+    }
+
+
+def bootstrap_top_k(
+    per_task: Sequence[Sequence[Sequence[bool]]],
+    k: int = 5,
+    *,
+    n_boot: int = 2_000,
+    level: float = 0.95,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Top-``k`` figure of periodic evaluations (DP3's protocol) with its bootstrap interval.
+
+    Per task: the success rate of each evaluation, the mean of the ``k`` best; the figure is the
+    mean over tasks. Each bootstrap draw resamples the tasks and, in every evaluation, its
+    episodes, and selects the ``k`` best again.
+
+    Args:
+        per_task: ``per_task[i][e]`` = the episode outcomes of task ``i``'s evaluation ``e``
+            (every evaluation of a task with the same episode count).
+        k: how many of the best evaluations are averaged (fewer evaluations: all of them).
+
+    Keyword Args:
+        n_boot, level, seed: as :func:`bootstrap_group_mean`.
+
+    Returns:
+        ``{"mean", "ci", "n_tasks", "n_evaluations", "k", "method"}`` (``n_evaluations``: the
+        smallest count of a task).
+
+    Raises:
+        ValueError: no task, a task without evaluations, or evaluations of unequal size.
+
+    Examples:
+        >>> evals = [[[True] * 18 + [False] * 2, [True] * 20], [[True] * 10 + [False] * 10] * 2]
+        >>> r = bootstrap_top_k(evals, k=1)
+        >>> r["mean"], r["method"].startswith("bootstrap of a selected maximum")
+        (0.75, True)
+    """
+    if not per_task:
+        raise ValueError("bootstrap_top_k: no tasks.")
+    if k < 1:
+        raise ValueError(f"bootstrap_top_k: k must be >= 1, got {k}.")
+    arrays = []
+    for i, evals in enumerate(per_task):
+        sizes = {len(e) for e in evals}
+        if not evals or len(sizes) != 1 or 0 in sizes:
+            raise ValueError(
+                f"bootstrap_top_k: task {i} has evaluations of sizes {sorted(sizes)}; want one "
+                "or more evaluations with the same number (> 0) of episodes."
+            )
+        arrays.append(np.asarray([list(e) for e in evals], dtype=float))  # [E, episodes]
+
+    def top_k(rates: np.ndarray) -> np.ndarray:  # [..., E] -> [...]
+        kk = min(k, rates.shape[-1])
+        return np.sort(rates, axis=-1)[..., -kk:].mean(axis=-1)
+
+    rng = np.random.default_rng(seed)
+    n = len(arrays)
+    tasks = rng.integers(0, n, size=(n_boot, n))
+    draws = np.zeros(n_boot)
+    for i, a in enumerate(arrays):
+        hits = tasks == i
+        count = int(hits.sum())
+        if count:
+            # [count, E, episodes] resampled episode indices per evaluation
+            idx = rng.integers(0, a.shape[1], size=(count, *a.shape))
+            rates = np.take_along_axis(np.broadcast_to(a, idx.shape), idx, axis=-1).mean(-1)
+            np.add.at(draws, np.nonzero(hits)[0], top_k(rates))
+    draws /= n
+    return {
+        "mean": float(np.mean([top_k(a.mean(axis=-1)) for a in arrays])),
+        "ci": _percentile_interval(draws, level),
+        "n_tasks": n,
+        "n_evaluations": int(min(a.shape[0] for a in arrays)),
+        "k": int(k),
+        "method": (f"bootstrap of a selected maximum (top-{k} of the periodic evaluations "
+                   f"re-selected in each of {n_boot} draws; tasks and episodes resampled)"),
+    }
