@@ -7,6 +7,9 @@ Sections (see ``docs/benchmarks.md`` for what each figure means):
   refine split, cached vs naive encoding, sampler-step overhead);
 * ``train``: :mod:`bench_train` (training-step samples/s, paper and CPU presets);
 * ``env``: :mod:`bench_env` (Meta-World steps/s, single / Serial / Parallel, policy in the loop);
+* ``eval``: :mod:`bench_eval` (where a Meta-World evaluation step's time goes: physics, rendering
+  per camera, env packing, TorchRL, policy encode / flow / refine; num_envs 1 and 4; actor at
+  batch 4 vs 16; render sizes; renders with state only);
 * ``shared``: :mod:`bench_shared` (training beside a competing busy process: fixed vs adaptive
   thread count, idle and loaded);
 * ``machine``: cores, torch version and threads, device, load average (``noisy`` when the
@@ -40,7 +43,7 @@ import torch  # noqa: E402
 from _timing import machine_info  # noqa: E402
 
 _has_metaworld = importlib.util.find_spec("metaworld") is not None
-SECTIONS = ("scan", "inference", "train", "env", "shared")
+SECTIONS = ("scan", "inference", "train", "env", "eval", "shared")
 
 
 def run_all(
@@ -51,8 +54,9 @@ def run_all(
     Args:
         quick: the ``--quick`` sizes of every section.
         sections: any of ``"scan"`` (gives both ``scan`` and ``backbone``), ``"inference"``,
-            ``"train"``, ``"env"``, ``"shared"``.
-        tiny: tiny sizes for the inference/train/env sections (for tests; ``scan`` has none).
+            ``"train"``, ``"env"``, ``"eval"``, ``"shared"``.
+        tiny: tiny sizes for the inference/train/env/eval sections (for tests; ``scan`` has
+            none).
         env_parallel: include ``ParallelEnv(2)`` in the ``env`` section.
     """
     unknown = sorted(set(sections) - set(SECTIONS))
@@ -96,6 +100,15 @@ def run_all(
                 import bench_env
 
                 results["env"] = bench_env.run(quick, tiny=tiny, parallel=env_parallel)
+        elif name == "eval":
+            if not _has_metaworld:
+                results["eval"] = {
+                    "skipped": "metaworld not installed (pip install sureflow_rl[sim])"
+                }
+            else:
+                import bench_eval
+
+                results["eval"] = bench_eval.run(quick, tiny=tiny)
         results["seconds"][name] = time.perf_counter() - t0
     results["seconds"]["total"] = time.perf_counter() - t_all
     results["machine"]["load_average_end"] = [float(x) for x in os.getloadavg()]
@@ -136,6 +149,13 @@ def print_table(res: dict) -> None:
             import bench_env
 
             bench_env.print_table(res["env"])
+    if "eval" in res:
+        if "skipped" in res["eval"]:
+            print(f"eval: skipped: {res['eval']['skipped']}")
+        else:
+            import bench_eval
+
+            bench_eval.print_table(res["eval"])
     if "shared" in res:
         import bench_shared
 

@@ -10,6 +10,8 @@
         'sweep.horizon=[100,200,300]'
     python recipes/eval.py checkpoint=outputs/main 'sweep.refine_steps=[2,3,5]' \
         'sweep.flow_steps=[10,70]'
+    # Alg. 1 as written vs the refinement along the flow, on the same seeds
+    python recipes/eval.py checkpoint=outputs/main 'sweep.refine_method=[paper,renoise]'
     # LIBERO-PRO
     python recipes/eval.py --config-name configs/libero_pro_eval checkpoint=outputs/libero
 
@@ -50,6 +52,7 @@ import torch
 import utils  # recipes/utils.py: the script's directory is on sys.path
 from omegaconf import DictConfig, OmegaConf
 
+from sureflow_rl.modules.sampling import REFINE_METHODS
 from sureflow_rl.objectives import calibration
 from sureflow_rl.training import PolicySpec
 
@@ -113,16 +116,24 @@ def base_config(train_cfg: Mapping[str, Any], cfg: DictConfig, out_dir: Path) ->
 
 # ---------------------------------------------------------------------------- the sweep
 def sweep_runs(cfg: DictConfig, actor, base: DictConfig) -> list[dict[str, Any]]:
-    """The list of evaluation settings (dicts with the :data:`SWEEP_DIMS` and ``refine``)."""
+    """The list of evaluation settings (dicts with the :data:`SWEEP_DIMS`, ``refine`` and
+    ``refine_method``: the refinement of a run with refinement on, ``None`` with it off)."""
     sweep = cfg.sweep
     urflow = bool(actor.config.use_urflow)
     taus = _list(sweep.tau, float(actor.refine_tau))
     ks = _list(sweep.refine_steps, int(actor.refine_steps))
+    methods = [str(m) for m in _list(sweep.get("refine_method"), str(actor.refine_method))]
+    unknown = [m for m in methods if m not in REFINE_METHODS]
+    if unknown:
+        raise utils.ConfigError(
+            f"sweep.refine_method: unknown {unknown}; valid: {list(REFINE_METHODS)}."
+        )
     if not urflow:
-        if sweep.tau is not None or sweep.refine_steps is not None:
+        if (sweep.tau is not None or sweep.refine_steps is not None
+                or sweep.get("refine_method") is not None):
             raise utils.ConfigError(
-                "sweep.tau / sweep.refine_steps given, but the checkpoint has no log-variance head "
-                "(use_urflow=false): there is no refinement to sweep."
+                "sweep.tau / sweep.refine_steps / sweep.refine_method given, but the checkpoint "
+                "has no log-variance head (use_urflow=false): there is no refinement to sweep."
             )
         taus, ks = [None], [0]
     outer = itertools.product(
@@ -136,12 +147,14 @@ def sweep_runs(cfg: DictConfig, actor, base: DictConfig) -> list[dict[str, Any]]
         common = dict(perturbation=pert, horizon=horizon, replan_interval=replan, flow_steps=flow)
         if urflow:
             on_ks = [int(k) for k in ks if int(k) > 0]
-            for k, tau in itertools.product(on_ks, taus):
-                runs.append(dict(common, refine=True, refine_steps=k, tau=float(tau)))
+            for k, tau, method in itertools.product(on_ks, taus, methods):
+                runs.append(dict(common, refine=True, refine_steps=k, tau=float(tau),
+                                 refine_method=method))
             if bool(sweep.compare_refinement) or len(on_ks) < len(ks):  # K=0 is "refinement off"
-                runs.append(dict(common, refine=False, refine_steps=0, tau=None))
+                runs.append(dict(common, refine=False, refine_steps=0, tau=None,
+                                 refine_method=None))
         else:
-            runs.append(dict(common, refine=False, refine_steps=0, tau=None))
+            runs.append(dict(common, refine=False, refine_steps=0, tau=None, refine_method=None))
     return runs
 
 
@@ -159,7 +172,8 @@ def run_one(
     ecfg.env.kwargs = kwargs
     actor.set_sampling(flow_steps=setting["flow_steps"])
     if setting["refine"]:
-        actor.set_sampling(refine_steps=setting["refine_steps"], tau=setting["tau"])
+        actor.set_sampling(refine_steps=setting["refine_steps"], tau=setting["tau"],
+                           refine_method=setting.get("refine_method"))
     t0 = time.perf_counter()
     res = utils.evaluate_actor(
         actor, ecfg, tasks, refine=bool(setting["refine"]), seed=int(ecfg.seed)
@@ -189,7 +203,9 @@ def _is_base(
     return (
         row["refine"] == (actor_base["refine_steps"] > 0)
         and (not row["refine"] or (row["refine_steps"] == actor_base["refine_steps"]
-                                   and row["tau"] == actor_base["tau"]))
+                                   and row["tau"] == actor_base["tau"]
+                                   and row.get("refine_method", "paper")
+                                   == actor_base.get("refine_method", "paper")))
         and row["flow_steps"] == actor_base["flow_steps"]
         and row["horizon"] == int(train_cfg["eval"]["max_steps"])
         and row["replan_interval"] == train_cfg["eval"].get("replan_interval")
@@ -248,6 +264,8 @@ def _clean(obj: Any) -> Any:
 
 def _label(row: Mapping[str, Any]) -> str:
     ref = f"URFlow K={row['refine_steps']} tau={row['tau']}" if row["refine"] else "no refinement"
+    if row["refine"] and row.get("refine_method", "paper") != "paper":
+        ref += f" ({row['refine_method']})"
     parts = [ref, f"N={row['flow_steps']}", f"H={row['horizon']}"]
     if row["replan_interval"] is not None:
         parts.append(f"replan={row['replan_interval']}")
@@ -260,12 +278,13 @@ def format_tables(results: Mapping[str, Any]) -> str:
     rows = results["runs"]
     first = rows[results.get("primary_run", 0)]
     groups = sorted({g for r in rows for g in r["groups"]})
-    head = ["perturbation", "horizon", "replan", "N", "K", "tau", "refine", "SR",
+    head = ["perturbation", "horizon", "replan", "N", "K", "tau", "refine", "method", "SR",
             *[f"SR[{g}]" for g in groups], "activation", "s_mean"]
     lines = ["## All runs", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         cells = [r["perturbation"], r["horizon"], r["replan_interval"], r["flow_steps"],
-                 r["refine_steps"], r["tau"], "on" if r["refine"] else "off", r["success_rate"],
+                 r["refine_steps"], r["tau"], "on" if r["refine"] else "off",
+                 r.get("refine_method"), r["success_rate"],
                  *[r["groups"].get(g) for g in groups],
                  r["activation_rate"], r["refinement"].get("logvar_mean")]
         lines.append("| " + " | ".join(_fmt(c) for c in cells) + " |")
@@ -293,7 +312,8 @@ def format_tables(results: Mapping[str, Any]) -> str:
         same = ("horizon", "replan_interval", "flow_steps")
         for p in perts:
             on = next(r for r in rows if r["perturbation"] == p
-                      and all(r[d] == first[d] for d in (*same, "refine", "refine_steps", "tau")))
+                      and all(r[d] == first[d] for d in (*same, "refine", "refine_steps", "tau"))
+                      and r.get("refine_method") == first.get("refine_method"))
             no = next((r for r in rows if r["perturbation"] == p and not r["refine"]
                        and all(r[d] == first[d] for d in same)), None)
             lines.append(f"| {p if p is not None else 'none'} | "
@@ -323,10 +343,10 @@ def write_csv(path: Path, rows: Sequence[Mapping[str, Any]]) -> None:
             "refine"]
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow([*cols, "task", "success_rate", "episodes", "mean_length", "activation_rate",
-                    "logvar_mean"])
+        w.writerow([*cols, "refine_method", "task", "success_rate", "episodes", "mean_length",
+                    "activation_rate", "logvar_mean"])
         for r in rows:
-            base = [r[c] for c in cols]
+            base = [*(r[c] for c in cols), r.get("refine_method")]
             extra = [_fmt(r["activation_rate"], 4), _fmt(r["refinement"].get("logvar_mean"), 4)]
             for t, v in r["per_task"].items():
                 w.writerow([*base, t, _fmt(v["success_rate"], 4), len(v["successes"]),
@@ -351,6 +371,10 @@ def make_plots(out_dir: Path, results: Mapping[str, Any]) -> list[str]:
     rows = results["runs"]
     written: list[str] = []
     first = rows[results.get("primary_run", 0)]
+    # the curves are of one refinement method: the primary run's (or the first one swept)
+    method = first.get("refine_method") or next(
+        (r.get("refine_method") for r in rows if r["refine"]), None)
+    rows = [r for r in rows if not r["refine"] or r.get("refine_method") == method]
     pert, replan, flow = first["perturbation"], first["replan_interval"], first["flow_steps"]
     on_rows = [r for r in rows if r["refine"]]
     k0 = (first["refine_steps"] if first["refine"]
@@ -509,7 +533,7 @@ def evaluate_checkpoint(cfg: DictConfig) -> dict[str, Any]:
     base = base_config(train_cfg, cfg, out_dir)
     tasks = utils.resolve_tasks(base)
     actor_base = {"flow_steps": actor.flow_steps, "refine_steps": actor.refine_steps,
-                  "tau": actor.refine_tau}
+                  "tau": actor.refine_tau, "refine_method": actor.refine_method}
     runs = sweep_runs(cfg, actor, base)
     log.info("checkpoint %s (step %d): %d evaluation runs x %d tasks x %d episodes",
              payload.get("_path"), payload["step"], len(runs), len(tasks),

@@ -29,6 +29,7 @@ compile_velocity: false # torch.compile the velocity field (one graph; ~10 s onc
 sweep:                  # the evaluation grid: the product of all lists (null: the checkpoint's value)
   tau: null             # refinement threshold(s) on the log-variance, e.g. [0.6, 0.8, 0.9]
   refine_steps: null    # URFlow refinement iterations K, e.g. [2, 3, 5]
+  refine_method: null   # paper (Alg. 1 as written) | renoise (along the flow), e.g. [paper, renoise]
   flow_steps: null      # Euler steps, e.g. [10, 35, 70]
   replan_interval: null # e.g. [null, 5] (null inside the list: open-loop whole chunks)
   horizon: null         # max episode steps, e.g. [100, 200, 300]; null: the checkpoint's eval.max_steps

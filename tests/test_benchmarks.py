@@ -111,6 +111,35 @@ def test_env_tiny(tmp_path):
     _check(res, ["policy_over_serial2"])
 
 
+def test_eval_tiny(tmp_path):
+    pytest.importorskip("metaworld")
+    res = _script("run.py", "--tiny", "--sections", "eval", tmp_path=tmp_path)
+    ev = res["eval"]
+    parts = ["physics", "render", "packing", "reset", "policy", "torchrl"]
+    for n in (1, 4):
+        r = ev[f"num_envs{n}"]
+        assert r["num_envs"] == n
+        _check(r, ["total_ms", "episode_s", "mj_step_ms", "encode_ms", "flow_ms", "refine_ms",
+                   "render_corner_ms", "render_gripperPOV_ms", "physics_ms", "render_ms",
+                   "policy_ms", "fraction_render", "fraction_policy", "fraction_physics"])
+        # the parts add up to the wall time (torchrl is the remainder; >= 0 up to timer noise)
+        assert abs(sum(r[f"fraction_{p}"] for p in parts) - 1) < 0.02
+        assert r["fraction_torchrl"] > -0.05
+        assert r["actor_calls"] >= 1 and r["mj_step_ms"] <= r["physics_ms"]
+    _check(ev["policy_batch"], ["chunk_ms_b1", "chunk_ms_b4", "chunk_ms_b16",
+                                "chunk_ms_b4_norefine", "tasks4x4_over_b16",
+                                "per_episode_step_ms_b4", "per_episode_step_ms_b16"])
+    sizes = ev["render_sizes"]
+    assert sizes["renderer_hw"] == [32, 32] and sizes["msaa_offsamples"] == 0
+    assert all(shape[:2] == [32, 32] for shape in sizes["frame_shape"].values())
+    _check(sizes, ["render_ms_32px", "render_ms_64px"])
+    so = ev["state_only"]
+    assert so["pixels_false"]["render_calls_per_step"] == 0
+    assert not so["pixels_false"]["has_renderer"]
+    assert so["pixels_true_state_policy"]["render_calls_per_step"] == 2  # two cameras, every step
+    assert res["seconds"]["eval"] > 0
+
+
 @pytest.mark.slow
 def test_env_parallel_tiny(tmp_path):
     pytest.importorskip("metaworld")

@@ -25,7 +25,7 @@ from torchrl.data.vla import (
 from .config import SUREFlowConfig
 from .network import SUREFlowNetwork
 from .normalization import Normalizer
-from .sampling import euler_sample, urflow_refine
+from .sampling import check_refine_method, euler_sample, renoise_refine, urflow_refine
 
 __all__ = ["SUREFlowActor"]
 
@@ -283,6 +283,9 @@ class SUREFlowActor(TensorDictModuleBase):
         self.refine_steps = config.refine_steps if config.use_urflow else 0
         self.refine_tau = config.refine_tau
         self.refine_eta = config.refine_eta
+        self.refine_method = config.refine_method
+        self.renoise_time = config.renoise_time
+        self.renoise_steps = config.renoise_steps
         self.observation_encoder = self._build_observation_encoder()
         self.velocity_field = self._build_velocity_field(backbone)
         # running sums of the refinement statistics, kept on the device of the chunks so
@@ -730,6 +733,14 @@ class SUREFlowActor(TensorDictModuleBase):
             )
         return [int(r) for r in rows.reshape(-1).tolist()]
 
+    def _refine_draws(self, refine_steps: int | None, tau: float | None) -> int:
+        """How many noise chunks the refinement draws per row (``K`` for ``"renoise"``)."""
+        if not self.config.use_urflow or self.refine_method != "renoise":
+            return 0
+        k = self.refine_steps if refine_steps is None else refine_steps
+        tau = self.refine_tau if tau is None else tau
+        return int(k) if math.isfinite(tau) else 0
+
     def sample(
         self,
         context: torch.Tensor,
@@ -740,27 +751,46 @@ class SUREFlowActor(TensorDictModuleBase):
         refine_steps: int | None = None,
         tau: float | None = None,
         eta: float | None = None,
+        refine_noise: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """Samples a normalized chunk from encoded context (Euler integration + Alg. 1).
+        """Samples a normalized chunk from encoded context (Euler integration + refinement).
 
-        Differentiable under grad mode (as ``DiffusionActor``'s reverse chain); the statistics
-        are detached.
+        The refinement is :attr:`refine_method`: ``"paper"`` (Alg. 1, ``eta`` applies) or
+        ``"renoise"`` (:func:`~sureflow_rl.modules.sampling.renoise_refine`, which draws ``K``
+        fresh noise chunks ``z'`` after ``noise``, from the same generator, unless
+        ``refine_noise`` ``[K, B, H, A]`` is given; ``eta`` is unused). Differentiable under
+        grad mode (as ``DiffusionActor``'s reverse chain); the statistics are detached.
 
         Returns:
             ``(chunk [B, H, A] in normalized action space, stats)`` with per-sample
-            ``fraction``, ``logvar_min``, ``logvar_mean``, ``logvar_max`` (``[B]``).
+            ``fraction`` (fraction of chunk entries refined -- moved by ``eta v_0`` or
+            re-noised --, averaged over the K iterations), ``logvar_min``, ``logvar_mean``,
+            ``logvar_max`` (of ``s_0`` for the generated chunk, before refinement; ``[B]``).
         """
         cfg = self.config
         if noise is None:
             noise = self.initial_noise(context.shape[0], context.device, generator)
+        draws = self._refine_draws(refine_steps, tau)
+        if draws and refine_noise is None:
+            # drawn right after the initial noise: a seeded generator gives the same z and z'
+            refine_noise = torch.stack([
+                self.initial_noise(context.shape[0], context.device, generator)
+                for _ in range(draws)
+            ])
         steps = self.flow_steps if flow_steps is None else flow_steps
         chunk = euler_sample(self.velocity, noise, context, steps)
         if cfg.use_urflow:
             k = self.refine_steps if refine_steps is None else refine_steps
             tau = self.refine_tau if tau is None else tau
-            if eta is None:
-                eta = self.refine_eta if self.refine_eta is not None else 0.5 / max(k, 1)
-            chunk, stats = urflow_refine(self.velocity, chunk, context, k, tau, eta)
+            if self.refine_method == "renoise":
+                chunk, stats = renoise_refine(
+                    self.velocity, chunk, context, k, tau, refine_noise,
+                    self.renoise_time, self.renoise_steps,
+                )
+            else:
+                if eta is None:
+                    eta = self.refine_eta if self.refine_eta is not None else 0.5 / max(k, 1)
+                chunk, stats = urflow_refine(self.velocity, chunk, context, k, tau, eta)
         else:
             nan = torch.full((chunk.shape[0],), math.nan, device=chunk.device)
             stats = {
@@ -778,12 +808,33 @@ class SUREFlowActor(TensorDictModuleBase):
         refine_steps: int | None = None,
         tau: float | None = None,
         eta: float | None = None,
+        refine_method: str | None = None,
+        renoise_time: float | None = None,
+        renoise_steps: int | None = None,
     ) -> SUREFlowActor:
         """Changes the sampler settings (``None`` keeps a setting); returns ``self``.
 
         ``eta=None`` with a new ``refine_steps`` keeps the ``0.5 / K`` default of the authors'
-        code unless an explicit ``eta`` was set before.
+        code unless an explicit ``eta`` was set before. ``refine_method`` is one of
+        ``"paper"`` (Alg. 1) and ``"renoise"`` (``renoise_time``, ``renoise_steps``); see
+        :class:`~sureflow_rl.modules.SUREFlowConfig`.
+
+        Examples:
+            >>> cfg = SUREFlowConfig.preset("tiny", use_language=False)
+            >>> actor = SUREFlowActor(cfg).set_sampling(refine_method="renoise")
+            >>> actor.refine_method, actor.renoise_time, actor.renoise_steps
+            ('renoise', 0.2, 4)
         """
+        if refine_method is not None:
+            self.refine_method = check_refine_method(refine_method)
+        if renoise_time is not None:
+            if not 0.0 < renoise_time <= 1.0:
+                raise ValueError(f"renoise_time must be in (0, 1], got {renoise_time}.")
+            self.renoise_time = float(renoise_time)
+        if renoise_steps is not None:
+            if renoise_steps <= 0:
+                raise ValueError(f"renoise_steps must be positive, got {renoise_steps}.")
+            self.renoise_steps = int(renoise_steps)
         if flow_steps is not None:
             if flow_steps <= 0:
                 raise ValueError(f"flow_steps must be positive, got {flow_steps}.")
@@ -814,7 +865,7 @@ class SUREFlowActor(TensorDictModuleBase):
             generator: draws the noise of this call (instead of :attr:`generator` / the
                 per-row generators).
             **sample_kwargs: passed to :meth:`sample` (``noise``, ``flow_steps``,
-                ``refine_steps``, ``tau``, ``eta``).
+                ``refine_steps``, ``tau``, ``eta``, ``refine_noise``).
 
         Returns:
             ``tensordict``, with the entries of :attr:`out_keys` written.
@@ -830,9 +881,15 @@ class SUREFlowActor(TensorDictModuleBase):
             and sample_kwargs.get("noise") is None
             and _draws_noise(self.default_interaction_type)
         ):
-            sample_kwargs["noise"] = self.initial_noise(
-                flat.shape[0], context.device, rows=self._noise_rows(flat)
-            )
+            rows = self._noise_rows(flat)
+            sample_kwargs["noise"] = self.initial_noise(flat.shape[0], context.device, rows=rows)
+            draws = self._refine_draws(sample_kwargs.get("refine_steps"), sample_kwargs.get("tau"))
+            if draws and sample_kwargs.get("refine_noise") is None:
+                # each row's z' come from its own generator, after its z
+                sample_kwargs["refine_noise"] = torch.stack([
+                    self.initial_noise(flat.shape[0], context.device, rows=rows)
+                    for _ in range(draws)
+                ])
         chunk, stats = self.sample(context, generator=generator, **sample_kwargs)
         chunk = self.action_normalizer.unnormalize(chunk)
         chunk = chunk.reshape(*batch_shape, *chunk.shape[1:])  # [*B, H, A]

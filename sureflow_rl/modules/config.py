@@ -6,6 +6,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from .sampling import check_refine_method
+
 __all__ = ["SUREFlowConfig"]
 
 
@@ -38,6 +40,12 @@ class SUREFlowConfig:
         refine_steps: URFlow refinement iterations ``K``.
         refine_tau: log-variance threshold ``tau``.
         refine_eta: refinement step size ``eta``; ``None`` means ``0.5 / K`` (authors' code).
+        refine_method: which refinement runs: ``"paper"`` (Alg. 1 as written, the default) or
+            ``"renoise"`` (re-noise the uncertain entries to ``renoise_time`` and integrate
+            them back along the flow; docs/evaluation.md, "Refinement consistent with the
+            flow").
+        renoise_time: the flow time ``t0`` in ``(0, 1]`` the ``"renoise"`` method re-noises to.
+        renoise_steps: Euler steps of the ``"renoise"`` method from ``t0`` back to ``0``.
         logvar_clamp: the predicted log-variance is clamped to ``[-c, c]`` in the loss.
     """
 
@@ -70,6 +78,9 @@ class SUREFlowConfig:
     refine_steps: int = 3
     refine_tau: float = 0.9
     refine_eta: float | None = None
+    refine_method: str = "paper"
+    renoise_time: float = 0.2
+    renoise_steps: int = 4
     logvar_clamp: float = 8.0
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -89,6 +100,11 @@ class SUREFlowConfig:
             )
         if self.refine_steps < 0:
             raise ValueError(f"refine_steps must be >= 0, got {self.refine_steps}.")
+        check_refine_method(self.refine_method)
+        if not 0.0 < self.renoise_time <= 1.0:
+            raise ValueError(f"renoise_time must be in (0, 1], got {self.renoise_time}.")
+        if not isinstance(self.renoise_steps, int) or self.renoise_steps <= 0:
+            raise ValueError(f"renoise_steps must be a positive int, got {self.renoise_steps!r}.")
         if not self.cameras and not self.use_proprio and not self.use_language:
             raise ValueError("SUREFlowConfig needs at least one of cameras, proprio or language.")
 
@@ -123,7 +139,17 @@ class SUREFlowConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> SUREFlowConfig:
-        """Inverse of :meth:`to_dict`; unknown fields raise a ``ValueError`` naming them."""
+        """Inverse of :meth:`to_dict`; unknown fields raise a ``ValueError`` naming them.
+
+        Missing fields take their defaults (a dict without ``refine_method`` loads as
+        ``"paper"``).
+
+        Examples:
+            >>> old = SUREFlowConfig.preset("tiny").to_dict()
+            >>> del old["refine_method"]
+            >>> SUREFlowConfig.from_dict(old).refine_method
+            'paper'
+        """
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - names)
         if unknown:

@@ -485,6 +485,9 @@ def save_policy(
             "refine_steps": int(actor.refine_steps),
             "tau": float(actor.refine_tau),
             "eta": None if actor.refine_eta is None else float(actor.refine_eta),
+            "refine_method": str(actor.refine_method),
+            "renoise_time": float(actor.renoise_time),
+            "renoise_steps": int(actor.renoise_steps),
         },
         "tensor_keys": _jsonable(dataclasses.asdict(actor.tensor_keys)),
         "metadata": _jsonable(dict(metadata or {})),
@@ -669,12 +672,19 @@ def load_policy(
     sampling = dict(config.get("sampling") or {})
     if sampling:
         tau = sampling.get("tau")
-        actor.set_sampling(
-            flow_steps=sampling.get("flow_steps"),
-            refine_steps=sampling.get("refine_steps"),
-            tau=float(tau) if tau is not None else None,
-            eta=sampling.get("eta"),
-        )
+        try:
+            actor.set_sampling(
+                flow_steps=sampling.get("flow_steps"),
+                refine_steps=sampling.get("refine_steps"),
+                tau=float(tau) if tau is not None else None,
+                eta=sampling.get("eta"),
+                # a config.json without the method was written by Alg. 1's sampler: "paper"
+                refine_method=sampling.get("refine_method", "paper"),
+                renoise_time=sampling.get("renoise_time"),
+                renoise_steps=sampling.get("renoise_steps"),
+            )
+        except ValueError as err:
+            raise PolicyFormatError(f"{path / CONFIG_FILE}: sampling: {err}") from err
     keys = config.get("tensor_keys")
     if keys:
         try:
