@@ -122,10 +122,10 @@ def test_eval_tiny(tmp_path):
         _check(r, ["total_ms", "episode_s", "mj_step_ms", "encode_ms", "flow_ms", "refine_ms",
                    "render_corner_ms", "render_gripperPOV_ms", "physics_ms", "render_ms",
                    "policy_ms", "fraction_render", "fraction_policy", "fraction_physics"])
-        # the parts add up to the wall time (torchrl is the remainder; >= 0 up to timer noise)
+        # the parts add up to the wall time (torchrl is the remainder); no timing comparison
+        # here: medians of separately timed parts need not order like their sums
         assert abs(sum(r[f"fraction_{p}"] for p in parts) - 1) < 0.02
-        assert r["fraction_torchrl"] > -0.05
-        assert r["actor_calls"] >= 1 and r["mj_step_ms"] <= r["physics_ms"]
+        assert r["actor_calls"] >= 1
     _check(ev["policy_batch"], ["chunk_ms_b1", "chunk_ms_b4", "chunk_ms_b16",
                                 "chunk_ms_b4_norefine", "tasks4x4_over_b16",
                                 "per_episode_step_ms_b4", "per_episode_step_ms_b16"])
