@@ -96,6 +96,16 @@ def urflow_refine(
         (mean over iterations of the fraction of entries refined), and ``logvar_min``,
         ``logvar_mean``, ``logvar_max`` of ``s_0`` for the generated (unrefined) chunk.
     """
+    def step(k, a, v0, mask):
+        return torch.where(mask, a - eta * v0, a)
+
+    return _refine_loop(velocity, actions, context, steps, tau, step)
+
+
+def _refine_loop(velocity, actions, context, steps, tau, update):
+    """The loop both refinements share: ``K`` iterations of ``(v_0, s_0) = f(a, s, t=0)``,
+    ``M = {i : s_0,i > tau}``, ``a <- update(k, a, v_0, M)``; the statistics of ``s_0`` of the
+    generated chunk and the mean refined fraction (see :func:`urflow_refine`)."""
     batch = actions.shape[0]
     t0 = torch.zeros(batch, device=actions.device, dtype=actions.dtype)
     fraction = torch.zeros(batch, device=actions.device)
@@ -117,7 +127,7 @@ def urflow_refine(
             break
         mask = s0 > tau
         fraction = fraction + mask.reshape(batch, -1).float().mean(-1)  # [B]
-        actions = torch.where(mask, actions - eta * v0, actions)
+        actions = update(k, actions, v0, mask)
     stats["fraction"] = fraction / max(n_iter, 1)
     return actions, stats
 
@@ -177,38 +187,20 @@ def renoise_refine(
         raise ValueError(f"renoise time must be in (0, 1], got {time}.")
     if flow_steps <= 0:
         raise ValueError(f"renoise flow steps must be positive, got {flow_steps}.")
-    batch = actions.shape[0]
-    t_zero = torch.zeros(batch, device=actions.device, dtype=actions.dtype)
-    fraction = torch.zeros(batch, device=actions.device)
-    stats: dict[str, torch.Tensor] = {}
     n_iter = steps if math.isfinite(tau) else 0
     if n_iter and (noise is None or noise.shape[0] < n_iter):
         raise ValueError(f"renoise refinement needs {n_iter} noise chunks ([K, B, H, A]).")
     dt = time / flow_steps
-    for k in range(max(n_iter, 1)):
-        _, s0 = velocity(actions, t_zero, context)
-        if s0 is None:
-            raise ValueError("URFlow refinement needs a log-variance head (config.use_urflow).")
-        if k == 0:
-            # statistics only: no gradient flows into them
-            flat = s0.detach().reshape(batch, -1)  # [B, H * A]
-            stats = {
-                "logvar_min": flat.min(-1).values,
-                "logvar_mean": flat.mean(-1),
-                "logvar_max": flat.max(-1).values,
-            }
-        if n_iter == 0:
-            break
-        mask = s0 > tau
-        fraction = fraction + mask.reshape(batch, -1).float().mean(-1)  # [B]
+
+    def step(k, a, _v0, mask):
         z = noise[k]
-        x = (1.0 - time) * actions + time * z
+        x = (1.0 - time) * a + time * z
         for j in range(flow_steps):
-            t = time - j * dt
-            v, _ = velocity(x, torch.full_like(t_zero, t), context)
+            t = torch.full((a.shape[0],), time - j * dt, device=a.device, dtype=a.dtype)
+            v, _ = velocity(x, t, context)
             t_next = time - (j + 1) * dt
             # inpainting: the certain entries stay on their own path, only M is generated
-            x = torch.where(mask, x - dt * v, (1.0 - t_next) * actions + t_next * z)
-        actions = torch.where(mask, x, actions)
-    stats["fraction"] = fraction / max(n_iter, 1)
-    return actions, stats
+            x = torch.where(mask, x - dt * v, (1.0 - t_next) * a + t_next * z)
+        return torch.where(mask, x, a)
+
+    return _refine_loop(velocity, actions, context, steps, tau, step)
