@@ -28,6 +28,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 __all__ = [
     "NOISE_MODES",
     "EnvSpec",
+    "check_noise_mode",
     "PolicySource",
     "SavedPolicy",
     "episode_outcome",
@@ -39,6 +40,13 @@ __all__ = [
 
 #: ``noise=`` of the harnesses -> the exploration type the policy runs under.
 NOISE_MODES = {"random": ExplorationType.RANDOM, "deterministic": ExplorationType.DETERMINISTIC}
+
+
+def check_noise_mode(noise: str) -> None:
+    """Raises a ``ValueError`` naming the valid modes when ``noise`` is not a key of
+    :data:`NOISE_MODES`."""
+    if noise not in NOISE_MODES:
+        raise ValueError(f"noise must be one of {sorted(NOISE_MODES)}, got {noise!r}.")
 
 # Rollout length when no max_steps is given: the env's own limit ends the episode before it.
 DEFAULT_ROLLOUT_STEPS = 10_000

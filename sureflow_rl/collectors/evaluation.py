@@ -63,6 +63,7 @@ from sureflow_rl.collectors.episodes import (
     NOISE_MODES,
     EnvSpec,
     PolicySource,
+    check_noise_mode,
     episode_outcome,
     noise_modules,
     resolve_policy,
@@ -261,8 +262,7 @@ class EvaluationRun:
             raise ValueError(f"episodes_per_task must be >= 1, got {self.episodes}.")
         if self.num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {self.num_envs}.")
-        if self.noise not in NOISE_MODES:
-            raise ValueError(f"noise must be one of {sorted(NOISE_MODES)}, got {self.noise!r}.")
+        check_noise_mode(self.noise)
 
 
 class _PolicyCall(TensorDictModuleBase):

@@ -52,9 +52,9 @@ import torch
 from torchrl.envs import EnvBase
 
 from sureflow_rl.collectors.episodes import (
-    NOISE_MODES,
     EnvSpec,
     PolicySource,
+    check_noise_mode,
     episode_outcome,
     is_policy_source,
     noise_modules,
@@ -210,8 +210,7 @@ def evaluate_on_ray(
         raise ValueError(f"episodes_per_task must be >= 1, got {episodes_per_task}.")
     if num_workers < 1:
         raise ValueError(f"num_workers must be >= 1, got {num_workers}.")
-    if noise not in NOISE_MODES:
-        raise ValueError(f"noise must be one of {sorted(NOISE_MODES)}, got {noise!r}.")
+    check_noise_mode(noise)
     if not is_policy_source(policy_factory):
         raise TypeError(
             "evaluate_on_ray expects a policy nn.Module, a factory (task, env) -> policy, a "
