@@ -24,7 +24,7 @@ import random
 import re
 import tempfile
 from pathlib import Path
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -39,6 +39,7 @@ __all__ = [
     "save_checkpoint",
     "set_rng_state",
     "training_state",
+    "write_atomic",
 ]
 
 log = logging.getLogger(__name__)
@@ -199,15 +200,17 @@ def restore_training_state(
     return int(payload["step"])
 
 
-def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> Path:
-    """Writes ``payload`` to ``path`` atomically (temporary file + rename)."""
+def write_atomic(path: str | os.PathLike, write: Callable[[Path], Any]) -> Path:
+    """Calls ``write(tmp)`` on a temporary file beside ``path``, syncs it and renames it to
+    ``path`` (``os.replace`` is atomic on POSIX); on any error the temporary file is removed and
+    ``path`` is left as it was."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
     try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
+        write(Path(tmp))
+        with open(tmp, "rb") as f:
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
@@ -215,6 +218,11 @@ def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> Path:
             os.unlink(tmp)
         raise
     return path
+
+
+def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> Path:
+    """Writes ``payload`` to ``path`` atomically (temporary file + rename)."""
+    return write_atomic(path, lambda tmp: torch.save(payload, tmp))
 
 
 def load_checkpoint(

@@ -50,6 +50,7 @@ from sureflow_rl.modules.language import (
     TaskEncoder,
     make_task_encoder,
 )
+from sureflow_rl.training.checkpoint import CheckpointManager, load_checkpoint, write_atomic
 
 __all__ = [
     "FORMAT",
@@ -411,12 +412,6 @@ def _unique_tensors(state: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor
     return out
 
 
-def _write_atomic(path: Path, write) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    write(tmp)
-    os.replace(tmp, path)
-
-
 def save_policy(
     actor: SUREFlowActor,
     directory: str | os.PathLike,
@@ -495,14 +490,14 @@ def save_policy(
     if config["sampling"]["tau"] == float("inf"):
         config["sampling"]["tau"] = "inf"
     tensors = _unique_tensors(state)
-    _write_atomic(directory / MODEL_FILE,
+    write_atomic(directory / MODEL_FILE,
                   lambda p: save_file(tensors, str(p), metadata={"format": FORMAT}))
     if frozen:
-        _write_atomic(directory / INSTRUCTIONS_FILE,
+        write_atomic(directory / INSTRUCTIONS_FILE,
                       lambda p: save_file({"embeddings": embeddings}, str(p)))
     elif (directory / INSTRUCTIONS_FILE).exists():
         (directory / INSTRUCTIONS_FILE).unlink()
-    _write_atomic(directory / CONFIG_FILE,
+    write_atomic(directory / CONFIG_FILE,
                   lambda p: p.write_text(json.dumps(config, indent=2) + "\n"))
     return directory
 
@@ -726,7 +721,6 @@ def policy_from_checkpoint(
         FileNotFoundError: no (readable) checkpoint there.
         RuntimeError: the file is not a readable training checkpoint (names it).
     """
-    from sureflow_rl.training.checkpoint import CheckpointManager, load_checkpoint
 
     if isinstance(checkpoint, Mapping):
         payload = dict(checkpoint)
