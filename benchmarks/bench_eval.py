@@ -28,6 +28,11 @@ Every figure is ms per *episode-step* (one env step of one episode: the wave's t
 settings interleaved round by round (same machine load); ``fraction_*`` are the parts' shares of
 the wave's wall time. Besides:
 
+* ``render_interval``: ``num_envs`` 4 with the envs rendering every step (``every_step``: the
+  ``num_envs4`` figures) and every ``chunk`` steps from the reset (``every_chunk``:
+  ``render_interval`` = the policy's chunk, what ``evaluate(render_interval="auto")`` picks for
+  this policy; the frames in between repeat), a third setting in the same interleaved rounds,
+  with the same split; ``speedup`` is the median over rounds of ``total(1) / total(chunk)``;
 * ``policy_batch``: the actor alone (``compare_ms``) on batch 1 / 4 / 16 (refinement on) and 4
   with refinement off; ``tasks4x4_over_b16`` is 4 calls at batch 4 (4 tasks with 4 env copies
   each, one policy call per task) over one call at batch 16 (one batched call over the tasks);
@@ -197,51 +202,61 @@ def _split(timers: _Timers, wall: float, rows: int, steps: int) -> dict:
     return out
 
 
-def _time_waves(tiny: bool, num_envs_list, steps: int, warmup: int, repeats: int) -> dict:
+def _time_waves(tiny: bool, settings: dict, steps: int, warmup: int, repeats: int) -> dict:
+    """``settings``: name -> ``(num_envs, render_interval)``, ``"auto"`` the policy's chunk."""
     from torchrl.modules import MultiStepActorWrapper
 
-    from sureflow_rl.collectors.episodes import EnvSpec, noise_modules, run_wave, task_env
+    from sureflow_rl.collectors.episodes import (
+        EnvSpec,
+        noise_modules,
+        observation_interval,
+        run_wave,
+        task_env,
+    )
 
     size = 32 if tiny else 64
-    spec = EnvSpec("metaworld", {"pixels": True, "image_size": size}, max_steps=steps)
     envs, timers, runs = {}, {}, {}
     actor = make_actor(tiny, size)
     policy = MultiStepActorWrapper(actor, n_steps=actor.config.chunk)
     seeded = noise_modules(policy)
     try:
-        for n in num_envs_list:
-            envs[n] = task_env(spec, TASK, n)
-            timers[n] = _Timers()
-            _instrument_env(envs[n], timers[n])
-        rounds: dict[int, list[dict]] = {n: [] for n in num_envs_list}
+        for name, (n, interval) in settings.items():
+            interval = observation_interval(policy, "metaworld", interval)
+            spec = EnvSpec("metaworld", {"pixels": True, "image_size": size}, max_steps=steps,
+                           render_interval=interval)
+            envs[name] = task_env(spec, TASK, n)
+            timers[name] = _Timers()
+            _instrument_env(envs[name], timers[name])
+            runs[name] = {"num_envs": n, "render_interval": interval, "steps": steps}
+        rounds: dict[str, list[dict]] = {name: [] for name in settings}
         for r in range(warmup + repeats):
-            for n in num_envs_list:
-                t = timers[n]
+            for name, (n, _) in settings.items():
+                t = timers[name]
                 t.clear()
                 seeds = [1000 * r + k for k in range(n)]
                 # the render of a step vs of a reset: count it while inside _step only
                 inside = {"step": False}
-                for base in _base_envs(envs[n]):
+                for base in _base_envs(envs[name]):
                     _mark_step_renders(base, t, inside)
                 policy.forward = t.wrap("policy", type(policy).forward.__get__(policy))
                 with _instrument_actor(actor, t):
                     t0 = time.perf_counter()
-                    roll = run_wave(envs[n], policy, seeds, seeds, seeded=seeded,
+                    roll = run_wave(envs[name], policy, seeds, seeds, seeded=seeded,
                                     noise="random", steps=steps)
                     wall = time.perf_counter() - t0
                 del policy.forward
-                for base in _base_envs(envs[n]):
+                for base in _base_envs(envs[name]):
                     _unmark_step_renders(base)
                 if r >= warmup:
-                    rounds[n].append(_split(t, wall, n, roll.shape[-1]))
-        for n in num_envs_list:
-            keys = rounds[n][0].keys()
-            med = {k: statistics.median(d.get(k, 0.0) for d in rounds[n]) for k in keys}
+                    rounds[name].append(_split(t, wall, n, roll.shape[-1]))
+        for name in settings:
+            keys = rounds[name][0].keys()
+            med = {k: statistics.median(d.get(k, 0.0) for d in rounds[name]) for k in keys}
             med["episode_s"] = med["total_ms"] * steps / 1e3
             # every round's figures, to see the noise of a shared machine
-            med["rounds_total_ms"] = [d["total_ms"] for d in rounds[n]]
-            med["rounds_policy_ms"] = [d["policy_ms"] for d in rounds[n]]
-            runs[f"num_envs{n}"] = {"num_envs": n, "steps": steps, **med}
+            med["rounds_total_ms"] = [d["total_ms"] for d in rounds[name]]
+            med["rounds_policy_ms"] = [d["policy_ms"] for d in rounds[name]]
+            runs[name].update(med)
         runs["config"] = {
             "preset": "tiny" if tiny else "cpu", "image_size": size, "cameras": 2,
             "chunk": actor.config.chunk, "flow_steps": actor.flow_steps,
@@ -251,6 +266,21 @@ def _time_waves(tiny: bool, num_envs_list, steps: int, warmup: int, repeats: int
         for env in envs.values():
             env.close()
     return runs
+
+
+def _render_interval_summary(every_step: dict, every_chunk: dict) -> dict:
+    """The two settings of one ``num_envs`` side by side; ``speedup`` per round, then median."""
+    per_round = [a / b for a, b in zip(every_step["rounds_total_ms"],
+                                       every_chunk["rounds_total_ms"])]
+    return {
+        "num_envs": every_chunk["num_envs"],
+        "render_interval": every_chunk["render_interval"],
+        "every_step": every_step,
+        "every_chunk": every_chunk,
+        "speedup": statistics.median(per_round),
+        "rounds_speedup": per_round,
+        "render_ms_saved": every_step["render_ms"] - every_chunk["render_ms"],
+    }
 
 
 def _mark_step_renders(base, timers: _Timers, inside: dict) -> None:
@@ -446,7 +476,11 @@ def run(quick: bool = False, tiny: bool = False) -> dict:
     res: dict = {"task": TASK, "load_average_start": [float(x) for x in os.getloadavg()],
                  "torch_threads": torch.get_num_threads()}
     with torch.no_grad():
-        res.update(_time_waves(tiny, (1, 4), steps, warmup, repeats))
+        # render_interval = the chunk at num_envs 4: a third setting in the same rounds
+        settings = {"num_envs1": (1, 1), "num_envs4": (4, 1), "num_envs4_every_chunk": (4, "auto")}
+        res.update(_time_waves(tiny, settings, steps, warmup, repeats))
+        res["render_interval"] = _render_interval_summary(res["num_envs4"],
+                                                          res.pop("num_envs4_every_chunk"))
         res["policy_batch"] = _policy_batch(tiny, 1, pol_reps)
         res["render_sizes"] = _render_sizes(tiny, 2, 5 if tiny else 50)
         res["state_only"] = _state_only(tiny)
@@ -479,6 +513,16 @@ def print_table(res: dict) -> None:
         print(f"    mj_step {r['mj_step_ms']:.2f}; render {cams}; policy: encode "
               f"{r['encode_ms']:.2f}, flow {r['flow_ms']:.2f}, refine {r['refine_ms']:.2f}, "
               f"other {r['policy_other_ms']:.2f}")
+    ri = res.get("render_interval")
+    if ri is not None:
+        one, chunk = ri["every_step"], ri["every_chunk"]
+        print(f"  render_interval {ri['render_interval']} (the chunk) vs 1 at num_envs "
+              f"{ri['num_envs']}: {chunk['total_ms']:.2f} vs {one['total_ms']:.2f} ms/step, "
+              f"speedup x{ri['speedup']:.2f}; render {chunk['render_ms']:.2f} vs "
+              f"{one['render_ms']:.2f}, physics {chunk['physics_ms']:.2f} vs "
+              f"{one['physics_ms']:.2f}, policy {chunk['policy_ms']:.2f} vs "
+              f"{one['policy_ms']:.2f}, torchrl {chunk['torchrl_ms']:.2f} vs "
+              f"{one['torchrl_ms']:.2f}")
     b = res["policy_batch"]
     print(f"  actor chunk ms: b1 {b['chunk_ms_b1']:.1f}, b4 {b['chunk_ms_b4']:.1f}, b16 "
           f"{b['chunk_ms_b16']:.1f} (b4 no refine {b['chunk_ms_b4_norefine']:.1f}); 4 x b4 / b16: "

@@ -149,11 +149,15 @@ class Trainer:
         self.optim.step()
         return losses.detach(), grad_norm.detach()
 
-    def train(self) -> None:
+    def train(self, until: int | None = None) -> None:
+        """Trains to ``train.steps`` (or to step ``until``, for evaluations along the way: the
+        schedules still span ``train.steps``); checkpoints the stop step, and writes the policy
+        at the end."""
         cfg = self.cfg
         total_steps = int(cfg.train.steps)
+        stop = total_steps if until is None else min(int(until), total_steps)
         self.actor.train()
-        bar = tqdm(range(self.step, total_steps), initial=self.step, total=total_steps,
+        bar = tqdm(range(self.step, stop), initial=self.step, total=total_steps,
                    desc="train", dynamic_ncols=True, disable=not self.is_main)
         t_log, n_log = time.perf_counter(), 0
         for _ in bar:
@@ -194,7 +198,7 @@ class Trainer:
             or not self.ckpt.checkpoints()[-1].name.endswith(f"{self.step:09d}.pt")
         ):
             self.ckpt.save(self.step, self.state())
-        if self.is_main:
+        if self.is_main and self.step == total_steps:
             self.save_policy()
 
     # ------------------------------------------------------------------ evaluation

@@ -101,22 +101,7 @@ def make_dataset(cfg: DictConfig, tasks: Sequence[str]) -> DemonstrationDataset:
     """
     source = cfg.dataset.source
     if source == "scripted":
-        from sureflow_rl.collectors import collect_demonstrations
-
-        summary = collect_demonstrations(
-            cfg.env.simulator,
-            list(tasks),
-            int(cfg.dataset.demos_per_task),
-            Path(cfg.dataset.dir),
-            pixels=not cfg.state_only,
-            image_size=int(cfg.env.image_size),
-            seed=int(cfg.seed),
-            num_envs=int(cfg.dataset.num_envs),
-            stop_after_success=cfg.dataset.stop_after_success,
-            max_episode_steps=cfg.env.max_episode_steps,
-            progress=True,
-        )
-        log.info("demonstrations:\n%s", summary.table())
+        summary = collect_scripted(cfg, tasks)
         return summary.dataset(in_memory=bool(cfg.dataset.in_memory))
     if source == "hdf5":
         from sureflow_rl.data.hdf5 import import_hdf5
@@ -134,6 +119,28 @@ def make_dataset(cfg: DictConfig, tasks: Sequence[str]) -> DemonstrationDataset:
             raise ConfigError(f"dataset.dir={str(path)!r} does not exist.")
         return DemonstrationDataset.load(path)
     raise ConfigError(f"dataset.source={source!r}; valid: scripted, hdf5, dir.")
+
+
+def collect_scripted(cfg: DictConfig, tasks: Sequence[str]):
+    """Collects (or reuses from the cache ``dataset.dir``) the scripted demonstrations of
+    ``tasks`` that ``make_dataset`` trains on; returns the ``CollectionSummary``."""
+    from sureflow_rl.collectors import collect_demonstrations
+
+    summary = collect_demonstrations(
+        cfg.env.simulator,
+        list(tasks),
+        int(cfg.dataset.demos_per_task),
+        Path(cfg.dataset.dir),
+        pixels=not cfg.state_only,
+        image_size=int(cfg.env.image_size),
+        seed=int(cfg.seed),
+        num_envs=int(cfg.dataset.num_envs),
+        stop_after_success=cfg.dataset.stop_after_success,
+        max_episode_steps=cfg.env.max_episode_steps,
+        progress=True,
+    )
+    log.info("demonstrations:\n%s", summary.table())
+    return summary
 
 
 # ---------------------------------------------------------------------------- policy

@@ -137,6 +137,11 @@ def test_eval_tiny(tmp_path):
     assert so["pixels_false"]["render_calls_per_step"] == 0
     assert not so["pixels_false"]["has_renderer"]
     assert so["pixels_true_state_policy"]["render_calls_per_step"] == 2  # two cameras, every step
+    ri = ev["render_interval"]
+    assert ri["every_step"]["render_interval"] == 1
+    assert ri["every_chunk"]["render_interval"] == ri["render_interval"] > 1  # the tiny chunk
+    assert len(ri["rounds_speedup"]) == len(ri["every_chunk"]["rounds_total_ms"])
+    _check(ri, ["speedup"])
     assert res["seconds"]["eval"] > 0
 
 

@@ -3,7 +3,8 @@
 See ``docs/data.md`` and ``docs/evaluation.md``. The scripted experts live in
 :mod:`sureflow_rl.collectors.experts`; the seeded episode both evaluation harnesses run in
 :mod:`sureflow_rl.collectors.episodes`; the evaluation videos in
-:mod:`sureflow_rl.collectors.video`.
+:mod:`sureflow_rl.collectors.video`; the statistics in :mod:`sureflow_rl.collectors.statistics`;
+the paper's Table I from evaluation records in :mod:`sureflow_rl.collectors.table1`.
 """
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ from sureflow_rl.collectors.demonstrations import (
     make_collection_policy,
     task_seed,
 )
-from sureflow_rl.collectors.episodes import EnvSpec, SavedPolicy
+from sureflow_rl.collectors.episodes import EnvSpec, SavedPolicy, observation_interval
 from sureflow_rl.collectors.evaluation import (
     EvaluationError,
     EvaluationResult,
@@ -29,6 +30,8 @@ from sureflow_rl.collectors.evaluation import (
     evaluate_task,
     noise_seed,
 )
+from sureflow_rl.collectors.refinement_trace import RefinementTrace
+from sureflow_rl.collectors.table1 import EvaluationRecord, format_table1, summarize_table1
 
 __all__ = [
     "CollectionOptions",
@@ -36,8 +39,10 @@ __all__ = [
     "CollectionSummary",
     "EnvSpec",
     "EvaluationError",
+    "EvaluationRecord",
     "EvaluationResult",
     "EvaluationRun",
+    "RefinementTrace",
     "SavedPolicy",
     "StopAfterSuccess",
     "TaskCollectionStats",
@@ -47,7 +52,10 @@ __all__ = [
     "episode_seed",
     "evaluate",
     "evaluate_task",
+    "format_table1",
     "make_collection_policy",
     "noise_seed",
+    "observation_interval",
+    "summarize_table1",
     "task_seed",
 ]

@@ -7,6 +7,8 @@ re-seeded with its episode's seed, the policy's noise seeded per row) with :func
 read each row's outcome with :func:`episode_outcome`; the episode therefore ends, succeeds and
 draws its noise the same way on a local ``SerialEnv`` / ``ParallelEnv`` and on a Ray actor.
 :class:`SavedPolicy` names a saved-policy directory as the policy, loaded where it runs.
+:func:`observation_interval` picks the envs' ``render_interval`` (render only the frames a
+chunk-executing policy reads).
 """
 from __future__ import annotations
 
@@ -25,6 +27,8 @@ from torchrl.envs import EnvBase, ParallelEnv, SerialEnv, TransformedEnv
 from torchrl.envs.transforms import InitTracker
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from sureflow_rl.envs.base import check_render_interval
+
 __all__ = [
     "NOISE_MODES",
     "EnvSpec",
@@ -33,6 +37,7 @@ __all__ = [
     "SavedPolicy",
     "episode_outcome",
     "noise_modules",
+    "observation_interval",
     "resolve_policy",
     "run_wave",
     "task_env",
@@ -71,6 +76,13 @@ class EnvSpec:
             episodes are seeded through ``env.set_seed``).
         stop_on_success: end an episode at its first success
             (:class:`~sureflow_rl.collectors.StopAfterSuccess` ``(0)``).
+        render_interval: ``make_env``'s ``render_interval`` (render the cameras every this many
+            steps from the reset, see :class:`~sureflow_rl.envs.base.SimulatorEnv`; passed only
+            when > 1); usually from :func:`observation_interval`.
+
+    Raises:
+        ValueError: ``render_interval`` is not an int >= 1, is > 1 with an ``env_factory``
+            (``make_env`` is not called: pass it to the factory), or ``env_kwargs`` sets it.
 
     Examples:
         >>> from torchrl.envs.custom import ToyVLAEnv
@@ -85,9 +97,22 @@ class EnvSpec:
     max_steps: int | None = None
     env_factory: Callable[[str, int], EnvBase] | None = None
     stop_on_success: bool = True
+    render_interval: int = 1
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "env_kwargs", dict(self.env_kwargs or {}))
+        object.__setattr__(self, "render_interval", check_render_interval(self.render_interval))
+        if "render_interval" in self.env_kwargs:
+            # one place for it: the harnesses check it against the policy and record it
+            raise ValueError(
+                "EnvSpec: pass render_interval as EnvSpec(render_interval=...) (evaluate's "
+                "render_interval=), not in env_kwargs."
+            )
+        if self.render_interval > 1 and self.env_factory is not None:
+            raise ValueError(
+                f"EnvSpec: render_interval={self.render_interval} is a make_env option; with an "
+                "env_factory, build the env with it in the factory instead."
+            )
 
     @property
     def rollout_steps(self) -> int:
@@ -103,6 +128,8 @@ class EnvSpec:
             kwargs = dict(self.env_kwargs)
             if self.max_steps is not None:
                 kwargs.setdefault("max_episode_steps", int(self.max_steps))
+            if self.render_interval > 1:  # only SimulatorEnv simulators take it
+                kwargs["render_interval"] = self.render_interval
             env = make_env(self.simulator, task, **kwargs)
         if self.stop_on_success:
             from sureflow_rl.collectors.demonstrations import StopAfterSuccess
@@ -222,6 +249,85 @@ class SavedPolicy:
         return MultiStepActorWrapper(
             actor, n_steps=actor.config.chunk, replan_interval=self.replan_interval
         )
+
+
+# Simulators whose envs are SimulatorEnv and take render_interval (dm_control goes through
+# TorchRL's DMControlWrapper, LIBERO through TorchRL's LiberoEnv: they render every step)
+_RENDER_INTERVAL_SIMULATORS = ("metaworld", "robosuite")
+
+
+def observation_interval(
+    policy: PolicySource,
+    simulator: str,
+    render_interval: int | str = "auto",
+    *,
+    videos: bool = False,
+    env_factory: Callable[[str, int], EnvBase] | None = None,
+) -> int:
+    """The ``render_interval`` an evaluation of ``policy`` builds its envs with.
+
+    ``"auto"`` is the policy's planning interval -- the steps it reads the images at, counted
+    from the reset: a ``MultiStepActorWrapper`` module's ``replan_interval``, else its
+    ``n_steps``; a :class:`SavedPolicy` (or a saved-policy path) its ``replan_interval``, else
+    the loaded actor's ``config.chunk`` -- and 1 (every step) for any other policy (a factory,
+    ``"expert"`` / ``"random"``, another module), when ``videos`` are recorded (they need every
+    frame), with an ``env_factory`` or for a simulator whose envs do not take the option (only
+    Meta-World and robosuite do). An int is checked and returned.
+
+    Args:
+        policy: what the harness is given as the policy.
+        simulator: the simulator name.
+        render_interval: ``"auto"`` or an int >= 1.
+
+    Keyword Args:
+        videos: episodes are recorded as videos.
+        env_factory: the harness' ``env_factory`` (then ``make_env`` is not called).
+
+    Raises:
+        ValueError: ``render_interval`` is neither ``"auto"`` nor an int >= 1, or an int > 1 with
+            ``videos``, an ``env_factory`` or another simulator.
+
+    Examples:
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl.modules import MultiStepActorWrapper
+        >>> actor = TensorDictModule(nn.Identity(), in_keys=["x"], out_keys=["action"])
+        >>> observation_interval(MultiStepActorWrapper(actor, n_steps=10), "metaworld")
+        10
+        >>> chunked = MultiStepActorWrapper(actor, n_steps=10, replan_interval=5)
+        >>> observation_interval(chunked, "metaworld"), observation_interval(chunked, "dm_control")
+        (5, 1)
+    """
+    name = str(simulator).lower().replace("-", "").replace("_", "")
+    if videos:
+        unsupported = "video_dir is set (a video needs every frame)"
+    elif env_factory is not None:
+        unsupported = "an env_factory builds the envs (make_env is not called)"
+    elif name not in _RENDER_INTERVAL_SIMULATORS:
+        unsupported = f"{simulator!r} envs render every step (only Meta-World and robosuite)"
+    else:
+        unsupported = None
+    if render_interval == "auto":
+        return 1 if unsupported else _planning_interval(policy)
+    if isinstance(render_interval, str):
+        raise ValueError(f"render_interval must be 'auto' or an int >= 1, got {render_interval!r}.")
+    interval = check_render_interval(render_interval)
+    if interval > 1 and unsupported:
+        raise ValueError(f"render_interval={interval} is not possible: {unsupported}.")
+    return interval
+
+
+def _planning_interval(policy: PolicySource) -> int:
+    """Every how many steps from the reset ``policy`` reads its observation (1: unknown)."""
+    from torchrl.modules import MultiStepActorWrapper
+
+    if isinstance(policy, (str, os.PathLike)) and policy not in _COLLECTION_POLICIES:
+        policy = SavedPolicy(policy)
+    if isinstance(policy, SavedPolicy):
+        return policy.replan_interval or policy.actor().config.chunk
+    if isinstance(policy, MultiStepActorWrapper):
+        # n_steps=None and no replan_interval: the wrapper replays its chunk, never re-plans
+        return policy.replan_interval or policy.n_steps or 1
+    return 1
 
 
 def is_policy_source(source: Any) -> bool:

@@ -21,6 +21,14 @@ expert samples nothing); for a policy passed in (or made by a factory), a ``User
 that its noise, if any, is not seeded per episode. ``"deterministic"`` runs under
 ``ExplorationType.DETERMINISTIC`` (a SUREFlow actor integrates from ``z = 0``).
 
+Rendering (``render_interval=``): a policy executing action chunks reads the camera images only
+on the steps it plans at, so by default (``"auto"``) the Meta-World / robosuite envs of a
+``MultiStepActorWrapper`` or saved-policy evaluation render every ``replan_interval`` (else
+``n_steps`` / ``chunk``) steps from the reset and repeat the last frames in between
+(:func:`~sureflow_rl.collectors.episodes.observation_interval`,
+:class:`~sureflow_rl.envs.base.SimulatorEnv`): the actions and outcomes are those of rendering
+every step, the steps are cheaper. Recorded in the result (``render_interval``).
+
 Why not :class:`torchrl.collectors.Evaluator`: it aggregates reward / length metrics of a batch of
 trajectories on one env factory, without per-episode seeds, per-task success rates or a
 per-worker crash report; the loop here is a plain ``env.rollout`` per wave (TorchRL's partial
@@ -63,15 +71,18 @@ from sureflow_rl.collectors.episodes import (
     NOISE_MODES,
     EnvSpec,
     PolicySource,
+    SavedPolicy,
     check_noise_mode,
     episode_outcome,
     noise_modules,
+    observation_interval,
     resolve_policy,
     run_wave,
     task_env,
 )
 from sureflow_rl.collectors.seeding import name_seed
 from sureflow_rl.collectors.video import EpisodeVideos
+from sureflow_rl.envs.base import check_render_interval
 
 logger = logging.getLogger(__name__)
 
@@ -162,6 +173,7 @@ class EvaluationResult:
     seed: int = 0
     num_envs: int = 1
     noise: str | None = None  # evaluate's noise= ("random" / "deterministic"); None: not recorded
+    render_interval: int = 1  # the envs rendered the cameras every this many steps from a reset
 
     @property
     def success_rate(self) -> float:
@@ -208,6 +220,7 @@ class EvaluationResult:
             "seed": self.seed,
             "num_envs": self.num_envs,
             "noise": self.noise,
+            "render_interval": self.render_interval,
             "success_rate": clean(self.success_rate),
             "groups": {g: clean(r) for g, r in self.group_success_rates().items()},
             "per_task": {
@@ -235,7 +248,12 @@ class EvaluationRun:
     """What :func:`evaluate` runs for every task: the policy, the envs, the episodes, the noise.
 
     Built by :func:`evaluate` from its arguments (documented there); :func:`evaluate_task` runs
-    it on one task.
+    it on one task. ``render_interval`` is ``env.render_interval``
+    (:class:`~sureflow_rl.collectors.episodes.EnvSpec`): set either, the other follows.
+
+    Raises:
+        ValueError: ``episodes`` or ``num_envs`` < 1, an unknown ``noise``, two different
+            render intervals > 1, or a render interval > 1 with ``videos``.
 
     Examples:
         >>> from torchrl.envs.custom import ToyVLAEnv
@@ -256,6 +274,7 @@ class EvaluationRun:
     mp_start_method: str | None = None
     noise: str = "random"
     videos: EpisodeVideos | None = None
+    render_interval: int = 1
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -263,6 +282,20 @@ class EvaluationRun:
         if self.num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {self.num_envs}.")
         check_noise_mode(self.noise)
+        # one interval for the run and its envs: whichever of the two is set (> 1)
+        ours, spec = check_render_interval(self.render_interval), self.env.render_interval
+        if 1 not in (ours, spec) and ours != spec:
+            raise ValueError(
+                f"render_interval={ours} but env.render_interval={spec}: set one of them."
+            )
+        interval = max(ours, spec)
+        object.__setattr__(self, "render_interval", interval)
+        if spec != interval:
+            object.__setattr__(self, "env", dataclasses.replace(self.env, render_interval=interval))
+        if interval > 1 and self.videos is not None:
+            raise ValueError(
+                f"render_interval={interval} with videos: a video needs every frame (use 1)."
+            )
 
 
 class _PolicyCall(TensorDictModuleBase):
@@ -315,6 +348,7 @@ def evaluate(
     noise: str = "random",
     video_episodes: int = 1,
     video_key: NestedKey | None = None,
+    render_interval: int | str = "auto",
 ) -> EvaluationResult:
     """Evaluate a policy on ``tasks``: success rate (success at any step), mean episode length.
 
@@ -365,10 +399,21 @@ def evaluate(
             video_episodes - 1``: the same files for any ``num_envs``).
         video_key: the image entry recorded (``None``: the first image entry the policy reads,
             else ``("observation", "image")``).
+        render_interval: the envs render the cameras every this many steps from a reset and
+            repeat the last frames in between (:class:`~sureflow_rl.envs.base.SimulatorEnv`:
+            Meta-World and robosuite). ``"auto"`` (default): the steps the policy reads the
+            images at -- a ``MultiStepActorWrapper``'s ``replan_interval`` (else ``n_steps``), a
+            saved policy's ``replan_interval`` (else its ``chunk``) -- and 1 (every step) for
+            any other policy, with ``video_dir``, an ``env_factory`` or another simulator
+            (:func:`~sureflow_rl.collectors.episodes.observation_interval`). An int > 1 is for a
+            policy reading the images exactly every that many steps from the reset only: other
+            policies would read stale frames. Recorded in the result (``render_interval``).
 
     Raises:
         EvaluationError: a worker crashed, hung or raised; the message names task and seeds.
-        ValueError: an unknown ``noise``, ``episodes_per_task`` or ``num_envs`` < 1.
+        ValueError: an unknown ``noise``, ``episodes_per_task`` or ``num_envs`` < 1, or a
+            ``render_interval`` that is not ``"auto"`` / an int >= 1, or an int > 1 with
+            ``video_dir``, an ``env_factory`` or a simulator other than Meta-World / robosuite.
         KeyError: ``video_dir`` is set and the rollout holds no camera image at the key.
         ImportError: ``video_dir`` is set and ``imageio-ffmpeg`` is not installed.
 
@@ -385,6 +430,10 @@ def evaluate(
         ...                   env_kwargs={"pixels": False})  # doctest: +SKIP
         >>> print(result.table())  # doctest: +SKIP
     """
+    if isinstance(policy_or_factory, (str, os.PathLike)) and policy_or_factory not in (
+        "expert", "random"
+    ):  # a saved-policy path: loaded once, for the render interval and for every task
+        policy_or_factory = SavedPolicy(policy_or_factory)
     run = EvaluationRun(
         policy_or_factory,
         EnvSpec(str(simulator), env_kwargs or {}, max_steps=max_steps, env_factory=env_factory,
@@ -393,12 +442,17 @@ def evaluate(
         parallel=bool(parallel), step_timeout=float(step_timeout), mp_start_method=mp_start_method,
         noise=noise,
     )
+    interval = observation_interval(  # once the cheap checks passed: it may load a saved policy
+        policy_or_factory, simulator, render_interval, videos=video_dir is not None,
+        env_factory=env_factory,
+    )
+    run = dataclasses.replace(run, render_interval=interval)
     if video_dir is not None:  # once the arguments are checked: the logger creates directories
         run = dataclasses.replace(run, videos=EpisodeVideos(video_dir, video_episodes, video_key))
     tasks = [str(t) for t in tasks]
     result = EvaluationResult(
         str(simulator), groups=evaluation_groups(simulator, groups), seed=int(seed),
-        num_envs=int(num_envs), noise=noise,
+        num_envs=int(num_envs), noise=noise, render_interval=run.render_interval,
     )
     bar = None
     if progress:

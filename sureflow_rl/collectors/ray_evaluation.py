@@ -29,6 +29,8 @@ the reset, so the outcomes do not depend on ``num_workers`` or on which actor ra
 SUREFlow actor the outcomes therefore equal :func:`~sureflow_rl.collectors.evaluation.evaluate`'s;
 a policy keeping its own random state across episodes (e.g. ``"random"``, which draws from its
 own generator) gives different -- still seeded -- samples than ``evaluate``'s wave order does.
+``render_interval=`` is ``evaluate``'s too (by default the envs of a chunk-executing policy
+render only the frames it reads).
 
 Install Ray with ``pip install "sureflow_rl[ray]"`` (or ``pip install ray``; not a core dependency).
 
@@ -58,6 +60,7 @@ from sureflow_rl.collectors.episodes import (
     episode_outcome,
     is_policy_source,
     noise_modules,
+    observation_interval,
     resolve_policy,
     run_wave,
     task_env,
@@ -159,6 +162,7 @@ def evaluate_on_ray(
     ray_address: str | None = None,
     progress: bool = False,
     noise: str = "random",
+    render_interval: int | str = "auto",
 ) -> EvaluationResult:
     """Evaluates a policy on ``tasks`` with ``num_workers`` Ray actors (see the module docstring).
 
@@ -191,6 +195,11 @@ def evaluate_on_ray(
         noise: ``"random"`` (default: ``z ~ N(0, I)``, seeded per episode with
             ``noise_seed(seed, task, episode)`` through ``seed_noise``) or ``"deterministic"``
             (``z = 0``), as :func:`~sureflow_rl.collectors.evaluation.evaluate`.
+        render_interval: the envs render the cameras every this many steps from a reset
+            (``"auto"``: the policy's planning interval, as
+            :func:`~sureflow_rl.collectors.evaluation.evaluate`; recorded in the result). With
+            ``"auto"`` and a saved policy the driver loads it too, to read its chunk: pass an
+            int where the directory is readable on the workers only.
 
     Returns:
         an :class:`~sureflow_rl.collectors.evaluation.EvaluationResult` (``num_envs`` =
@@ -198,7 +207,8 @@ def evaluate_on_ray(
 
     Raises:
         ImportError: Ray is not installed.
-        ValueError: ``episodes_per_task`` or ``num_workers`` < 1, or an unknown ``noise``.
+        ValueError: ``episodes_per_task`` or ``num_workers`` < 1, an unknown ``noise``, or an
+            invalid ``render_interval`` (see ``evaluate``).
 
     Examples:
         >>> result = evaluate_on_ray("expert", "metaworld", ["reach-v3"], 4, num_workers=2,
@@ -216,6 +226,8 @@ def evaluate_on_ray(
             "evaluate_on_ray expects a policy nn.Module, a factory (task, env) -> policy, a "
             f"saved-policy directory, or 'expert' / 'random'; got {type(policy_factory).__name__}."
         )
+    interval = observation_interval(policy_factory, simulator, render_interval,
+                                    env_factory=env_factory)
     ray = _require_ray()
     from ray.util import ActorPool
 
@@ -224,13 +236,13 @@ def evaluate_on_ray(
     tasks = [str(t) for t in tasks]
     result = EvaluationResult(
         str(simulator), groups=evaluation_groups(simulator, groups), seed=int(seed),
-        num_envs=int(num_workers), noise=noise,
+        num_envs=int(num_workers), noise=noise, render_interval=interval,
     )
     jobs = [(j, task, i) for j, task in enumerate(tasks) for i in range(episodes_per_task)]
     n_actors = min(int(num_workers), len(jobs))
     Runner = ray.remote(num_cpus=num_cpus_per_worker, num_gpus=num_gpus_per_worker)(_EpisodeRunner)
     env = EnvSpec(str(simulator), env_kwargs or {}, max_steps=max_steps, env_factory=env_factory,
-                  stop_on_success=bool(stop_on_success))
+                  stop_on_success=bool(stop_on_success), render_interval=interval)
     actors = [
         Runner.remote(policy_factory, env, noise, int(worker_threads)) for _ in range(n_actors)
     ]

@@ -34,13 +34,14 @@ Examples:
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
 __all__ = [
     "bootstrap_group_mean",
+    "bootstrap_mean_of_groups",
     "bootstrap_top_k",
     "compare_evaluations",
     "paired_comparison",
@@ -156,6 +157,33 @@ def _percentile_interval(draws: np.ndarray, level: float) -> list[float]:
     return [float(lo), float(hi)]
 
 
+def _task_rates(per_task: Sequence[Sequence[float]], name: str) -> list[np.ndarray]:
+    if not per_task:
+        raise ValueError(f"{name}: no tasks.")
+    rates = [np.asarray(list(t), dtype=float) for t in per_task]
+    for i, r in enumerate(rates):
+        if r.size == 0 or ((r < 0) | (r > 1)).any():
+            raise ValueError(
+                f"{name}: task {i} has {r.tolist()}; want one or more rates in "
+                "[0, 1] (one per seed)."
+            )
+    return rates
+
+
+def _group_mean_draws(rates: list[np.ndarray], rng: np.random.Generator, n_boot: int) -> np.ndarray:
+    """``[n_boot]`` bootstrap draws of the mean over tasks of each task's mean over seeds."""
+    n = len(rates)
+    tasks = rng.integers(0, n, size=(n_boot, n))  # [n_boot, n] drawn task indices
+    draws = np.zeros(n_boot)
+    for i, r in enumerate(rates):  # each draw of task i resamples its seeds
+        hits = tasks == i  # [n_boot, n]
+        count = int(hits.sum())
+        if count:
+            seeds = rng.integers(0, r.size, size=(count, r.size))
+            np.add.at(draws, np.nonzero(hits)[0], r[seeds].mean(axis=1))
+    return draws / n
+
+
 def bootstrap_group_mean(
     per_task: Sequence[Sequence[float]],
     *,
@@ -186,33 +214,59 @@ def bootstrap_group_mean(
         >>> r["mean"], [round(x, 3) for x in r["ci"]]
         (0.8, [0.6, 0.95])
     """
-    if not per_task:
-        raise ValueError("bootstrap_group_mean: no tasks.")
-    rates = [np.asarray(list(t), dtype=float) for t in per_task]
-    for i, r in enumerate(rates):
-        if r.size == 0 or ((r < 0) | (r > 1)).any():
-            raise ValueError(
-                f"bootstrap_group_mean: task {i} has {r.tolist()}; want one or more rates in "
-                "[0, 1] (one per seed)."
-            )
-    rng = np.random.default_rng(seed)
-    n = len(rates)
-    tasks = rng.integers(0, n, size=(n_boot, n))  # [n_boot, n] drawn task indices
-    draws = np.zeros(n_boot)
-    for i, r in enumerate(rates):  # each draw of task i resamples its seeds
-        hits = tasks == i  # [n_boot, n]
-        count = int(hits.sum())
-        if count:
-            seeds = rng.integers(0, r.size, size=(count, r.size))
-            np.add.at(draws, np.nonzero(hits)[0], r[seeds].mean(axis=1))
-    draws /= n
+    rates = _task_rates(per_task, "bootstrap_group_mean")
+    draws = _group_mean_draws(rates, np.random.default_rng(seed), n_boot)
     return {
         "mean": float(np.mean([r.mean() for r in rates])),
         "ci": _percentile_interval(draws, level),
-        "n_tasks": n,
+        "n_tasks": len(rates),
         "n_seeds": int(min(r.size for r in rates)),
         "method": f"percentile bootstrap over tasks and seeds ({n_boot} draws)",
     }
+
+
+def _evaluation_arrays(
+    per_task: Sequence[Sequence[Sequence[bool]]], k: int, name: str
+) -> list[np.ndarray]:
+    if not per_task:
+        raise ValueError(f"{name}: no tasks.")
+    if k < 1:
+        raise ValueError(f"{name}: k must be >= 1, got {k}.")
+    arrays = []
+    for i, evals in enumerate(per_task):
+        sizes = {len(e) for e in evals}
+        if not evals or len(sizes) != 1 or 0 in sizes:
+            raise ValueError(
+                f"{name}: task {i} has evaluations of sizes {sorted(sizes)}; want one "
+                "or more evaluations with the same number (> 0) of episodes."
+            )
+        arrays.append(np.asarray([list(e) for e in evals], dtype=float))  # [E, episodes]
+    return arrays
+
+
+def _top_k(rates: np.ndarray, k: int) -> np.ndarray:
+    """``[..., E]`` evaluation success rates -> ``[...]`` mean of the ``k`` best."""
+    kk = min(k, rates.shape[-1])
+    return np.sort(rates, axis=-1)[..., -kk:].mean(axis=-1)
+
+
+def _top_k_draws(
+    arrays: list[np.ndarray], k: int, rng: np.random.Generator, n_boot: int
+) -> np.ndarray:
+    """``[n_boot]`` draws of the mean over tasks of the top-``k`` figure (tasks and episodes
+    resampled, the ``k`` best re-selected in every draw)."""
+    n = len(arrays)
+    tasks = rng.integers(0, n, size=(n_boot, n))
+    draws = np.zeros(n_boot)
+    for i, a in enumerate(arrays):
+        hits = tasks == i
+        count = int(hits.sum())
+        if count:
+            # [count, E, episodes] resampled episode indices per evaluation
+            idx = rng.integers(0, a.shape[1], size=(count, *a.shape))
+            rates = np.take_along_axis(np.broadcast_to(a, idx.shape), idx, axis=-1).mean(-1)
+            np.add.at(draws, np.nonzero(hits)[0], _top_k(rates, k))
+    return draws / n
 
 
 def bootstrap_top_k(
@@ -250,43 +304,75 @@ def bootstrap_top_k(
         >>> r["mean"], r["method"].startswith("bootstrap of a selected maximum")
         (0.75, True)
     """
-    if not per_task:
-        raise ValueError("bootstrap_top_k: no tasks.")
-    if k < 1:
-        raise ValueError(f"bootstrap_top_k: k must be >= 1, got {k}.")
-    arrays = []
-    for i, evals in enumerate(per_task):
-        sizes = {len(e) for e in evals}
-        if not evals or len(sizes) != 1 or 0 in sizes:
-            raise ValueError(
-                f"bootstrap_top_k: task {i} has evaluations of sizes {sorted(sizes)}; want one "
-                "or more evaluations with the same number (> 0) of episodes."
-            )
-        arrays.append(np.asarray([list(e) for e in evals], dtype=float))  # [E, episodes]
-
-    def top_k(rates: np.ndarray) -> np.ndarray:  # [..., E] -> [...]
-        kk = min(k, rates.shape[-1])
-        return np.sort(rates, axis=-1)[..., -kk:].mean(axis=-1)
-
-    rng = np.random.default_rng(seed)
-    n = len(arrays)
-    tasks = rng.integers(0, n, size=(n_boot, n))
-    draws = np.zeros(n_boot)
-    for i, a in enumerate(arrays):
-        hits = tasks == i
-        count = int(hits.sum())
-        if count:
-            # [count, E, episodes] resampled episode indices per evaluation
-            idx = rng.integers(0, a.shape[1], size=(count, *a.shape))
-            rates = np.take_along_axis(np.broadcast_to(a, idx.shape), idx, axis=-1).mean(-1)
-            np.add.at(draws, np.nonzero(hits)[0], top_k(rates))
-    draws /= n
+    arrays = _evaluation_arrays(per_task, k, "bootstrap_top_k")
+    draws = _top_k_draws(arrays, k, np.random.default_rng(seed), n_boot)
     return {
-        "mean": float(np.mean([top_k(a.mean(axis=-1)) for a in arrays])),
+        "mean": float(np.mean([_top_k(a.mean(axis=-1), k) for a in arrays])),
         "ci": _percentile_interval(draws, level),
-        "n_tasks": n,
+        "n_tasks": len(arrays),
         "n_evaluations": int(min(a.shape[0] for a in arrays)),
         "k": int(k),
         "method": (f"bootstrap of a selected maximum (top-{k} of the periodic evaluations "
                    f"re-selected in each of {n_boot} draws; tasks and episodes resampled)"),
+    }
+
+
+def bootstrap_mean_of_groups(
+    groups: Mapping[str, Sequence[Any]],
+    *,
+    k: int | None = None,
+    n_boot: int = 10_000,
+    level: float = 0.95,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """The mean of group means (the paper's "average" of Table I) with its bootstrap interval.
+
+    Every group is resampled on its own (its tasks, and their seeds or episodes), in the same
+    draw for all groups, and the draw's figure is the mean of the groups' figures: the groups
+    are fixed strata, each weighted equally whatever its task count.
+
+    Args:
+        groups: ``{group: per_task}``; ``per_task`` as :func:`bootstrap_group_mean`'s (success
+            rates per seed) when ``k`` is ``None``, else as :func:`bootstrap_top_k`'s (the
+            episode outcomes of every periodic evaluation).
+
+    Keyword Args:
+        k: ``None``: final-checkpoint rates; an int: the top-``k`` figure of every group.
+        n_boot, level, seed: as :func:`bootstrap_group_mean`.
+
+    Returns:
+        ``{"mean", "ci", "n_groups", "n_tasks", "method"}``.
+
+    Raises:
+        ValueError: no group, or a group :func:`bootstrap_group_mean` /
+            :func:`bootstrap_top_k` rejects (the message names it).
+
+    Examples:
+        >>> r = bootstrap_mean_of_groups({"easy": [[1.0], [1.0]], "hard": [[0.5], [0.0]]})
+        >>> r["mean"], r["n_tasks"]
+        (0.625, 4)
+    """
+    if not groups:
+        raise ValueError("bootstrap_mean_of_groups: no groups.")
+    rng = np.random.default_rng(seed)
+    means, draws, n_tasks = [], np.zeros(n_boot), 0
+    for name, per_task in groups.items():
+        label = f"bootstrap_mean_of_groups (group {name!r})"
+        if k is None:
+            rates = _task_rates(per_task, label)
+            means.append(float(np.mean([r.mean() for r in rates])))
+            draws += _group_mean_draws(rates, rng, n_boot)
+        else:
+            arrays = _evaluation_arrays(per_task, k, label)
+            means.append(float(np.mean([_top_k(a.mean(axis=-1), k) for a in arrays])))
+            draws += _top_k_draws(arrays, k, rng, n_boot)
+        n_tasks += len(per_task)
+    figure = "final-checkpoint rates" if k is None else f"top-{k} of the periodic evaluations"
+    return {
+        "mean": float(np.mean(means)),
+        "ci": _percentile_interval(draws / len(groups), level),
+        "n_groups": len(groups),
+        "n_tasks": n_tasks,
+        "method": (f"stratified percentile bootstrap of the mean of group means ({figure}; "
+                   f"each group's tasks resampled, {n_boot} draws)"),
     }

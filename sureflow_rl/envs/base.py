@@ -12,6 +12,7 @@ names and the state vectors.
 from __future__ import annotations
 
 import inspect
+import numbers
 from collections.abc import Sequence
 from typing import Any
 
@@ -68,6 +69,13 @@ class SimulatorEnv(EnvBase):
             ``"flipud"`` / ``"rot180"``, see :func:`~sureflow_rl.envs._common.upright_image`).
         object_state: also emit ``("observation", "object_state")``.
         terminate_on_success: set ``terminated`` when the task succeeds.
+        render_interval: render the cameras at the reset and at the steps whose count since the
+            reset is a multiple of it; the other steps repeat the last rendered frames (same
+            shape and dtype). Those frames are **stale**: use it only for a policy that reads the
+            images every ``render_interval`` steps from the reset (chunked open-loop execution,
+            e.g. a ``MultiStepActorWrapper`` re-planning every ``render_interval`` actions),
+            never for videos or a policy that reads images at every step. Physics, state
+            vectors, rewards and success do not depend on it. Default 1: every step.
         device: device of the output tensordicts.
 
     Examples:
@@ -111,9 +119,11 @@ class SimulatorEnv(EnvBase):
         camera_orientations: dict[str, Orientation] | None = None,
         object_state: bool = False,
         terminate_on_success: bool = False,
+        render_interval: int = 1,
         device: torch.device | str = "cpu",
     ) -> None:
         super().__init__(device=device, batch_size=torch.Size([]))
+        self.render_interval = check_render_interval(render_interval)
         self.pixels = bool(pixels)
         self.image_size = int(image_size)
         self.camera = camera
@@ -122,6 +132,8 @@ class SimulatorEnv(EnvBase):
         self.object_state = bool(object_state)
         self.terminate_on_success = bool(terminate_on_success)
         self._renderer = None
+        self._steps_since_reset = 0
+        self._frames: dict[str, torch.Tensor] | None = None  # the last rendered frames
 
     @staticmethod
     def split_options(kwargs: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -235,9 +247,14 @@ class SimulatorEnv(EnvBase):
         if self.object_state:
             obs[OBJECT_STATE_KEY] = self._object_state(raw, env_obs)
         if self._renderer is not None:
-            frames = self._renderer.render()
+            # Rendering is most of a pixel step: skip it at the steps a chunked policy does not
+            # read (render_interval), repeating the last frames there
+            if self._frames is None or self._steps_since_reset % self.render_interval == 0:
+                self._frames = self._renderer.render()
             for key, cam in self.image_cameras.items():
-                obs[key] = frames[cam]
+                # copies when frames repeat: editing one step's image leaves the other steps alone
+                frame = self._frames[cam]
+                obs[key] = frame if self.render_interval == 1 else frame.clone()
         return TensorDict(obs, batch_size=[])
 
     def _pack(self, raw, entries: dict[str, torch.Tensor]) -> TensorDictBase:
@@ -247,6 +264,7 @@ class SimulatorEnv(EnvBase):
     # -- EnvBase API -------------------------------------------------------------------------------
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         raw, success = self._reset_simulator()
+        self._steps_since_reset = 0
         false = torch.zeros(1, dtype=torch.bool)
         return self._pack(
             raw,
@@ -261,6 +279,7 @@ class SimulatorEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get(ACTION_KEY).detach().cpu().numpy().astype(self.action_dtype)
         raw, reward, terminated, truncated, success = self._step_simulator(action)
+        self._steps_since_reset += 1
         success = bool(success)
         terminated = bool(terminated) or (self.terminate_on_success and success)
         truncated = bool(truncated)
@@ -292,6 +311,18 @@ def check_episode_steps(value: int, name: str = "max_episode_steps") -> int:
     """
     if value is None or int(value) < 1:
         raise ValueError(f"{name} must be a positive int, got {value!r}.")
+    return int(value)
+
+
+def check_render_interval(value: int) -> int:
+    """``value``, raising a ``ValueError`` naming ``render_interval`` unless it is an int >= 1.
+
+    Examples:
+        >>> check_render_interval(10)
+        10
+    """
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+        raise ValueError(f"render_interval must be an int >= 1, got {value!r}.")
     return int(value)
 
 

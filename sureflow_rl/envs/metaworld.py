@@ -163,7 +163,7 @@ class MetaWorldEnv(SimulatorEnv):
         seed: initial seed (otherwise call :meth:`set_seed`).
         **options: the :class:`~sureflow_rl.envs.base.SimulatorEnv` options (``pixels``,
             ``image_size``, ``camera_orientations``, ``object_state``, ``terminate_on_success``,
-            ``device``).
+            ``render_interval``, ``device``).
 
     Examples:
         >>> env = MetaWorldEnv("reach-v3", pixels=False, seed=0)
@@ -255,7 +255,9 @@ def make_metaworld_env(
             ``"none"`` / ``"flipud"`` / ``"rot180"``), ``object_state`` (emit
             ``("observation", "object_state")``: objects pos+quat, goal, 17-d),
             ``terminate_on_success`` (end the episode, ``terminated``, at the first success),
-            ``device``.
+            ``render_interval`` (render every this many steps from the reset, stale frames in
+            between: for chunk-executing policies only, see
+            :class:`~sureflow_rl.envs.base.SimulatorEnv`), ``device``.
 
     Examples:
         >>> from torchrl.envs.utils import check_env_specs

@@ -95,7 +95,7 @@ class RobosuiteEnv(SimulatorEnv):
         seed: seed.
         **kwargs: the :class:`~sureflow_rl.envs.base.SimulatorEnv` options (``pixels``,
             ``image_size``, ``camera_orientations``, ``object_state``, ``terminate_on_success``,
-            ``device``); the others are forwarded to ``robosuite.make``.
+            ``render_interval``, ``device``); the others are forwarded to ``robosuite.make``.
     """
 
     action_dtype = np.float64
@@ -217,7 +217,9 @@ def make_robosuite_env(
             ``camera`` (``agentview``; also frontview, birdview, sideview, robot0_robotview),
             ``wrist_camera`` (``robot0_eye_in_hand``), ``object_state`` (emit
             ``("observation", "object_state")``: robosuite ``object-state``), ``robots``
-            (default Panda), ``controller`` (default OSC_POSE), ``device``, ...
+            (default Panda), ``controller`` (default OSC_POSE), ``render_interval`` (render
+            every this many steps from the reset, stale frames in between: for chunk-executing
+            policies only, see :class:`~sureflow_rl.envs.base.SimulatorEnv`), ``device``, ...
 
     Examples:
         >>> env = make_robosuite_env("Lift", image_size=64, seed=0)

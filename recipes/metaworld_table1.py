@@ -1,0 +1,430 @@
+"""The paper's Table I on Meta-World (DP3 protocol) and the URFlow study, in one resumable command.
+
+    python recipes/metaworld_table1.py                  # cpu preset (2 cores: see the README)
+    python recipes/metaworld_table1.py preset=paper     # the paper's sizes, on a GPU
+    python recipes/metaworld_table1.py 'stages=[collect,core]' 'seeds=[0,1,2]'
+
+Stages (``stages``, in order; each skips what is already done):
+
+- ``collect``: 10 scripted demonstrations for each of the 50 tasks (the per-task cache).
+- ``core``: one multi-task policy per difficulty group (``presets.<preset>.group_steps``), every
+  task evaluated at the final checkpoint on 20 seeded episodes with URFlow refinement on
+  (``refine``: Alg. 1 as written) and off (``no_refine``), on the same episode seeds.
+- ``renoise``: the same policies with ``refine_method=renoise`` (docs/evaluation.md).
+- ``tau``: the same policies with tau 0.6 / 0.8 (the default is 0.9), per-call activation
+  recorded (Fig. 4b/4c analogues; success vs horizon, 4a, comes from every evaluation).
+- ``no_urflow``: multi-task policies trained without the uncertainty loss (``use_urflow=false``).
+- ``no_mgad``: multi-task policies without MGAD: s_min / s_max during training (Fig. 4d).
+- ``single_task``: one policy per task (like the published baselines), evaluated every
+  ``eval_every`` steps with refinement on and off (the top-5 figure) and at the end.
+
+Every evaluation is one :class:`~sureflow_rl.collectors.table1.EvaluationRecord` in
+``<results_dir>/seed<seed>/<group>.json`` (written atomically as soon as it is done: an interrupted
+run resumes at the next one); training resumes from the newest checkpoint under ``work_dir``.
+After each stage: ``<results_dir>/summary.json`` (figures with 95% intervals, paired tests, every
+per-episode outcome), ``table.md`` (Table I layout beside the published numbers) and PNG plots.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import platform
+import subprocess
+import sys
+import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import hydra
+import table1_plots
+import utils  # recipes/utils.py: the script's directory is on sys.path
+from omegaconf import DictConfig, OmegaConf
+
+from sureflow_rl.collectors.refinement_trace import RefinementTrace
+from sureflow_rl.collectors.table1 import (
+    EvaluationRecord,
+    format_paired,
+    format_table1,
+    horizon_success,
+    summarize_table1,
+)
+from sureflow_rl.envs import METAWORLD_GROUPS
+from sureflow_rl.training.checkpoint import write_atomic
+
+log = logging.getLogger("sureflow_rl.table1")
+
+STAGES = ("collect", "core", "renoise", "tau", "no_urflow", "no_mgad", "single_task")
+#: model variant -> SUREFlowConfig overrides
+MODELS = {"sureflow": {}, "no_urflow": {"use_urflow": False}, "no_mgad": {"use_mgad": False}}
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    write_atomic(path, lambda tmp: tmp.write_text(json.dumps(obj, indent=1, default=float)))
+
+
+class RecordStore:
+    """The run's evaluation records: ``<results_dir>/seed<seed>/<group>.json``, one per
+    (group, seed), rewritten atomically after every new record."""
+
+    def __init__(self, results_dir: Path, header: dict[str, Any]) -> None:
+        self.dir = results_dir
+        self.header = header
+        self.records: dict[tuple, EvaluationRecord] = {}
+        for path in sorted(results_dir.glob("seed*/*.json")):
+            if path.name in ("training.json", "stages.json"):
+                continue
+            for i, d in enumerate(json.loads(path.read_text())["records"]):
+                rec = EvaluationRecord.from_dict(d, source=f"{path} record {i}")
+                self.records[rec.key] = rec
+
+    def has(self, key: tuple) -> bool:
+        return key in self.records
+
+    def add(self, rec: EvaluationRecord) -> None:
+        self.records[rec.key] = rec
+        group = [r.to_dict() for r in self.records.values()
+                 if r.group == rec.group and r.seed == rec.seed]
+        _write_json(self.dir / f"seed{rec.seed}" / f"{rec.group}.json",
+                    {**self.header, "group": rec.group, "seed": rec.seed, "records": group})
+
+
+class Table1Run:
+    """Runs the stages of the protocol for one training seed (module docstring)."""
+
+    def __init__(self, cfg: DictConfig, seed: int, store: RecordStore) -> None:
+        self.cfg = cfg
+        self.seed = int(seed)
+        self.preset = cfg.presets[cfg.preset]
+        self.store = store
+        self.groups = groups_of(cfg)
+        self.seed_dir = Path(cfg.results_dir) / f"seed{self.seed}"
+        self.training_path = self.seed_dir / "training.json"
+        self.training = (json.loads(self.training_path.read_text())
+                         if self.training_path.is_file() else {})
+        self.stages_path = self.seed_dir / "stages.json"
+        self.stage_times = (json.loads(self.stages_path.read_text())
+                            if self.stages_path.is_file() else {})
+
+    # ------------------------------------------------------------------ configs
+    def train_config(self, name: str, tasks: Sequence[str], steps: int, model: str) -> DictConfig:
+        """The training config of one policy: the base config, the preset, the protocol."""
+        from hydra import compose
+
+        cfg = self.cfg
+        tcfg = compose(config_name=cfg.train_config_name, overrides=list(cfg.train_overrides))
+        fields = {
+            **OmegaConf.to_container(self.preset.train, resolve=True),
+            "seed": self.seed, "out_dir": str(Path(cfg.work_dir) / f"seed{self.seed}" / name),
+            "resume": True, "state_only": False,
+            "env.simulator": "metaworld", "env.group": None, "env.tasks": list(tasks),
+            "env.max_episode_steps": int(cfg.demos_max_steps),
+            "dataset.source": "scripted", "dataset.dir": str(cfg.demos_dir),
+            "dataset.demos_per_task": int(cfg.demos_per_task),
+            "train.steps": int(steps), "train.eval_every": 0, "logger.backend": "csv",
+            "eval.episodes_per_task": int(cfg.eval.episodes),
+            "eval.max_steps": int(cfg.eval.max_steps), "eval.num_envs": int(cfg.eval.num_envs),
+            "eval.noise": "random", "eval.video": False, "eval.replan_interval": None,
+        }
+        for key, value in fields.items():
+            OmegaConf.update(tcfg, key, value, force_add=True)
+        for key, value in MODELS[model].items():
+            OmegaConf.update(tcfg, f"model.overrides.{key}", value, force_add=True)
+        return tcfg
+
+    # ------------------------------------------------------------------ evaluation
+    def record_key(self, model, kind, task, setting, step) -> tuple:
+        return (model, kind, task, self.seed, setting, int(step))
+
+    def evaluate(self, actor, tcfg, *, model, kind, group, task, setting, step, final) -> None:
+        """One evaluation (task x setting) of ``actor``, stored as a record (skipped if there)."""
+        key = self.record_key(model, kind, task, setting, step)
+        if self.store.has(key):
+            return
+        saved = (actor.refine_method, actor.refine_tau)
+        refine = setting != "no_refine"
+        if setting == "renoise":
+            actor.set_sampling(refine_method="renoise")
+        elif setting.startswith("tau"):
+            actor.set_sampling(tau=float(setting[3:]))
+        elif setting not in ("refine", "no_refine"):
+            raise utils.ConfigError(f"unknown evaluation setting {setting!r}.")
+        t0 = time.perf_counter()
+        try:
+            with RefinementTrace(actor) as trace:
+                res = utils.evaluate_actor(actor, tcfg, [task], refine=refine)
+        finally:
+            actor.set_sampling(refine_method=saved[0], tau=saved[1])
+        r = res.per_task[task]
+        chunk = int(actor.config.chunk)
+        self.store.add(EvaluationRecord(
+            model=model, kind=kind, group=group, task=task, seed=self.seed, setting=setting,
+            train_step=int(step), final=bool(final), episode_seeds=list(r.seeds),
+            successes=list(r.successes), lengths=list(r.lengths),
+            refinement=dict(res.refinement),
+            refinement_trace=(trace.per_episode(int(tcfg.eval.num_envs), len(r.seeds), r.lengths,
+                                                chunk) if refine else []),
+            time_s=time.perf_counter() - t0, max_steps=int(tcfg.eval.max_steps),
+            render_interval=int(res.render_interval),
+        ))
+        log.info("%s %s %s [%s] step %d: %.2f (%.0f s)", model, kind, task, setting, step,
+                 r.success_rate, time.perf_counter() - t0)
+
+    def missing(self, model, kind, tasks, settings, step) -> list[tuple[str, str]]:
+        return [(t, s) for t in tasks for s in settings
+                if not self.store.has(self.record_key(model, kind, t, s, step))]
+
+    # ------------------------------------------------------------------ policies
+    def multi_task_policy(self, group: str, model: str, settings: Sequence[str],
+                          tasks: Sequence[str] | None = None) -> None:
+        """Trains (or resumes, or loads) the group's policy and runs its missing evaluations."""
+        tasks = list(self.groups[group] if tasks is None else tasks)
+        steps = int(self.preset.group_steps[group])
+        todo = self.missing(model, "multi_task", tasks, settings, steps)
+        if not todo:
+            return
+        name = f"{model}/multi_task/{group}"
+        tcfg = self.train_config(name, self.groups[group], steps, model)
+        actor = self._trained_actor(name, tcfg, steps)
+        for task, setting in todo:
+            self.evaluate(actor, tcfg, model=model, kind="multi_task", group=group, task=task,
+                          setting=setting, step=steps, final=True)
+
+    def _trained_actor(self, name: str, tcfg: DictConfig, steps: int):
+        policy_dir = Path(tcfg.out_dir) / "policy"
+        if name in self.training and self.training[name]["steps"] == steps and (
+                policy_dir / "config.json").is_file():
+            actor, _ = utils.load_trained_policy(policy_dir)
+            return actor
+        trainer = self._trainer(tcfg)
+        t0 = time.perf_counter()
+        trainer.train()
+        self._log_training(name, trainer, time.perf_counter() - t0)
+        return trainer.ema.module
+
+    def _trainer(self, tcfg: DictConfig):
+        import train as train_recipe
+
+        return train_recipe.Trainer(tcfg)
+
+    def _log_training(self, name: str, trainer, seconds: float) -> None:
+        entry = self.training.get(name, {"train_time_s": 0.0})
+        entry.update(
+            steps=int(trainer.step), tasks=list(trainer.tasks),
+            train_time_s=float(entry["train_time_s"]) + seconds,
+            params=int(sum(p.numel() for p in trainer.actor.parameters())),
+            use_mgad=bool(trainer.actor.config.use_mgad),
+            use_urflow=bool(trainer.actor.config.use_urflow),
+            history=[{k: h[k] for k in ("step", "loss_flow_matching", "logvar_min",
+                                        "logvar_max", "samples_per_s") if k in h}
+                     for h in trainer.history],
+        )
+        self.training[name] = entry
+        _write_json(self.training_path, self.training)
+
+    def single_task_policy(self, group: str, task: str) -> None:
+        """One policy for ``task``: evaluations every ``eval_every`` steps and at the end."""
+        steps, every = int(self.preset.task_steps), int(self.preset.eval_every)
+        points = list(range(every, steps, every)) + [steps]
+        settings = ("refine", "no_refine")
+        if not any(self.missing("sureflow", "single_task", [task], settings, s) for s in points):
+            return
+        name = f"sureflow/single_task/{task}"
+        tcfg = self.train_config(name, [task], steps, "sureflow")
+        trainer = self._trainer(tcfg)
+        for point in points:
+            if not self.missing("sureflow", "single_task", [task], settings, point):
+                continue
+            if trainer.step > point:
+                raise RuntimeError(
+                    f"{name}: the evaluation at step {point} is missing but the newest "
+                    f"checkpoint in {tcfg.out_dir}/checkpoints is at step {trainer.step}; "
+                    "delete that run directory to retrain it."
+                )
+            t0 = time.perf_counter()
+            trainer.train(until=point)
+            self._log_training(name, trainer, time.perf_counter() - t0)
+            for setting in settings:
+                self.evaluate(trainer.ema.module, tcfg, model="sureflow", kind="single_task",
+                              group=group, task=task, setting=setting, step=point,
+                              final=point == steps)
+
+    # ------------------------------------------------------------------ stages
+    @contextmanager
+    def stage(self, name: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        log.info("== stage %s (seed %d)", name, self.seed)
+        try:
+            yield
+        finally:
+            self.stage_times[name] = self.stage_times.get(name, 0.0) + time.perf_counter() - t0
+            _write_json(self.stages_path, self.stage_times)
+
+    def _analysis_groups(self, name: str) -> list[str]:
+        return [g for g in self.cfg.analysis[name] if g in self.groups]
+
+    def run(self, stage: str) -> None:
+        a = self.cfg.analysis
+        with self.stage(stage):
+            if stage == "collect":
+                tasks = [t for g in self.groups.values() for t in g]
+                utils.collect_scripted(self.train_config("collect", tasks, 1, "sureflow"), tasks)
+            elif stage == "core":
+                for g in self.groups:
+                    self.multi_task_policy(g, "sureflow", ("refine", "no_refine"))
+            elif stage == "renoise":
+                for g in self._analysis_groups("renoise_groups"):
+                    self.multi_task_policy(g, "sureflow", ("renoise",))
+            elif stage == "tau":
+                for g in self._analysis_groups("tau_groups"):
+                    self.multi_task_policy(g, "sureflow", [f"tau{t:g}" for t in a.taus])
+            elif stage == "no_urflow":
+                for g in self._analysis_groups("no_urflow_groups"):
+                    self.multi_task_policy(g, "no_urflow", ("no_refine",))
+            elif stage == "no_mgad":
+                for g in self._analysis_groups("no_mgad_groups"):
+                    self.multi_task_policy(g, "no_mgad", ("refine", "no_refine"))
+            elif stage == "single_task":
+                for g in self._analysis_groups("single_task_groups"):
+                    for task in self.groups[g]:
+                        self.single_task_policy(g, task)
+            else:
+                raise utils.ConfigError(f"stages: unknown stage {stage!r}; valid: {STAGES}.")
+
+
+# ---------------------------------------------------------------------- summary
+def groups_of(cfg: DictConfig) -> dict[str, list[str]]:
+    """The difficulty groups of ``groups`` (Meta-World's), or their first ``limit_tasks`` tasks
+    (smoke runs)."""
+    names = list(cfg.get("groups") or METAWORLD_GROUPS)
+    unknown = [g for g in names if g not in METAWORLD_GROUPS]
+    if unknown:
+        raise utils.ConfigError(f"groups: unknown {unknown}; valid: {list(METAWORLD_GROUPS)}.")
+    n = cfg.get("limit_tasks")
+    return {g: list(METAWORLD_GROUPS[g])[: None if n is None else int(n)] for g in names}
+
+
+def _git_commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                             check=True, cwd=Path(__file__).parent)
+        return out.stdout.strip()
+    except (OSError, subprocess.CalledProcessError) as err:
+        return f"unknown ({err})"
+
+
+def machine() -> dict[str, Any]:
+    import torch
+
+    cpu = platform.processor() or platform.machine()
+    if Path("/proc/cpuinfo").is_file():
+        names = [ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text()
+                 .splitlines() if ln.startswith("model name")]
+        cpu = names[0] if names else cpu
+    return {"cpu": cpu, "cores": os.cpu_count(), "torch": torch.__version__,
+            "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+            "python": platform.python_version(), "host": platform.node()}
+
+
+def analyses(records: Sequence[EvaluationRecord], horizons: Sequence[int]) -> dict[str, Any]:
+    """Success vs horizon (4a/4c) and activation per planning call (4b), per policy setting and
+    group, over the final-checkpoint evaluations."""
+    by: dict[str, list[EvaluationRecord]] = {}
+    for r in records:
+        if r.final:
+            by.setdefault(f"{r.model}/{r.kind}/{r.setting}/{r.group}", []).append(r)
+    out: dict[str, Any] = {}
+    for name, recs in sorted(by.items()):
+        succ = [s for r in recs for s in r.successes]
+        lens = [n for r in recs for n in r.lengths]
+        entry = {"n_tasks": len(recs), "episodes": len(succ),
+                 "horizons": list(horizons),
+                 "success_within": horizon_success(succ, lens, horizons)}
+        traces = [t for r in recs for t in r.refinement_trace]
+        if traces:
+            calls = max(len(t) for t in traces)
+            entry["activation_per_call"] = [
+                sum(t[j] for t in traces if len(t) > j) / max(1, sum(len(t) > j for t in traces))
+                for j in range(calls)
+            ]
+            entry["activation_mean"] = sum(map(sum, traces)) / max(1, sum(map(len, traces)))
+        out[name] = entry
+    return out
+
+
+def write_summary(cfg: DictConfig, store: RecordStore, runs: Sequence[Table1Run],
+                  wall_s: float) -> dict[str, Any]:
+    out = Path(cfg.results_dir)
+    records = list(store.records.values())
+    summary = summarize_table1(
+        records, groups_of(cfg), k=int(cfg.analysis.top_k),
+        model_pairs=[(("sureflow", "refine"), ("no_urflow", "no_refine")),
+                     (("sureflow", "no_refine"), ("no_urflow", "no_refine")),
+                     (("sureflow", "refine"), ("no_mgad", "refine"))],
+    )
+    summary = {
+        **store.header,
+        "wall_time_s": {"this_invocation": wall_s,
+                        **{f"seed{r.seed}": r.stage_times for r in runs}},
+        "training": {f"seed{r.seed}": {k: {kk: v for kk, v in e.items() if kk != "history"}
+                                       for k, e in r.training.items()} for r in runs},
+        **summary,
+        "analyses": analyses(records, list(cfg.analysis.horizons)),
+        "episodes": [{k: v for k, v in r.to_dict().items() if k != "refinement_trace"}
+                     for r in records],
+    }
+    _write_json(out / "summary.json", summary)
+    header = (f"Meta-World Table I: preset {store.header['preset']}, image "
+              f"{store.header['image_size']} px, training steps {store.header['train_steps']}, "
+              f"seeds {store.header['seeds']}, {cfg.eval.episodes} episodes per task and "
+              f"setting, episode limit {cfg.eval.max_steps}; percent [95% CI] (bootstrap over "
+              "tasks; top-5: bootstrap of a selected maximum); * = part of the group's tasks.\n")
+    text = (format_table1(summary, header=header) + "\n## Paired tests (same episode seeds)\n\n"
+            + format_paired(summary))
+    (out / "table.md").write_text(text)
+    table1_plots.make_plots(out, summary, {f"seed{r.seed}": r.training for r in runs})
+    return summary
+
+
+@hydra.main(config_path=".", config_name="metaworld_table1", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    t0 = time.perf_counter()
+    if cfg.preset not in cfg.presets:
+        raise utils.ConfigError(f"preset={cfg.preset!r}; valid: {list(cfg.presets)}.")
+    for stage in cfg.stages:
+        if stage not in STAGES:
+            raise utils.ConfigError(f"stages: unknown stage {stage!r}; valid: {STAGES}.")
+    preset = cfg.presets[cfg.preset]
+    header = {
+        "benchmark": "metaworld", "protocol": "DP3 (10 demos, 20 episodes, success at any step)",
+        "command": " ".join(["python", *sys.argv]), "commit": _git_commit(),
+        "preset": str(cfg.preset), "image_size": int(preset.train["env.image_size"]),
+        "train_steps": {"multi_task": OmegaConf.to_container(preset.group_steps),
+                        "single_task": int(preset.task_steps),
+                        "eval_every": int(preset.eval_every)},
+        "seeds": list(cfg.seeds), "machine": machine(),
+    }
+    store = RecordStore(Path(cfg.results_dir), header)
+    runs = [Table1Run(cfg, s, store) for s in cfg.seeds]
+    log_path = Path(cfg.results_dir) / "invocations.json"
+    invocations = json.loads(log_path.read_text()) if log_path.is_file() else []
+    invocations.append({"command": header["command"], "commit": header["commit"],
+                        "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                        "machine": header["machine"], "stages_done": [], "wall_s": 0.0})
+    for stage in cfg.stages:
+        for run in runs:
+            run.run(stage)
+        invocations[-1]["stages_done"].append(stage)
+        invocations[-1]["wall_s"] = time.perf_counter() - t0
+        _write_json(log_path, invocations)
+        write_summary(cfg, store, runs, time.perf_counter() - t0)
+    summary = write_summary(cfg, store, runs, time.perf_counter() - t0)
+    print((Path(cfg.results_dir) / "table.md").read_text())
+    print(f"{summary['n_records']} evaluations; results in {cfg.results_dir}")
+
+
+if __name__ == "__main__":
+    main()
