@@ -307,10 +307,14 @@ def groups_of(cfg: DictConfig) -> dict[str, list[str]]:
 
 
 def _git_commit() -> str:
+    """``HEAD``'s hash, with ``+dirty`` when tracked files differ from it."""
+    def git(*args: str) -> str:
+        return subprocess.run(["git", *args], capture_output=True, text=True, check=True,
+                              cwd=Path(__file__).parent).stdout.strip()
+
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                             check=True, cwd=Path(__file__).parent)
-        return out.stdout.strip()
+        dirty = git("status", "--porcelain", "--untracked-files=no")
+        return git("rev-parse", "HEAD") + ("+dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError) as err:
         return f"unknown ({err})"
 
@@ -355,7 +359,7 @@ def analyses(records: Sequence[EvaluationRecord], horizons: Sequence[int]) -> di
 
 
 def write_summary(cfg: DictConfig, store: RecordStore, runs: Sequence[Table1Run],
-                  wall_s: float) -> dict[str, Any]:
+                  wall_s: float, invocations: Sequence[dict[str, Any]]) -> dict[str, Any]:
     out = Path(cfg.results_dir)
     records = list(store.records.values())
     summary = summarize_table1(
@@ -366,6 +370,9 @@ def write_summary(cfg: DictConfig, store: RecordStore, runs: Sequence[Table1Run]
     )
     summary = {
         **store.header,
+        # the command that started the run; every invocation (resumes) is listed after it
+        "command": invocations[0]["command"] if invocations else store.header["command"],
+        "invocations": list(invocations),
         "wall_time_s": {"this_invocation": wall_s,
                         **{f"seed{r.seed}": r.stage_times for r in runs}},
         "training": {f"seed{r.seed}": {k: {kk: v for kk, v in e.items() if kk != "history"}
@@ -420,8 +427,8 @@ def main(cfg: DictConfig) -> None:
         invocations[-1]["stages_done"].append(stage)
         invocations[-1]["wall_s"] = time.perf_counter() - t0
         _write_json(log_path, invocations)
-        write_summary(cfg, store, runs, time.perf_counter() - t0)
-    summary = write_summary(cfg, store, runs, time.perf_counter() - t0)
+        write_summary(cfg, store, runs, time.perf_counter() - t0, invocations)
+    summary = write_summary(cfg, store, runs, time.perf_counter() - t0, invocations)
     print((Path(cfg.results_dir) / "table.md").read_text())
     print(f"{summary['n_records']} evaluations; results in {cfg.results_dir}")
 

@@ -22,8 +22,14 @@ import matplotlib.pyplot as plt  # noqa: E402
 from sureflow_rl.collectors.table1 import GROUP_LABELS, PUBLISHED_TABLE1  # noqa: E402
 
 
+#: what every figure is labelled with (preset, image size, training steps): set by make_plots
+_LABEL = {"text": ""}
+
+
 def _save(fig, path: Path) -> str:
-    fig.tight_layout()
+    if _LABEL["text"]:
+        fig.text(0.5, 0.005, _LABEL["text"], ha="center", va="bottom", fontsize=6, alpha=0.8)
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path.name
@@ -64,7 +70,7 @@ def plot_table1(out: Path, summary: Mapping[str, Any]) -> str | None:
                   list(GROUP_LABELS.values()))
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(0, 105)
-    ax.legend(fontsize=7, ncol=2, loc="lower left")
+    ax.legend(fontsize=7, ncol=5, loc="upper center", bbox_to_anchor=(0.5, -0.1))
     ax.set_title("Meta-World Table I (hatched: published, top-5 of 3 seeds)")
     return _save(fig, out / "table1.png")
 
@@ -186,7 +192,12 @@ def plot_periodic(out: Path, summary: Mapping[str, Any]) -> str | None:
 
 def make_plots(out: Path, summary: Mapping[str, Any],
                trainings: Mapping[str, Mapping[str, Any]]) -> list[str]:
-    """Every plot the summary has data for; returns the file names written."""
+    """Every plot the summary has data for; returns the file names written. Each is labelled
+    with the summary's preset, image size, training steps and seeds."""
+    steps = summary.get("train_steps", {})
+    _LABEL["text"] = (f"preset {summary.get('preset')}, {summary.get('image_size')} px, training "
+                      f"steps {steps.get('multi_task')} (multi-task), {steps.get('single_task')} "
+                      f"(single-task), seeds {summary.get('seeds')}")
     analyses = summary.get("analyses", {})
     groups = list(GROUP_LABELS)
     made = [plot_table1(out, summary), plot_horizon(out, analyses),
