@@ -261,7 +261,9 @@ _ROBOSUITE_EXPERTS = {"Lift": RobosuiteLiftExpert, "Stack": RobosuiteStackExpert
 
 
 def make_expert(simulator: str, task: str, **kwargs) -> TensorDictModuleBase:
-    """Scripted expert for ``task`` (Meta-World: all 50 tasks; robosuite: Lift, Stack).
+    """Scripted expert for ``task`` (Meta-World: all 50 tasks; robosuite: Lift, Stack; LIBERO:
+    single pick-and-place goals, which needs ``env=`` the LIBERO env it acts in, see
+    :class:`~sureflow_rl.collectors.libero_experts.LiberoPickPlaceExpert`).
 
     Examples:
         >>> make_expert("metaworld", "push-v3").task
@@ -273,9 +275,13 @@ def make_expert(simulator: str, task: str, **kwargs) -> TensorDictModuleBase:
     if sim == "robosuite":
         name = check_task_name("robosuite expert", task, list(_ROBOSUITE_EXPERTS))
         return _ROBOSUITE_EXPERTS[name](**kwargs)
+    if sim == "libero":
+        from sureflow_rl.collectors.libero_experts import make_libero_expert
+
+        return make_libero_expert(task, **kwargs)
     raise ValueError(
-        f"No scripted expert for simulator {simulator!r}; experts exist for 'metaworld' and "
-        "'robosuite'."
+        f"No scripted expert for simulator {simulator!r}; experts exist for 'metaworld', "
+        "'robosuite' and 'libero'."
     )
 
 

@@ -1,0 +1,712 @@
+"""A scripted pick-and-place expert for LIBERO from privileged simulator state.
+
+LIBERO ships human demonstrations, not scripted policies; this expert plays the role Meta-World's
+scripted policies play for :class:`~sureflow_rl.collectors.experts.MetaWorldExpert`: it reads the
+task's BDDL goal (which object goes on / in what) and the object, fixture and target poses from
+the simulator (``env.sim.data``), and drives LIBERO's OSC_POSE controller (7-d action: delta
+position, delta rotation (axis-angle), gripper -1 open / +1 close, all in ``[-1, 1]``).
+
+It scripts the tasks whose goal is a single ``(On <object> <target>)`` or
+``(In <object> <target_region>)``: all of LIBERO-Spatial (pick the black bowl named in the task,
+place it on the plate) and LIBERO-Object (pick the named object, place it in the basket), the
+suites it was measured on (``docs/libero.md``). The single ``On`` / ``In`` goals of the other
+suites are accepted too (LIBERO-Goal's six pick-and-place tasks succeed; pushing a plate or
+putting a bowl in a closed drawer do not). Any other goal (open a drawer, turn on the stove, two
+objects at once) raises ``ValueError`` naming the task.
+
+The expert needs the env itself (not only the tensordict) because the poses it reads are not part
+of the observation: build it with the env it acts in, an unbatched env from
+:func:`sureflow_rl.envs.libero.make_libero_env` (possibly inside a ``TransformedEnv``). With
+``render_images=False`` nothing is rendered and the steps are ~4x faster (success checks, expert
+evaluation); for demonstrations keep the default rendered images.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+
+from sureflow_rl.envs._common import ACTION_KEY
+
+logger = logging.getLogger(__name__)
+
+#: BDDL goal predicates this expert scripts.
+PICK_PLACE_RELATIONS = ("on", "in")
+
+#: Phase names, in order (``LiberoPickPlaceExpert.phase`` returns one of them).
+PHASES = ("approach", "descend", "close", "lift", "carry", "lower", "release", "retreat")
+
+# The gripper's top-down orientation in LIBERO's world frame (what the robot starts with, up to a
+# few degrees): tool z points down, the fingers close along world y.
+_R_DOWN = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+_CLOSING_AXIS = np.array([0.0, 1.0, 0.0])  # world y at yaw 0
+# OSC_POSE scales a unit action to 0.05 m and 0.5 rad (LIBERO's controller config)
+_POS_SCALE = 0.05
+_ROT_SCALE = 0.5
+_CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+
+
+@dataclass(frozen=True)
+class LiberoPickPlaceGoal:
+    """What a LIBERO pick-and-place task asks: put ``obj`` on / in ``target``.
+
+    Attributes:
+        task: the task (problem) the goal was read from, for error messages.
+        relation: ``"on"`` or ``"in"`` (the BDDL predicate).
+        obj: the object to pick (a movable object of the scene, ``"akita_black_bowl_1"``).
+        target: an object / fixture (``"plate_1"``) or a region site
+            (``"basket_1_contain_region"``).
+    """
+
+    task: str
+    relation: str
+    obj: str
+    target: str
+
+
+def parse_pick_place_goal(problem: Mapping, task: str | None = None) -> LiberoPickPlaceGoal:
+    """Reads the pick-and-place goal of a parsed BDDL problem.
+
+    Args:
+        problem: LIBERO's parsed problem (``env.robosuite_env.parsed_problem``, or
+            ``libero.libero.envs.bddl_utils.robosuite_parse_problem(bddl_file)``): its
+            ``goal_state`` (``[["on", "akita_black_bowl_1", "plate_1"]]``) and ``obj_of_interest``.
+        task: the task name used in error messages (default: the problem's instruction).
+
+    Raises:
+        ValueError: the goal is not exactly one ``On`` / ``In`` predicate of two arguments.
+
+    Examples:
+        >>> goal = parse_pick_place_goal({"goal_state": [["on", "akita_black_bowl_1", "plate_1"]],
+        ...                               "obj_of_interest": ["akita_black_bowl_1", "plate_1"]})
+        >>> goal.relation, goal.obj, goal.target
+        ('on', 'akita_black_bowl_1', 'plate_1')
+    """
+    if task is None:
+        words = problem.get("language_instruction", "")
+        task = " ".join(words) if isinstance(words, (list, tuple)) else str(words)
+    goal_state = [list(g) for g in problem.get("goal_state", [])]
+    supported = " or ".join(f"({r.capitalize()} <object> <target>)" for r in PICK_PLACE_RELATIONS)
+    if len(goal_state) != 1:
+        raise ValueError(
+            f"LiberoPickPlaceExpert cannot script LIBERO task {task!r}: its goal has "
+            f"{len(goal_state)} predicates {goal_state}; it scripts a single {supported}."
+        )
+    predicate = [str(p).lower() for p in goal_state[0]]
+    if predicate[0] not in PICK_PLACE_RELATIONS or len(predicate) != 3:
+        raise ValueError(
+            f"LiberoPickPlaceExpert cannot script LIBERO task {task!r}: its goal is "
+            f"{goal_state[0]}; it scripts a single {supported}."
+        )
+    relation, obj, target = predicate
+    interest = [str(o) for o in problem.get("obj_of_interest", [])]
+    if interest and obj not in interest:
+        # the goal predicate is what the env's success check evaluates: trust it
+        logger.warning(
+            "LIBERO task %r: goal object %r is not among obj_of_interest %s", task, obj, interest
+        )
+    return LiberoPickPlaceGoal(task=str(task), relation=relation, obj=obj, target=target)
+
+
+def libero_pick_place_goal(
+    task: int | str, suite: str = "libero_spatial", perturbation: str | None = None
+) -> LiberoPickPlaceGoal:
+    """The pick-and-place goal of a LIBERO task, read from its BDDL file (no env is built).
+
+    Args:
+        task: task name or index within ``suite`` (as in
+            :func:`~sureflow_rl.envs.libero.make_libero_env`).
+        suite: the LIBERO suite.
+        perturbation: a LIBERO-PRO perturbation.
+
+    Raises:
+        ValueError: the task's goal is not a single ``On`` / ``In`` (the message names the task).
+
+    Examples:
+        >>> libero_pick_place_goal(0, "libero_object").target  # doctest: +SKIP
+        'basket_1_contain_region'
+    """
+    from libero.libero.envs.bddl_utils import robosuite_parse_problem
+
+    from sureflow_rl.envs.libero import resolve_libero_task
+
+    files = resolve_libero_task(task, suite, perturbation)
+    problem = robosuite_parse_problem(str(files.bddl_file))
+    return parse_pick_place_goal(problem, task=f"{files.suite}/{files.name}")
+
+
+def _robosuite_env(env):
+    """The LIBERO robosuite env behind a TorchRL env (``TransformedEnv`` unwrapped)."""
+    base = getattr(env, "base_env", env)
+    rs = getattr(base, "robosuite_env", None)
+    if rs is None:  # a plain torchrl LiberoEnv: its ControlEnv holds the robosuite env
+        rs = getattr(getattr(base, "_env", None), "env", None)
+    if rs is None or not hasattr(rs, "parsed_problem"):
+        raise TypeError(
+            "LiberoPickPlaceExpert reads the simulator of the env it acts in: pass the unbatched "
+            "env of sureflow_rl.envs.libero.make_libero_env (or a TransformedEnv around it); got "
+            f"{type(env).__name__}, which exposes no LIBERO robosuite env (ParallelEnv / SerialEnv "
+            "workers are not reachable)."
+        )
+    return rs
+
+
+def _rotvec(rot: np.ndarray) -> np.ndarray:
+    """Axis-angle vector of a rotation matrix (angle in ``[0, pi]``)."""
+    cos = np.clip((np.trace(rot) - 1.0) / 2.0, -1.0, 1.0)
+    angle = np.arccos(cos)
+    axis = np.array([rot[2, 1] - rot[1, 2], rot[0, 2] - rot[2, 0], rot[1, 0] - rot[0, 1]])
+    sin = np.sin(angle)
+    if sin < 1e-6:
+        if angle < 1e-3:
+            return 0.5 * axis
+        # 180 degrees: the axis is the eigenvector of eigenvalue 1
+        w, v = np.linalg.eigh((rot + rot.T) / 2.0)
+        return np.pi * v[:, np.argmax(w)]
+    return angle * axis / (2.0 * sin)
+
+
+def _rot_z(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+class _Scene:
+    """Privileged poses of one episode's objects (body ids and geoms are per MjSim)."""
+
+    def __init__(self, rs, goal: LiberoPickPlaceGoal):
+        self.rs = rs
+        self.sim = rs.sim
+        model = self.sim.model
+        self.goal = goal
+        if goal.obj not in rs.objects_dict:
+            raise ValueError(
+                f"LIBERO task {goal.task!r}: goal object {goal.obj!r} is not a movable object of "
+                f"the scene ({sorted(rs.objects_dict)})."
+            )
+        self.obj_body = rs.obj_body_id[goal.obj]
+        if goal.target in rs.obj_body_id:
+            self.target_site = None
+            self.target_body = rs.obj_body_id[goal.target]
+        elif goal.target in rs.object_sites_dict:
+            self.target_site = goal.target
+            parent = rs.object_sites_dict[goal.target].parent_name
+            self.target_body = rs.obj_body_id.get(parent)
+        else:
+            raise ValueError(
+                f"LIBERO task {goal.task!r}: goal target {goal.target!r} is neither an object, a "
+                f"fixture nor a region of the scene."
+            )
+        self.obj_geoms = self._collision_geoms(self.obj_body)
+        self.target_geoms = (
+            self._collision_geoms(self.target_body) if self.target_body is not None else None
+        )
+        # everything the hand may hit on its way down (the target included)
+        self.obstacle_geoms = [
+            self._collision_geoms(b) for n, b in rs.obj_body_id.items() if n != goal.obj
+        ]
+        robot = rs.robots[0]
+        self.base = np.array(
+            self.sim.data.body_xpos[model.body_name2id(robot.robot_model.root_body)]
+        )
+        wrist = robot.robot_model.joints[-1]
+        self._wrist_qpos = model.get_joint_qpos_addr(wrist)
+        self.wrist_range = tuple(float(v) for v in model.jnt_range[model.joint_name2id(wrist)])
+        prefix = rs.robots[0].gripper.naming_prefix
+        self.fingers = (
+            model.body_name2id(f"{prefix}leftfinger"),
+            model.body_name2id(f"{prefix}rightfinger"),
+        )
+        self.eef_site = rs.robots[0].eef_site_id
+
+    def _collision_geoms(self, root: int) -> np.ndarray:
+        model = self.sim.model
+        inside = np.zeros(model.nbody, dtype=bool)
+        # a body belongs to the object if the root is among its ancestors (or is the root)
+        for b in range(model.nbody):
+            p = b
+            while p != 0 and p != root:
+                p = model.body_parentid[p]
+            inside[b] = p == root
+        geoms = np.flatnonzero(
+            inside[model.geom_bodyid] & ((model.geom_contype | model.geom_conaffinity) > 0)
+        )
+        return geoms
+
+    def corners(self, geoms: np.ndarray) -> np.ndarray:
+        """World positions of the corners of the geoms' local bounding boxes, ``[8 G, 3]``."""
+        data, model = self.sim.data, self.sim.model
+        aabb = model.geom_aabb[geoms]  # [G, 6]: center, half size (geom frame)
+        local = aabb[:, None, :3] + _CORNERS[None] * aabb[:, None, 3:]  # [G, 8, 3]
+        rot = data.geom_xmat[geoms].reshape(-1, 3, 3)
+        world = data.geom_xpos[geoms][:, None] + np.einsum("gij,gkj->gki", rot, local)
+        return world.reshape(-1, 3)
+
+    def box(self, geoms: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        c = self.corners(geoms)
+        return c.min(0), c.max(0)
+
+    @property
+    def eef(self) -> np.ndarray:
+        return np.array(self.sim.data.site_xpos[self.eef_site])
+
+    @property
+    def eef_rot(self) -> np.ndarray:
+        return np.array(self.sim.data.site_xmat[self.eef_site]).reshape(3, 3)
+
+    @property
+    def wrist_joint(self) -> float:
+        """The last arm joint (the wrist's rotation about the tool axis), rad."""
+        return float(self.sim.data.qpos[self._wrist_qpos])
+
+    @property
+    def obj_pos(self) -> np.ndarray:
+        return np.array(self.sim.data.body_xpos[self.obj_body])
+
+    @property
+    def obj_rot(self) -> np.ndarray:
+        return np.array(self.sim.data.body_xmat[self.obj_body]).reshape(3, 3)
+
+    def target_point(self) -> np.ndarray:
+        """Where the object's origin has to go (x, y) and the surface it lands on (z)."""
+        data = self.sim.data
+        if self.target_site is not None:
+            pos = np.array(data.get_site_xpos(self.target_site))
+            site = self.rs.object_sites_dict[self.target_site]
+            size = np.abs(np.array(data.get_site_xmat(self.target_site)).reshape(3, 3) @ site.size)
+            if self.goal.relation == "in":
+                # the object's origin must end inside the region box: aim at its lower part
+                pos[2] = pos[2] - size[2]
+            return pos
+        pos = np.array(data.body_xpos[self.target_body])
+        pos[2] = self.box(self.target_geoms)[1][2]
+        return pos
+
+    def gripper_width(self) -> float:
+        left, right = (self.sim.data.body_xpos[f] for f in self.fingers)
+        return float(np.linalg.norm(np.asarray(right) - np.asarray(left)))
+
+
+class LiberoPickPlaceExpert(TensorDictModuleBase):
+    """Scripted OSC_POSE pick-and-place expert for a LIBERO ``On`` / ``In`` task.
+
+    Reads the goal ``(On obj target)`` / ``(In obj target_region)`` from the task's BDDL
+    (``env.robosuite_env.parsed_problem``) and, at every step, the poses of the object, the
+    target and the gripper from ``env.sim.data``; writes ``"action"`` (7-d, ``[-1, 1]``).
+
+    Phases (one episode at a time; back to ``approach`` at a reset, see below):
+
+    0. ``approach``: move above the grasp point (at no lower height than the gripper's), turning
+       the gripper about the vertical.
+    1. ``descend``: down to the grasp height (``grasp_depth`` below the object's top, at most
+       half its height), gripper open.
+    2. ``close``: close the gripper for ``close_steps`` steps.
+    3. ``lift``: up to the carry height; if the object did not come along, open and start over
+       with the next grasp (at most ``max_retries`` times; also when ``approach`` does not
+       arrive within ``phase_timeout`` steps).
+    4. ``carry``: move the object (its origin, with the offset measured in hand) above the target.
+    5. ``lower``: lower it until its bottom is ``place_clearance`` above the target surface (or
+       until it stops moving down).
+    6. ``release``: open the gripper for ``release_steps`` steps.
+    7. ``retreat``: move up.
+
+    Grasps come from the object's collision geometry (the bounding boxes of its geoms, in the
+    world): an object narrower than ``max_opening`` is grasped at its center, the fingers closing
+    across its narrowest horizontal extent; a wider one (a bowl) at its rim, one finger inside
+    and one outside, on one of four sides. The candidates are ordered by the clearance between
+    the open hand and every other object or fixture, then by the distance to the robot's base
+    (the arm is near full extension at the far end of LIBERO's tables); the wrist turns by
+    ``yaw``, or by ``yaw + 180`` degrees where ``yaw`` would bring its last joint within
+    ``wrist_margin`` of the joint's limit. If the object moves before it is grasped (a bowl
+    tipping off the ramekin), the grasp is planned again.
+
+    A new episode is detected from ``"is_init"`` (:class:`~torchrl.envs.InitTracker`) when the
+    tensordict has it, and otherwise from the simulator (a new ``MjSim`` or the step counter going
+    back) — so ``env.rollout(n, expert)`` works as is; :meth:`reset` forces it.
+
+    Args:
+        env: the LIBERO env the expert acts in (:func:`~sureflow_rl.envs.libero.make_libero_env`,
+            unbatched, possibly inside a ``TransformedEnv``).
+        out_key: the action key.
+        is_init_key: the episode-start flag read when present.
+        gain: proportional gain from position error (m) to the unit action.
+        max_retries: grasp attempts after the first one.
+
+    Raises:
+        ValueError: the task's goal is not a single ``On`` / ``In`` (the message names the task).
+        TypeError: ``env`` is not a LIBERO env whose simulator is reachable.
+
+    Examples:
+        >>> from sureflow_rl.envs.libero import make_libero_env  # doctest: +SKIP
+        >>> env = make_libero_env(0, "libero_spatial", render_images=False)  # doctest: +SKIP
+        >>> td = env.rollout(220, LiberoPickPlaceExpert(env))  # doctest: +SKIP
+        >>> bool(td["next", "success"].any())  # doctest: +SKIP
+        True
+    """
+
+    hover = 0.10  # above the grasp point before descending (m)
+    grasp_depth = 0.03  # grasp height below the object's top (m)
+    rim_inset = 0.012  # rim grasps: the grasp point inside the object's outer edge (m)
+    max_opening = 0.07  # wider than this (narrowest horizontal extent, m): grasp at the rim
+    carry_clearance = 0.06  # object bottom above the target's top while carrying (m)
+    lift_height = 0.12  # minimum lift of the object above where it rested (m)
+    place_clearance = 0.01  # object bottom above the target surface at release (m)
+    close_steps = 10
+    release_steps = 6
+    xy_tol = 0.008
+    z_tol = 0.008
+    rot_tol = 0.06  # rad
+    stall_steps = 4  # lowering: this many steps with < 1 mm of motion ends it
+    phase_timeout = 60  # steps in one moving phase before moving on
+    replan_shift = 0.01  # the object moved this far (m) or turned 10 degrees before the grasp
+    max_replans = 5  # per episode
+    wrist_margin = 0.4  # rad from the last wrist joint's limit, predicted: grasp turned by 180
+
+    def __init__(
+        self,
+        env,
+        *,
+        out_key: NestedKey = ACTION_KEY,
+        is_init_key: NestedKey = "is_init",
+        gain: float = 10.0,
+        max_retries: int = 2,
+    ):
+        super().__init__()
+        # a TorchRL env is an nn.Module: keep it out of the expert's submodules (state_dict,
+        # .to(), ...), the expert only reads its simulator
+        object.__setattr__(self, "env", env)
+        rs = _robosuite_env(env)
+        task = getattr(getattr(env, "task_files", None), "name", None)
+        self.goal = parse_pick_place_goal(rs.parsed_problem, task=task)
+        if getattr(rs, "sim", None) is not None:
+            _Scene(rs, self.goal)  # the goal's object and target exist in the scene
+        self.in_keys = [is_init_key]
+        self.out_keys = [out_key]
+        self.gain = float(gain)
+        self.max_retries = int(max_retries)
+        self.reset()
+
+    # ----------------------------------------------------------------- episode state
+    def reset(self) -> None:
+        """Starts the next call from the first phase (a new episode)."""
+        self._scene: _Scene | None = None
+        self._phase = 0
+        self._count = 0
+        self._retries = 0
+        self._replans = 0
+        self._last_timestep = None
+        self._candidates = None  # grasps for the object's pose, best first
+        self._planned_pose = None  # (position, rotation) of the object the grasps are for
+        self._grasp = None  # (grasp point [3], gripper rotation [3, 3])
+        self._grasped_at = None  # (gripper z, object z) when the gripper closed
+        self._carry_z = None
+        self._hold_z = None
+        self._prev_z = None
+        self._stalled = 0
+
+    @property
+    def phase(self) -> str:
+        """The current phase's name (one of :data:`PHASES`)."""
+        return PHASES[self._phase]
+
+    def _new_episode(self, rs, is_init: bool) -> bool:
+        timestep = int(getattr(rs, "timestep", 0))
+        new = (
+            is_init
+            or self._scene is None
+            or self._scene.sim is not rs.sim
+            or (self._last_timestep is not None and timestep <= self._last_timestep)
+        )
+        self._last_timestep = timestep
+        return new
+
+    # ----------------------------------------------------------------- planning
+    def _grasp_candidates(self, scene: _Scene) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Grasps ``(point [3], gripper rotation [3, 3])`` for the object's current pose, best
+        first."""
+        corners = scene.corners(scene.obj_geoms)
+        lo, hi = corners.min(0), corners.max(0)
+        center = scene.obj_pos
+        xy = corners[:, :2] - center[:2]
+        yaws = np.deg2rad(np.arange(-90, 90, 3))
+        axes = np.stack([-np.sin(yaws), np.cos(yaws)], 1)  # the closing axis: world y at yaw 0
+        proj = xy @ axes.T  # [C, Y]
+        extent = proj.max(0) - proj.min(0)
+        z = max(hi[2] - self.grasp_depth, lo[2] + 0.5 * (hi[2] - lo[2]))
+        grasps = []
+        if extent.min() <= self.max_opening:
+            # across the narrowest extent, preferring small turns among near-minimal extents
+            best = int(np.argmin(extent + 0.02 * np.abs(yaws)))
+            grasps.append((np.array([center[0], center[1], z]), yaws[best]))
+        else:
+            # wider than the opening in every direction (a bowl): one finger inside the rim,
+            # one outside, on any of four sides
+            for yaw in (0.0, -np.pi / 2):
+                i = int(np.argmin(np.abs(yaws - yaw)))
+                axis = np.array([*axes[i], 0.0])
+                radius = 0.5 * (proj[:, i].max() - proj[:, i].min()) - self.rim_inset
+                for sign in (1.0, -1.0):
+                    point = center + sign * radius * axis
+                    # the rim's height there (a tilted bowl's rim is not level)
+                    near = np.linalg.norm(corners[:, :2] - point[:2], axis=1) < 0.025
+                    top = corners[near, 2].max() if near.any() else hi[2]
+                    z_rim = max(top - self.grasp_depth, lo[2])
+                    grasps.append((np.array([point[0], point[1], z_rim]), yaws[i]))
+
+        def score(grasp) -> float:
+            point, yaw = grasp
+            # a hand clear of the other objects first, then the side nearer the robot (the arm
+            # is close to full extension at the far end of LIBERO's tables)
+            clear = min(self._hand_clearance(scene, point, yaw), 0.03) / 0.03
+            reach = float(np.linalg.norm(point[:2] - scene.base[:2]))
+            return 2.0 * clear - 5.0 * reach
+
+        grasps.sort(key=score, reverse=True)
+        return [(p, _rot_z(self._wrist_yaw(scene, p, yaw)) @ _R_DOWN) for p, yaw in grasps]
+
+    def _wrist_yaw(self, scene: _Scene, point: np.ndarray, yaw: float) -> float:
+        """``yaw``, or the same grasp turned by 180 degrees (a parallel gripper is symmetric)
+        when ``yaw`` would bring the last wrist joint within ``wrist_margin`` of its limit."""
+        # top-down, the hand's yaw is about (base joint) - (last joint) + const: predict the
+        # last joint after turning the base towards the grasp point and the hand to ``yaw``
+        now = scene.eef_rot @ _R_DOWN.T
+        yaw_now = np.arctan2(now[1, 0], now[0, 0])
+        base_turn = np.arctan2(*(point - scene.base)[1::-1]) - np.arctan2(
+            *(scene.eef - scene.base)[1::-1]
+        )
+
+        def margin(y: float) -> float:
+            q = scene.wrist_joint + base_turn - (y - yaw_now)
+            low, high = scene.wrist_range
+            return min(q - low, high - q)
+
+        if margin(yaw) >= self.wrist_margin:
+            return yaw
+        options = [y for y in (yaw - np.pi, yaw, yaw + np.pi) if -np.pi <= y <= np.pi]
+        return max(options, key=margin)
+
+    def _hand_clearance(self, scene: _Scene, point: np.ndarray, yaw: float) -> float:
+        """Distance between the other objects and the open hand at ``point`` (0: they touch)."""
+        c, s = np.cos(yaw), np.sin(yaw)
+        # hand frame: u = the closing axis, v = across it, z up; (low, high) of two boxes:
+        # the open fingers, and the hand above them up to the hover height
+        frame = np.array([[-s, c, 0.0], [c, s, 0.0], [0.0, 0.0, 1.0]])
+        boxes = (
+            (np.array([-0.05, -0.012, -0.015]), np.array([0.05, 0.012, 0.06])),
+            (np.array([-0.11, -0.035, 0.06]), np.array([0.11, 0.035, self.hover + 0.1])),
+        )
+        best = np.inf
+        for geoms in scene.obstacle_geoms:
+            if not len(geoms):
+                continue
+            local = (scene.corners(geoms) - point).reshape(-1, 8, 3) @ frame.T  # [G, 8, 3]
+            g_lo, g_hi = local.min(1), local.max(1)
+            for b_lo, b_hi in boxes:
+                gap = np.maximum(np.maximum(b_lo - g_hi, g_lo - b_hi), 0.0)
+                best = min(best, float(np.linalg.norm(gap, axis=1).min()))
+        return best
+
+    def _plan(self, scene: _Scene) -> None:
+        """Picks the next grasp (the best one for the object's current pose, then the others
+        at each retry) and the carry height."""
+        if self._candidates is None:
+            self._candidates = self._grasp_candidates(scene)
+        self._planned_pose = (scene.obj_pos, scene.obj_rot)
+        self._grasp = self._candidates[self._retries % len(self._candidates)]
+        lo, _ = scene.box(scene.obj_geoms)
+        grasp_above_bottom = self._grasp[0][2] - lo[2]
+        target_top = scene.target_point()[2]
+        if scene.target_geoms is not None:
+            target_top = max(target_top, scene.box(scene.target_geoms)[1][2])
+        self._carry_z = max(
+            self._grasp[0][2] + self.lift_height,
+            target_top + self.carry_clearance + grasp_above_bottom,
+        )
+
+    def _moved(self, scene: _Scene) -> bool:
+        pos, rot = self._planned_pose
+        turn = np.linalg.norm(_rotvec(scene.obj_rot @ rot.T))
+        return bool(np.linalg.norm(scene.obj_pos - pos) > self.replan_shift or turn > 0.17)
+
+    def _retry(self) -> bool:
+        """Starts over with the next grasp; ``False`` once ``max_retries`` are spent."""
+        if self._retries >= self.max_retries:
+            return False
+        self._retries += 1
+        self._candidates = None  # the object may have moved: plan again from its pose
+        self._grasp = None
+        self._phase, self._count = 0, 0
+        return True
+
+    # ----------------------------------------------------------------- control
+    def _act(self, scene: _Scene) -> np.ndarray:
+        eef = scene.eef
+        if self._grasp is None:
+            self._plan(scene)
+        point, rot = self._grasp
+        grip = -1.0
+        goal = eef.copy()
+        self._count += 1
+        phase = self._phase
+        if phase in (0, 1) and self._replans < self.max_replans and self._moved(scene):
+            # the object moved before the gripper reached it (it tipped over, was pushed):
+            # plan again from its new pose (a bounded number of times: a gripper that keeps
+            # pushing it would loop)
+            self._replans += 1
+            self._candidates = None
+            self._plan(scene)
+            point, rot = self._grasp
+            phase, self._count = 0, 0
+        if phase == 0:  # approach: above the grasp point, turned
+            goal = point + np.array([0.0, 0.0, self.hover])
+            if np.linalg.norm((eef - goal)[:2]) > 0.03:
+                # travel at (at least) the current height: never sweep down through the scene
+                goal[2] = max(goal[2], eef[2])
+            rot_err = np.linalg.norm(_rotvec(rot @ scene.eef_rot.T))
+            if (
+                np.linalg.norm((eef - goal)[:2]) < self.xy_tol
+                and abs(eef[2] - goal[2]) < 0.02
+                and rot_err < self.rot_tol
+            ):
+                phase, self._count = 1, 0
+                self._prev_z, self._stalled = None, 0
+            elif self._count > self.phase_timeout and self._retry():
+                # out of reach or blocked (the hand on a fixture): another grasp
+                return np.concatenate([np.zeros(6), [-1.0]])
+        if phase == 1:  # descend
+            goal = point.copy()
+            if abs(eef[2] - goal[2]) < self.z_tol or self._stall(eef) or (
+                self._count > self.phase_timeout
+            ):
+                phase, self._count = 2, 0
+        if phase == 2:  # close in place
+            goal = point.copy()
+            grip = 1.0
+            if self._count >= self.close_steps:
+                phase, self._count = 3, 0
+                self._grasped_at = (eef[2], scene.obj_pos[2])
+        if phase == 3:  # lift
+            grip = 1.0
+            goal = np.array([eef[0], eef[1], self._carry_z])
+            if eef[2] > self._carry_z - 0.03 or self._count > self.phase_timeout:
+                eef_rise = eef[2] - self._grasped_at[0]
+                obj_rise = scene.obj_pos[2] - self._grasped_at[1]
+                if obj_rise < 0.5 * eef_rise and self._retry():
+                    # the object stayed behind: open and try another grasp from its new pose
+                    return np.concatenate([np.zeros(6), [-1.0]])
+                phase, self._count = 4, 0
+        if phase in (4, 5):
+            target = scene.target_point()
+            offset = scene.obj_pos[:2] - eef[:2]  # the object's origin relative to the gripper
+        if phase == 4:  # carry above the target
+            grip = 1.0
+            goal = np.array([*(target[:2] - offset), self._carry_z])
+            if (
+                np.linalg.norm(scene.obj_pos[:2] - target[:2]) < self.xy_tol
+                and abs(eef[2] - goal[2]) < 0.03
+            ) or self._count > self.phase_timeout:
+                phase, self._count = 5, 0
+                self._prev_z, self._stalled = None, 0
+        if phase == 5:  # lower onto / into the target
+            grip = 1.0
+            bottom = scene.box(scene.obj_geoms)[0][2]
+            drop = bottom - (target[2] + self.place_clearance)
+            goal = np.array([*(target[:2] - offset), eef[2] - drop])
+            if drop < self.z_tol or self._stall(eef) or self._count > self.phase_timeout:
+                phase, self._count = 6, 0
+                self._hold_z = eef[2]
+        if phase == 6:  # release
+            goal = np.array([eef[0], eef[1], self._hold_z])
+            if self._count >= self.release_steps:
+                phase, self._count = 7, 0
+        if phase == 7:  # retreat upwards
+            goal = np.array([eef[0], eef[1], self._hold_z + self.hover])
+        self._phase = phase
+        delta = np.clip(self.gain * (goal - eef), -1.0, 1.0)
+        rot_delta = np.clip(_rotvec(rot @ scene.eef_rot.T) / _ROT_SCALE, -1.0, 1.0)
+        return np.concatenate([delta, rot_delta, [grip]])
+
+    def _stall(self, eef: np.ndarray) -> bool:
+        """Whether the gripper stopped moving down (resting on something)."""
+        if self._prev_z is not None and self._prev_z - eef[2] < 1e-3:
+            self._stalled += 1
+        else:
+            self._stalled = 0
+        self._prev_z = eef[2]
+        return self._stalled >= self.stall_steps
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if tensordict.batch_size.numel() != 1:
+            raise ValueError(
+                f"LiberoPickPlaceExpert acts in one env: got a tensordict of batch size "
+                f"{tuple(tensordict.batch_size)} (use one expert per unbatched env)."
+            )
+        rs = _robosuite_env(self.env)
+        is_init = tensordict.get(self.in_keys[0], None)
+        if self._new_episode(rs, bool(is_init is not None and is_init.any())):
+            self.reset()
+            self._last_timestep = int(getattr(rs, "timestep", 0))
+        if self._scene is None:
+            self._scene = _Scene(rs, self.goal)
+        action = torch.as_tensor(self._act(self._scene), dtype=torch.float32)
+        device = tensordict.device if tensordict.device is not None else torch.device("cpu")
+        tensordict.set(
+            self.out_keys[0], action.to(device).reshape(*tensordict.batch_size, action.shape[-1])
+        )
+        return tensordict
+
+
+def make_libero_expert(task: int | str, env=None, **kwargs) -> LiberoPickPlaceExpert:
+    """The scripted expert of LIBERO task ``task`` acting in ``env`` (``make_expert("libero",
+    ...)``).
+
+    Args:
+        task: the env's task: its name (or the same with spaces) or its index in the suite.
+        env: the LIBERO env (:func:`~sureflow_rl.envs.libero.make_libero_env`) of that task.
+        **kwargs: forwarded to :class:`LiberoPickPlaceExpert`.
+
+    Raises:
+        ValueError: no ``env``, an env of another task, or a goal it cannot script.
+
+    Examples:
+        >>> from sureflow_rl.envs.libero import make_libero_env  # doctest: +SKIP
+        >>> env = make_libero_env(0, "libero_object", render_images=False)  # doctest: +SKIP
+        >>> make_libero_expert(0, env=env).goal.obj  # doctest: +SKIP
+        'alphabet_soup_1'
+    """
+    if env is None:
+        raise ValueError(
+            f"the LIBERO expert of task {task!r} reads the simulator of the env it acts in: pass "
+            "env=make_libero_env(task, ...) (make_expert('libero', task, env=env))."
+        )
+    files = getattr(getattr(env, "base_env", env), "task_files", None)
+    if files is not None:
+        same = (
+            int(task) == files.task_id
+            if isinstance(task, (int, np.integer)) or str(task).isdigit()
+            else str(task).strip().replace(" ", "_") == files.name
+        )
+        if not same:
+            raise ValueError(
+                f"make_libero_expert: task {task!r} is not the env's task {files.name!r} "
+                f"(index {files.task_id} of {files.suite!r})."
+            )
+    return LiberoPickPlaceExpert(env, **kwargs)
+
+
+__all__ = [
+    "PHASES",
+    "PICK_PLACE_RELATIONS",
+    "LiberoPickPlaceExpert",
+    "LiberoPickPlaceGoal",
+    "libero_pick_place_goal",
+    "make_libero_expert",
+    "parse_pick_place_goal",
+]

@@ -1,0 +1,129 @@
+"""The scripted LIBERO pick-and-place expert (sureflow_rl.collectors.libero_experts).
+
+The ``libero``-marked tests need the LIBERO virtual environment: ``bash scripts/libero_env.sh``
+builds it and runs them (``.venv-libero/bin/python -m pytest tests/test_libero_experts.py -m
+libero``). The goal-parsing tests need no simulator and run in the main environment too.
+"""
+
+from __future__ import annotations
+
+import os
+from types import SimpleNamespace
+
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from sureflow_rl.collectors import libero_experts  # noqa: E402  (importable without LIBERO)
+
+SPATIAL_GOAL = {
+    "goal_state": [["on", "akita_black_bowl_1", "plate_1"]],
+    "obj_of_interest": ["akita_black_bowl_1", "plate_1"],
+}
+
+
+# ------------------------------------------------------------------ without a simulator
+
+
+def test_parse_on_and_in_goals():
+    goal = libero_experts.parse_pick_place_goal(SPATIAL_GOAL, task="spatial_0")
+    assert (goal.relation, goal.obj, goal.target) == ("on", "akita_black_bowl_1", "plate_1")
+    goal = libero_experts.parse_pick_place_goal(
+        {"goal_state": [["In", "milk_1", "basket_1_contain_region"]]}, task="object_6"
+    )
+    assert (goal.relation, goal.obj, goal.target) == ("in", "milk_1", "basket_1_contain_region")
+
+
+@pytest.mark.parametrize(
+    "goal_state",
+    [
+        [["open", "wooden_cabinet_1_middle_region"]],  # LIBERO-Goal: open the middle drawer
+        [["turnon", "flat_stove_1"]],
+        [  # LIBERO-10: two objects into the basket
+            ["in", "alphabet_soup_1", "basket_1_contain_region"],
+            ["in", "cream_cheese_1", "basket_1_contain_region"],
+        ],
+        [],
+    ],
+)
+def test_unscriptable_goal_raises_naming_the_task(goal_state):
+    with pytest.raises(ValueError, match="cannot script LIBERO task 'my_task'"):
+        libero_experts.parse_pick_place_goal({"goal_state": goal_state}, task="my_task")
+
+
+def test_expert_refuses_an_env_without_simulator():
+    with pytest.raises(TypeError, match="make_libero_env"):
+        libero_experts.LiberoPickPlaceExpert(SimpleNamespace())
+
+
+def test_expert_refuses_an_unscriptable_env_goal():
+    problem = {"goal_state": [["open", "wooden_cabinet_1_middle_region"]]}
+    env = SimpleNamespace(
+        robosuite_env=SimpleNamespace(parsed_problem=problem),
+        task_files=SimpleNamespace(name="open_the_middle_drawer_of_the_cabinet"),
+    )
+    with pytest.raises(ValueError, match="open_the_middle_drawer_of_the_cabinet"):
+        libero_experts.LiberoPickPlaceExpert(env)
+
+
+# ------------------------------------------------------------------ in the LIBERO venv
+
+
+@pytest.fixture(scope="module")
+def libero():
+    pytest.importorskip("libero")
+    import sureflow_rl.envs.libero as libero_mod
+
+    return libero_mod
+
+
+@pytest.mark.libero
+def test_goal_from_bddl_and_unscriptable_task(libero):
+    goal = libero_experts.libero_pick_place_goal(0, "libero_object")
+    assert (goal.relation, goal.obj, goal.target) == (
+        "in",
+        "alphabet_soup_1",
+        "basket_1_contain_region",
+    )
+    with pytest.raises(ValueError, match="open_the_middle_drawer_of_the_cabinet"):
+        libero_experts.libero_pick_place_goal(
+            "open_the_middle_drawer_of_the_cabinet", "libero_goal"
+        )
+
+
+@pytest.mark.libero
+@pytest.mark.parametrize("suite", ["libero_spatial", "libero_object"])
+def test_expert_succeeds_on_init_state_0(libero, suite):
+    import torch
+
+    from sureflow_rl.collectors.experts import make_expert
+
+    # nothing rendered: the expert reads the simulator, the images are black frames
+    env = libero.make_libero_env(
+        0, suite, image_size=8, wrist_camera=None, render_images=False, seed=0
+    )
+    try:
+        # the registry entry: the task must be the env's
+        expert = make_expert("libero", env.task_files.name, env=env)
+        assert isinstance(expert, libero_experts.LiberoPickPlaceExpert)
+        assert expert.goal.relation == {"libero_spatial": "on", "libero_object": "in"}[suite]
+        td = env.rollout(env.max_episode_steps, expert, break_when_any_done=True)
+        assert td["next", "success"].any(), f"expert failed {suite} task 0 init state 0"
+        assert td["next", "terminated"][-1].item()
+        assert len(td) < env.max_episode_steps
+        assert int(td["observation", "image"].max()) == 0  # black: nothing was rendered
+        actions = td["action"]
+        assert actions.shape[-1] == 7 and actions.abs().max() <= 1.0
+        assert actions.dtype == torch.float32
+        # a second episode: the expert notices the reset and starts over
+        td = env.rollout(env.max_episode_steps, expert, break_when_any_done=True)
+        assert td["next", "success"].any()
+    finally:
+        env.close()
+
+
+def test_make_expert_libero_needs_the_env():
+    from sureflow_rl.collectors.experts import make_expert
+
+    with pytest.raises(ValueError, match="env="):
+        make_expert("libero", "pick_up_the_alphabet_soup_and_place_it_in_the_basket")
