@@ -80,7 +80,8 @@ def plot_horizon(out: Path, analyses: Mapping[str, Any]) -> str | None:
               if f"sureflow/multi_task/refine/{g}" in analyses]
     if not groups:
         return None
-    fig, axes = plt.subplots(1, len(groups), figsize=(3.2 * len(groups), 3), squeeze=False)
+    fig, axes = plt.subplots(1, len(groups), figsize=(max(6.4, 3.2 * len(groups)), 3),
+                             squeeze=False)
     for ax, g in zip(axes[0], groups):
         for setting, style in (("refine", "-o"), ("no_refine", "--s"), ("renoise", ":^")):
             a = analyses.get(f"sureflow/multi_task/{setting}/{g}")
