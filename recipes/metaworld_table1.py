@@ -421,14 +421,16 @@ def main(cfg: DictConfig) -> None:
     invocations.append({"command": header["command"], "commit": header["commit"],
                         "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                         "machine": header["machine"], "stages_done": [], "wall_s": 0.0})
+    summary = None
     for stage in cfg.stages:
         for run in runs:
             run.run(stage)
         invocations[-1]["stages_done"].append(stage)
         invocations[-1]["wall_s"] = time.perf_counter() - t0
         _write_json(log_path, invocations)
-        write_summary(cfg, store, runs, time.perf_counter() - t0, invocations)
-    summary = write_summary(cfg, store, runs, time.perf_counter() - t0, invocations)
+        summary = write_summary(cfg, store, runs, time.perf_counter() - t0, invocations)
+    if summary is None:  # no stage ran: the summary of the stored records only
+        summary = write_summary(cfg, store, runs, time.perf_counter() - t0, invocations)
     print((Path(cfg.results_dir) / "table.md").read_text())
     print(f"{summary['n_records']} evaluations; results in {cfg.results_dir}")
 
