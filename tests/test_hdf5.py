@@ -14,12 +14,13 @@ h5py = pytest.importorskip("h5py")
 from sureflow_rl.data.hdf5 import (  # noqa: E402
     LIBERO_KEY_MAP,
     ROBOMIMIC_KEY_MAP,
+    export_hdf5,
     import_hdf5,
     list_hdf5_files,
     read_hdf5_demos,
     validate_hdf5,
 )
-from sureflow_rl.data.storage import DemonstrationDataset  # noqa: E402
+from sureflow_rl.data.storage import DemonstrationDataset, DemonstrationWriter  # noqa: E402
 
 T = 12
 HW = 32
@@ -362,3 +363,77 @@ def test_default_key_map_matches_libero_env_state():
 
     assert LIBERO_KEY_MAP[("joint_states", "gripper_states")] == ("observation", "state")
     assert DEFAULT_PROPRIO_KEYS == ("robot0_joint_pos", "robot0_gripper_qpos")
+
+
+def _collected_like_dataset(root: Path) -> DemonstrationDataset:
+    """Two tasks of LIBERO-like episodes in our storage, as the scripted expert collects them:
+    upright images, 9-d state, reward = success, the observation's success one step behind."""
+    from tensordict import TensorDict
+
+    g = torch.Generator().manual_seed(0)
+    tasks = ["put_the_bowl_on_the_plate", "put_the_cup_in_the_basket"]
+    meta = {"simulator": "libero", "tasks": tasks,
+            "instructions": {t: t.replace("_", " ") for t in tasks}}
+    with DemonstrationWriter(root, meta) as writer:
+        for n, length in enumerate((7, 9, 5)):
+            nxt = torch.zeros(length, 1, dtype=torch.bool)
+            nxt[-1] = True
+            ep = TensorDict({
+                "observation": {
+                    "image": torch.randint(0, 256, (length, 3, 8, 6), dtype=torch.uint8,
+                                           generator=g),
+                    "wrist_image": torch.randint(0, 256, (length, 3, 8, 6), dtype=torch.uint8,
+                                                 generator=g),
+                    "state": torch.randn(length, 9, generator=g),
+                },
+                "action": torch.rand(length, 7, generator=g) * 2 - 1,
+                "success": torch.cat([torch.zeros(1, 1, dtype=torch.bool), nxt[:-1]]),
+                "next": {"reward": nxt.float(), "success": nxt},
+            }, batch_size=[length])
+            writer.add_episode(ep, task=tasks[n % 2])
+    return DemonstrationDataset.load(root)
+
+
+def test_export_then_import_gives_back_every_tensor(tmp_path):
+    ds = _collected_like_dataset(tmp_path / "collected")
+    files = export_hdf5(ds, tmp_path / "hdf5")
+    assert [f.name for f in files] == [f"{t}_demo.hdf5" for t in ds.tasks]
+    back = import_hdf5(tmp_path / "hdf5", tmp_path / "imported")
+    assert back.tasks == ds.tasks and back.instructions == ds.instructions
+    assert back.num_episodes == ds.num_episodes
+    # the importer orders episodes by task file: task 0's two episodes, then task 1's one
+    order = [0, 2, 1]
+    for i, j in enumerate(order):
+        a, b = ds.episode(j), back.episode(i)
+        for key in back.keys:
+            if key in ("episode", "step"):
+                continue
+            assert torch.equal(a.get(key), b.get(key)), (key, i)
+
+
+def test_export_stores_libero_layout(tmp_path):
+    ds = _collected_like_dataset(tmp_path / "collected")
+    path = export_hdf5(ds, tmp_path / "hdf5")[0]
+    first = ds.episode(0)
+    with h5py.File(path, "r") as f:
+        grp = f["data/demo_0"]
+        assert json.loads(f["data"].attrs["problem_info"])["language_instruction"] == (
+            "put the bowl on the plate")
+        assert grp["obs/agentview_rgb"].shape == (7, 8, 6, 3)
+        # stored upside down, as LIBERO renders
+        upright = first["observation", "image"].permute(0, 2, 3, 1).numpy()
+        np.testing.assert_array_equal(grp["obs/agentview_rgb"][()], upright[:, ::-1, ::-1])
+        np.testing.assert_array_equal(grp["obs/gripper_states"][()],
+                                      first["observation", "state"][:, 7:].numpy())
+        assert grp["dones"][()].tolist() == [0] * 6 + [1]
+
+
+def test_export_refuses_to_overwrite_and_names_missing_keys(tmp_path):
+    ds = _collected_like_dataset(tmp_path / "collected")
+    export_hdf5(ds, tmp_path / "hdf5")
+    with pytest.raises(FileExistsError, match="put_the_bowl_on_the_plate_demo.hdf5"):
+        export_hdf5(ds, tmp_path / "hdf5")
+    with pytest.raises(ValueError, match="episode 0: 9 columns"):
+        export_hdf5(ds, tmp_path / "other", ROBOMIMIC_KEY_MAP, source_dims={"robot0_eef_pos": 5})
+    with pytest.raises(KeyError, match="object_state"):
+        export_hdf5(ds, tmp_path / "other", {"object": ("observation", "object_state")})

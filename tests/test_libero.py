@@ -278,3 +278,95 @@ def test_missing_perturbed_bddl_and_asset_raise(libero, tmp_path, monkeypatch):
     )
     with pytest.raises(FileNotFoundError, match=r"custom_objects/red_box/red_box\.xml"):
         libero.resolve_libero_task(0, SUITE, perturbation="object")
+
+
+@pytest.mark.libero
+def test_sampled_placements_are_seeded_and_not_init_states(libero):
+    import numpy as np
+
+    env = libero.make_libero_env(0, suite=SUITE, image_size=8, wrist_camera=None,
+                                 render_images=False, init_state_mode="sampled")
+    try:
+        qpos = []
+        for seed in (1, 2, 1):
+            env.set_seed(seed)
+            env.reset()
+            assert env.init_state_index is None
+            qpos.append(env.sim.data.qpos.copy())
+        assert np.array_equal(qpos[0], qpos[2])
+        assert not np.allclose(qpos[0], qpos[1])
+        # not one of the evaluation init states (the first five, after their own reset: the
+        # settle steps move the objects)
+        env.init_state_mode = "fixed"
+        for i in range(5):
+            env.init_state_id = i
+            env.reset()
+            assert not np.allclose(env.sim.data.qpos, qpos[0], atol=1e-3), i
+    finally:
+        env.close()
+
+
+@pytest.mark.libero
+def test_episode_mode_restores_the_episodes_init_state(libero):
+    import numpy as np
+
+    env = libero.make_libero_env(0, suite=SUITE, image_size=8, wrist_camera=None,
+                                 render_images=False, init_state_mode="episode")
+    fixed = libero.make_libero_env(0, suite=SUITE, image_size=8, wrist_camera=None,
+                                   render_images=False, init_state_id=3)
+    try:
+        with pytest.raises(RuntimeError, match="set_episode_index"):
+            env.reset()
+        env.set_episode_index(53)  # 53 % 50
+        env.reset()
+        fixed.reset()
+        assert env.init_state_index == 3
+        np.testing.assert_allclose(env.sim.data.qpos, fixed.sim.data.qpos)
+    finally:
+        env.close()
+        fixed.close()
+
+
+@pytest.mark.libero
+def test_evaluate_starts_episode_i_from_init_state_i(libero, monkeypatch):
+    from sureflow_rl.collectors import evaluate
+
+    seen = []
+    cls = libero._libero_env_class()
+    original = cls.set_episode_index
+
+    def spy(self, index):
+        seen.append(int(index))
+        original(self, index)
+
+    monkeypatch.setattr(cls, "set_episode_index", spy)
+    task = libero.list_libero_tasks(SUITE)[0]
+    result = evaluate("random", "libero", [task], 3, num_envs=2, parallel=False, max_steps=2,
+                      env_kwargs={"suite": SUITE, "image_size": 8, "wrist_camera": None,
+                                  "pixels": False, "init_state_mode": "episode"})
+    assert sorted(seen) == [0, 1, 2, 3]  # the last wave's spare row runs episode 3
+    assert len(result.per_task[task].successes) == 3
+
+
+@pytest.mark.libero
+def test_expert_demonstrations_round_trip_through_libero_hdf5(libero, tmp_path):
+    import torch
+
+    from sureflow_rl.collectors import collect_demonstrations
+    from sureflow_rl.data.hdf5 import export_hdf5, import_hdf5
+
+    task = libero.list_libero_tasks(SUITE)[1]
+    summary = collect_demonstrations(
+        "libero", [task], 1, tmp_path / "demos", pixels=True, image_size=16, progress=False,
+        env_kwargs={"suite": SUITE, "init_state_mode": "sampled"},
+    )
+    assert summary.per_task[task].successes == 1
+    ds = summary.dataset()
+    ep = ds.episode(0)
+    assert ep["next", "success"][-1].item() and ep["observation", "image"].float().mean() > 0
+    assert ep["observation", "state"].shape[-1] == 9
+    back = import_hdf5(export_hdf5(ds, tmp_path / "hdf5"), tmp_path / "imported")
+    assert back.instructions == ds.instructions
+    for key in back.keys:
+        if key not in ("episode", "step"):
+            assert torch.equal(back.episode(0).get(key), ep.get(key)), key

@@ -510,7 +510,8 @@ def make_collection_policy(
     env: EnvBase,
     seed: int = 0,
 ):
-    """``"expert"`` -> ``sureflow_rl.collectors.experts.make_expert(simulator, task)``; ``"random"``
+    """``"expert"`` -> ``sureflow_rl.collectors.experts.make_expert(simulator, task)`` (LIBERO:
+    ``make_expert("libero", task, env=env)``, one unbatched env); ``"random"``
     -> uniform actions from ``env.action_spec`` (seeded from ``seed`` and the task name, see
     :class:`_RandomPolicy`); a callable ``(task, env) -> policy`` is called."""
     if callable(policy):
@@ -518,6 +519,15 @@ def make_collection_policy(
     if policy == "expert":
         from sureflow_rl.collectors.experts import make_expert
 
+        if str(simulator).lower() == "libero":
+            # LIBERO's expert reads the simulator of the env it acts in: a worker of a
+            # ParallelEnv / SerialEnv is out of its reach
+            if len(env.batch_size):
+                raise ValueError(
+                    f"LIBERO task {task!r}: the scripted expert acts in one unbatched env (it "
+                    "reads its simulator): collect with num_envs=1."
+                )
+            return make_expert(simulator, task, env=env)
         return make_expert(simulator, task)
     if policy == "random":
         return _RandomPolicy(
@@ -749,7 +759,7 @@ class CollectionRequest:
     normalized on construction (``int`` / ``bool`` / ``float``, ``env_kwargs`` copied to a dict).
 
     Args:
-        simulator: ``"metaworld"``, ``"robosuite"`` or ``"dm_control"`` (passed to
+        simulator: ``"metaworld"``, ``"robosuite"``, ``"dm_control"`` or ``"libero"`` (passed to
             :func:`sureflow_rl.envs.make_env`; with ``env_factory``, any string naming the env
             family: it is part of the cache key).
         demos_per_task: episodes kept per task (>= 1).

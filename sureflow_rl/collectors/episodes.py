@@ -141,10 +141,23 @@ class EnvSpec:
         return env
 
 
-def _seed_for_wave(env: EnvBase, seeds: Sequence[int], worker_index: int) -> int:
-    """Called in every worker with the wave's seed list: each seeds itself with its own entry."""
+def _seed_for_wave(
+    env: EnvBase,
+    seeds: Sequence[int],
+    episodes: Sequence[int] | None = None,
+    *,
+    base: EnvBase,
+    worker_index: int,
+) -> int:
+    """Called in every worker with the wave's seed list: each seeds itself with its own entry.
+
+    An env with a ``set_episode_index`` method (LIBERO's ``init_state_mode="episode"``: episode
+    ``i`` starts from the suite's init state ``i``) is also told its row's episode index.
+    """
     s = int(seeds[worker_index])
     env.set_seed(s)
+    if episodes is not None and hasattr(base, "set_episode_index"):
+        base.set_episode_index(int(episodes[worker_index]))
     return s
 
 
@@ -157,7 +170,7 @@ def _worker_env(spec: EnvSpec, task: str, worker_index: int) -> EnvBase:
     target = env
     while isinstance(target, TransformedEnv):
         target = target.base_env
-    seeder = functools.partial(_seed_for_wave, env, worker_index=worker_index)
+    seeder = functools.partial(_seed_for_wave, env, base=target, worker_index=worker_index)
     object.__setattr__(target, "sureflow_seed_wave", seeder)
     return env
 
@@ -388,8 +401,12 @@ def run_wave(
     seeded: Sequence[nn.Module],
     noise: str,
     steps: int,
+    episodes: Sequence[int] | None = None,
 ) -> TensorDictBase:
     """One episode per env row: row ``k`` seeded ``seeds[k]``, its noise ``noise_seeds[k]``.
+
+    ``episodes[k]`` (optional) is row ``k``'s episode index, passed to envs that start each
+    episode from a fixed list (``set_episode_index``: LIBERO's evaluation init states).
 
     ``env`` comes from :func:`task_env`; ``seeded`` are the policy's :func:`noise_modules` (empty
     for ``noise="deterministic"`` or a policy without any): each gets one generator per row and
@@ -401,7 +418,9 @@ def run_wave(
     if seeded:
         for m in seeded:
             m.seed_noise([int(s) for s in noise_seeds])
-    env.sureflow_seed_wave([int(s) for s in seeds])
+    env.sureflow_seed_wave(
+        [int(s) for s in seeds], None if episodes is None else [int(i) for i in episodes]
+    )
     with set_exploration_type(NOISE_MODES[noise]), torch.no_grad():
         td = env.reset()
         for key in dict.fromkeys(m.noise_row_key for m in seeded):

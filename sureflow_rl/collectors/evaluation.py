@@ -578,7 +578,7 @@ def _run_wave(
     try:
         rollout = run_wave(
             env, policy_call, seeds, noise_seeds, seeded=seeded, noise=run.noise,
-            steps=run.env.rollout_steps,
+            steps=run.env.rollout_steps, episodes=episode_ids,
         )
     except _WORKER_ERRORS as err:
         if policy_call.error is not None:

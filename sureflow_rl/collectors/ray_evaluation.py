@@ -118,8 +118,11 @@ class _EpisodeRunner:
             self._cache[task] = (env, resolve_policy(self.policy, self.env.simulator, task, env))
         return self._cache[task]
 
-    def run(self, task: str, episode_seed_: int, noise_seed_: int) -> tuple[bool, int, float]:
-        """One episode: ``(success at any step, length, seconds)``."""
+    def run(
+        self, task: str, episode_seed_: int, noise_seed_: int, episode: int | None = None
+    ) -> tuple[bool, int, float]:
+        """One episode: ``(success at any step, length, seconds)``; ``episode`` is its index
+        (envs with ``set_episode_index``, e.g. LIBERO's evaluation init states, start from it)."""
         t0 = time.perf_counter()
         env, policy = self._env_and_policy(task)
         seeded = noise_modules(policy) if self.noise == "random" else []
@@ -128,7 +131,7 @@ class _EpisodeRunner:
         try:
             rollout = run_wave(
                 env, policy, [episode_seed_], [noise_seed_], seeded=seeded, noise=self.noise,
-                steps=self.env.rollout_steps,
+                steps=self.env.rollout_steps, episodes=None if episode is None else [episode],
             )
         finally:
             for m in seeded:
@@ -259,7 +262,8 @@ def evaluate_on_ray(
             jobs,
             pool.map(
                 lambda a, job: a.run.remote(
-                    job[1], episode_seed(seed, job[1], job[2]), noise_seed(seed, job[1], job[2])
+                    job[1], episode_seed(seed, job[1], job[2]), noise_seed(seed, job[1], job[2]),
+                    job[2],
                 ),
                 jobs,
             ),

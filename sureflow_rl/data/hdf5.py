@@ -64,6 +64,9 @@ __all__ = [
     "validate_hdf5",
     "read_hdf5_demos",
     "import_hdf5",
+    "export_hdf5",
+    "LIBERO_SOURCE_DIMS",
+    "ROBOMIMIC_SOURCE_DIMS",
 ]
 
 SourceKey = Union[str, tuple[str, ...]]
@@ -81,6 +84,12 @@ ROBOMIMIC_KEY_MAP: dict[SourceKey, NestedKey] = {
     "agentview_image": IMAGE_KEY,
     "robot0_eye_in_hand_image": (OBSERVATION_KEY, "wrist_image"),
     ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos"): STATE_KEY,
+}
+
+#: Widths of the obs entries that a key map concatenates (what :func:`export_hdf5` splits back).
+LIBERO_SOURCE_DIMS: dict[str, int] = {"joint_states": 7, "gripper_states": 2}
+ROBOMIMIC_SOURCE_DIMS: dict[str, int] = {
+    "robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2,
 }
 
 _DEMO_RE = re.compile(r"^demo_(\d+)$")
@@ -585,3 +594,132 @@ def _common_image_size(files: Sequence[Path], key_map, image_keys) -> tuple[int,
                         )
     sizes = {hw for hw, _ in seen.values()}
     return sizes.pop() if len(sizes) == 1 else None
+
+
+def _split_sources(
+    value: np.ndarray, sources: tuple[str, ...], source_dims: Mapping[str, int], where: str
+) -> dict[str, np.ndarray]:
+    """``value`` [T, D] back into its concatenated obs entries (widths from ``source_dims``)."""
+    if len(sources) == 1:
+        return {sources[0]: value}
+    missing = [s for s in sources if s not in source_dims]
+    if missing:
+        raise KeyError(f"{where}: source_dims gives no width for obs key(s) {missing}.")
+    widths = [int(source_dims[s]) for s in sources]
+    if sum(widths) != value.shape[-1]:
+        raise ValueError(
+            f"{where}: {value.shape[-1]} columns, but {dict(zip(sources, widths))} sum to "
+            f"{sum(widths)}."
+        )
+    parts = np.split(value, np.cumsum(widths)[:-1], axis=-1)
+    return dict(zip(sources, parts))
+
+
+def _write_demo(grp, episode, key_map, image_keys, flip: bool, source_dims, where: str) -> None:
+    """One ``data/demo_<i>`` group from a [T] episode of our storage (the inverse of
+    :func:`_read_episode`)."""
+    length = int(episode.shape[0])
+    grp.attrs["num_samples"] = length
+    obs = grp.create_group("obs")
+    for sources, dst in key_map:
+        if dst not in episode.keys(include_nested=True):
+            raise KeyError(f"{where}: the episode has no {dst!r} (for obs/{'+'.join(sources)}).")
+        value = episode.get(dst).numpy()
+        if _is_image_key(dst, image_keys):
+            image = value.transpose(0, 2, 3, 1)  # [T, 3, H, W] -> [T, H, W, 3]
+            if flip:
+                image = image[:, ::-1, ::-1]  # back to LIBERO's upside-down frames
+            obs.create_dataset(sources[0], data=np.ascontiguousarray(image))
+        else:
+            for name, part in _split_sources(
+                value.reshape(length, -1), sources, source_dims, where
+            ).items():
+                obs.create_dataset(name, data=part)
+    grp.create_dataset("actions", data=episode.get(ACTION_KEY).numpy())
+    if ("next", "reward") in episode.keys(include_nested=True):
+        grp.create_dataset("rewards", data=episode.get(("next", "reward")).numpy().reshape(-1))
+    if ("next", "success") in episode.keys(include_nested=True):
+        dones = episode.get(("next", "success")).numpy().reshape(-1).astype(np.uint8)
+        grp.create_dataset("dones", data=dones)
+
+
+def export_hdf5(
+    dataset,
+    out_dir: str | os.PathLike,
+    key_map: Mapping[SourceKey, NestedKey] | None = None,
+    *,
+    flip_images: bool = True,
+    source_dims: Mapping[str, int] | None = None,
+    image_keys: Sequence[NestedKey] | None = None,
+    env_args: Mapping[str, Any] | None = None,
+    overwrite: bool = False,
+) -> list[Path]:
+    """Write a demonstration dataset as LIBERO / robomimic HDF5 files, one per task.
+
+    The inverse of :func:`import_hdf5`: ``<out_dir>/<task>_demo.hdf5`` holds the task's episodes
+    as ``data/demo_<i>`` groups (``actions``, ``obs/<key>`` from ``key_map``, ``rewards`` from
+    ``("next", "reward")``, ``dones`` from ``("next", "success")``) and
+    ``data.attrs["problem_info"]`` (JSON with the ``language_instruction``), ``env_args`` (JSON)
+    and ``bddl_file_name`` when ``env_args`` has one. Images are stored ``[T, H, W, 3]``, upside
+    down when ``flip_images`` (LIBERO's layout), so that ``import_hdf5(out_dir)`` gives back the
+    same tensors. Why by hand: see the module docstring (no library writes this layout).
+
+    Args:
+        dataset: a :class:`~sureflow_rl.data.storage.DemonstrationDataset` (e.g.
+            :meth:`~sureflow_rl.collectors.CollectionSummary.dataset` of LIBERO
+            demonstrations collected by the scripted expert).
+        out_dir: the directory of the files (created).
+        key_map: ``{obs_key or (obs_keys, ...): our_key}``. Defaults to :data:`LIBERO_KEY_MAP`.
+        flip_images: store images rotated by 180 degrees (LIBERO's upside-down frames).
+        source_dims: widths of the obs keys a key-map entry concatenates (default
+            :data:`LIBERO_SOURCE_DIMS` + :data:`ROBOMIMIC_SOURCE_DIMS`).
+        image_keys: see :func:`validate_hdf5`.
+        env_args: written as ``data.attrs["env_args"]`` (JSON; default: the dataset's
+            simulator and task).
+        overwrite: replace existing files.
+
+    Returns:
+        the written files, in task order.
+
+    Raises:
+        FileExistsError: a file exists and ``overwrite`` is false (nothing is written).
+        KeyError / ValueError: an episode lacks a key of ``key_map`` or has a width that
+            ``source_dims`` does not split (names the task, episode and key).
+
+    Examples:
+        >>> import tempfile
+        >>> ds = import_hdf5(libero_dir, tempfile.mkdtemp() + "/imported")
+        >>> files = export_hdf5(ds, tempfile.mkdtemp())
+        >>> [f.name for f in files], validate_hdf5(files[0])[1].length
+        (['open_the_drawer_demo.hdf5'], 5)
+    """
+    h5py = _require_h5py()
+    km = _normalize_key_map(LIBERO_KEY_MAP if key_map is None else key_map)
+    dims = {**LIBERO_SOURCE_DIMS, **ROBOMIMIC_SOURCE_DIMS, **dict(source_dims or {})}
+    out = Path(out_dir)
+    files = [out / f"{task}_demo.hdf5" for task in dataset.tasks]
+    existing = [str(f) for f in files if f.exists()]
+    if existing and not overwrite:
+        raise FileExistsError(f"export_hdf5: {existing} exist (pass overwrite=True).")
+    out.mkdir(parents=True, exist_ok=True)
+    task_ids = [int(dataset.data["task_id"][sl.start]) for sl in dataset.episode_slices()]
+    for task_id, (task, path) in enumerate(zip(dataset.tasks, files)):
+        tmp = path.with_name(path.name + ".tmp")
+        with h5py.File(tmp, "w") as f:
+            data = f.create_group("data")
+            instruction = dataset.instructions.get(task, task.replace("_", " "))
+            data.attrs["problem_info"] = json.dumps({"language_instruction": instruction})
+            args = dict(env_args or {"simulator": dataset.metadata.get("simulator"), "task": task})
+            data.attrs["env_args"] = json.dumps(args, default=str)
+            if "bddl_file_name" in args:
+                data.attrs["bddl_file_name"] = str(args["bddl_file_name"])
+            demos = [i for i, t in enumerate(task_ids) if t == task_id]
+            for n, index in enumerate(demos):
+                where = f"export_hdf5: task {task!r} episode {index}"
+                _write_demo(data.create_group(f"demo_{n}"), dataset.episode(index), km,
+                            image_keys, flip_images, dims, where)
+            data.attrs["total"] = sum(int(data[f"demo_{n}"].attrs["num_samples"])
+                                      for n in range(len(demos)))
+        os.replace(tmp, path)  # a complete file or none
+    logger.info("exported %d tasks (%d episodes) to %s", len(files), dataset.num_episodes, out)
+    return files

@@ -78,6 +78,16 @@ def make_env(simulator: str, task: str, **options) -> EnvBase:
     # LIBERO lives in its own virtual environment (robosuite 1.4): imported only when asked for.
     from sureflow_rl.envs.libero import make_libero_env
 
+    if "pixels" in options:
+        # the other simulators' switch for images: LIBERO always has its image keys, pixels=False
+        # renders nothing into them (render_images=False)
+        pixels = bool(options.pop("pixels"))
+        if "render_images" in options and bool(options["render_images"]) != pixels:
+            raise ValueError(
+                f"make_env('libero'): pixels={pixels} contradicts "
+                f"render_images={options['render_images']}."
+            )
+        options["render_images"] = pixels
     return make_libero_env(task, **options)
 
 
