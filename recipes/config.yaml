@@ -25,6 +25,7 @@ dataset:
   hdf5_dir: null        # for source=hdf5: a directory of LIBERO/robomimic *.hdf5 files
   num_envs: 2
   stop_after_success: 10
+  env_kwargs: {}        # make_env options of the demonstration envs, over env.kwargs (cache key)
   in_memory: true
 
 model:

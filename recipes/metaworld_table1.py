@@ -26,12 +26,8 @@ per-episode outcome), ``table.md`` (Table I layout beside the published numbers)
 """
 from __future__ import annotations
 
-import json
 import logging
 import os
-import platform
-import subprocess
-import sys
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
@@ -42,6 +38,15 @@ import hydra
 import table1_plots
 import utils  # recipes/utils.py: the script's directory is on sys.path
 from omegaconf import DictConfig, OmegaConf
+from run_records import (
+    Invocations,
+    RecordStore,
+    SeedLogs,
+    command_line,
+    git_commit,
+    machine,
+    write_json,
+)
 
 from sureflow_rl.collectors.refinement_trace import RefinementTrace
 from sureflow_rl.collectors.table1 import (
@@ -52,43 +57,12 @@ from sureflow_rl.collectors.table1 import (
     summarize_table1,
 )
 from sureflow_rl.envs import METAWORLD_GROUPS
-from sureflow_rl.training.checkpoint import write_atomic
 
 log = logging.getLogger("sureflow_rl.table1")
 
 STAGES = ("collect", "core", "renoise", "tau", "no_urflow", "no_mgad", "single_task")
 #: model variant -> SUREFlowConfig overrides
 MODELS = {"sureflow": {}, "no_urflow": {"use_urflow": False}, "no_mgad": {"use_mgad": False}}
-
-
-def _write_json(path: Path, obj: Any) -> None:
-    write_atomic(path, lambda tmp: tmp.write_text(json.dumps(obj, indent=1, default=float)))
-
-
-class RecordStore:
-    """The run's evaluation records: ``<results_dir>/seed<seed>/<group>.json``, one per
-    (group, seed), rewritten atomically after every new record."""
-
-    def __init__(self, results_dir: Path, header: dict[str, Any]) -> None:
-        self.dir = results_dir
-        self.header = header
-        self.records: dict[tuple, EvaluationRecord] = {}
-        for path in sorted(results_dir.glob("seed*/*.json")):
-            if path.name in ("training.json", "stages.json"):
-                continue
-            for i, d in enumerate(json.loads(path.read_text())["records"]):
-                rec = EvaluationRecord.from_dict(d, source=f"{path} record {i}")
-                self.records[rec.key] = rec
-
-    def has(self, key: tuple) -> bool:
-        return key in self.records
-
-    def add(self, rec: EvaluationRecord) -> None:
-        self.records[rec.key] = rec
-        group = [r.to_dict() for r in self.records.values()
-                 if r.group == rec.group and r.seed == rec.seed]
-        _write_json(self.dir / f"seed{rec.seed}" / f"{rec.group}.json",
-                    {**self.header, "group": rec.group, "seed": rec.seed, "records": group})
 
 
 class Table1Run:
@@ -100,13 +74,15 @@ class Table1Run:
         self.preset = cfg.presets[cfg.preset]
         self.store = store
         self.groups = groups_of(cfg)
-        self.seed_dir = Path(cfg.results_dir) / f"seed{self.seed}"
-        self.training_path = self.seed_dir / "training.json"
-        self.training = (json.loads(self.training_path.read_text())
-                         if self.training_path.is_file() else {})
-        self.stages_path = self.seed_dir / "stages.json"
-        self.stage_times = (json.loads(self.stages_path.read_text())
-                            if self.stages_path.is_file() else {})
+        self.logs = SeedLogs(Path(cfg.results_dir) / f"seed{self.seed}")
+
+    @property
+    def training(self) -> dict[str, Any]:
+        return self.logs.training
+
+    @property
+    def stage_times(self) -> dict[str, float]:
+        return self.logs.stage_times
 
     # ------------------------------------------------------------------ configs
     def train_config(self, name: str, tasks: Sequence[str], steps: int, model: str) -> DictConfig:
@@ -210,19 +186,7 @@ class Table1Run:
         return train_recipe.Trainer(tcfg)
 
     def _log_training(self, name: str, trainer, seconds: float) -> None:
-        entry = self.training.get(name, {"train_time_s": 0.0})
-        entry.update(
-            steps=int(trainer.step), tasks=list(trainer.tasks),
-            train_time_s=float(entry["train_time_s"]) + seconds,
-            params=int(sum(p.numel() for p in trainer.actor.parameters())),
-            use_mgad=bool(trainer.actor.config.use_mgad),
-            use_urflow=bool(trainer.actor.config.use_urflow),
-            history=[{k: h[k] for k in ("step", "loss_flow_matching", "logvar_min",
-                                        "logvar_max", "samples_per_s") if k in h}
-                     for h in trainer.history],
-        )
-        self.training[name] = entry
-        _write_json(self.training_path, self.training)
+        self.logs.log_training(name, trainer, seconds)
 
     def single_task_policy(self, group: str, task: str) -> None:
         """One policy for ``task``: evaluations every ``eval_every`` steps and at the end."""
@@ -254,13 +218,9 @@ class Table1Run:
     # ------------------------------------------------------------------ stages
     @contextmanager
     def stage(self, name: str) -> Iterator[None]:
-        t0 = time.perf_counter()
         log.info("== stage %s (seed %d)", name, self.seed)
-        try:
+        with self.logs.stage(name):
             yield
-        finally:
-            self.stage_times[name] = self.stage_times.get(name, 0.0) + time.perf_counter() - t0
-            _write_json(self.stages_path, self.stage_times)
 
     def _analysis_groups(self, name: str) -> list[str]:
         return [g for g in self.cfg.analysis[name] if g in self.groups]
@@ -306,32 +266,6 @@ def groups_of(cfg: DictConfig) -> dict[str, list[str]]:
     return {g: list(METAWORLD_GROUPS[g])[: None if n is None else int(n)] for g in names}
 
 
-def _git_commit() -> str:
-    """``HEAD``'s hash, with ``+dirty`` when tracked files differ from it."""
-    def git(*args: str) -> str:
-        return subprocess.run(["git", *args], capture_output=True, text=True, check=True,
-                              cwd=Path(__file__).parent).stdout.strip()
-
-    try:
-        dirty = git("status", "--porcelain", "--untracked-files=no")
-        return git("rev-parse", "HEAD") + ("+dirty" if dirty else "")
-    except (OSError, subprocess.CalledProcessError) as err:
-        return f"unknown ({err})"
-
-
-def machine() -> dict[str, Any]:
-    import torch
-
-    cpu = platform.processor() or platform.machine()
-    if Path("/proc/cpuinfo").is_file():
-        names = [ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text()
-                 .splitlines() if ln.startswith("model name")]
-        cpu = names[0] if names else cpu
-    return {"cpu": cpu, "cores": os.cpu_count(), "torch": torch.__version__,
-            "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
-            "python": platform.python_version(), "host": platform.node()}
-
-
 def analyses(records: Sequence[EvaluationRecord], horizons: Sequence[int]) -> dict[str, Any]:
     """Success vs horizon (4a/4c) and activation per planning call (4b), per policy setting and
     group, over the final-checkpoint evaluations."""
@@ -359,7 +293,7 @@ def analyses(records: Sequence[EvaluationRecord], horizons: Sequence[int]) -> di
 
 
 def write_summary(cfg: DictConfig, store: RecordStore, runs: Sequence[Table1Run],
-                  wall_s: float, invocations: Sequence[dict[str, Any]]) -> dict[str, Any]:
+                  invocations: Invocations) -> dict[str, Any]:
     out = Path(cfg.results_dir)
     records = list(store.records.values())
     summary = summarize_table1(
@@ -371,9 +305,9 @@ def write_summary(cfg: DictConfig, store: RecordStore, runs: Sequence[Table1Run]
     summary = {
         **store.header,
         # the command that started the run; every invocation (resumes) is listed after it
-        "command": invocations[0]["command"] if invocations else store.header["command"],
-        "invocations": list(invocations),
-        "wall_time_s": {"this_invocation": wall_s,
+        "command": invocations.first_command,
+        "invocations": list(invocations.entries),
+        "wall_time_s": {"this_invocation": invocations.wall_s,
                         **{f"seed{r.seed}": r.stage_times for r in runs}},
         "training": {f"seed{r.seed}": {k: {kk: v for kk, v in e.items() if kk != "history"}
                                        for k, e in r.training.items()} for r in runs},
@@ -382,7 +316,7 @@ def write_summary(cfg: DictConfig, store: RecordStore, runs: Sequence[Table1Run]
         "episodes": [{k: v for k, v in r.to_dict().items() if k != "refinement_trace"}
                      for r in records],
     }
-    _write_json(out / "summary.json", summary)
+    write_json(out / "summary.json", summary)
     header = (f"Meta-World Table I: preset {store.header['preset']}, image "
               f"{store.header['image_size']} px, training steps {store.header['train_steps']}, "
               f"seeds {store.header['seeds']}, {cfg.eval.episodes} episodes per task and "
@@ -398,7 +332,6 @@ def write_summary(cfg: DictConfig, store: RecordStore, runs: Sequence[Table1Run]
 @hydra.main(config_path=".", config_name="metaworld_table1", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
-    t0 = time.perf_counter()
     if cfg.preset not in cfg.presets:
         raise utils.ConfigError(f"preset={cfg.preset!r}; valid: {list(cfg.presets)}.")
     for stage in cfg.stages:
@@ -407,7 +340,7 @@ def main(cfg: DictConfig) -> None:
     preset = cfg.presets[cfg.preset]
     header = {
         "benchmark": "metaworld", "protocol": "DP3 (10 demos, 20 episodes, success at any step)",
-        "command": " ".join(["python", *sys.argv]), "commit": _git_commit(),
+        "command": command_line(), "commit": git_commit(),
         "preset": str(cfg.preset), "image_size": int(preset.train["env.image_size"]),
         "train_steps": {"multi_task": OmegaConf.to_container(preset.group_steps),
                         "single_task": int(preset.task_steps),
@@ -416,21 +349,15 @@ def main(cfg: DictConfig) -> None:
     }
     store = RecordStore(Path(cfg.results_dir), header)
     runs = [Table1Run(cfg, s, store) for s in cfg.seeds]
-    log_path = Path(cfg.results_dir) / "invocations.json"
-    invocations = json.loads(log_path.read_text()) if log_path.is_file() else []
-    invocations.append({"command": header["command"], "commit": header["commit"],
-                        "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                        "machine": header["machine"], "stages_done": [], "wall_s": 0.0})
+    invocations = Invocations(Path(cfg.results_dir), header)
     summary = None
     for stage in cfg.stages:
         for run in runs:
             run.run(stage)
-        invocations[-1]["stages_done"].append(stage)
-        invocations[-1]["wall_s"] = time.perf_counter() - t0
-        _write_json(log_path, invocations)
-        summary = write_summary(cfg, store, runs, time.perf_counter() - t0, invocations)
+        invocations.stage_done(stage)
+        summary = write_summary(cfg, store, runs, invocations)
     if summary is None:  # no stage ran: the summary of the stored records only
-        summary = write_summary(cfg, store, runs, time.perf_counter() - t0, invocations)
+        summary = write_summary(cfg, store, runs, invocations)
     print((Path(cfg.results_dir) / "table.md").read_text())
     print(f"{summary['n_records']} evaluations; results in {cfg.results_dir}")
 

@@ -90,6 +90,13 @@ def env_kwargs(cfg: DictConfig) -> dict[str, Any]:
     return kwargs
 
 
+def collection_env_kwargs(cfg: DictConfig) -> dict[str, Any]:
+    """The demonstration envs' ``make_env`` options: ``env.kwargs`` (the evaluation envs'),
+    overridden by ``dataset.env_kwargs`` (LIBERO: ``init_state_mode: sampled``, so that no
+    demonstration starts from an evaluation init state). Part of the demonstration cache key."""
+    return {**_container(cfg.env.get("kwargs")), **_container(cfg.dataset.get("env_kwargs"))}
+
+
 # ---------------------------------------------------------------------------- data
 def make_dataset(cfg: DictConfig, tasks: Sequence[str]) -> DemonstrationDataset:
     """Generates (or reuses) scripted demonstrations, imports HDF5 files, or loads a directory.
@@ -137,6 +144,7 @@ def collect_scripted(cfg: DictConfig, tasks: Sequence[str]):
         num_envs=int(cfg.dataset.num_envs),
         stop_after_success=cfg.dataset.stop_after_success,
         max_episode_steps=cfg.env.max_episode_steps,
+        env_kwargs=collection_env_kwargs(cfg),
         progress=True,
     )
     log.info("demonstrations:\n%s", summary.table())

@@ -68,6 +68,7 @@ PY
 
 if [[ -z "${LIBERO_SKIP_TESTS:-}" ]]; then
     t2=$(date +%s)
-    "$VENV/bin/python" -m pytest tests/test_libero.py tests/test_libero_experts.py -m libero -q "$@"
+    "$VENV/bin/python" -m pytest tests/test_libero.py tests/test_libero_experts.py tests/test_libero_suite.py \
+        -m libero -q "$@"
     echo "[libero_env] tests took $(( $(date +%s) - t2 )) s"
 fi

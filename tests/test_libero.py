@@ -370,3 +370,42 @@ def test_expert_demonstrations_round_trip_through_libero_hdf5(libero, tmp_path):
     for key in back.keys:
         if key not in ("episode", "step"):
             assert torch.equal(back.episode(0).get(key), ep.get(key)), key
+
+
+@pytest.mark.libero
+def test_render_interval_renders_the_planning_steps_bitwise(libero):
+    import torch
+
+    actions = torch.rand(21, 7, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    frames = {}
+    for interval in (1, 10):
+        env = libero.make_libero_env(0, suite=SUITE, image_size=32, seed=0,
+                                     init_state_mode="episode", render_interval=interval)
+        try:
+            env.set_episode_index(2)
+            td = env.reset()
+            out = [td["observation"].clone()]
+            for a in actions:
+                td = env.step(td.set("action", a))["next"]
+                out.append(td["observation"].clone())
+        finally:
+            env.close()
+        frames[interval] = out
+    for t in range(len(actions) + 1):
+        a, b = frames[1][t], frames[10][t]
+        assert torch.equal(a["state"], b["state"]), t  # rendering does not touch the physics
+        for key in ("image", "wrist_image"):
+            if t % 10 == 0:
+                assert torch.equal(a[key], b[key]), (t, key)
+            else:  # the last planning step's frame, repeated
+                assert torch.equal(b[key], frames[1][t - t % 10][key]), (t, key)
+                assert not torch.equal(a[key], b[key]), (t, key)
+
+
+def test_a_stale_libero_config_is_reported_naming_it(tmp_path):
+    config = tmp_path / "config.yaml"
+    config.write_text("benchmark_root: /gone/venv/libero/libero\nbddl_files: /gone/bddl\n")
+    with pytest.raises(FileNotFoundError, match=r"config\.yaml: benchmark_root=/gone/venv"):
+        libero_mod._check_libero_config(config)
+    config.write_text(f"benchmark_root: {tmp_path}\nbddl_files: {tmp_path / 'missing'}\n")
+    libero_mod._check_libero_config(config)  # an existing install: the file checks name the rest

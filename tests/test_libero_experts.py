@@ -127,3 +127,31 @@ def test_make_expert_libero_needs_the_env():
 
     with pytest.raises(ValueError, match="env="):
         make_expert("libero", "pick_up_the_alphabet_soup_and_place_it_in_the_basket")
+
+
+def test_parse_goals_keeps_the_bddl_order_and_names_an_unscriptable_predicate():
+    goals = libero_experts.parse_pick_place_goals(
+        {"goal_state": [["In", "a_1", "basket_1_region"], ["On", "b_1", "plate_1"]]}, task="t")
+    assert [(g.relation, g.obj, g.target) for g in goals] == [
+        ("in", "a_1", "basket_1_region"), ("on", "b_1", "plate_1")]
+    with pytest.raises(ValueError, match=r"'t'.*\['turnon', 'flat_stove_1'\]"):
+        libero_experts.parse_pick_place_goals(
+            {"goal_state": [["on", "pot_1", "stove_1_region"], ["turnon", "flat_stove_1"]]}, "t")
+
+
+@pytest.mark.libero
+def test_sequential_expert_puts_both_objects_in_the_basket(libero):
+    from sureflow_rl.collectors.experts import make_expert
+
+    # LIBERO-10 task 0: put both the alphabet soup and the tomato sauce in the basket
+    env = libero.make_libero_env(0, "libero_10", image_size=8, wrist_camera=None,
+                                 render_images=False, seed=0)
+    try:
+        expert = make_expert("libero", env.task_files.name, env=env)
+        assert isinstance(expert, libero_experts.LiberoSequentialExpert)
+        assert [g.obj for g in expert.goals] == ["alphabet_soup_1", "tomato_sauce_1"]
+        td = env.rollout(env.max_episode_steps, expert, break_when_any_done=True)
+        assert td["next", "success"].any() and expert.current == 1
+        assert not td["next", "success"][: len(td) // 2].any()  # not done after the first object
+    finally:
+        env.close()

@@ -128,7 +128,7 @@ class EnvSpec:
             kwargs = dict(self.env_kwargs)
             if self.max_steps is not None:
                 kwargs.setdefault("max_episode_steps", int(self.max_steps))
-            if self.render_interval > 1:  # only SimulatorEnv simulators take it
+            if self.render_interval > 1:  # Meta-World, robosuite and LIBERO envs take it
                 kwargs["render_interval"] = self.render_interval
             env = make_env(self.simulator, task, **kwargs)
         if self.stop_on_success:
@@ -264,9 +264,9 @@ class SavedPolicy:
         )
 
 
-# Simulators whose envs are SimulatorEnv and take render_interval (dm_control goes through
-# TorchRL's DMControlWrapper, LIBERO through TorchRL's LiberoEnv: they render every step)
-_RENDER_INTERVAL_SIMULATORS = ("metaworld", "robosuite")
+# Simulators whose envs take render_interval: Meta-World and robosuite (SimulatorEnv) and LIBERO
+# (make_libero_env); dm_control goes through TorchRL's DMControlWrapper and renders every step
+_RENDER_INTERVAL_SIMULATORS = ("metaworld", "robosuite", "libero")
 
 
 def observation_interval(
@@ -285,7 +285,7 @@ def observation_interval(
     the loaded actor's ``config.chunk`` -- and 1 (every step) for any other policy (a factory,
     ``"expert"`` / ``"random"``, another module), when ``videos`` are recorded (they need every
     frame), with an ``env_factory`` or for a simulator whose envs do not take the option (only
-    Meta-World and robosuite do). An int is checked and returned.
+    Meta-World, robosuite and LIBERO do). An int is checked and returned.
 
     Args:
         policy: what the harness is given as the policy.
@@ -316,7 +316,8 @@ def observation_interval(
     elif env_factory is not None:
         unsupported = "an env_factory builds the envs (make_env is not called)"
     elif name not in _RENDER_INTERVAL_SIMULATORS:
-        unsupported = f"{simulator!r} envs render every step (only Meta-World and robosuite)"
+        unsupported = (f"{simulator!r} envs render every step (only Meta-World, robosuite and "
+                       "LIBERO)")
     else:
         unsupported = None
     if render_interval == "auto":

@@ -24,7 +24,7 @@ evaluation); for demonstrations keep the default rendered images.
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -89,30 +89,61 @@ def parse_pick_place_goal(problem: Mapping, task: str | None = None) -> LiberoPi
         >>> goal.relation, goal.obj, goal.target
         ('on', 'akita_black_bowl_1', 'plate_1')
     """
-    if task is None:
-        words = problem.get("language_instruction", "")
-        task = " ".join(words) if isinstance(words, (list, tuple)) else str(words)
+    task = _problem_task(problem, task)
     goal_state = [list(g) for g in problem.get("goal_state", [])]
-    supported = " or ".join(f"({r.capitalize()} <object> <target>)" for r in PICK_PLACE_RELATIONS)
     if len(goal_state) != 1:
         raise ValueError(
             f"LiberoPickPlaceExpert cannot script LIBERO task {task!r}: its goal has "
-            f"{len(goal_state)} predicates {goal_state}; it scripts a single {supported}."
+            f"{len(goal_state)} predicates {goal_state}; it scripts a single {_SUPPORTED} "
+            "(LiberoSequentialExpert scripts several in a row)."
         )
-    predicate = [str(p).lower() for p in goal_state[0]]
-    if predicate[0] not in PICK_PLACE_RELATIONS or len(predicate) != 3:
-        raise ValueError(
-            f"LiberoPickPlaceExpert cannot script LIBERO task {task!r}: its goal is "
-            f"{goal_state[0]}; it scripts a single {supported}."
-        )
-    relation, obj, target = predicate
+    return parse_pick_place_goals(problem, task)[0]
+
+
+_SUPPORTED = " or ".join(f"({r.capitalize()} <object> <target>)" for r in PICK_PLACE_RELATIONS)
+
+
+def _problem_task(problem: Mapping, task: str | None) -> str:
+    if task is not None:
+        return str(task)
+    words = problem.get("language_instruction", "")
+    return " ".join(words) if isinstance(words, (list, tuple)) else str(words)
+
+
+def parse_pick_place_goals(problem: Mapping, task: str | None = None) -> list[LiberoPickPlaceGoal]:
+    """Reads every predicate of a parsed BDDL goal as a pick-and-place goal, in the BDDL's order.
+
+    Raises:
+        ValueError: a predicate is not ``On`` / ``In`` of two arguments (names the task and it).
+
+    Examples:
+        >>> goals = parse_pick_place_goals({"goal_state": [["in", "soup_1", "basket_1_region"],
+        ...                                                ["in", "sauce_1", "basket_1_region"]]})
+        >>> [g.obj for g in goals]
+        ['soup_1', 'sauce_1']
+    """
+    task = _problem_task(problem, task)
+    goal_state = [list(g) for g in problem.get("goal_state", [])]
+    if not goal_state:
+        raise ValueError(f"LIBERO task {task!r}: its BDDL has no goal predicate.")
     interest = [str(o) for o in problem.get("obj_of_interest", [])]
-    if interest and obj not in interest:
-        # the goal predicate is what the env's success check evaluates: trust it
-        logger.warning(
-            "LIBERO task %r: goal object %r is not among obj_of_interest %s", task, obj, interest
-        )
-    return LiberoPickPlaceGoal(task=str(task), relation=relation, obj=obj, target=target)
+    goals = []
+    for raw in goal_state:
+        predicate = [str(p).lower() for p in raw]
+        if predicate[0] not in PICK_PLACE_RELATIONS or len(predicate) != 3:
+            raise ValueError(
+                f"LiberoPickPlaceExpert cannot script LIBERO task {task!r}: its goal "
+                f"{goal_state} holds {raw}; it scripts {_SUPPORTED} predicates only."
+            )
+        relation, obj, target = predicate
+        if interest and obj not in interest:
+            # the goal predicate is what the env's success check evaluates: trust it
+            logger.warning(
+                "LIBERO task %r: goal object %r is not among obj_of_interest %s", task, obj,
+                interest,
+            )
+        goals.append(LiberoPickPlaceGoal(task=task, relation=relation, obj=obj, target=target))
+    return goals
 
 
 def libero_pick_place_goal(
@@ -338,6 +369,8 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
         is_init_key: the episode-start flag read when present.
         gain: proportional gain from position error (m) to the unit action.
         max_retries: grasp attempts after the first one.
+        goal: the goal to script (default: the task's single ``On`` / ``In`` goal; one of
+            several, for :class:`LiberoSequentialExpert`).
 
     Raises:
         ValueError: the task's goal is not a single ``On`` / ``In`` (the message names the task).
@@ -377,6 +410,7 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
         is_init_key: NestedKey = "is_init",
         gain: float = 10.0,
         max_retries: int = 2,
+        goal: LiberoPickPlaceGoal | None = None,
     ):
         super().__init__()
         # a TorchRL env is an nn.Module: keep it out of the expert's submodules (state_dict,
@@ -384,7 +418,7 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
         object.__setattr__(self, "env", env)
         rs = _robosuite_env(env)
         task = getattr(getattr(env, "task_files", None), "name", None)
-        self.goal = parse_pick_place_goal(rs.parsed_problem, task=task)
+        self.goal = parse_pick_place_goal(rs.parsed_problem, task=task) if goal is None else goal
         if getattr(rs, "sim", None) is not None:
             _Scene(rs, self.goal)  # the goal's object and target exist in the scene
         self.in_keys = [is_init_key]
@@ -663,7 +697,82 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
         return tensordict
 
 
-def make_libero_expert(task: int | str, env=None, **kwargs) -> LiberoPickPlaceExpert:
+class LiberoSequentialExpert(TensorDictModuleBase):
+    """Scripts a LIBERO goal of several ``On`` / ``In`` predicates, one pick-and-place at a time.
+
+    LIBERO-10's "put both the alphabet soup and the tomato sauce in the basket": one
+    :class:`LiberoPickPlaceExpert` per predicate, in the BDDL's order; the next one takes over
+    once the current predicate holds (the env's own check, ``_eval_predicate``) and the hand has
+    risen after the release -- at once for a predicate that holds before it was scripted. The
+    episode succeeds when all hold (LIBERO's conjunction). A new episode starts from the first.
+
+    Args:
+        env: as for :class:`LiberoPickPlaceExpert`.
+        **kwargs: forwarded to every :class:`LiberoPickPlaceExpert`.
+
+    Raises:
+        ValueError: a predicate of the goal is not ``On`` / ``In`` (names the task).
+
+    Examples:
+        >>> from sureflow_rl.envs.libero import make_libero_env  # doctest: +SKIP
+        >>> env = make_libero_env(0, "libero_10", render_images=False)  # doctest: +SKIP
+        >>> [g.obj for g in LiberoSequentialExpert(env).goals]  # doctest: +SKIP
+        ['alphabet_soup_1', 'tomato_sauce_1']
+    """
+
+    def __init__(self, env, **kwargs):
+        super().__init__()
+        object.__setattr__(self, "env", env)
+        rs = _robosuite_env(env)
+        task = getattr(getattr(env, "task_files", None), "name", None)
+        self.goals = parse_pick_place_goals(rs.parsed_problem, task=task)
+        self.experts = [LiberoPickPlaceExpert(env, goal=g, **kwargs) for g in self.goals]
+        self.in_keys = list(self.experts[0].in_keys)
+        self.out_keys = list(self.experts[0].out_keys)
+        self.reset()
+
+    def reset(self) -> None:
+        """Starts the next call from the first predicate (a new episode)."""
+        self._current = 0
+        self._sim = None
+        self._last_timestep = None
+        for e in self.experts:
+            e.reset()
+
+    @property
+    def current(self) -> int:
+        """The index of the predicate being scripted."""
+        return self._current
+
+    def _done(self, rs, k: int) -> bool:
+        g, e = self.goals[k], self.experts[k]
+        if not rs._eval_predicate([g.relation, g.obj, g.target]):
+            return False
+        if e._scene is None:  # held before it was scripted
+            return True
+        risen = e._hold_z is not None and e._scene.eef[2] >= e._hold_z + 0.5 * e.hover
+        return e.phase == "retreat" and risen
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        rs = _robosuite_env(self.env)
+        is_init = tensordict.get(self.in_keys[0], None)
+        timestep = int(getattr(rs, "timestep", 0))
+        if (
+            (is_init is not None and bool(is_init.any()))
+            or self._sim is not rs.sim
+            or (self._last_timestep is not None and timestep <= self._last_timestep)
+        ):
+            self.reset()
+            self._sim = rs.sim
+        self._last_timestep = timestep
+        while self._current < len(self.experts) - 1 and self._done(rs, self._current):
+            self._current += 1
+        return self.experts[self._current](tensordict)
+
+
+def make_libero_expert(
+    task: int | str, env=None, **kwargs
+) -> LiberoPickPlaceExpert | LiberoSequentialExpert:
     """The scripted expert of LIBERO task ``task`` acting in ``env`` (``make_expert("libero",
     ...)``).
 
@@ -671,6 +780,10 @@ def make_libero_expert(task: int | str, env=None, **kwargs) -> LiberoPickPlaceEx
         task: the env's task: its name (or the same with spaces) or its index in the suite.
         env: the LIBERO env (:func:`~sureflow_rl.envs.libero.make_libero_env`) of that task.
         **kwargs: forwarded to :class:`LiberoPickPlaceExpert`.
+
+    Returns:
+        a :class:`LiberoPickPlaceExpert` for a single ``On`` / ``In`` goal, a
+        :class:`LiberoSequentialExpert` for several.
 
     Raises:
         ValueError: no ``env``, an env of another task, or a goal it cannot script.
@@ -698,15 +811,92 @@ def make_libero_expert(task: int | str, env=None, **kwargs) -> LiberoPickPlaceEx
                 f"make_libero_expert: task {task!r} is not the env's task {files.name!r} "
                 f"(index {files.task_id} of {files.suite!r})."
             )
+    goal_state = _robosuite_env(env).parsed_problem.get("goal_state", [])
+    if len(goal_state) > 1:
+        return LiberoSequentialExpert(env, **kwargs)
     return LiberoPickPlaceExpert(env, **kwargs)
 
 
+@dataclass
+class ExpertCheck:
+    """The scripted expert of one LIBERO task on a list of the suite's init states.
+
+    Attributes:
+        suite / task: the task.
+        init_states: the init-state indices, in order.
+        successes / lengths: per init state (``lengths``: steps to success, or the limit).
+        time_s: wall time.
+    """
+
+    suite: str
+    task: str
+    init_states: list[int]
+    successes: list[bool]
+    lengths: list[int]
+    time_s: float
+
+    @property
+    def success_rate(self) -> float:
+        return sum(self.successes) / max(1, len(self.successes))
+
+
+def check_libero_expert(
+    task: int | str,
+    suite: str = "libero_spatial",
+    init_states: Sequence[int] | None = None,
+    *,
+    max_episode_steps: int | None = None,
+    seed: int = 0,
+) -> ExpertCheck:
+    """Runs the scripted expert of ``task`` from each of the suite's init states, rendering nothing.
+
+    Args:
+        task: the task's name or index in ``suite``.
+        suite: the LIBERO suite.
+        init_states: init-state indices (default: all of the task's, 50 in the LIBERO suites).
+        max_episode_steps: the episode limit (default: the suite's).
+        seed: seeds the simulator.
+
+    Examples:
+        >>> check = check_libero_expert(0, "libero_object", [0, 1])  # doctest: +SKIP
+        >>> check.success_rate  # doctest: +SKIP
+        1.0
+    """
+    import time
+
+    from sureflow_rl.envs.libero import make_libero_env
+
+    env = make_libero_env(
+        task, suite, image_size=8, wrist_camera=None, render_images=False, seed=seed,
+        init_state_mode="episode", max_episode_steps=max_episode_steps,
+    )
+    t0 = time.perf_counter()
+    try:
+        expert = make_libero_expert(env.task_files.name, env=env)
+        ids = list(range(len(env.init_states))) if init_states is None else list(init_states)
+        successes, lengths = [], []
+        for i in ids:
+            env.set_episode_index(int(i))
+            td = env.rollout(env.max_episode_steps, expert, break_when_any_done=True)
+            done = td["next", "success"].reshape(-1)
+            successes.append(bool(done.any()))
+            lengths.append(int(done.nonzero()[0, 0]) + 1 if done.any() else len(td))
+    finally:
+        env.close()
+    return ExpertCheck(env.task_files.suite, env.task_files.name, ids, successes, lengths,
+                       time.perf_counter() - t0)
+
+
 __all__ = [
+    "ExpertCheck",
     "PHASES",
     "PICK_PLACE_RELATIONS",
     "LiberoPickPlaceExpert",
     "LiberoPickPlaceGoal",
+    "LiberoSequentialExpert",
     "libero_pick_place_goal",
+    "check_libero_expert",
     "make_libero_expert",
     "parse_pick_place_goal",
+    "parse_pick_place_goals",
 ]

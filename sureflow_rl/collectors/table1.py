@@ -50,6 +50,9 @@ from sureflow_rl.collectors.statistics import (
 
 __all__ = [
     "GROUP_LABELS",
+    "PUBLISHED_LIBERO_PRO",
+    "PUBLISHED_LIBERO_PRO_AVERAGE",
+    "PUBLISHED_LIBERO_TABLE1",
     "PUBLISHED_TABLE1",
     "EvaluationRecord",
     "format_paired",
@@ -93,6 +96,26 @@ PUBLISHED_TABLE1: dict[str, dict[str, Any]] = {
     },
 }
 
+#: The paper's LIBERO columns of Table I (success rate, percent, 50 episodes per task).
+PUBLISHED_LIBERO_TABLE1: dict[str, float] = {
+    "libero_spatial": 94.8, "libero_object": 91.0, "libero_goal": 93.8, "libero_10": 90.2,
+    "average": 92.5,
+}
+
+#: The paper's Table II (LIBERO-PRO, SUREFlow's row): success rate (0-1) per suite and
+#: perturbation; its average (0.49) is over all 20 cells, ``environment`` included.
+PUBLISHED_LIBERO_PRO: dict[str, dict[str, float]] = {
+    "libero_goal": {"object": 0.93, "position": 0.00, "semantic": 0.89, "task": 0.00,
+                    "environment": 0.93},
+    "libero_spatial": {"object": 0.92, "position": 0.00, "semantic": 0.90, "task": 0.00,
+                       "environment": 0.93},
+    "libero_10": {"object": 0.21, "position": 0.00, "semantic": 0.78, "task": 0.00,
+                  "environment": 0.74},
+    "libero_object": {"object": 0.68, "position": 0.00, "semantic": 0.94, "task": 0.00,
+                      "environment": 0.91},
+}
+PUBLISHED_LIBERO_PRO_AVERAGE = 0.49
+
 #: Setting pairs compared with the paired test whenever both were evaluated (first minus second).
 SETTING_PAIRS: tuple[tuple[str, str], ...] = (
     ("refine", "no_refine"),
@@ -126,6 +149,8 @@ class EvaluationRecord:
         max_steps: the episode limit.
         render_interval: the cameras were rendered every this many steps (the policy's
             planning interval: the outcomes equal rendering every step).
+        condition: the evaluation condition when it is not the benchmark's own (a LIBERO-PRO
+            perturbation: ``"object"``, ``"position"``...); ``""`` otherwise.
     """
 
     model: str
@@ -144,6 +169,7 @@ class EvaluationRecord:
     time_s: float = 0.0
     max_steps: int = 0
     render_interval: int = 1
+    condition: str = ""
 
     def __post_init__(self) -> None:
         if self.kind not in ("multi_task", "single_task"):
@@ -159,8 +185,10 @@ class EvaluationRecord:
 
     @property
     def key(self) -> tuple:
-        """What identifies the record in a run (resuming skips a record whose key exists)."""
-        return (self.model, self.kind, self.task, self.seed, self.setting, self.train_step)
+        """What identifies the record in a run (resuming skips a record whose key exists); the
+        ``condition`` is appended when there is one."""
+        key = (self.model, self.kind, self.task, self.seed, self.setting, self.train_step)
+        return key + (self.condition,) if self.condition else key
 
     @property
     def success_rate(self) -> float:

@@ -1,0 +1,418 @@
+"""LIBERO end to end without downloads, in one resumable command (run it in ``.venv-libero``).
+
+    .venv-libero/bin/python recipes/libero_suite.py                       # LIBERO-Spatial, cpu
+    .venv-libero/bin/python recipes/libero_suite.py 'suites=[libero_object]'
+    .venv-libero/bin/python recipes/libero_suite.py preset=tiny limit_tasks=1   # a smoke run
+
+Stages (``stages``, in order; each skips what is already done):
+
+- ``expert``: the scripted pick-and-place expert
+  (:func:`~sureflow_rl.collectors.libero_experts.check_libero_expert`) from each of the suite's
+  evaluation init states, nothing rendered: ``<results_dir>/expert/<suite>.json``, per task.
+- ``collect``: ``demos_per_task`` expert demonstrations per task from freshly sampled, seeded
+  placements (``init_state_mode="sampled"``: never an evaluation init state), both cameras and
+  the proprio, into the per-task demonstration cache.
+- ``core``: one multi-task policy per suite (``presets.<preset>``, the offline MiniLM language
+  encoder), evaluated from init states ``0 .. eval.episodes - 1`` (``init_state_mode="episode"``)
+  with URFlow refinement on and off, on the same init states and seeds.
+- ``libero_pro``: the same checkpoint under the LIBERO-PRO perturbations (``libero_pro``).
+
+Records are :class:`~sureflow_rl.collectors.table1.EvaluationRecord` s in
+``<results_dir>/seed<seed>/<suite>.json`` (LIBERO-PRO: ``condition`` = the perturbation); after
+each stage: ``summary.json`` (expert rates, per-episode outcomes with their init state, success
+per task and suite with 95% intervals, paired tests, the LIBERO-PRO table), ``table.md``, PNGs.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import hydra
+import utils  # recipes/utils.py: the script's directory is on sys.path
+from omegaconf import DictConfig, OmegaConf
+from run_records import (
+    Invocations,
+    RecordStore,
+    SeedLogs,
+    command_line,
+    git_commit,
+    machine,
+    read_json,
+    write_json,
+)
+
+from sureflow_rl.collectors.refinement_trace import RefinementTrace
+from sureflow_rl.collectors.statistics import wilson_interval
+from sureflow_rl.collectors.table1 import (
+    PUBLISHED_LIBERO_PRO,
+    PUBLISHED_LIBERO_TABLE1,
+    EvaluationRecord,
+    format_paired,
+    summarize_table1,
+)
+
+log = logging.getLogger("sureflow_rl.libero_suite")
+
+STAGES = ("expert", "collect", "core", "libero_pro")
+MODEL, KIND = "sureflow", "multi_task"
+
+
+def suite_tasks(cfg: DictConfig, suite: str, perturbation: str | None = None) -> list[str]:
+    """The suite's tasks in its order (the first ``limit_tasks`` for smoke runs)."""
+    from sureflow_rl.envs.libero import list_libero_tasks
+
+    n = cfg.get("limit_tasks")
+    return list_libero_tasks(suite, perturbation)[: None if n is None else int(n)]
+
+
+class LiberoRun:
+    """Runs the stages for one training seed (module docstring)."""
+
+    def __init__(self, cfg: DictConfig, seed: int, store: RecordStore) -> None:
+        self.cfg = cfg
+        self.seed = int(seed)
+        self.preset = cfg.presets[cfg.preset]
+        self.store = store
+        self.logs = SeedLogs(Path(cfg.results_dir) / f"seed{self.seed}")
+
+    def train_config(self, suite: str) -> DictConfig:
+        """The training config of the suite's policy: the base config, the preset, LIBERO."""
+        from hydra import compose
+
+        from sureflow_rl.envs.libero import LIBERO_MAX_EPISODE_STEPS
+
+        cfg = self.cfg
+        tcfg = compose(config_name=cfg.train_config_name, overrides=list(cfg.train_overrides))
+        budget = int(LIBERO_MAX_EPISODE_STEPS[suite])  # the demonstrations' episode limit
+        fields = {
+            **OmegaConf.to_container(self.preset.train, resolve=True),
+            "seed": self.seed, "out_dir": str(Path(cfg.work_dir) / f"seed{self.seed}" / suite),
+            "resume": True, "state_only": False,
+            "env.simulator": "libero", "env.group": None, "env.tasks": suite_tasks(cfg, suite),
+            "env.max_episode_steps": budget,
+            # evaluation episode i starts from the suite's init state i
+            "env.kwargs": {"suite": suite, "init_state_mode": "episode"},
+            "dataset.source": "scripted", "dataset.dir": str(cfg.demos_dir),
+            "dataset.demos_per_task": int(cfg.demos_per_task),
+            "dataset.env_kwargs": {"init_state_mode": "sampled"},
+            "dataset.num_envs": 1,  # the expert reads its env's simulator
+            "dataset.stop_after_success": None,  # LIBERO ends an episode at its success
+            "model.task_encoder": "minilm",  # offline weights; LIBERO-PRO rewords the tasks
+            "train.steps": int(self.preset.train_steps), "train.eval_every": 0,
+            "logger.backend": "csv",
+            "eval.episodes_per_task": int(cfg.eval.episodes),
+            "eval.num_envs": int(cfg.eval.num_envs),
+            "eval.max_steps": int(cfg.eval.max_steps or budget),
+            "eval.noise": "random", "eval.video": False, "eval.replan_interval": None,
+        }
+        for key, value in fields.items():
+            OmegaConf.update(tcfg, key, value, force_add=True, merge=False)
+        return tcfg
+
+    # ------------------------------------------------------------------ stages
+    def expert(self, suite: str) -> None:
+        from sureflow_rl.collectors.libero_experts import check_libero_expert
+
+        path = Path(self.cfg.results_dir) / "expert" / f"{suite}.json"
+        done = read_json(path, {"suite": suite, "tasks": {}})
+        for task in suite_tasks(self.cfg, suite):
+            if task in done["tasks"]:
+                continue
+            check = check_libero_expert(task, suite, range(int(self.cfg.expert.init_states)),
+                                        seed=self.seed)
+            done["tasks"][task] = asdict(check)
+            write_json(path, done)
+            log.info("expert %s/%s: %.0f%% of %d init states (%.0f s)", suite, task,
+                     100 * check.success_rate, len(check.successes), check.time_s)
+
+    def collect(self, suite: str) -> None:
+        summary = utils.collect_scripted(self.train_config(suite), suite_tasks(self.cfg, suite))
+        path = Path(self.cfg.results_dir) / "collection" / f"{suite}.json"
+        if summary.reused and path.is_file():
+            return  # keep the record of the run that collected them (its times)
+        write_json(path, {"suite": suite, "demos_per_task": int(self.cfg.demos_per_task),
+                          "source": "scripted expert, sampled placements (init_state_mode="
+                                    "'sampled')", **summary.to_dict()})
+
+    def core(self, suite: str) -> None:
+        self._evaluate_all(suite, "", list(self.cfg.eval.settings), int(self.cfg.eval.episodes))
+
+    def libero_pro(self, suite: str) -> None:
+        for perturbation in self.cfg.libero_pro.perturbations:
+            self._evaluate_all(suite, str(perturbation), list(self.cfg.libero_pro.settings),
+                               int(self.cfg.libero_pro.episodes))
+
+    # ------------------------------------------------------------------ policies
+    def _evaluate_all(self, suite: str, condition: str, settings: Sequence[str],
+                      episodes: int) -> None:
+        tasks = suite_tasks(self.cfg, suite, condition or None)
+        steps = int(self.preset.train_steps)
+        todo = [(t, s) for t in tasks for s in settings
+                if not self.store.has(self._key(t, s, steps, condition))]
+        if not todo:
+            return
+        tcfg = self.train_config(suite)
+        if condition:
+            OmegaConf.update(tcfg, "env.kwargs.perturbation", condition, force_add=True)
+        actor = self._trained_actor(suite, tcfg, steps)
+        for task, setting in todo:
+            self._evaluate(actor, tcfg, suite, task, setting, steps, condition, episodes)
+
+    def _key(self, task: str, setting: str, step: int, condition: str) -> tuple:
+        key = (MODEL, KIND, task, self.seed, setting, int(step))
+        return key + (condition,) if condition else key
+
+    def _trained_actor(self, suite: str, tcfg: DictConfig, steps: int):
+        policy_dir = Path(tcfg.out_dir) / "policy"
+        entry = self.logs.training.get(suite)
+        if entry and entry["steps"] == steps and (policy_dir / "config.json").is_file():
+            actor, _ = utils.load_trained_policy(policy_dir)
+            return actor
+        import train as train_recipe
+
+        trainer = train_recipe.Trainer(tcfg)
+        t0 = time.perf_counter()
+        trainer.train()
+        self.logs.log_training(suite, trainer, time.perf_counter() - t0)
+        return trainer.ema.module
+
+    def _evaluate(self, actor, tcfg, suite, task, setting, step, condition, episodes) -> None:
+        refine = setting == "refine"
+        if setting not in ("refine", "no_refine"):
+            raise utils.ConfigError(f"eval.settings: unknown {setting!r} (refine, no_refine).")
+        t0 = time.perf_counter()
+        with RefinementTrace(actor) as trace:
+            res = utils.evaluate_actor(actor, tcfg, [task], refine=refine, episodes=episodes)
+        r = res.per_task[task]
+        self.store.add(EvaluationRecord(
+            model=MODEL, kind=KIND, group=suite, task=task, seed=self.seed, setting=setting,
+            train_step=int(step), final=True, episode_seeds=list(r.seeds),
+            successes=list(r.successes), lengths=list(r.lengths),
+            refinement=dict(res.refinement),
+            refinement_trace=(trace.per_episode(int(tcfg.eval.num_envs), len(r.seeds), r.lengths,
+                                                int(actor.config.chunk)) if refine else []),
+            time_s=time.perf_counter() - t0, max_steps=int(tcfg.eval.max_steps),
+            render_interval=int(res.render_interval), condition=condition,
+        ))
+        log.info("%s %s%s [%s]: %.2f (%.0f s)", suite, task, f" ({condition})" * bool(condition),
+                 setting, r.success_rate, time.perf_counter() - t0)
+
+    def run(self, stage: str, suite: str) -> None:
+        log.info("== stage %s, %s (seed %d)", stage, suite, self.seed)
+        with self.logs.stage(f"{stage}/{suite}"):
+            getattr(self, stage)(suite)
+
+
+# ---------------------------------------------------------------------- summary
+def expert_summary(cfg: DictConfig) -> dict[str, Any]:
+    out = {}
+    for suite in cfg.suites:
+        data = read_json(Path(cfg.results_dir) / "expert" / f"{suite}.json", {"tasks": {}})
+        tasks = {}
+        for task, d in data["tasks"].items():
+            k, n = sum(d["successes"]), len(d["successes"])
+            tasks[task] = {"success_rate": k / n, "ci": list(wilson_interval(k, n)),
+                           "init_states": d["init_states"], "successes": d["successes"],
+                           "lengths": d["lengths"], "time_s": d["time_s"]}
+        rates = [t["success_rate"] for t in tasks.values()]
+        out[suite] = {"tasks": tasks, "mean": sum(rates) / len(rates) if rates else None,
+                      "min": min(rates) if rates else None}
+    return out
+
+
+def libero_pro_table(records: Sequence[EvaluationRecord], cfg: DictConfig) -> dict[str, Any]:
+    """Table II layout: per suite, the success rate (0-1) under each perturbation (refinement
+    on) with a bootstrap interval over tasks, and their average over the evaluated columns."""
+    out: dict[str, Any] = {}
+    for suite in cfg.suites:
+        row: dict[str, Any] = {}
+        for p in cfg.libero_pro.perturbations:
+            recs = [r for r in records if r.group == suite and r.condition == p]
+            if not recs:
+                continue
+            fig = summarize_table1(recs, {p: sorted({r.task for r in recs})},
+                                   n_boot=2000)["table"][KIND][MODEL][p]["final"]
+            row[p] = {s: {"success_rate": f["success_rate"], "ci": f["ci"],
+                          "n_tasks": f["n_tasks"]} for s, f in fig.items()}
+        cols = [v["refine"]["success_rate"] for v in row.values() if "refine" in v]
+        out[suite] = {"perturbations": row,
+                      "average": sum(cols) / len(cols) if cols else None,
+                      "average_over": [p for p, v in row.items() if "refine" in v],
+                      "paper": PUBLISHED_LIBERO_PRO.get(suite)}
+    return out
+
+
+def _pct(fig: dict | None) -> str:
+    if not fig:
+        return "-"
+    lo, hi = fig["ci"]
+    return f"{100 * fig['success_rate']:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]"
+
+
+def format_tables(summary: dict[str, Any], cfg: DictConfig) -> str:
+    h = summary
+    lines = [f"# LIBERO: preset {h['preset']}, image {h['image_size']} px, "
+             f"{h['train_steps']} training steps, {h['demos_per_task']} scripted demos per task "
+             f"(sampled placements), {cfg.eval.episodes} episodes per task and setting from init "
+             "states 0.." f"{int(cfg.eval.episodes) - 1}; percent [95% CI]", ""]
+    lines += ["## Success rate (Table I, LIBERO columns)", "",
+              "| suite | expert (50 init states) | refine | no refine | paper |",
+              "|---|---|---|---|---|"]
+    for suite in cfg.suites:
+        core = h["core"]["table"].get(KIND, {}).get(MODEL, {}).get(suite, {}).get("final", {})
+        ex = h["expert"][suite]["mean"]
+        lines.append(f"| {suite} | {'-' if ex is None else f'{100 * ex:.1f}'} | "
+                     f"{_pct(core.get('refine'))} | {_pct(core.get('no_refine'))} | "
+                     f"{PUBLISHED_LIBERO_TABLE1.get(suite, '-')} |")
+    for suite in cfg.suites:
+        rows = _per_task_rows(h, cfg, suite)
+        if not rows:
+            continue
+        lines += ["", f"### {suite} per task", "",
+                  "| task | expert | refine | no refine |", "|---|---|---|---|"]
+        for task, ex, entries in rows:
+            cells = []
+            for setting in ("refine", "no_refine"):
+                e = entries.get(setting)
+                cells.append("-" if e is None else _pct(
+                    {"success_rate": e["final_success_rate"], "ci": e["ci"]}))
+            lines.append(f"| {task} | {'-' if ex is None else f'{100 * ex:.0f}'} | "
+                         + " | ".join(cells) + " |")
+    lines += ["", "## LIBERO-PRO (Table II layout, refinement on, success 0-1)", ""]
+    perts = list(cfg.libero_pro.perturbations)
+    lines += ["| suite | " + " | ".join(perts) + " | average (ours: these columns) | paper |",
+              "|---" * (len(perts) + 3) + "|"]
+    for suite, row in h["libero_pro"].items():
+        cells = []
+        for p in perts:
+            f = row["perturbations"].get(p, {}).get("refine")
+            cells.append("-" if f is None else
+                         f"{f['success_rate']:.2f} [{f['ci'][0]:.2f}, {f['ci'][1]:.2f}]")
+        avg = "-" if row["average"] is None else f"{row['average']:.2f}"
+        paper = row["paper"] or {}
+        ref = " / ".join(f"{paper[p]:.2f}" for p in perts if p in paper)
+        lines.append(f"| {suite} | " + " | ".join(cells) + f" | {avg} | {ref} |")
+    lines += ["", "The paper's LIBERO-PRO average (0.49) is over 20 cells, `environment` "
+              "included; ours is over the columns above.", "",
+              "## Paired tests (same init states and seeds)", "", format_paired(h["core"])]
+    return "\n".join(lines) + "\n"
+
+
+def write_summary(cfg: DictConfig, store: RecordStore, runs: Sequence[LiberoRun],
+                  invocations: Invocations) -> dict[str, Any]:
+    out = Path(cfg.results_dir)
+    records = list(store.records.values())
+    core = [r for r in records if not r.condition]
+    groups = {s: sorted({r.task for r in core if r.group == s}) for s in cfg.suites}
+    summary = {
+        **store.header,
+        "command": invocations.first_command, "invocations": list(invocations.entries),
+        "wall_time_s": {"this_invocation": invocations.wall_s,
+                        **{f"seed{r.seed}": r.logs.stage_times for r in runs}},
+        "training": {f"seed{r.seed}": {k: {kk: v for kk, v in e.items() if kk != "history"}
+                                       for k, e in r.logs.training.items()} for r in runs},
+        "expert": expert_summary(cfg),
+        "collection": {s: read_json(out / "collection" / f"{s}.json", None) for s in cfg.suites},
+        "core": (summarize_table1(core, groups, n_boot=2000) if core
+                 else {"table": {}, "paired": {}, "per_task": {}, "model_comparisons": []}),
+        "libero_pro": libero_pro_table(records, cfg),
+        # episode i of a task started from init state i (init_state_mode="episode")
+        "episodes": [{**{k: v for k, v in r.to_dict().items() if k != "refinement_trace"},
+                      "init_states": [i % 50 for i in range(len(r.successes))]}
+                     for r in records],
+    }
+    write_json(out / "summary.json", summary)
+    (out / "table.md").write_text(format_tables(summary, cfg))
+    make_plots(out, summary, cfg)
+    return summary
+
+
+def _per_task_rows(summary: dict[str, Any], cfg: DictConfig, suite: str) -> list[tuple]:
+    """``(task, expert rate, {setting: per-task entry})`` of the suite's evaluated tasks."""
+    per_task = summary["core"].get("per_task", {}).get(KIND, {}).get(MODEL, {})
+    seed = str(int(cfg.seeds[0]))
+    expert = summary["expert"][suite]["tasks"]
+    rows = []
+    for task in suite_tasks(cfg, suite):
+        entries = {s: per_task[s][task][seed] for s in per_task
+                   if task in per_task[s] and seed in per_task[s][task]}
+        if entries:
+            rows.append((task, expert.get(task, {}).get("success_rate"), entries))
+    return rows
+
+
+def make_plots(out: Path, summary: dict[str, Any], cfg: DictConfig) -> None:
+    """Per suite: success per task, refinement on vs off with Wilson 95% intervals."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    for suite in cfg.suites:
+        rows = _per_task_rows(summary, cfg, suite)
+        if not rows:
+            continue
+        fig, ax = plt.subplots(figsize=(10, 4.5))
+        for j, setting in enumerate(("refine", "no_refine")):
+            xs, ys, err = [], [], [[], []]
+            for i, (_, _, entries) in enumerate(rows):
+                e = entries.get(setting)
+                if e is None:
+                    continue
+                xs.append(i + 0.4 * j)
+                ys.append(e["final_success_rate"])
+                err[0].append(e["final_success_rate"] - e["ci"][0])
+                err[1].append(e["ci"][1] - e["final_success_rate"])
+            ax.bar(xs, ys, width=0.4, yerr=err, capsize=2, label=setting)
+        ax.set_xticks([i + 0.2 for i in range(len(rows))])
+        ax.set_xticklabels([r[0][:40] for r in rows], rotation=60, ha="right", fontsize=6)
+        ax.set_ylim(0, 1.05)
+        ax.set_ylabel("success rate (Wilson 95%)")
+        ax.set_title(f"{suite}: preset {cfg.preset}, {summary['image_size']} px, "
+                     f"{summary['train_steps']} steps, {cfg.eval.episodes} episodes per task")
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(out / f"{suite}_per_task.png", dpi=120)
+        plt.close(fig)
+
+
+@hydra.main(config_path=".", config_name="libero_suite", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    if cfg.preset not in cfg.presets:
+        raise utils.ConfigError(f"preset={cfg.preset!r}; valid: {list(cfg.presets)}.")
+    for stage in cfg.stages:
+        if stage not in STAGES:
+            raise utils.ConfigError(f"stages: unknown stage {stage!r}; valid: {STAGES}.")
+    preset = cfg.presets[cfg.preset]
+    header = {
+        "benchmark": "libero", "command": command_line(), "commit": git_commit(),
+        "preset": str(cfg.preset), "image_size": int(preset.train["env.image_size"]),
+        "train_steps": int(preset.train_steps), "demos_per_task": int(cfg.demos_per_task),
+        "demo_source": "scripted expert from sampled placements",
+        "episodes_per_task": int(cfg.eval.episodes),
+        "libero_pro_episodes": int(cfg.libero_pro.episodes),
+        "suites": list(cfg.suites), "seeds": list(cfg.seeds), "machine": machine(),
+    }
+    store = RecordStore(Path(cfg.results_dir), header)
+    runs = [LiberoRun(cfg, s, store) for s in cfg.seeds]
+    invocations = Invocations(Path(cfg.results_dir), header)
+    summary = None
+    for suite in cfg.suites:
+        for stage in cfg.stages:
+            for run in runs:
+                run.run(stage, str(suite))
+            invocations.stage_done(f"{stage}/{suite}")
+            summary = write_summary(cfg, store, runs, invocations)
+    if summary is None:
+        summary = write_summary(cfg, store, runs, invocations)
+    print((Path(cfg.results_dir) / "table.md").read_text())
+
+
+if __name__ == "__main__":
+    main()

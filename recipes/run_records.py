@@ -1,0 +1,149 @@
+"""What the resumable benchmark commands (``metaworld_table1.py``, ``libero_suite.py``) share:
+the evaluation-record store, the per-seed training / stage-time logs, the invocation log, and
+the commit and machine stamps every result carries."""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from sureflow_rl.collectors.table1 import EvaluationRecord
+from sureflow_rl.training.checkpoint import write_atomic
+
+#: Files under ``<results_dir>/seed<s>/`` that are not evaluation records.
+LOG_FILES = ("training.json", "stages.json")
+
+
+def write_json(path: Path, obj: Any) -> None:
+    """``obj`` as indented JSON, written atomically (an interrupted write leaves the old file)."""
+    write_atomic(path, lambda tmp: tmp.write_text(json.dumps(obj, indent=1, default=float)))
+
+
+def read_json(path: Path, default: Any) -> Any:
+    return json.loads(path.read_text()) if path.is_file() else default
+
+
+class RecordStore:
+    """The run's evaluation records: ``<results_dir>/seed<seed>/<group>.json``, one per
+    (group, seed), rewritten atomically after every new record."""
+
+    def __init__(self, results_dir: Path, header: dict[str, Any]) -> None:
+        self.dir = results_dir
+        self.header = header
+        self.records: dict[tuple, EvaluationRecord] = {}
+        for path in sorted(results_dir.glob("seed*/*.json")):
+            if path.name in LOG_FILES:
+                continue
+            for i, d in enumerate(json.loads(path.read_text())["records"]):
+                rec = EvaluationRecord.from_dict(d, source=f"{path} record {i}")
+                self.records[rec.key] = rec
+
+    def has(self, key: tuple) -> bool:
+        return key in self.records
+
+    def add(self, rec: EvaluationRecord) -> None:
+        self.records[rec.key] = rec
+        group = [r.to_dict() for r in self.records.values()
+                 if r.group == rec.group and r.seed == rec.seed]
+        write_json(self.dir / f"seed{rec.seed}" / f"{rec.group}.json",
+                   {**self.header, "group": rec.group, "seed": rec.seed, "records": group})
+
+
+class SeedLogs:
+    """``training.json`` (per policy: steps, time, loss / log-variance history) and
+    ``stages.json`` (wall time per stage) of one training seed."""
+
+    def __init__(self, seed_dir: Path) -> None:
+        self.training_path = seed_dir / "training.json"
+        self.stages_path = seed_dir / "stages.json"
+        self.training: dict[str, Any] = read_json(self.training_path, {})
+        self.stage_times: dict[str, float] = read_json(self.stages_path, {})
+
+    def log_training(self, name: str, trainer, seconds: float) -> None:
+        entry = self.training.get(name, {"train_time_s": 0.0})
+        entry.update(
+            steps=int(trainer.step), tasks=list(trainer.tasks),
+            train_time_s=float(entry["train_time_s"]) + seconds,
+            params=int(sum(p.numel() for p in trainer.actor.parameters())),
+            use_mgad=bool(trainer.actor.config.use_mgad),
+            use_urflow=bool(trainer.actor.config.use_urflow),
+            history=[{k: h[k] for k in ("step", "loss_flow_matching", "logvar_min",
+                                        "logvar_max", "samples_per_s") if k in h}
+                     for h in trainer.history],
+        )
+        self.training[name] = entry
+        write_json(self.training_path, self.training)
+
+    @contextmanager
+    def stage(self, name: str) -> Iterator[None]:
+        """Adds the wall time of the block to stage ``name`` (also when it raises)."""
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.stage_times[name] = self.stage_times.get(name, 0.0) + time.perf_counter() - t0
+            write_json(self.stages_path, self.stage_times)
+
+
+class Invocations:
+    """``<results_dir>/invocations.json``: every run of the command (it resumes), with its
+    command line, commit, machine, the stages it finished and its wall time."""
+
+    def __init__(self, results_dir: Path, header: dict[str, Any]) -> None:
+        self.path = results_dir / "invocations.json"
+        self.t0 = time.perf_counter()
+        self.entries: list[dict[str, Any]] = read_json(self.path, [])
+        self.entries.append({"command": header["command"], "commit": header["commit"],
+                             "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                             "machine": header["machine"], "stages_done": [], "wall_s": 0.0})
+
+    @property
+    def wall_s(self) -> float:
+        return time.perf_counter() - self.t0
+
+    def stage_done(self, stage: str) -> None:
+        self.entries[-1]["stages_done"].append(stage)
+        self.entries[-1]["wall_s"] = self.wall_s
+        write_json(self.path, self.entries)
+
+    @property
+    def first_command(self) -> str:
+        return self.entries[0]["command"]
+
+
+def command_line() -> str:
+    return " ".join(["python", *sys.argv])
+
+
+def git_commit() -> str:
+    """``HEAD``'s hash, with ``+dirty`` when tracked files differ from it."""
+    def git(*args: str) -> str:
+        return subprocess.run(["git", *args], capture_output=True, text=True, check=True,
+                              cwd=Path(__file__).parent).stdout.strip()
+
+    try:
+        dirty = git("status", "--porcelain", "--untracked-files=no")
+        return git("rev-parse", "HEAD") + ("+dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError) as err:
+        return f"unknown ({err})"
+
+
+def machine() -> dict[str, Any]:
+    """CPU model, cores, torch / CUDA device, Python and host of this machine."""
+    import torch
+
+    cpu = platform.processor() or platform.machine()
+    if Path("/proc/cpuinfo").is_file():
+        names = [ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text()
+                 .splitlines() if ln.startswith("model name")]
+        cpu = names[0] if names else cpu
+    return {"cpu": cpu, "cores": os.cpu_count(), "torch": torch.__version__,
+            "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+            "python": platform.python_version(), "host": platform.node()}

@@ -1,0 +1,67 @@
+"""recipes/libero_suite.py run as a script in the LIBERO venv (tiny preset, one task, every
+stage): its outputs, and that a second run recomputes nothing. ``libero``-marked: runs in
+``bash scripts/libero_env.sh``."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "recipes" / "libero_suite.py"
+TASK = "pick_up_the_black_bowl_between_the_plate_and_the_ramekin_and_place_it_on_the_plate"
+
+
+def _run(tmp: Path) -> subprocess.CompletedProcess:
+    cmd = [
+        sys.executable, str(SCRIPT), "preset=tiny", "limit_tasks=1", "expert.init_states=2",
+        "demos_per_task=1", "eval.episodes=2", "eval.max_steps=20", "libero_pro.episodes=1",
+        "libero_pro.perturbations=[object]", f"results_dir={tmp / 'results'}",
+        f"work_dir={tmp / 'work'}", f"demos_dir={tmp / 'demos'}",
+    ]
+    proc = subprocess.run(cmd, cwd=ROOT, env=dict(os.environ, MUJOCO_GL="egl"),
+                          capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    pytest.importorskip("libero")
+    tmp = tmp_path_factory.mktemp("libero_suite")
+    _run(tmp)
+    return tmp
+
+
+@pytest.mark.libero
+def test_every_stage_writes_its_results(run):
+    summary = json.loads((run / "results" / "summary.json").read_text())
+    expert = summary["expert"]["libero_spatial"]["tasks"][TASK]
+    assert expert["init_states"] == [0, 1] and len(expert["successes"]) == 2
+    assert summary["collection"]["libero_spatial"]["per_task"][TASK]["successes"] == 1
+    eps = {(e["setting"], e["condition"]): e for e in summary["episodes"]}
+    assert set(eps) == {("refine", ""), ("no_refine", ""), ("refine", "object")}
+    # refinement on and off from the same init states and seeds
+    assert eps["refine", ""]["episode_seeds"] == eps["no_refine", ""]["episode_seeds"]
+    assert eps["refine", ""]["init_states"] == [0, 1]
+    assert all(n <= 20 for e in eps.values() for n in e["lengths"])  # eval.max_steps
+    pro = summary["libero_pro"]["libero_spatial"]
+    assert pro["average_over"] == ["object"] and pro["paper"]["object"] == 0.92
+    table = (run / "results" / "table.md").read_text()
+    assert "LIBERO-PRO" in table and "refine vs no_refine" in table
+    assert (run / "results" / "libero_spatial_per_task.png").stat().st_size > 0
+
+
+@pytest.mark.libero
+def test_second_run_recomputes_nothing(run):
+    before = (run / "results" / "seed0" / "libero_spatial.json").read_text()
+    demos = sorted(p.name for p in (run / "demos" / "libero").rglob("*"))
+    _run(run)
+    assert (run / "results" / "seed0" / "libero_spatial.json").read_text() == before
+    assert sorted(p.name for p in (run / "demos" / "libero").rglob("*")) == demos
+    invocations = json.loads((run / "results" / "invocations.json").read_text())
+    assert len(invocations) == 2
