@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import logging
 import os
-import time
 from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
@@ -39,14 +38,16 @@ from run_records import (
     Invocations,
     RecordStore,
     SeedLogs,
+    check_stages,
     command_line,
+    evaluate_record,
     git_commit,
     machine,
     read_json,
+    trained_actor,
     write_json,
 )
 
-from sureflow_rl.collectors.refinement_trace import RefinementTrace
 from sureflow_rl.collectors.statistics import wilson_interval
 from sureflow_rl.collectors.table1 import (
     PUBLISHED_LIBERO_PRO,
@@ -168,39 +169,19 @@ class LiberoRun:
         return key + (condition,) if condition else key
 
     def _trained_actor(self, suite: str, tcfg: DictConfig, steps: int):
-        policy_dir = Path(tcfg.out_dir) / "policy"
-        entry = self.logs.training.get(suite)
-        if entry and entry["steps"] == steps and (policy_dir / "config.json").is_file():
-            actor, _ = utils.load_trained_policy(policy_dir)
-            return actor
-        import train as train_recipe
-
-        trainer = train_recipe.Trainer(tcfg)
-        t0 = time.perf_counter()
-        trainer.train()
-        self.logs.log_training(suite, trainer, time.perf_counter() - t0)
-        return trainer.ema.module
+        return trained_actor(self.logs, suite, tcfg, steps)
 
     def _evaluate(self, actor, tcfg, suite, task, setting, step, condition, episodes) -> None:
-        refine = setting == "refine"
         if setting not in ("refine", "no_refine"):
             raise utils.ConfigError(f"eval.settings: unknown {setting!r} (refine, no_refine).")
-        t0 = time.perf_counter()
-        with RefinementTrace(actor) as trace:
-            res = utils.evaluate_actor(actor, tcfg, [task], refine=refine, episodes=episodes)
-        r = res.per_task[task]
-        self.store.add(EvaluationRecord(
-            model=MODEL, kind=KIND, group=suite, task=task, seed=self.seed, setting=setting,
-            train_step=int(step), final=True, episode_seeds=list(r.seeds),
-            successes=list(r.successes), lengths=list(r.lengths),
-            refinement=dict(res.refinement),
-            refinement_trace=(trace.per_episode(int(tcfg.eval.num_envs), len(r.seeds), r.lengths,
-                                                int(actor.config.chunk)) if refine else []),
-            time_s=time.perf_counter() - t0, max_steps=int(tcfg.eval.max_steps),
-            render_interval=int(res.render_interval), condition=condition,
-        ))
+        rec = evaluate_record(
+            actor, tcfg, task, refine=setting == "refine", episodes=episodes, model=MODEL,
+            kind=KIND, group=suite, seed=self.seed, setting=setting, train_step=int(step),
+            final=True, condition=condition,
+        )
+        self.store.add(rec)
         log.info("%s %s%s [%s]: %.2f (%.0f s)", suite, task, f" ({condition})" * bool(condition),
-                 setting, r.success_rate, time.perf_counter() - t0)
+                 setting, rec.success_rate, rec.time_s)
 
     def run(self, stage: str, suite: str) -> None:
         log.info("== stage %s, %s (seed %d)", stage, suite, self.seed)
@@ -384,11 +365,7 @@ def make_plots(out: Path, summary: dict[str, Any], cfg: DictConfig) -> None:
 @hydra.main(config_path=".", config_name="libero_suite", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
-    if cfg.preset not in cfg.presets:
-        raise utils.ConfigError(f"preset={cfg.preset!r}; valid: {list(cfg.presets)}.")
-    for stage in cfg.stages:
-        if stage not in STAGES:
-            raise utils.ConfigError(f"stages: unknown stage {stage!r}; valid: {STAGES}.")
+    check_stages(cfg, STAGES)
     preset = cfg.presets[cfg.preset]
     header = {
         "benchmark": "libero", "command": command_line(), "commit": git_commit(),

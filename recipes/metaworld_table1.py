@@ -42,13 +42,15 @@ from run_records import (
     Invocations,
     RecordStore,
     SeedLogs,
+    check_stages,
     command_line,
+    evaluate_record,
     git_commit,
     machine,
+    trained_actor,
     write_json,
 )
 
-from sureflow_rl.collectors.refinement_trace import RefinementTrace
 from sureflow_rl.collectors.table1 import (
     EvaluationRecord,
     format_paired,
@@ -127,26 +129,16 @@ class Table1Run:
             actor.set_sampling(tau=float(setting[3:]))
         elif setting not in ("refine", "no_refine"):
             raise utils.ConfigError(f"unknown evaluation setting {setting!r}.")
-        t0 = time.perf_counter()
         try:
-            with RefinementTrace(actor) as trace:
-                res = utils.evaluate_actor(actor, tcfg, [task], refine=refine)
+            rec = evaluate_record(
+                actor, tcfg, task, refine=refine, model=model, kind=kind, group=group,
+                seed=self.seed, setting=setting, train_step=int(step), final=bool(final),
+            )
         finally:
             actor.set_sampling(refine_method=saved[0], tau=saved[1])
-        r = res.per_task[task]
-        chunk = int(actor.config.chunk)
-        self.store.add(EvaluationRecord(
-            model=model, kind=kind, group=group, task=task, seed=self.seed, setting=setting,
-            train_step=int(step), final=bool(final), episode_seeds=list(r.seeds),
-            successes=list(r.successes), lengths=list(r.lengths),
-            refinement=dict(res.refinement),
-            refinement_trace=(trace.per_episode(int(tcfg.eval.num_envs), len(r.seeds), r.lengths,
-                                                chunk) if refine else []),
-            time_s=time.perf_counter() - t0, max_steps=int(tcfg.eval.max_steps),
-            render_interval=int(res.render_interval),
-        ))
+        self.store.add(rec)
         log.info("%s %s %s [%s] step %d: %.2f (%.0f s)", model, kind, task, setting, step,
-                 r.success_rate, time.perf_counter() - t0)
+                 rec.success_rate, rec.time_s)
 
     def missing(self, model, kind, tasks, settings, step) -> list[tuple[str, str]]:
         return [(t, s) for t in tasks for s in settings
@@ -169,16 +161,7 @@ class Table1Run:
                           setting=setting, step=steps, final=True)
 
     def _trained_actor(self, name: str, tcfg: DictConfig, steps: int):
-        policy_dir = Path(tcfg.out_dir) / "policy"
-        if name in self.training and self.training[name]["steps"] == steps and (
-                policy_dir / "config.json").is_file():
-            actor, _ = utils.load_trained_policy(policy_dir)
-            return actor
-        trainer = self._trainer(tcfg)
-        t0 = time.perf_counter()
-        trainer.train()
-        self._log_training(name, trainer, time.perf_counter() - t0)
-        return trainer.ema.module
+        return trained_actor(self.logs, name, tcfg, steps)
 
     def _trainer(self, tcfg: DictConfig):
         import train as train_recipe
@@ -332,11 +315,7 @@ def write_summary(cfg: DictConfig, store: RecordStore, runs: Sequence[Table1Run]
 @hydra.main(config_path=".", config_name="metaworld_table1", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
-    if cfg.preset not in cfg.presets:
-        raise utils.ConfigError(f"preset={cfg.preset!r}; valid: {list(cfg.presets)}.")
-    for stage in cfg.stages:
-        if stage not in STAGES:
-            raise utils.ConfigError(f"stages: unknown stage {stage!r}; valid: {STAGES}.")
+    check_stages(cfg, STAGES)
     preset = cfg.presets[cfg.preset]
     header = {
         "benchmark": "metaworld", "protocol": "DP3 (10 demos, 20 episodes, success at any step)",

@@ -147,3 +147,54 @@ def machine() -> dict[str, Any]:
     return {"cpu": cpu, "cores": os.cpu_count(), "torch": torch.__version__,
             "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
             "python": platform.python_version(), "host": platform.node()}
+
+
+def check_stages(cfg, stages: tuple[str, ...]) -> None:
+    """``cfg.preset`` is one of ``cfg.presets`` and every ``cfg.stages`` entry one of ``stages``."""
+    import utils  # recipes/utils.py
+
+    if cfg.preset not in cfg.presets:
+        raise utils.ConfigError(f"preset={cfg.preset!r}; valid: {list(cfg.presets)}.")
+    for stage in cfg.stages:
+        if stage not in stages:
+            raise utils.ConfigError(f"stages: unknown stage {stage!r}; valid: {stages}.")
+
+
+def trained_actor(logs: SeedLogs, name: str, tcfg, steps: int):
+    """The policy ``name`` trained to ``steps``: loaded when ``logs`` says it is done and its
+    saved policy exists, else trained (resuming from its newest checkpoint) and logged."""
+    import train as train_recipe  # recipes/train.py
+    import utils
+
+    policy_dir = Path(tcfg.out_dir) / "policy"
+    entry = logs.training.get(name)
+    if entry and entry["steps"] == steps and (policy_dir / "config.json").is_file():
+        actor, _ = utils.load_trained_policy(policy_dir)
+        return actor
+    trainer = train_recipe.Trainer(tcfg)
+    t0 = time.perf_counter()
+    trainer.train()
+    logs.log_training(name, trainer, time.perf_counter() - t0)
+    return trainer.ema.module
+
+
+def evaluate_record(actor, tcfg, task: str, *, refine: bool, episodes: int | None = None,
+                    **fields) -> EvaluationRecord:
+    """Evaluates ``actor`` on ``task`` (``utils.evaluate_actor``) with the refinement trace
+    recorded; ``fields`` are the record's identity (model, kind, group, seed, setting, ...)."""
+    import utils
+
+    from sureflow_rl.collectors.refinement_trace import RefinementTrace
+
+    t0 = time.perf_counter()
+    with RefinementTrace(actor) as trace:
+        res = utils.evaluate_actor(actor, tcfg, [task], refine=refine, episodes=episodes)
+    r = res.per_task[task]
+    return EvaluationRecord(
+        task=task, episode_seeds=list(r.seeds), successes=list(r.successes),
+        lengths=list(r.lengths), refinement=dict(res.refinement),
+        refinement_trace=(trace.per_episode(int(tcfg.eval.num_envs), len(r.seeds), r.lengths,
+                                            int(actor.config.chunk)) if refine else []),
+        time_s=time.perf_counter() - t0, max_steps=int(tcfg.eval.max_steps),
+        render_interval=int(res.render_interval), **fields,
+    )
