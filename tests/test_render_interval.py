@@ -122,8 +122,9 @@ def test_auto_resolution(tmp_path):
     assert observation_interval(str(tmp_path / "policy"), "metaworld") == 4  # its chunk
     for other in ("expert", "random", module, lambda task, env: module):
         assert observation_interval(other, "metaworld") == 1
+    assert observation_interval(policy, "libero") == 4  # make_libero_env takes it too
     # envs rendering every step, videos, custom envs: 1
-    for sim in ("dm_control", "libero", "toy"):
+    for sim in ("dm_control", "toy"):
         assert observation_interval(policy, sim) == 1
     assert observation_interval(policy, "metaworld", videos=True) == 1
     assert observation_interval(policy, "metaworld", env_factory=lambda t, s: None) == 1
