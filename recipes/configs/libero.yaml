@@ -71,7 +71,7 @@ env:
   max_episode_steps: ${libero.budgets.${libero.suite}}
   kwargs:
     suite: ${libero.suite}
-    init_state_mode: random   # seeded per evaluation episode (the harness re-seeds every episode)
+    init_state_mode: episode  # evaluation episode i starts from init state i (LIBERO's protocol)
 dataset:
   source: hdf5
   hdf5_dir: null            # REQUIRED: the suite's LIBERO HDF5 files, e.g. /data/libero/libero_spatial
