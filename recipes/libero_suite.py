@@ -24,6 +24,7 @@ per task and suite with 95% intervals, paired tests, the LIBERO-PRO table), ``ta
 """
 from __future__ import annotations
 
+import functools
 import logging
 import os
 from collections.abc import Sequence
@@ -54,6 +55,7 @@ from sureflow_rl.collectors.table1 import (
     PUBLISHED_LIBERO_TABLE1,
     EvaluationRecord,
     format_paired,
+    record_key,
     summarize_table1,
 )
 
@@ -69,6 +71,15 @@ def suite_tasks(cfg: DictConfig, suite: str, perturbation: str | None = None) ->
 
     n = cfg.get("limit_tasks")
     return list_libero_tasks(suite, perturbation)[: None if n is None else int(n)]
+
+
+@functools.lru_cache(maxsize=None)
+def init_state_count(suite: str, task: str, perturbation: str = "") -> int:
+    """How many init states the (perturbed) task ships: episode ``i`` of an evaluation started
+    from init state ``i % count`` (``init_state_mode="episode"``)."""
+    from sureflow_rl.envs.libero import load_libero_init_states, resolve_libero_task
+
+    return len(load_libero_init_states(resolve_libero_task(task, suite, perturbation or None)))
 
 
 class LiberoRun:
@@ -165,8 +176,7 @@ class LiberoRun:
             self._evaluate(actor, tcfg, suite, task, setting, steps, condition, episodes)
 
     def _key(self, task: str, setting: str, step: int, condition: str) -> tuple:
-        key = (MODEL, KIND, task, self.seed, setting, int(step))
-        return key + (condition,) if condition else key
+        return record_key(MODEL, KIND, task, self.seed, setting, step, condition)
 
     def _trained_actor(self, suite: str, tcfg: DictConfig, steps: int):
         return trained_actor(self.logs, suite, tcfg, steps)
@@ -304,7 +314,8 @@ def write_summary(cfg: DictConfig, store: RecordStore, runs: Sequence[LiberoRun]
         "libero_pro": libero_pro_table(records, cfg),
         # episode i of a task started from init state i (init_state_mode="episode")
         "episodes": [{**{k: v for k, v in r.to_dict().items() if k != "refinement_trace"},
-                      "init_states": [i % 50 for i in range(len(r.successes))]}
+                      "init_states": [i % init_state_count(r.group, r.task, r.condition)
+                                      for i in range(len(r.successes))]}
                      for r in records],
     }
     write_json(out / "summary.json", summary)

@@ -56,6 +56,7 @@ from sureflow_rl.collectors.table1 import (
     format_paired,
     format_table1,
     horizon_success,
+    record_key,
     summarize_table1,
 )
 from sureflow_rl.envs import METAWORLD_GROUPS
@@ -114,7 +115,7 @@ class Table1Run:
 
     # ------------------------------------------------------------------ evaluation
     def record_key(self, model, kind, task, setting, step) -> tuple:
-        return (model, kind, task, self.seed, setting, int(step))
+        return record_key(model, kind, task, self.seed, setting, step)
 
     def evaluate(self, actor, tcfg, *, model, kind, group, task, setting, step, final) -> None:
         """One evaluation (task x setting) of ``actor``, stored as a record (skipped if there)."""

@@ -51,6 +51,20 @@ def test_unscriptable_goal_raises_naming_the_task(goal_state):
         libero_experts.parse_pick_place_goal({"goal_state": goal_state}, task="my_task")
 
 
+def test_episode_starts_on_init_a_new_simulator_or_a_timestep_that_went_back():
+    starts = libero_experts._EpisodeStarts()
+    sim = object()
+    assert starts(SimpleNamespace(sim=sim, timestep=0), False)  # the first call
+    assert not starts(SimpleNamespace(sim=sim, timestep=1), False)  # the next step
+    assert starts(SimpleNamespace(sim=sim, timestep=2), True)  # the env says so
+    rebuilt = object()
+    assert starts(SimpleNamespace(sim=rebuilt, timestep=3), False)  # a hard reset
+    assert not starts(SimpleNamespace(sim=rebuilt, timestep=4), False)
+    assert starts(SimpleNamespace(sim=rebuilt, timestep=4), False)  # a soft reset
+    starts.forget()
+    assert starts(SimpleNamespace(sim=rebuilt, timestep=5), False)
+
+
 def test_expert_refuses_an_env_without_simulator():
     with pytest.raises(TypeError, match="make_libero_env"):
         libero_experts.LiberoPickPlaceExpert(SimpleNamespace())

@@ -209,6 +209,33 @@ def _rot_z(yaw: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+class _EpisodeStarts:
+    """Tells the first call of an episode from the next step of the same one.
+
+    A scripted expert keeps per-episode state but is not told of resets by a collector that only
+    calls it: a new episode shows as ``is_init``, a rebuilt simulator (LIBERO's hard reset) or a
+    timestep that did not advance (a soft reset).
+    """
+
+    def __init__(self) -> None:
+        self.forget()
+
+    def forget(self) -> None:
+        """The next call starts an episode."""
+        self._sim = None
+        self._timestep: int | None = None
+
+    def __call__(self, rs, is_init: bool) -> bool:
+        timestep = int(getattr(rs, "timestep", 0))
+        new = (
+            is_init
+            or self._sim is not rs.sim
+            or (self._timestep is not None and timestep <= self._timestep)
+        )
+        self._sim, self._timestep = rs.sim, timestep
+        return new
+
+
 class _Scene:
     """Privileged poses of one episode's objects (body ids and geoms are per MjSim)."""
 
@@ -425,17 +452,21 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
         self.out_keys = [out_key]
         self.gain = float(gain)
         self.max_retries = int(max_retries)
+        self._starts = _EpisodeStarts()
         self.reset()
 
     # ----------------------------------------------------------------- episode state
     def reset(self) -> None:
         """Starts the next call from the first phase (a new episode)."""
+        self._starts.forget()
+        self._restart()
+
+    def _restart(self) -> None:
         self._scene: _Scene | None = None
         self._phase = 0
         self._count = 0
         self._retries = 0
         self._replans = 0
-        self._last_timestep = None
         self._candidates = None  # grasps for the object's pose, best first
         self._planned_pose = None  # (position, rotation) of the object the grasps are for
         self._grasp = None  # (grasp point [3], gripper rotation [3, 3])
@@ -449,17 +480,6 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
     def phase(self) -> str:
         """The current phase's name (one of :data:`PHASES`)."""
         return PHASES[self._phase]
-
-    def _new_episode(self, rs, is_init: bool) -> bool:
-        timestep = int(getattr(rs, "timestep", 0))
-        new = (
-            is_init
-            or self._scene is None
-            or self._scene.sim is not rs.sim
-            or (self._last_timestep is not None and timestep <= self._last_timestep)
-        )
-        self._last_timestep = timestep
-        return new
 
     # ----------------------------------------------------------------- planning
     def _grasp_candidates(self, scene: _Scene) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -684,9 +704,8 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
             )
         rs = _robosuite_env(self.env)
         is_init = tensordict.get(self.in_keys[0], None)
-        if self._new_episode(rs, bool(is_init is not None and is_init.any())):
-            self.reset()
-            self._last_timestep = int(getattr(rs, "timestep", 0))
+        if self._starts(rs, bool(is_init is not None and is_init.any())):
+            self._restart()
         if self._scene is None:
             self._scene = _Scene(rs, self.goal)
         action = torch.as_tensor(self._act(self._scene), dtype=torch.float32)
@@ -729,13 +748,16 @@ class LiberoSequentialExpert(TensorDictModuleBase):
         self.experts = [LiberoPickPlaceExpert(env, goal=g, **kwargs) for g in self.goals]
         self.in_keys = list(self.experts[0].in_keys)
         self.out_keys = list(self.experts[0].out_keys)
+        self._starts = _EpisodeStarts()
         self.reset()
 
     def reset(self) -> None:
         """Starts the next call from the first predicate (a new episode)."""
+        self._starts.forget()
+        self._restart()
+
+    def _restart(self) -> None:
         self._current = 0
-        self._sim = None
-        self._last_timestep = None
         for e in self.experts:
             e.reset()
 
@@ -756,15 +778,8 @@ class LiberoSequentialExpert(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         rs = _robosuite_env(self.env)
         is_init = tensordict.get(self.in_keys[0], None)
-        timestep = int(getattr(rs, "timestep", 0))
-        if (
-            (is_init is not None and bool(is_init.any()))
-            or self._sim is not rs.sim
-            or (self._last_timestep is not None and timestep <= self._last_timestep)
-        ):
-            self.reset()
-            self._sim = rs.sim
-        self._last_timestep = timestep
+        if self._starts(rs, bool(is_init is not None and is_init.any())):
+            self._restart()
         while self._current < len(self.experts) - 1 and self._done(rs, self._current):
             self._current += 1
         return self.experts[self._current](tensordict)

@@ -58,6 +58,7 @@ __all__ = [
     "format_paired",
     "format_table1",
     "horizon_success",
+    "record_key",
     "summarize_table1",
 ]
 
@@ -126,6 +127,19 @@ SETTING_PAIRS: tuple[tuple[str, str], ...] = (
 )
 
 
+def record_key(model: str, kind: str, task: str, seed: int, setting: str, train_step: int,
+               condition: str = "") -> tuple:
+    """The key of the :class:`EvaluationRecord` with these fields (what a resumed run looks up
+    before it evaluates); ``condition`` is appended only when non-empty.
+
+    Examples:
+        >>> record_key("sureflow", "multi_task", "reach-v3", 0, "refine", 5000)
+        ('sureflow', 'multi_task', 'reach-v3', 0, 'refine', 5000)
+    """
+    key = (model, kind, task, int(seed), setting, int(train_step))
+    return key + (condition,) if condition else key
+
+
 @dataclass
 class EvaluationRecord:
     """One evaluation of one policy on one task in one setting, with per-episode outcomes.
@@ -187,8 +201,8 @@ class EvaluationRecord:
     def key(self) -> tuple:
         """What identifies the record in a run (resuming skips a record whose key exists); the
         ``condition`` is appended when there is one."""
-        key = (self.model, self.kind, self.task, self.seed, self.setting, self.train_step)
-        return key + (self.condition,) if self.condition else key
+        return record_key(self.model, self.kind, self.task, self.seed, self.setting,
+                          self.train_step, self.condition)
 
     @property
     def success_rate(self) -> float:
