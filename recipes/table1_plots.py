@@ -127,13 +127,16 @@ def plot_activation(out: Path, analyses: Mapping[str, Any], groups) -> str | Non
 
 
 def plot_heatmap(out: Path, analyses: Mapping[str, Any], groups) -> str | None:
+    # the groups evaluated at several tau, each with its no-refinement row as the reference
     rows, horizons = [], None
-    for g in groups:
-        for tau, name in _tau_settings(analyses, g):
-            a = analyses[name]
-            horizons = a["horizons"]
-            rows.append((f"{GROUP_LABELS[g]}, tau {tau:g}", a["success_within"]))
-    if len(rows) < 2:
+    for g in [g for g in groups if len(_tau_settings(analyses, g)) > 1]:
+        named = [(f"tau {tau:g}", name) for tau, name in _tau_settings(analyses, g)]
+        named.append(("no refinement", f"sureflow/multi_task/no_refine/{g}"))
+        for label, name in named:
+            if name in analyses:
+                horizons = analyses[name]["horizons"]
+                rows.append((f"{GROUP_LABELS[g]}, {label}", analyses[name]["success_within"]))
+    if not rows:
         return None
     fig, ax = plt.subplots(figsize=(1 + 0.7 * len(horizons), 0.8 + 0.4 * len(rows)))
     im = ax.imshow([[100 * v for v in r] for _, r in rows], vmin=0, vmax=100, cmap="viridis",

@@ -124,6 +124,8 @@ SETTING_PAIRS: tuple[tuple[str, str], ...] = (
     ("renoise", "no_refine"),
     ("tau0.6", "refine"),
     ("tau0.8", "refine"),
+    ("tau0.6", "no_refine"),
+    ("tau0.8", "no_refine"),
 )
 
 
