@@ -2,6 +2,7 @@
 
     .venv-libero/bin/python recipes/libero_suite.py                       # LIBERO-Spatial, cpu
     .venv-libero/bin/python recipes/libero_suite.py 'suites=[libero_object]'
+    .venv-libero/bin/python recipes/libero_suite.py 'suites=[libero_10]'   # its scripted tasks
     .venv-libero/bin/python recipes/libero_suite.py preset=tiny limit_tasks=1   # a smoke run
 
 Stages (``stages``, in order; each skips what is already done):
@@ -20,7 +21,9 @@ Stages (``stages``, in order; each skips what is already done):
 Records are :class:`~sureflow_rl.collectors.table1.EvaluationRecord` s in
 ``<results_dir>/seed<seed>/<suite>.json`` (LIBERO-PRO: ``condition`` = the perturbation); after
 each stage: ``summary.json`` (expert rates, per-episode outcomes with their init state, success
-per task and suite with 95% intervals, paired tests, the LIBERO-PRO table), ``table.md``, PNGs.
+per task and suite with 95% intervals, paired tests, the LIBERO-PRO table, success vs horizon:
+the paper's Fig. 4a), ``table.md``, PNGs. ``tasks.<suite>`` picks a suite's tasks by index (the
+default picks LIBERO-10's six scripted ones).
 """
 from __future__ import annotations
 
@@ -55,6 +58,7 @@ from sureflow_rl.collectors.table1 import (
     PUBLISHED_LIBERO_TABLE1,
     EvaluationRecord,
     format_paired,
+    horizon_success,
     record_key,
     summarize_table1,
 )
@@ -66,11 +70,50 @@ MODEL, KIND = "sureflow", "multi_task"
 
 
 def suite_tasks(cfg: DictConfig, suite: str, perturbation: str | None = None) -> list[str]:
-    """The suite's tasks in its order (the first ``limit_tasks`` for smoke runs)."""
+    """The suite's tasks in its order: those of ``tasks.<suite>`` (indices into the suite) if
+    given, else all; the first ``limit_tasks`` of them for smoke runs."""
     from sureflow_rl.envs.libero import list_libero_tasks
 
+    names = list_libero_tasks(suite, perturbation)
+    chosen = (cfg.get("tasks") or {}).get(suite)
+    if chosen is not None:
+        bad = [i for i in chosen if not 0 <= int(i) < len(names)]
+        if bad:
+            raise utils.ConfigError(
+                f"tasks.{suite}: {bad} are not task indices of {suite} (0..{len(names) - 1}).")
+        names = [names[int(i)] for i in chosen]
     n = cfg.get("limit_tasks")
-    return list_libero_tasks(suite, perturbation)[: None if n is None else int(n)]
+    return names[: None if n is None else int(n)]
+
+
+def suite_horizons(cfg: DictConfig, suite: str) -> list[int]:
+    """``analysis.horizon_points`` horizons evenly spaced up to the evaluation's episode limit
+    (success vs horizon: the paper's Fig. 4a)."""
+    from sureflow_rl.envs.libero import LIBERO_MAX_EPISODE_STEPS
+
+    limit = int(cfg.eval.max_steps or LIBERO_MAX_EPISODE_STEPS[suite])
+    k = int(cfg.analysis.horizon_points)
+    return sorted({max(1, round(limit * (i + 1) / k)) for i in range(k)})
+
+
+def horizon_analysis(records: Sequence[EvaluationRecord], cfg: DictConfig) -> dict[str, Any]:
+    """Per suite and setting: success within each horizon over the unperturbed evaluations,
+    every task's episodes pooled (Fig. 4a; exact from one run, ``horizon_success``)."""
+    out: dict[str, Any] = {}
+    for suite in cfg.suites:
+        horizons = suite_horizons(cfg, suite)
+        entry: dict[str, Any] = {"horizons": horizons, "settings": {}}
+        for setting in cfg.eval.settings:
+            recs = [r for r in records
+                    if r.group == suite and r.setting == setting and not r.condition]
+            if recs:
+                succ = [s for r in recs for s in r.successes]
+                lens = [n for r in recs for n in r.lengths]
+                entry["settings"][setting] = {
+                    "n_tasks": len(recs), "episodes": len(succ),
+                    "success_within": horizon_success(succ, lens, horizons)}
+        out[suite] = entry
+    return out
 
 
 @functools.lru_cache(maxsize=None)
@@ -246,6 +289,8 @@ def _pct(fig: dict | None) -> str:
 
 
 def format_tables(summary: dict[str, Any], cfg: DictConfig) -> str:
+    from sureflow_rl.envs.libero import list_libero_tasks
+
     h = summary
     lines = [f"# LIBERO: preset {h['preset']}, image {h['image_size']} px, "
              f"{h['train_steps']} training steps, {h['demos_per_task']} scripted demos per task "
@@ -257,7 +302,9 @@ def format_tables(summary: dict[str, Any], cfg: DictConfig) -> str:
     for suite in cfg.suites:
         core = h["core"]["table"].get(KIND, {}).get(MODEL, {}).get(suite, {}).get("final", {})
         ex = h["expert"][suite]["mean"]
-        lines.append(f"| {suite} | {'-' if ex is None else f'{100 * ex:.1f}'} | "
+        n, total = len(suite_tasks(cfg, suite)), len(list_libero_tasks(suite))
+        label = suite if n == total else f"{suite} ({n} of {total} tasks)"
+        lines.append(f"| {label} | {'-' if ex is None else f'{100 * ex:.1f}'} | "
                      f"{_pct(core.get('refine'))} | {_pct(core.get('no_refine'))} | "
                      f"{PUBLISHED_LIBERO_TABLE1.get(suite, '-')} |")
     for suite in cfg.suites:
@@ -274,6 +321,7 @@ def format_tables(summary: dict[str, Any], cfg: DictConfig) -> str:
                     {"success_rate": e["final_success_rate"], "ci": e["ci"]}))
             lines.append(f"| {task} | {'-' if ex is None else f'{100 * ex:.0f}'} | "
                          + " | ".join(cells) + " |")
+    lines += _horizon_lines(h["success_vs_horizon"])
     lines += ["", "## LIBERO-PRO (Table II layout, refinement on, success 0-1)", ""]
     perts = list(cfg.libero_pro.perturbations)
     lines += ["| suite | " + " | ".join(perts) + " | average (ours: these columns) | paper |",
@@ -294,6 +342,21 @@ def format_tables(summary: dict[str, Any], cfg: DictConfig) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _horizon_lines(analysis: dict[str, Any]) -> list[str]:
+    lines = []
+    for suite, entry in analysis.items():
+        if not entry["settings"]:
+            continue
+        hs = entry["horizons"]
+        lines += ["", f"### {suite}: success within H steps (Fig. 4a), all tasks pooled", "",
+                  "| setting | " + " | ".join(f"H={h}" for h in hs) + " |",
+                  "|---" * (len(hs) + 1) + "|"]
+        for setting, e in entry["settings"].items():
+            lines.append(f"| {setting} | "
+                         + " | ".join(f"{100 * v:.1f}" for v in e["success_within"]) + " |")
+    return lines
+
+
 def write_summary(cfg: DictConfig, store: RecordStore, runs: Sequence[LiberoRun],
                   invocations: Invocations) -> dict[str, Any]:
     out = Path(cfg.results_dir)
@@ -312,6 +375,7 @@ def write_summary(cfg: DictConfig, store: RecordStore, runs: Sequence[LiberoRun]
         "core": (summarize_table1(core, groups, n_boot=2000) if core
                  else {"table": {}, "paired": {}, "per_task": {}, "model_comparisons": []}),
         "libero_pro": libero_pro_table(records, cfg),
+        "success_vs_horizon": horizon_analysis(records, cfg),
         # episode i of a task started from init state i (init_state_mode="episode")
         "episodes": [{**{k: v for k, v in r.to_dict().items() if k != "refinement_trace"},
                       "init_states": [i % init_state_count(r.group, r.task, r.condition)
@@ -339,12 +403,29 @@ def _per_task_rows(summary: dict[str, Any], cfg: DictConfig, suite: str) -> list
 
 
 def make_plots(out: Path, summary: dict[str, Any], cfg: DictConfig) -> None:
-    """Per suite: success per task, refinement on vs off with Wilson 95% intervals."""
+    """Per suite: success per task, refinement on vs off with Wilson 95% intervals
+    (``<suite>_per_task.png``), and success vs horizon (``<suite>_success_vs_horizon.png``)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    for suite, entry in summary["success_vs_horizon"].items():
+        if not entry["settings"]:
+            continue
+        fig, ax = plt.subplots(figsize=(5, 3.5))
+        for setting, e in entry["settings"].items():
+            ax.plot(entry["horizons"], [100 * v for v in e["success_within"]], "-o",
+                    markersize=3, label=f"{setting} ({e['n_tasks']} tasks, {e['episodes']} eps)")
+        ax.set_xlabel("horizon H (steps)")
+        ax.set_ylabel("success within H (%)")
+        ax.set_ylim(0, 100)
+        ax.set_title(f"{suite}: preset {cfg.preset}, {summary['image_size']} px, "
+                     f"{summary['train_steps']} steps", fontsize=8)
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out / f"{suite}_success_vs_horizon.png", dpi=120)
+        plt.close(fig)
     for suite in cfg.suites:
         rows = _per_task_rows(summary, cfg, suite)
         if not rows:

@@ -57,6 +57,37 @@ def test_every_stage_writes_its_results(run):
 
 
 @pytest.mark.libero
+def test_success_vs_horizon_ends_at_the_success_rate(run):
+    summary = json.loads((run / "results" / "summary.json").read_text())
+    entry = summary["success_vs_horizon"]["libero_spatial"]
+    assert entry["horizons"] == [2, 5, 8, 10, 12, 15, 18, 20]  # 8 points up to eval.max_steps
+    eps = {e["setting"]: e for e in summary["episodes"] if not e["condition"]}
+    for setting, e in entry["settings"].items():
+        within = e["success_within"]
+        assert within == sorted(within)
+        assert within[-1] == sum(eps[setting]["successes"]) / len(eps[setting]["successes"])
+    assert (run / "results" / "libero_spatial_success_vs_horizon.png").stat().st_size > 0
+
+
+@pytest.mark.libero
+def test_tasks_picks_a_suites_tasks_by_index():
+    pytest.importorskip("libero")
+    sys.path.insert(0, str(ROOT / "recipes"))
+    from libero_suite import suite_tasks
+    from omegaconf import OmegaConf
+    from utils import ConfigError
+
+    from sureflow_rl.envs.libero import list_libero_tasks
+
+    names = list_libero_tasks("libero_10")
+    cfg = OmegaConf.create({"tasks": {"libero_10": [4, 0]}, "limit_tasks": None})
+    assert suite_tasks(cfg, "libero_10") == [names[4], names[0]]
+    assert suite_tasks(cfg, "libero_spatial") == list_libero_tasks("libero_spatial")
+    with pytest.raises(ConfigError, match=r"tasks.libero_10: \[10\]"):
+        suite_tasks(OmegaConf.create({"tasks": {"libero_10": [10]}}), "libero_10")
+
+
+@pytest.mark.libero
 def test_second_run_recomputes_nothing(run):
     before = (run / "results" / "seed0" / "libero_spatial.json").read_text()
     demos = sorted(p.name for p in (run / "demos" / "libero").rglob("*"))
