@@ -284,7 +284,8 @@ def write_summary(cfg: DictConfig, store: RecordStore, runs: Sequence[Table1Run]
         records, groups_of(cfg), k=int(cfg.analysis.top_k),
         model_pairs=[(("sureflow", "refine"), ("no_urflow", "no_refine")),
                      (("sureflow", "no_refine"), ("no_urflow", "no_refine")),
-                     (("sureflow", "refine"), ("no_mgad", "refine"))],
+                     (("sureflow", "refine"), ("no_mgad", "refine")),
+                     (("sureflow", "no_refine"), ("no_mgad", "no_refine"))],
     )
     summary = {
         **store.header,
