@@ -145,7 +145,9 @@ def plot_heatmap(out: Path, analyses: Mapping[str, Any], groups) -> str | None:
     ax.set_yticks(range(len(rows)), [r[0] for r in rows])
     for i, (_, r) in enumerate(rows):
         for j, v in enumerate(r):
-            ax.text(j, i, f"{100 * v:.0f}", ha="center", va="center", fontsize=7, color="w")
+            # viridis is light above ~60%: dark text there
+            ax.text(j, i, f"{100 * v:.0f}", ha="center", va="center", fontsize=7,
+                    color="k" if v > 0.6 else "w")
     ax.set_xlabel("horizon (steps)")
     fig.colorbar(im, ax=ax, label="success (%)")
     return _save(fig, out / "heatmap_tau_horizon.png")
