@@ -58,7 +58,7 @@ from sureflow_rl.collectors.table1 import (
     PUBLISHED_LIBERO_TABLE1,
     EvaluationRecord,
     format_paired,
-    horizon_success,
+    pooled_success_within,
     record_key,
     summarize_table1,
 )
@@ -98,7 +98,7 @@ def suite_horizons(cfg: DictConfig, suite: str) -> list[int]:
 
 def horizon_analysis(records: Sequence[EvaluationRecord], cfg: DictConfig) -> dict[str, Any]:
     """Per suite and setting: success within each horizon over the unperturbed evaluations,
-    every task's episodes pooled (Fig. 4a; exact from one run, ``horizon_success``)."""
+    every task's episodes pooled (Fig. 4a; exact from one run, ``pooled_success_within``)."""
     out: dict[str, Any] = {}
     for suite in cfg.suites:
         horizons = suite_horizons(cfg, suite)
@@ -107,11 +107,7 @@ def horizon_analysis(records: Sequence[EvaluationRecord], cfg: DictConfig) -> di
             recs = [r for r in records
                     if r.group == suite and r.setting == setting and not r.condition]
             if recs:
-                succ = [s for r in recs for s in r.successes]
-                lens = [n for r in recs for n in r.lengths]
-                entry["settings"][setting] = {
-                    "n_tasks": len(recs), "episodes": len(succ),
-                    "success_within": horizon_success(succ, lens, horizons)}
+                entry["settings"][setting] = pooled_success_within(recs, horizons)
         out[suite] = entry
     return out
 

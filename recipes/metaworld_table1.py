@@ -55,7 +55,7 @@ from sureflow_rl.collectors.table1 import (
     EvaluationRecord,
     format_paired,
     format_table1,
-    horizon_success,
+    pooled_success_within,
     record_key,
     summarize_table1,
 )
@@ -259,11 +259,7 @@ def analyses(records: Sequence[EvaluationRecord], horizons: Sequence[int]) -> di
             by.setdefault(f"{r.model}/{r.kind}/{r.setting}/{r.group}", []).append(r)
     out: dict[str, Any] = {}
     for name, recs in sorted(by.items()):
-        succ = [s for r in recs for s in r.successes]
-        lens = [n for r in recs for n in r.lengths]
-        entry = {"n_tasks": len(recs), "episodes": len(succ),
-                 "horizons": list(horizons),
-                 "success_within": horizon_success(succ, lens, horizons)}
+        entry = {"horizons": list(horizons), **pooled_success_within(recs, horizons)}
         traces = [t for r in recs for t in r.refinement_trace]
         if traces:
             calls = max(len(t) for t in traces)

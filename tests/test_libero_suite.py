@@ -70,9 +70,9 @@ def test_success_vs_horizon_ends_at_the_success_rate(run):
 
 
 @pytest.mark.libero
-def test_tasks_picks_a_suites_tasks_by_index():
+def test_tasks_picks_a_suites_tasks_by_index(monkeypatch):
     pytest.importorskip("libero")
-    sys.path.insert(0, str(ROOT / "recipes"))
+    monkeypatch.syspath_prepend(str(ROOT / "recipes"))
     from libero_suite import suite_tasks
     from omegaconf import OmegaConf
     from utils import ConfigError

@@ -14,6 +14,7 @@ from sureflow_rl.collectors.table1 import (
     format_paired,
     format_table1,
     horizon_success,
+    pooled_success_within,
     summarize_table1,
 )
 
@@ -117,6 +118,13 @@ def test_record_round_trips_through_a_dict():
 def test_horizon_success_counts_first_successes_within_the_horizon():
     assert horizon_success([True, True, False, True], [10, 60, 200, 200], [10, 59, 200]) == [
         0.25, 0.25, 0.75]
+
+
+def test_pooled_success_within_pools_every_records_episodes():
+    records = [rec("a", [True, False], lengths=[10, 200]),
+               rec("b", [True, True], lengths=[60, 150])]
+    assert pooled_success_within(records, [10, 100, 200]) == {
+        "n_tasks": 2, "episodes": 4, "success_within": [0.25, 0.5, 0.75]}
 
 
 def test_mean_of_groups_weights_groups_equally_and_covers_its_mean():

@@ -58,6 +58,7 @@ __all__ = [
     "format_paired",
     "format_table1",
     "horizon_success",
+    "pooled_success_within",
     "record_key",
     "summarize_table1",
 ]
@@ -238,6 +239,17 @@ def horizon_success(
     """
     n = len(successes)
     return [sum(1 for s, ln in zip(successes, lengths) if s and ln <= h) / n for h in horizons]
+
+
+def pooled_success_within(
+    records: Sequence[EvaluationRecord], horizons: Sequence[int]
+) -> dict[str, Any]:
+    """:func:`horizon_success` over every episode of ``records`` pooled (the success vs horizon
+    curve of a policy setting over a group of tasks), with how many records and episodes."""
+    successes = [s for r in records for s in r.successes]
+    lengths = [n for r in records for n in r.lengths]
+    return {"n_tasks": len(records), "episodes": len(successes),
+            "success_within": horizon_success(successes, lengths, horizons)}
 
 
 # ---------------------------------------------------------------------------------- summary
