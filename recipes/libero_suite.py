@@ -229,6 +229,7 @@ class LiberoRun:
             final=True, condition=condition,
         )
         self.store.add(rec)
+        self.logs.flush()
         log.info("%s %s%s [%s]: %.2f (%.0f s)", suite, task, f" ({condition})" * bool(condition),
                  setting, rec.success_rate, rec.time_s)
 

@@ -138,6 +138,7 @@ class Table1Run:
         finally:
             actor.set_sampling(refine_method=saved[0], tau=saved[1])
         self.store.add(rec)
+        self.logs.flush()
         log.info("%s %s %s [%s] step %d: %.2f (%.0f s)", model, kind, task, setting, step,
                  rec.success_rate, rec.time_s)
 

@@ -65,6 +65,8 @@ class SeedLogs:
         self.stages_path = seed_dir / "stages.json"
         self.training: dict[str, Any] = read_json(self.training_path, {})
         self.stage_times: dict[str, float] = read_json(self.stages_path, {})
+        # (stage, its time before the open block, the block's start): see flush()
+        self._open: tuple[str, float, float] | None = None
 
     def log_training(self, name: str, trainer, seconds: float) -> None:
         entry = self.training.get(name, {"train_time_s": 0.0})
@@ -80,16 +82,31 @@ class SeedLogs:
         )
         self.training[name] = entry
         write_json(self.training_path, self.training)
+        self.flush()
 
     @contextmanager
     def stage(self, name: str) -> Iterator[None]:
-        """Adds the wall time of the block to stage ``name`` (also when it raises)."""
-        t0 = time.perf_counter()
+        """Adds the wall time of the block to stage ``name``: at every :meth:`flush` inside it
+        and when it ends (also when it raises)."""
+        if self._open is not None:
+            raise RuntimeError(f"stage {name!r} opened inside stage {self._open[0]!r}")
+        self._open = (name, self.stage_times.get(name, 0.0), time.perf_counter())
         try:
             yield
         finally:
-            self.stage_times[name] = self.stage_times.get(name, 0.0) + time.perf_counter() - t0
-            write_json(self.stages_path, self.stage_times)
+            self.flush()
+            self._open = None
+
+    def flush(self) -> None:
+        """Writes the open stage's wall time so far to ``stages.json``. A run killed without
+        unwinding (SIGKILL, a machine going away: long runs here end that way) loses only the
+        time since the last flush; the recipes flush after every evaluation record and every
+        training segment."""
+        if self._open is None:
+            return
+        name, before, t0 = self._open
+        self.stage_times[name] = before + time.perf_counter() - t0
+        write_json(self.stages_path, self.stage_times)
 
 
 class Invocations:
