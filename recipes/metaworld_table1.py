@@ -53,8 +53,10 @@ from run_records import (
 
 from sureflow_rl.collectors.table1 import (
     EvaluationRecord,
+    format_like_with_like,
     format_paired,
     format_table1,
+    like_with_like,
     pooled_success_within,
     record_key,
     summarize_table1,
@@ -273,6 +275,15 @@ def analyses(records: Sequence[EvaluationRecord], horizons: Sequence[int]) -> di
     return out
 
 
+LIKE_WITH_LIKE = (
+    "\n## Like with like: the single-task policies vs the single-task baselines\n\n"
+    "Published: top-5 of periodic evaluations, 3 seeds. This repo: one seed. Each baseline cell "
+    "is `published (this repo - published, verdict)`, the verdict saying whether the published "
+    "value lies above, below or within this repo's 95% interval. The final-checkpoint figure "
+    "is the stricter one (no selection over evaluations).\n\n"
+)
+
+
 def write_summary(cfg: DictConfig, store: RecordStore, runs: Sequence[Table1Run],
                   invocations: Invocations) -> dict[str, Any]:
     out = Path(cfg.results_dir)
@@ -294,6 +305,7 @@ def write_summary(cfg: DictConfig, store: RecordStore, runs: Sequence[Table1Run]
         "training": {f"seed{r.seed}": {k: {kk: v for kk, v in e.items() if kk != "history"}
                                        for k, e in r.training.items()} for r in runs},
         **summary,
+        "like_with_like": like_with_like(summary, figures=(f"top{cfg.analysis.top_k}", "final")),
         "analyses": analyses(records, list(cfg.analysis.horizons)),
         "episodes": [{k: v for k, v in r.to_dict().items() if k != "refinement_trace"}
                      for r in records],
@@ -305,7 +317,8 @@ def write_summary(cfg: DictConfig, store: RecordStore, runs: Sequence[Table1Run]
               f"setting, episode limit {cfg.eval.max_steps}; percent [95% CI] (bootstrap over "
               "tasks; top-5: bootstrap of a selected maximum); * = part of the group's tasks.\n")
     text = (format_table1(summary, header=header) + "\n## Paired tests (same episode seeds)\n\n"
-            + format_paired(summary))
+            + format_paired(summary) + LIKE_WITH_LIKE
+            + format_like_with_like(summary["like_with_like"]))
     (out / "table.md").write_text(text)
     table1_plots.make_plots(out, summary, {f"seed{r.seed}": r.training for r in runs})
     return summary

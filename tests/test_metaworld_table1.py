@@ -74,6 +74,11 @@ def test_summary_holds_the_table_and_the_paired_tests(run):
         "hard"]
     table = (tmp / "results" / "table.md").read_text()
     assert "DP3" in table and "this repo: sureflow, single-task" in table
+    # the baselines are single-task: only the single-task policies are set beside them
+    lwl = {(e["figure"], e["setting"]): e for e in summary["like_with_like"]}
+    assert set(lwl) == {(f, s) for f in ("top5", "final") for s in ("refine", "no_refine")}
+    assert list(lwl["top5", "refine"]["groups"]) == ["hard"]
+    assert "## Like with like" in table
     assert "Meta-World Table I" in first.stdout
     for png in ("table1.png", "success_vs_horizon.png", "single_task_periodic.png"):
         assert (tmp / "results" / png).stat().st_size > 0, png

@@ -11,9 +11,12 @@ from sureflow_rl.collectors.statistics import (
 )
 from sureflow_rl.collectors.table1 import (
     EvaluationRecord,
+    PUBLISHED_TABLE1,
+    format_like_with_like,
     format_paired,
     format_table1,
     horizon_success,
+    like_with_like,
     pooled_success_within,
     summarize_table1,
 )
@@ -147,3 +150,44 @@ def test_mean_of_groups_top_k_matches_per_group_top_k():
 def test_mean_of_groups_names_the_bad_group():
     with pytest.raises(ValueError, match="group 'bad'"):
         bootstrap_mean_of_groups({"ok": [[0.5]], "bad": [[1.5]]}, n_boot=10)
+
+
+def _single_task(task, rates, setting="refine"):
+    """Periodic single-task evaluations of 10 episodes each, the last one final."""
+    return [rec(task, [1] * int(10 * r) + [0] * (10 - int(10 * r)), setting=setting,
+                kind="single_task", step=10 * (i + 1), final=i == len(rates) - 1)
+            for i, r in enumerate(rates)]
+
+
+def test_like_with_like_compares_only_single_task_policies():
+    records = [rec("c", [1] * 10)] + _single_task("c", [0.1, 0.1])  # multi-task 100%, single 10%
+    entries = like_with_like(summarize_table1(records, GROUPS, k=2, n_boot=200),
+                             figures=["top2"])
+    assert [(e["figure"], e["setting"]) for e in entries] == [("top2", "refine")]
+    ours = entries[0]["groups"]["hard"]["ours"]
+    assert ours["success_rate"] == pytest.approx(0.1)
+    dp = entries[0]["groups"]["hard"]["baselines"]["Diffusion Policy"]
+    assert dp["difference"] == pytest.approx(10.0 - PUBLISHED_TABLE1["Diffusion Policy"]["hard"])
+
+
+def test_like_with_like_verdict_is_where_the_published_value_falls():
+    high = like_with_like(summarize_table1(_single_task("c", [1.0, 1.0]), GROUPS, k=2,
+                                           n_boot=200), figures=["top2"])
+    low = like_with_like(summarize_table1(_single_task("c", [0.0, 0.0]), GROUPS, k=2,
+                                          n_boot=200), figures=["top2"])
+    assert high[0]["groups"]["hard"]["baselines"]["DP3"]["verdict"] == "above"
+    assert low[0]["groups"]["hard"]["baselines"]["DP3"]["verdict"] == "below"
+    mixed = _single_task("a", [1.0, 1.0]) + _single_task("b", [0.0, 0.0])  # easy: CI ~[0, 1]
+    entry = like_with_like(summarize_table1(mixed, GROUPS, k=2, n_boot=200), figures=["top2"])
+    assert entry[0]["groups"]["easy"]["baselines"]["DP3"]["verdict"] == "within"
+
+
+def test_like_with_like_mean_averages_the_baselines_over_the_covered_groups():
+    records = _single_task("a", [0.5, 0.5]) + _single_task("c", [0.5, 0.5])
+    entry = like_with_like(summarize_table1(records, GROUPS, k=2, n_boot=200),
+                           figures=["top2"])[0]
+    dp3 = PUBLISHED_TABLE1["DP3"]
+    mean = entry["groups"]["mean_of_groups"]["baselines"]["DP3"]["published"]
+    assert mean == pytest.approx((dp3["easy"] + dp3["hard"]) / 2)
+    text = format_like_with_like([entry])
+    assert "| this repo | 50.0 [" in text and f"{(dp3['easy'] + dp3['hard']) / 2:.1f} (" in text

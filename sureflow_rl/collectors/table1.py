@@ -22,7 +22,9 @@ planning call. :func:`summarize_table1` turns the records into the table:
   between settings, or models, evaluated on the same episode seeds.
 
 :data:`PUBLISHED_TABLE1` holds the paper's row and the published baselines (per group, in
-percent) with their sources; :func:`format_table1` prints both side by side.
+percent) with their sources; :func:`format_table1` prints both side by side, and
+:func:`like_with_like` / :func:`format_like_with_like` set this run's single-task policies beside
+the single-task baselines only, figure for figure.
 
 Examples:
     >>> rec = EvaluationRecord(model="sureflow", kind="multi_task", group="hard", task="push-v3",
@@ -55,9 +57,11 @@ __all__ = [
     "PUBLISHED_LIBERO_TABLE1",
     "PUBLISHED_TABLE1",
     "EvaluationRecord",
+    "format_like_with_like",
     "format_paired",
     "format_table1",
     "horizon_success",
+    "like_with_like",
     "pooled_success_within",
     "record_key",
     "summarize_table1",
@@ -512,6 +516,89 @@ def format_table1(summary: Mapping[str, Any], *, header: str = "") -> str:
         lines.append(f"| {name} ({pub['source']}; top-5, 3 seeds, {pub['kind']}) | "
                      + " | ".join(cells) + f" | {avg:.1f} | – |")
     return "\n".join(lines) + "\n"
+
+
+def like_with_like(
+    summary: Mapping[str, Any], *, model: str = "sureflow", figures: Sequence[str] = ("top5",
+                                                                                      "final"),
+) -> list[dict[str, Any]]:
+    """This run's single-task figures beside the published single-task baselines.
+
+    The baselines of :data:`PUBLISHED_TABLE1` train one policy per task and report top-5 of
+    periodic evaluations, so only this run's ``single_task`` policies are compared with them, on
+    the groups those policies cover. The final-checkpoint figure is listed too: it is the
+    stricter one (no selection over evaluations).
+
+    Args:
+        summary: :func:`summarize_table1`'s output.
+
+    Keyword Args:
+        model: the model whose single-task policies are compared.
+        figures: which figures to compare (``"top<k>"``, ``"final"``).
+
+    Returns:
+        One entry per (figure, setting): ``{"figure", "setting", "groups": {group | "mean_of_groups":
+        {"ours": figure, "baselines": {name: {"published", "difference", "verdict"}}}}}``, with
+        ``difference`` = ours - published in points and ``verdict`` ``"above"`` / ``"below"``
+        when the published value lies outside our 95% interval, else ``"within"``.
+
+    Examples:
+        >>> recs = [EvaluationRecord(model="sureflow", kind="single_task", group="hard",
+        ...                          task="push-v3", seed=0, setting="refine", train_step=s,
+        ...                          final=s == 2, episode_seeds=[1, 2], successes=[True, True],
+        ...                          lengths=[40, 50]) for s in (1, 2)]
+        >>> s = summarize_table1(recs, {"hard": ["push-v3"]}, k=2, n_boot=100)
+        >>> entry = like_with_like(s, figures=["top2"])[0]
+        >>> entry["groups"]["hard"]["baselines"]["DP3"]["verdict"]
+        'above'
+    """
+    scopes = summary["table"].get("single_task", {}).get(model, {})
+    baselines = {n: p for n, p in PUBLISHED_TABLE1.items() if p["kind"] == "single_task"}
+    out = []
+    for figure in figures:
+        settings = sorted({st for sc in scopes.values() for st in sc.get(figure, {})},
+                          key=_setting_order)
+        for setting in settings:
+            groups = [g for g in GROUP_LABELS if setting in scopes.get(g, {}).get(figure, {})]
+            entry: dict[str, Any] = {"figure": figure, "setting": setting, "groups": {}}
+            for scope in [*groups, "mean_of_groups"] if len(groups) > 1 else groups:
+                ours = scopes.get(scope, {}).get(figure, {}).get(setting)
+                if ours is None:
+                    continue
+                covered = ours.get("groups", [scope]) if scope == "mean_of_groups" else [scope]
+                entry["groups"][scope] = {"ours": ours, "baselines": {
+                    n: _versus(ours, sum(p[g] for g in covered) / len(covered))
+                    for n, p in baselines.items()}}
+            out.append(entry)
+    return out
+
+
+def _versus(ours: Mapping[str, Any], published: float) -> dict[str, Any]:
+    lo, hi = (100 * c for c in ours["ci"])
+    verdict = "above" if lo > published else "below" if hi < published else "within"
+    return {"published": published, "difference": 100 * ours["success_rate"] - published,
+            "verdict": verdict}
+
+
+def format_like_with_like(entries: Sequence[Mapping[str, Any]]) -> str:
+    """Markdown: :func:`like_with_like`, a table per (figure, setting): our figure with its
+    interval, then each baseline as ``published (ours - published, verdict)``."""
+    blocks = []
+    for e in entries:
+        scopes = list(e["groups"])
+        label = {**GROUP_LABELS, "mean_of_groups": "Mean of these groups"}
+        lines = [f"**single-task, {e['figure']}, {e['setting']}**", "",
+                 "| | " + " | ".join(label[s] for s in scopes) + " |",
+                 "|---|" + "---|" * len(scopes),
+                 "| this repo | " + " | ".join(_cell(e["groups"][s]["ours"]) for s in scopes)
+                 + " |"]
+        for name in next(iter(e["groups"].values()))["baselines"] if scopes else ():
+            cells = [e["groups"][s]["baselines"][name] for s in scopes]
+            lines.append(f"| {name} | " + " | ".join(
+                f"{c['published']:.1f} ({c['difference']:+.1f}, {c['verdict']})" for c in cells)
+                + " |")
+        blocks.append("\n".join(lines) + "\n")
+    return "\n".join(blocks)
 
 
 def format_paired(summary: Mapping[str, Any]) -> str:
