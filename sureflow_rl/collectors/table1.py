@@ -519,8 +519,8 @@ def format_table1(summary: Mapping[str, Any], *, header: str = "") -> str:
 
 
 def like_with_like(
-    summary: Mapping[str, Any], *, model: str = "sureflow", figures: Sequence[str] = ("top5",
-                                                                                      "final"),
+    summary: Mapping[str, Any], *, model: str = "sureflow",
+    figures: Sequence[str] = ("top5", "final"),
 ) -> list[dict[str, Any]]:
     """This run's single-task figures beside the published single-task baselines.
 
@@ -537,8 +537,9 @@ def like_with_like(
         figures: which figures to compare (``"top<k>"``, ``"final"``).
 
     Returns:
-        One entry per (figure, setting): ``{"figure", "setting", "groups": {group | "mean_of_groups":
-        {"ours": figure, "baselines": {name: {"published", "difference", "verdict"}}}}}``, with
+        One entry per (figure, setting): ``{"figure", "setting", "groups": {group |
+        "mean_of_groups": {"ours": figure, "baselines": {name: {"published", "difference",
+        "verdict"}}}}}``, with
         ``difference`` = ours - published in points and ``verdict`` ``"above"`` / ``"below"``
         when the published value lies outside our 95% interval, else ``"within"``.
 
