@@ -554,7 +554,7 @@ def like_with_like(
         'above'
     """
     scopes = summary["table"].get("single_task", {}).get(model, {})
-    baselines = {n: p for n, p in PUBLISHED_TABLE1.items() if p["kind"] == "single_task"}
+    baselines = _single_task_baselines()
     out = []
     for figure in figures:
         settings = sorted({st for sc in scopes.values() for st in sc.get(figure, {})},
@@ -572,6 +572,10 @@ def like_with_like(
                     for n, p in baselines.items()}}
             out.append(entry)
     return out
+
+
+def _single_task_baselines() -> dict[str, dict[str, Any]]:
+    return {n: p for n, p in PUBLISHED_TABLE1.items() if p["kind"] == "single_task"}
 
 
 def _versus(ours: Mapping[str, Any], published: float) -> dict[str, Any]:
@@ -593,7 +597,7 @@ def format_like_with_like(entries: Sequence[Mapping[str, Any]]) -> str:
                  "|---|" + "---|" * len(scopes),
                  "| this repo | " + " | ".join(_cell(e["groups"][s]["ours"]) for s in scopes)
                  + " |"]
-        for name in next(iter(e["groups"].values()))["baselines"] if scopes else ():
+        for name in _single_task_baselines():
             cells = [e["groups"][s]["baselines"][name] for s in scopes]
             lines.append(f"| {name} | " + " | ".join(
                 f"{c['published']:.1f} ({c['difference']:+.1f}, {c['verdict']})" for c in cells)
