@@ -71,6 +71,15 @@ def test_top_k_averages_the_k_best_periodic_evaluations():
     assert s["table"]["single_task"]["sureflow"]["hard"]["final"]["refine"]["success_rate"] == 0.0
 
 
+def test_top_k_leaves_out_a_policy_still_in_training():
+    done = _single_task("c", [0.5, 0.5])
+    running = [rec("a", [1] * 10, kind="single_task", step=10 * (i + 1), final=False)
+               for i in range(2)]  # two periodic evaluations, no final one yet
+    table = summarize_table1(done + running, GROUPS, k=2, n_boot=100)["table"]["single_task"]
+    assert "easy" not in table["sureflow"]
+    assert table["sureflow"]["hard"]["top2"]["refine"]["success_rate"] == pytest.approx(0.5)
+
+
 def test_paired_test_pools_the_same_episodes_of_both_settings():
     on = [rec("a", [1, 1, 0, 1]), rec("c", [1, 0, 1, 1])]
     off = [rec("a", [0, 1, 0, 0], setting="no_refine"), rec("c", [1, 0, 0, 1],

@@ -312,7 +312,9 @@ def _periodic(recs: Sequence[EvaluationRecord]) -> list[list[bool]]:
 
 
 def _top_k_figures(by_task, groups, k, n_boot) -> dict[str, Any]:
-    """Top-``k`` figures for tasks with two or more periodic evaluations (first seed)."""
+    """Top-``k`` figures for tasks with two or more periodic evaluations (first seed) whose
+    training has finished (a final record): the best of a policy still in training is not its
+    top-``k``."""
     out: dict[str, Any] = {}
     present: dict[str, list] = {}
     for g, tasks in groups.items():
@@ -321,7 +323,7 @@ def _top_k_figures(by_task, groups, k, n_boot) -> dict[str, Any]:
             seeds = by_task.get(t, {})
             if seeds:
                 recs = seeds[min(seeds)]
-                if len(recs) >= 2:
+                if len(recs) >= 2 and _final(recs) is not None:
                     evals[t] = _periodic(recs)
         if not evals:
             continue
