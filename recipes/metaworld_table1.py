@@ -278,8 +278,9 @@ def analyses(records: Sequence[EvaluationRecord], horizons: Sequence[int]) -> di
 LIKE_WITH_LIKE = (
     "\n## Like with like: the single-task policies vs the single-task baselines\n\n"
     "Published: top-5 of periodic evaluations, 3 seeds. This repo: one seed. Each baseline cell "
-    "is `published (this repo - published, verdict)`, the verdict saying whether the published "
-    "value lies above, below or within this repo's 95% interval. The final-checkpoint figure "
+    "is `published (this repo - published, verdict)`: `above` when this repo's 95% interval "
+    "lies above the published value, `below` when below it, `within` when it contains it. The "
+    "final-checkpoint figure "
     "is the stricter one (no selection over evaluations).\n\n"
 )
 

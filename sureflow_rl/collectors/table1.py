@@ -542,8 +542,8 @@ def like_with_like(
         One entry per (figure, setting): ``{"figure", "setting", "groups": {group |
         "mean_of_groups": {"ours": figure, "baselines": {name: {"published", "difference",
         "verdict"}}}}}``, with
-        ``difference`` = ours - published in points and ``verdict`` ``"above"`` / ``"below"``
-        when the published value lies outside our 95% interval, else ``"within"``.
+        ``difference`` = ours - published in points and ``verdict`` ``"above"`` when our 95%
+        interval lies above the published value, ``"below"`` when below it, else ``"within"``.
 
     Examples:
         >>> recs = [EvaluationRecord(model="sureflow", kind="single_task", group="hard",
