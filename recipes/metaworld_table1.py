@@ -280,8 +280,7 @@ LIKE_WITH_LIKE = (
     "Published: top-5 of periodic evaluations, 3 seeds. This repo: one seed. Each baseline cell "
     "is `published (this repo - published, verdict)`: `above` when this repo's 95% interval "
     "lies above the published value, `below` when below it, `within` when it contains it. The "
-    "final-checkpoint figure "
-    "is the stricter one (no selection over evaluations).\n\n"
+    "final-checkpoint figure is the stricter one (no selection over evaluations).\n\n"
 )
 
 

@@ -590,10 +590,10 @@ def _versus(ours: Mapping[str, Any], published: float) -> dict[str, Any]:
 def format_like_with_like(entries: Sequence[Mapping[str, Any]]) -> str:
     """Markdown: :func:`like_with_like`, a table per (figure, setting): our figure with its
     interval, then each baseline as ``published (ours - published, verdict)``."""
+    label = {**GROUP_LABELS, "mean_of_groups": "Mean of these groups"}
     blocks = []
     for e in entries:
         scopes = list(e["groups"])
-        label = {**GROUP_LABELS, "mean_of_groups": "Mean of these groups"}
         lines = [f"**single-task, {e['figure']}, {e['setting']}**", "",
                  "| | " + " | ".join(label[s] for s in scopes) + " |",
                  "|---|" + "---|" * len(scopes),
