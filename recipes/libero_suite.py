@@ -304,6 +304,7 @@ def format_tables(summary: dict[str, Any], cfg: DictConfig) -> str:
         lines.append(f"| {label} | {'-' if ex is None else f'{100 * ex:.1f}'} | "
                      f"{_pct(core.get('refine'))} | {_pct(core.get('no_refine'))} | "
                      f"{PUBLISHED_LIBERO_TABLE1.get(suite, '-')} |")
+    lines += _expert_lines(h["expert"])
     for suite in cfg.suites:
         rows = _per_task_rows(h, cfg, suite)
         if not rows:
@@ -337,6 +338,24 @@ def format_tables(summary: dict[str, Any], cfg: DictConfig) -> str:
               "included; ours is over the columns above.", "",
               "## Paired tests (same init states and seeds)", "", format_paired(h["core"])]
     return "\n".join(lines) + "\n"
+
+
+def _expert_lines(expert: dict[str, Any]) -> list[str]:
+    """Per suite and task: the scripted expert's success from the evaluation init states
+    (nothing rendered), with its Wilson 95% interval, the episodes and the time it took."""
+    lines = []
+    for suite, entry in expert.items():
+        if not entry["tasks"]:
+            continue
+        lines += ["", f"### {suite}: scripted expert per task (evaluation init states, "
+                  "nothing rendered)", "", "| task | success | init states | time (s) |",
+                  "|---|---|---|---|"]
+        for task, t in entry["tasks"].items():
+            lines.append(f"| {task} | {_pct(t)} | {len(t['init_states'])} | {t['time_s']:.0f} |")
+        lines.append(f"| mean of {len(entry['tasks'])} tasks (lowest {100 * entry['min']:.0f}) | "
+                     f"{100 * entry['mean']:.1f} | | "
+                     f"{sum(t['time_s'] for t in entry['tasks'].values()):.0f} |")
+    return lines
 
 
 def _horizon_lines(analysis: dict[str, Any]) -> list[str]:

@@ -53,6 +53,8 @@ def test_every_stage_writes_its_results(run):
     assert pro["average_over"] == ["object"] and pro["paper"]["object"] == 0.92
     table = (run / "results" / "table.md").read_text()
     assert "LIBERO-PRO" in table and "refine vs no_refine" in table
+    expert_rows = table.split("scripted expert per task")[1].split("\n\n")[1]
+    assert f"| {TASK} | " in expert_rows and "| 2 |" in expert_rows  # 2 init states
     assert (run / "results" / "libero_spatial_per_task.png").stat().st_size > 0
 
 
