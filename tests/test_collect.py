@@ -378,3 +378,15 @@ def test_collect_request_equals_the_flat_call(tmp_path):
         CollectionRequest("toy", 0)
     with pytest.raises(ValueError, match="num_envs"):
         CollectionOptions(num_envs=0)
+
+
+def test_libero_expert_refuses_a_batched_env_naming_the_task():
+    # the LIBERO expert reads the simulator of its env: batched workers keep theirs out of reach
+    from torchrl.envs import SerialEnv
+
+    from sureflow_rl.collectors import make_collection_policy
+
+    env = SerialEnv(2, lambda: toy_env("a", 0))  # batch_size (2,), no worker started
+    with pytest.raises(ValueError, match=r"LIBERO task 'put_it_away'.*num_envs=1"):
+        make_collection_policy("expert", "libero", "put_it_away", env)
+    assert env.is_closed  # the refusal came before any worker (and its simulator) was built
