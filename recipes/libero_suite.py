@@ -257,24 +257,29 @@ def expert_summary(cfg: DictConfig) -> dict[str, Any]:
 
 
 def libero_pro_table(records: Sequence[EvaluationRecord], cfg: DictConfig) -> dict[str, Any]:
-    """Table II layout: per suite, the success rate (0-1) under each perturbation (refinement
-    on) with a bootstrap interval over tasks, and their average over the evaluated columns."""
+    """Table II layout: per suite, the success rate (0-1) under each perturbation and setting
+    (``libero_pro.settings``) with a bootstrap interval over tasks, and per setting the average
+    over the columns evaluated with it."""
     out: dict[str, Any] = {}
     for suite in cfg.suites:
         row: dict[str, Any] = {}
+        paired: dict[str, Any] = {}  # {perturbation: {"<a>_vs_<b>": test}}: same init states
         for p in cfg.libero_pro.perturbations:
             recs = [r for r in records if r.group == suite and r.condition == p]
             if not recs:
                 continue
-            fig = summarize_table1(recs, {p: sorted({r.task for r in recs})},
-                                   n_boot=2000)["table"][KIND][MODEL][p]["final"]
+            fig = summarize_table1(recs, {p: sorted({r.task for r in recs})}, n_boot=2000)
             row[p] = {s: {"success_rate": f["success_rate"], "ci": f["ci"],
-                          "n_tasks": f["n_tasks"]} for s, f in fig.items()}
-        cols = [v["refine"]["success_rate"] for v in row.values() if "refine" in v]
+                          "n_tasks": f["n_tasks"]}
+                      for s, f in fig["table"][KIND][MODEL][p]["final"].items()}
+            tests = fig["paired"].get(KIND, {}).get(MODEL, {})
+            paired[p] = {name: t[p] for name, t in tests.items() if p in t}
+        over = {s: [p for p, v in row.items() if s in v] for s in cfg.libero_pro.settings}
         out[suite] = {"perturbations": row,
-                      "average": sum(cols) / len(cols) if cols else None,
-                      "average_over": [p for p, v in row.items() if "refine" in v],
-                      "paper": PUBLISHED_LIBERO_PRO.get(suite)}
+                      "average": {s: sum(row[p][s]["success_rate"] for p in ps) / len(ps)
+                                  for s, ps in over.items() if ps},
+                      "average_over": {s: ps for s, ps in over.items() if ps},
+                      "paired": paired, "paper": PUBLISHED_LIBERO_PRO.get(suite)}
     return out
 
 
@@ -320,23 +325,34 @@ def format_tables(summary: dict[str, Any], cfg: DictConfig) -> str:
             lines.append(f"| {task} | {'-' if ex is None else f'{100 * ex:.0f}'} | "
                          + " | ".join(cells) + " |")
     lines += _horizon_lines(h["success_vs_horizon"])
-    lines += ["", "## LIBERO-PRO (Table II layout, refinement on, success 0-1)", ""]
+    lines += ["", f"## LIBERO-PRO (Table II layout, {cfg.libero_pro.episodes} episodes per "
+              "task and perturbation, success 0-1)", ""]
     perts = list(cfg.libero_pro.perturbations)
-    lines += ["| suite | " + " | ".join(perts) + " | average (ours: these columns) | paper |",
-              "|---" * (len(perts) + 3) + "|"]
+    lines += ["| suite | setting | " + " | ".join(perts)
+              + " | average (ours: these columns) | paper |", "|---" * (len(perts) + 4) + "|"]
     for suite, row in h["libero_pro"].items():
-        cells = []
-        for p in perts:
-            f = row["perturbations"].get(p, {}).get("refine")
-            cells.append("-" if f is None else
-                         f"{f['success_rate']:.2f} [{f['ci'][0]:.2f}, {f['ci'][1]:.2f}]")
-        avg = "-" if row["average"] is None else f"{row['average']:.2f}"
         paper = row["paper"] or {}
         ref = " / ".join(f"{paper[p]:.2f}" for p in perts if p in paper)
-        lines.append(f"| {suite} | " + " | ".join(cells) + f" | {avg} | {ref} |")
+        for setting in cfg.libero_pro.settings:
+            cells = []
+            for p in perts:
+                f = row["perturbations"].get(p, {}).get(setting)
+                cells.append("-" if f is None else
+                             f"{f['success_rate']:.2f} [{f['ci'][0]:.2f}, {f['ci'][1]:.2f}]")
+            avg = row["average"].get(setting)
+            lines.append(f"| {suite} | {setting} | " + " | ".join(cells)
+                         + f" | {'-' if avg is None else f'{avg:.2f}'} | {ref} |")
     lines += ["", "The paper's LIBERO-PRO average (0.49) is over 20 cells, `environment` "
               "included; ours is over the columns above.", "",
               "## Paired tests (same init states and seeds)", "", format_paired(h["core"])]
+    pro_tests: dict[str, dict] = {}  # {"<a>_vs_<b>": {"<suite> <perturbation>": test}}
+    for suite, row in h["libero_pro"].items():
+        for p, tests in row["paired"].items():
+            for name, t in tests.items():
+                pro_tests.setdefault(name, {})[f"{suite} {p}"] = t
+    if pro_tests:
+        lines += ["### LIBERO-PRO, per suite and perturbation", "", format_paired(
+            {"paired": {KIND: {MODEL: pro_tests}}, "model_comparisons": []})]
     return "\n".join(lines) + "\n"
 
 

@@ -44,15 +44,21 @@ def test_every_stage_writes_its_results(run):
     assert expert["init_states"] == [0, 1] and len(expert["successes"]) == 2
     assert summary["collection"]["libero_spatial"]["per_task"][TASK]["successes"] == 1
     eps = {(e["setting"], e["condition"]): e for e in summary["episodes"]}
-    assert set(eps) == {("refine", ""), ("no_refine", ""), ("refine", "object")}
+    assert set(eps) == {(s, c) for s in ("refine", "no_refine") for c in ("", "object")}
     # refinement on and off from the same init states and seeds
     assert eps["refine", ""]["episode_seeds"] == eps["no_refine", ""]["episode_seeds"]
     assert eps["refine", ""]["init_states"] == [0, 1]
     assert all(n <= 20 for e in eps.values() for n in e["lengths"])  # eval.max_steps
     pro = summary["libero_pro"]["libero_spatial"]
-    assert pro["average_over"] == ["object"] and pro["paper"]["object"] == 0.92
+    assert pro["average_over"] == {"refine": ["object"], "no_refine": ["object"]}
+    assert pro["paper"]["object"] == 0.92
+    assert set(pro["paired"]["object"]) == {"refine_vs_no_refine"}
+    pro_successes = eps["refine", "object"]["successes"]  # 1 episode: the rate is 0 or 1
+    assert pro["average"]["refine"] == pro["perturbations"]["object"]["refine"]["success_rate"]
+    assert pro["average"]["refine"] == sum(pro_successes)
     table = (run / "results" / "table.md").read_text()
     assert "LIBERO-PRO" in table and "refine vs no_refine" in table
+    assert "| libero_spatial object |" in table  # LIBERO-PRO's paired test
     expert_rows = table.split("scripted expert per task")[1].split("\n\n")[1]
     assert f"| {TASK} | " in expert_rows and "| 2 |" in expert_rows  # 2 init states
     assert (run / "results" / "libero_spatial_per_task.png").stat().st_size > 0
