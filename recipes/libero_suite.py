@@ -268,11 +268,11 @@ def libero_pro_table(records: Sequence[EvaluationRecord], cfg: DictConfig) -> di
             recs = [r for r in records if r.group == suite and r.condition == p]
             if not recs:
                 continue
-            fig = summarize_table1(recs, {p: sorted({r.task for r in recs})}, n_boot=2000)
+            table = summarize_table1(recs, {p: sorted({r.task for r in recs})}, n_boot=2000)
             row[p] = {s: {"success_rate": f["success_rate"], "ci": f["ci"],
                           "n_tasks": f["n_tasks"]}
-                      for s, f in fig["table"][KIND][MODEL][p]["final"].items()}
-            tests = fig["paired"].get(KIND, {}).get(MODEL, {})
+                      for s, f in table["table"][KIND][MODEL][p]["final"].items()}
+            tests = table["paired"].get(KIND, {}).get(MODEL, {})
             paired[p] = {name: t[p] for name, t in tests.items() if p in t}
         over = {s: [p for p, v in row.items() if s in v] for s in cfg.libero_pro.settings}
         out[suite] = {"perturbations": row,
