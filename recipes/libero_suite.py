@@ -44,7 +44,9 @@ from run_records import (
     SeedLogs,
     check_stages,
     command_line,
+    check_setting,
     evaluate_record,
+    evaluation_setting,
     git_commit,
     machine,
     read_json,
@@ -221,13 +223,12 @@ class LiberoRun:
         return trained_actor(self.logs, suite, tcfg, steps)
 
     def _evaluate(self, actor, tcfg, suite, task, setting, step, condition, episodes) -> None:
-        if setting not in ("refine", "no_refine"):
-            raise utils.ConfigError(f"eval.settings: unknown {setting!r} (refine, no_refine).")
-        rec = evaluate_record(
-            actor, tcfg, task, refine=setting == "refine", episodes=episodes, model=MODEL,
-            kind=KIND, group=suite, seed=self.seed, setting=setting, train_step=int(step),
-            final=True, condition=condition,
-        )
+        with evaluation_setting(actor, setting) as refine:
+            rec = evaluate_record(
+                actor, tcfg, task, refine=refine, episodes=episodes, model=MODEL, kind=KIND,
+                group=suite, seed=self.seed, setting=setting, train_step=int(step), final=True,
+                condition=condition,
+            )
         self.store.add(rec)
         self.logs.flush()
         log.info("%s %s%s [%s]: %.2f (%.0f s)", suite, task, f" ({condition})" * bool(condition),
@@ -298,27 +299,29 @@ def format_tables(summary: dict[str, Any], cfg: DictConfig) -> str:
              f"{h['train_steps']} training steps, {h['demos_per_task']} scripted demos per task "
              f"(sampled placements), {cfg.eval.episodes} episodes per task and setting from init "
              "states 0.." f"{int(cfg.eval.episodes) - 1}; percent [95% CI]", ""]
+    settings = list(cfg.eval.settings)
     lines += ["## Success rate (Table I, LIBERO columns)", "",
-              "| suite | expert (50 init states) | refine | no refine | paper |",
-              "|---|---|---|---|---|"]
+              "| suite | expert (50 init states) | " + " | ".join(settings) + " | paper |",
+              "|---" * (len(settings) + 3) + "|"]
     for suite in cfg.suites:
         core = h["core"]["table"].get(KIND, {}).get(MODEL, {}).get(suite, {}).get("final", {})
         ex = h["expert"][suite]["mean"]
         n, total = len(suite_tasks(cfg, suite)), len(list_libero_tasks(suite))
         label = suite if n == total else f"{suite} ({n} of {total} tasks)"
         lines.append(f"| {label} | {'-' if ex is None else f'{100 * ex:.1f}'} | "
-                     f"{_pct(core.get('refine'))} | {_pct(core.get('no_refine'))} | "
-                     f"{PUBLISHED_LIBERO_TABLE1.get(suite, '-')} |")
+                     + "".join(f"{_pct(core.get(st))} | " for st in settings)
+                     + f"{PUBLISHED_LIBERO_TABLE1.get(suite, '-')} |")
     lines += _expert_lines(h["expert"])
     for suite in cfg.suites:
         rows = _per_task_rows(h, cfg, suite)
         if not rows:
             continue
         lines += ["", f"### {suite} per task", "",
-                  "| task | expert | refine | no refine |", "|---|---|---|---|"]
+                  "| task | expert | " + " | ".join(settings) + " |",
+                  "|---" * (len(settings) + 2) + "|"]
         for task, ex, entries in rows:
             cells = []
-            for setting in ("refine", "no_refine"):
+            for setting in settings:
                 e = entries.get(setting)
                 cells.append("-" if e is None else _pct(
                     {"success_rate": e["final_success_rate"], "ci": e["ci"]}))
@@ -463,18 +466,20 @@ def make_plots(out: Path, summary: dict[str, Any], cfg: DictConfig) -> None:
         if not rows:
             continue
         fig, ax = plt.subplots(figsize=(10, 4.5))
-        for j, setting in enumerate(("refine", "no_refine")):
+        settings = list(cfg.eval.settings)
+        width = 0.8 / len(settings)
+        for j, setting in enumerate(settings):
             xs, ys, err = [], [], [[], []]
             for i, (_, _, entries) in enumerate(rows):
                 e = entries.get(setting)
                 if e is None:
                     continue
-                xs.append(i + 0.4 * j)
+                xs.append(i + width * j)
                 ys.append(e["final_success_rate"])
                 err[0].append(e["final_success_rate"] - e["ci"][0])
                 err[1].append(e["ci"][1] - e["final_success_rate"])
-            ax.bar(xs, ys, width=0.4, yerr=err, capsize=2, label=setting)
-        ax.set_xticks([i + 0.2 for i in range(len(rows))])
+            ax.bar(xs, ys, width=width, yerr=err, capsize=2, label=setting)
+        ax.set_xticks([i + 0.4 - width / 2 for i in range(len(rows))])
         ax.set_xticklabels([r[0][:40] for r in rows], rotation=60, ha="right", fontsize=6)
         ax.set_ylim(0, 1.05)
         ax.set_ylabel("success rate (Wilson 95%)")
@@ -490,6 +495,9 @@ def make_plots(out: Path, summary: dict[str, Any], cfg: DictConfig) -> None:
 def main(cfg: DictConfig) -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
     check_stages(cfg, STAGES)
+    for field in ("eval.settings", "libero_pro.settings"):
+        for setting in OmegaConf.select(cfg, field):
+            check_setting(str(setting), field)
     preset = cfg.presets[cfg.preset]
     header = {
         "benchmark": "libero", "command": command_line(), "commit": git_commit(),

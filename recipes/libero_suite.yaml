@@ -39,7 +39,7 @@ eval:
   episodes: 20                       # per task and setting: init states 0..19 (LIBERO: 50)
   num_envs: 2                        # env copies stepped together
   max_steps: null                    # null: the suite's step budget (220 spatial, 280 object)
-  settings: [refine, no_refine]
+  settings: [refine, no_refine]     # refine, no_refine, renoise (docs/evaluation.md) or tau<value>
 
 analysis:
   horizon_points: 8                  # success within H for 8 horizons up to the episode limit

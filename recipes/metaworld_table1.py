@@ -45,6 +45,7 @@ from run_records import (
     check_stages,
     command_line,
     evaluate_record,
+    evaluation_setting,
     git_commit,
     machine,
     trained_actor,
@@ -124,21 +125,11 @@ class Table1Run:
         key = self.record_key(model, kind, task, setting, step)
         if self.store.has(key):
             return
-        saved = (actor.refine_method, actor.refine_tau)
-        refine = setting != "no_refine"
-        if setting == "renoise":
-            actor.set_sampling(refine_method="renoise")
-        elif setting.startswith("tau"):
-            actor.set_sampling(tau=float(setting[3:]))
-        elif setting not in ("refine", "no_refine"):
-            raise utils.ConfigError(f"unknown evaluation setting {setting!r}.")
-        try:
+        with evaluation_setting(actor, setting) as refine:
             rec = evaluate_record(
                 actor, tcfg, task, refine=refine, model=model, kind=kind, group=group,
                 seed=self.seed, setting=setting, train_step=int(step), final=bool(final),
             )
-        finally:
-            actor.set_sampling(refine_method=saved[0], tau=saved[1])
         self.store.add(rec)
         self.logs.flush()
         log.info("%s %s %s [%s] step %d: %.2f (%.0f s)", model, kind, task, setting, step,

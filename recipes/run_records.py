@@ -195,6 +195,44 @@ def trained_actor(logs: SeedLogs, name: str, tcfg, steps: int):
     return trainer.ema.module
 
 
+#: The evaluation settings a record can name: refinement as written (Alg. 1), none, the
+#: flow-consistent ``renoise`` method, or Alg. 1 at another threshold (``"tau<value>"``).
+SETTINGS_HELP = "refine, no_refine, renoise or tau<value>"
+
+
+def check_setting(setting: str, field: str = "eval.settings") -> str:
+    """Returns ``setting`` if it is one of :data:`SETTINGS_HELP`; else raises
+    ``utils.ConfigError`` naming ``field`` and the setting."""
+    import utils
+
+    ok = setting in ("refine", "no_refine", "renoise")
+    if setting.startswith("tau"):
+        try:
+            ok = 0.0 < float(setting[3:])
+        except ValueError:
+            ok = False
+    if not ok:
+        raise utils.ConfigError(f"{field}: unknown evaluation setting {setting!r} "
+                                f"({SETTINGS_HELP}, tau > 0).")
+    return setting
+
+
+@contextmanager
+def evaluation_setting(actor, setting: str) -> Iterator[bool]:
+    """Sets ``actor``'s sampler for ``setting`` (checked by :func:`check_setting`) and yields
+    whether it refines; the sampler is restored on exit, also when evaluation raises."""
+    check_setting(setting)
+    saved = (actor.refine_method, actor.refine_tau)
+    if setting == "renoise":
+        actor.set_sampling(refine_method="renoise")
+    elif setting.startswith("tau"):
+        actor.set_sampling(tau=float(setting[3:]))
+    try:
+        yield setting != "no_refine"
+    finally:
+        actor.set_sampling(refine_method=saved[0], tau=saved[1])
+
+
 def evaluate_record(actor, tcfg, task: str, *, refine: bool, episodes: int | None = None,
                     **fields) -> EvaluationRecord:
     """Evaluates ``actor`` on ``task`` (``utils.evaluate_actor``) with the refinement trace

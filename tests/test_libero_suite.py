@@ -19,7 +19,8 @@ TASK = "pick_up_the_black_bowl_between_the_plate_and_the_ramekin_and_place_it_on
 def _run(tmp: Path) -> subprocess.CompletedProcess:
     cmd = [
         sys.executable, str(SCRIPT), "preset=tiny", "limit_tasks=1", "expert.init_states=2",
-        "demos_per_task=1", "eval.episodes=2", "eval.max_steps=20", "libero_pro.episodes=1",
+        "demos_per_task=1", "eval.episodes=2", "eval.max_steps=20",
+        "eval.settings=[refine,no_refine,renoise]", "libero_pro.episodes=1",
         "libero_pro.perturbations=[object]", f"results_dir={tmp / 'results'}",
         f"work_dir={tmp / 'work'}", f"demos_dir={tmp / 'demos'}",
     ]
@@ -44,7 +45,8 @@ def test_every_stage_writes_its_results(run):
     assert expert["init_states"] == [0, 1] and len(expert["successes"]) == 2
     assert summary["collection"]["libero_spatial"]["per_task"][TASK]["successes"] == 1
     eps = {(e["setting"], e["condition"]): e for e in summary["episodes"]}
-    assert set(eps) == {(s, c) for s in ("refine", "no_refine") for c in ("", "object")}
+    assert set(eps) == ({(s, "") for s in ("refine", "no_refine", "renoise")}
+                        | {(s, "object") for s in ("refine", "no_refine")})
     # refinement on and off from the same init states and seeds
     assert eps["refine", ""]["episode_seeds"] == eps["no_refine", ""]["episode_seeds"]
     assert eps["refine", ""]["init_states"] == [0, 1]
@@ -58,10 +60,25 @@ def test_every_stage_writes_its_results(run):
     assert pro["average"]["refine"] == sum(pro_successes)
     table = (run / "results" / "table.md").read_text()
     assert "LIBERO-PRO" in table and "refine vs no_refine" in table
+    assert "| suite | expert (50 init states) | refine | no_refine | renoise | paper |" in table
     assert "| libero_spatial object |" in table  # LIBERO-PRO's paired test
     expert_rows = table.split("scripted expert per task")[1].split("\n\n")[1]
     assert f"| {TASK} | " in expert_rows and "| 2 |" in expert_rows  # 2 init states
     assert (run / "results" / "libero_spatial_per_task.png").stat().st_size > 0
+
+
+@pytest.mark.libero
+def test_an_unknown_setting_fails_before_any_stage(tmp_path):
+    pytest.importorskip("libero")
+    proc = subprocess.run(
+        [sys.executable, str(SCRIPT), "libero_pro.settings=[refine,bogus]",
+         f"results_dir={tmp_path / 'results'}", f"work_dir={tmp_path / 'work'}",
+         f"demos_dir={tmp_path / 'demos'}"],
+        cwd=ROOT, env=dict(os.environ, MUJOCO_GL="egl"), capture_output=True, text=True,
+        timeout=300)
+    assert proc.returncode != 0
+    assert "libero_pro.settings: unknown evaluation setting 'bogus'" in proc.stderr
+    assert not (tmp_path / "results").exists()
 
 
 @pytest.mark.libero

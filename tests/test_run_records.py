@@ -1,4 +1,5 @@
-"""recipes/run_records.py: the per-seed stage-time log survives a run killed mid-stage."""
+"""recipes/run_records.py: the per-seed stage-time log survives a run killed mid-stage; an
+evaluation setting sets the sampler and restores it."""
 from __future__ import annotations
 
 import json
@@ -56,3 +57,41 @@ def test_a_stage_inside_a_stage_is_an_error(run_records, tmp_path):
         with pytest.raises(RuntimeError, match="inside stage 'core'"):
             with logs.stage("tau"):
                 pass
+
+
+def _actor():
+    from sureflow_rl.modules import SUREFlowActor, SUREFlowConfig
+
+    return SUREFlowActor(SUREFlowConfig.preset("tiny", use_language=False))
+
+
+@pytest.mark.parametrize("setting, refines, method, tau", [
+    ("refine", True, "paper", None), ("no_refine", False, "paper", None),
+    ("renoise", True, "renoise", None), ("tau0.6", True, "paper", 0.6),
+])
+def test_an_evaluation_setting_samples_as_named_and_restores_the_sampler(
+        run_records, setting, refines, method, tau):
+    actor = _actor()
+    before = (actor.refine_method, actor.refine_tau)
+    with run_records.evaluation_setting(actor, setting) as refine:
+        assert refine is refines
+        assert actor.refine_method == method
+        assert actor.refine_tau == (before[1] if tau is None else tau)
+    assert (actor.refine_method, actor.refine_tau) == before
+
+
+def test_an_evaluation_setting_is_restored_when_the_evaluation_raises(run_records):
+    actor = _actor()
+    before = (actor.refine_method, actor.refine_tau)
+    with pytest.raises(RuntimeError, match="mid-evaluation"):
+        with run_records.evaluation_setting(actor, "tau0.5"):
+            raise RuntimeError("mid-evaluation")
+    assert (actor.refine_method, actor.refine_tau) == before
+
+
+@pytest.mark.parametrize("setting", ["refined", "tau", "tau-1", "tauX"])
+def test_an_unknown_evaluation_setting_names_the_field(run_records, setting):
+    import utils
+
+    with pytest.raises(utils.ConfigError, match=f"libero_pro.settings: .*'{setting}'"):
+        run_records.check_setting(setting, "libero_pro.settings")
