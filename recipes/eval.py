@@ -525,7 +525,8 @@ def evaluate_checkpoint(cfg: DictConfig) -> dict[str, Any]:
         torch.set_num_threads(int(cfg.num_threads))
     device = utils.resolve_device(cfg.device)
     actor, payload = utils.load_trained_policy(
-        cfg.checkpoint, use_ema=bool(cfg.use_ema), device=device
+        cfg.checkpoint, use_ema=bool(cfg.use_ema), device=device,
+        task_encoder=str(cfg.task_encoder),
     )
     run_dir = run_dir_of(cfg.checkpoint)
     out_dir = Path(cfg.out_dir) if cfg.out_dir else run_dir / "eval"

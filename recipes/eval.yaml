@@ -12,6 +12,7 @@ checkpoint: ???         # a saved-policy dir, a ckpt_<step>.pt file, or a run / 
 out_dir: null           # null: <run dir>/eval; gets results.json, results.csv, table.md, *.png
 device: cpu             # cpu | cuda | auto
 use_ema: true           # the EMA weights are what train.py evaluates
+task_encoder: saved     # saved: a saved policy's instruction table | original: its frozen text encoder (new instructions)
 num_threads: 0          # 0: torch default (set 1 on a shared CPU machine)
 
 tasks: null             # null: the checkpoint's training tasks; or [task, ...]

@@ -212,15 +212,17 @@ class LiberoRun:
         tcfg = self.train_config(suite)
         if condition:
             OmegaConf.update(tcfg, "env.kwargs.perturbation", condition, force_add=True)
-        actor = self._trained_actor(suite, tcfg, steps)
+        # LIBERO-PRO rewords instructions (semantic, task): the saved embedding table of the
+        # trained instructions cannot embed them, the frozen text encoder itself can
+        actor = self._trained_actor(suite, tcfg, steps, "original" if condition else "saved")
         for task, setting in todo:
             self._evaluate(actor, tcfg, suite, task, setting, steps, condition, episodes)
 
     def _key(self, task: str, setting: str, step: int, condition: str) -> tuple:
         return record_key(MODEL, KIND, task, self.seed, setting, step, condition)
 
-    def _trained_actor(self, suite: str, tcfg: DictConfig, steps: int):
-        return trained_actor(self.logs, suite, tcfg, steps)
+    def _trained_actor(self, suite: str, tcfg: DictConfig, steps: int, task_encoder: str):
+        return trained_actor(self.logs, suite, tcfg, steps, task_encoder)
 
     def _evaluate(self, actor, tcfg, suite, task, setting, step, condition, episodes) -> None:
         with evaluation_setting(actor, setting) as refine:

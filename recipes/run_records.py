@@ -177,16 +177,18 @@ def check_stages(cfg, stages: tuple[str, ...]) -> None:
             raise utils.ConfigError(f"stages: unknown stage {stage!r}; valid: {stages}.")
 
 
-def trained_actor(logs: SeedLogs, name: str, tcfg, steps: int):
+def trained_actor(logs: SeedLogs, name: str, tcfg, steps: int, task_encoder: str = "saved"):
     """The policy ``name`` trained to ``steps``: loaded when ``logs`` says it is done and its
-    saved policy exists, else trained (resuming from its newest checkpoint) and logged."""
+    saved policy exists (``task_encoder`` as in ``utils.load_trained_policy``: ``"original"``
+    embeds instructions it was not trained on), else trained (resuming from its newest
+    checkpoint) and logged."""
     import train as train_recipe  # recipes/train.py
     import utils
 
     policy_dir = Path(tcfg.out_dir) / "policy"
     entry = logs.training.get(name)
     if entry and entry["steps"] == steps and (policy_dir / "config.json").is_file():
-        actor, _ = utils.load_trained_policy(policy_dir)
+        actor, _ = utils.load_trained_policy(policy_dir, task_encoder=task_encoder)
         return actor
     trainer = train_recipe.Trainer(tcfg)
     t0 = time.perf_counter()

@@ -373,11 +373,14 @@ def set_threads(cfg: DictConfig):
 
 # ---------------------------------------------------------------------------- policies
 def load_trained_policy(
-    path: str | os.PathLike, *, use_ema: bool = True, device: str | torch.device = "cpu"
+    path: str | os.PathLike, *, use_ema: bool = True, device: str | torch.device = "cpu",
+    task_encoder: str = "saved",
 ) -> tuple[SUREFlowActor, dict[str, Any]]:
     """The actor of a saved-policy directory, a run directory or a training checkpoint.
 
-    A saved policy (``config.json``) loads with :func:`~sureflow_rl.load_policy`; its metadata
+    A saved policy (``config.json``) loads with :func:`~sureflow_rl.load_policy` (its
+    ``task_encoder``: ``"saved"`` knows only the trained instructions, ``"original"`` rebuilds the
+    frozen text encoder, which LIBERO-PRO's reworded instructions need); its metadata
     (written by train.py / ``export_policy``) gives the training config and step. A run directory
     or a ``ckpt_<step>.pt`` loads the (newest) training checkpoint with
     :func:`~sureflow_rl.policy_from_checkpoint` (``use_ema`` picks the weights).
@@ -393,7 +396,7 @@ def load_trained_policy(
                 f"use_ema=false: {p} is a saved policy (one set of weights); give the run "
                 "directory or a checkpoint to evaluate the raw weights."
             )
-        actor = load_policy(p, device=device)
+        actor = load_policy(p, device=device, task_encoder=task_encoder)
         meta = read_policy_config(p).get("metadata") or {}
         if not meta.get("config"):
             raise ConfigError(

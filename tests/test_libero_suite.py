@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -16,13 +17,13 @@ SCRIPT = ROOT / "recipes" / "libero_suite.py"
 TASK = "pick_up_the_black_bowl_between_the_plate_and_the_ramekin_and_place_it_on_the_plate"
 
 
-def _run(tmp: Path) -> subprocess.CompletedProcess:
+def _run(tmp: Path, *extra: str, results: Path | None = None) -> subprocess.CompletedProcess:
     cmd = [
         sys.executable, str(SCRIPT), "preset=tiny", "limit_tasks=1", "expert.init_states=2",
         "demos_per_task=1", "eval.episodes=2", "eval.max_steps=20",
         "eval.settings=[refine,no_refine,renoise]", "libero_pro.episodes=1",
-        "libero_pro.perturbations=[object]", f"results_dir={tmp / 'results'}",
-        f"work_dir={tmp / 'work'}", f"demos_dir={tmp / 'demos'}",
+        "libero_pro.perturbations=[object]", f"results_dir={results or tmp / 'results'}",
+        f"work_dir={tmp / 'work'}", f"demos_dir={tmp / 'demos'}", *extra,
     ]
     proc = subprocess.run(cmd, cwd=ROOT, env=dict(os.environ, MUJOCO_GL="egl"),
                           capture_output=True, text=True, timeout=900)
@@ -121,3 +122,16 @@ def test_second_run_recomputes_nothing(run):
     assert sorted(p.name for p in (run / "demos" / "libero").rglob("*")) == demos
     invocations = json.loads((run / "results" / "invocations.json").read_text())
     assert len(invocations) == 2
+
+
+@pytest.mark.libero
+def test_a_reworded_instruction_is_embedded_by_the_loaded_policy(run, tmp_path):
+    """LIBERO-PRO `semantic` rewords the instruction; the policy trained by an earlier run is
+    loaded from disk, whose saved embedding table knows only the trained instructions."""
+    results = tmp_path / "results"
+    shutil.copytree(run / "results", results)  # the module's run stays as it was
+    _run(run, "stages=[libero_pro]", "libero_pro.perturbations=[semantic]",
+         "libero_pro.settings=[no_refine]", results=results)
+    summary = json.loads((results / "summary.json").read_text())
+    eps = [e for e in summary["episodes"] if e["condition"] == "semantic"]
+    assert [(e["setting"], len(e["successes"])) for e in eps] == [("no_refine", 1)]

@@ -12,6 +12,7 @@ defaults:
 
 episodes: 50
 device: auto            # the paper preset wants a GPU
+task_encoder: original  # semantic / task reword the instructions: embed them with the text encoder
 calibration:
   enabled: false          # LIBERO-PRO measures robustness; calibrate on the unperturbed suite
 sweep:
