@@ -22,8 +22,9 @@ Records are :class:`~sureflow_rl.collectors.table1.EvaluationRecord` s in
 ``<results_dir>/seed<seed>/<suite>.json`` (LIBERO-PRO: ``condition`` = the perturbation); after
 each stage: ``summary.json`` (expert rates, per-episode outcomes with their init state, success
 per task and suite with 95% intervals, paired tests, the LIBERO-PRO table, success vs horizon:
-the paper's Fig. 4a), ``table.md``, PNGs. ``tasks.<suite>`` picks a suite's tasks by index (the
-default picks LIBERO-10's six scripted ones).
+the paper's Fig. 4a), ``table.md``, PNGs, over every suite with results in ``results_dir`` (a
+run of ``suites=[libero_object]`` after LIBERO-Spatial keeps both). ``tasks.<suite>`` picks a
+suite's tasks by index (the default picks LIBERO-10's six scripted ones).
 """
 from __future__ import annotations
 
@@ -68,6 +69,7 @@ from sureflow_rl.collectors.table1 import (
 log = logging.getLogger("sureflow_rl.libero_suite")
 
 STAGES = ("expert", "collect", "core", "libero_pro")
+SUITE_ORDER = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
 MODEL, KIND = "sureflow", "multi_task"
 
 
@@ -394,14 +396,26 @@ def _horizon_lines(analysis: dict[str, Any]) -> list[str]:
     return lines
 
 
+def summary_suites(cfg: DictConfig, store: RecordStore) -> list[str]:
+    """The suites the summary covers: this run's and every suite with results in
+    ``results_dir`` already, in the benchmark's order, so that running LIBERO-Object after
+    LIBERO-Spatial keeps the Spatial tables beside it."""
+    out = Path(cfg.results_dir)
+    found = ({str(s) for s in cfg.suites} | {r.group for r in store.records.values()}
+             | {p.stem for d in ("expert", "collection") for p in (out / d).glob("*.json")})
+    return sorted(found, key=lambda s: (SUITE_ORDER.index(s) if s in SUITE_ORDER
+                                        else len(SUITE_ORDER), s))
+
+
 def write_summary(cfg: DictConfig, store: RecordStore, runs: Sequence[LiberoRun],
                   invocations: Invocations) -> dict[str, Any]:
     out = Path(cfg.results_dir)
+    cfg = OmegaConf.merge(cfg, {"suites": summary_suites(cfg, store)})
     records = list(store.records.values())
     core = [r for r in records if not r.condition]
     groups = {s: sorted({r.task for r in core if r.group == s}) for s in cfg.suites}
     summary = {
-        **store.header,
+        **store.header, "suites": list(cfg.suites),
         "command": invocations.first_command, "invocations": list(invocations.entries),
         "wall_time_s": {"this_invocation": invocations.wall_s,
                         **{f"seed{r.seed}": r.logs.stage_times for r in runs}},

@@ -135,3 +135,17 @@ def test_a_reworded_instruction_is_embedded_by_the_loaded_policy(run, tmp_path):
     summary = json.loads((results / "summary.json").read_text())
     eps = [e for e in summary["episodes"] if e["condition"] == "semantic"]
     assert [(e["setting"], len(e["successes"])) for e in eps] == [("no_refine", 1)]
+
+
+@pytest.mark.libero
+def test_a_run_of_another_suite_keeps_the_earlier_suites_tables(run, tmp_path):
+    results = tmp_path / "results"
+    shutil.copytree(run / "results", results)
+    _run(run, "suites=[libero_object]", "stages=[]", results=results)
+    summary = json.loads((results / "summary.json").read_text())
+    assert summary["suites"] == ["libero_spatial", "libero_object"]
+    assert TASK in summary["expert"]["libero_spatial"]["tasks"]
+    assert summary["libero_pro"]["libero_spatial"]["average_over"]["refine"] == ["object"]
+    assert {e["group"] for e in summary["episodes"]} == {"libero_spatial"}
+    table = (results / "table.md").read_text()
+    assert f"| {TASK} | " in table and "| libero_spatial object |" in table
