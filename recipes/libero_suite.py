@@ -69,7 +69,6 @@ from sureflow_rl.collectors.table1 import (
 log = logging.getLogger("sureflow_rl.libero_suite")
 
 STAGES = ("expert", "collect", "core", "libero_pro")
-SUITE_ORDER = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
 MODEL, KIND = "sureflow", "multi_task"
 
 
@@ -400,11 +399,13 @@ def summary_suites(cfg: DictConfig, store: RecordStore) -> list[str]:
     """The suites the summary covers: this run's and every suite with results in
     ``results_dir`` already, in the benchmark's order, so that running LIBERO-Object after
     LIBERO-Spatial keeps the Spatial tables beside it."""
+    from sureflow_rl.envs.libero import LIBERO_MAX_EPISODE_STEPS
+
+    order = list(LIBERO_MAX_EPISODE_STEPS)  # the suites, in the benchmark's order
     out = Path(cfg.results_dir)
     found = ({str(s) for s in cfg.suites} | {r.group for r in store.records.values()}
              | {p.stem for d in ("expert", "collection") for p in (out / d).glob("*.json")})
-    return sorted(found, key=lambda s: (SUITE_ORDER.index(s) if s in SUITE_ORDER
-                                        else len(SUITE_ORDER), s))
+    return sorted(found, key=lambda s: (order.index(s) if s in order else len(order), s))
 
 
 def write_summary(cfg: DictConfig, store: RecordStore, runs: Sequence[LiberoRun],
