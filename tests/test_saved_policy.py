@@ -3,7 +3,9 @@ top-level API."""
 from __future__ import annotations
 
 import json
+import os
 import pickle
+import stat
 import subprocess
 import sys
 
@@ -30,6 +32,7 @@ from sureflow_rl.training import (
     restore_training_state,
     training_state,
 )
+from sureflow_rl.training.checkpoint import save_checkpoint, write_atomic
 
 TASKS = ["lift the block", "open the drawer"]
 
@@ -171,6 +174,31 @@ def test_checkpoint_with_a_numpy_rng_state_still_loads(tmp_path):
     path = tmp_path / "ckpt_000000001.pt"
     torch.save({"step": 1, "rng": {"numpy": np.random.get_state()}}, path)
     assert load_checkpoint(path)["rng"]["numpy"][0] == "MT19937"
+
+
+def _mode(path) -> int:
+    return stat.S_IMODE(os.stat(path).st_mode)
+
+
+def test_atomic_write_gives_a_new_file_the_permissions_of_a_plain_write(tmp_path):
+    """A checkpoint is readable wherever a file written with ``open`` would be (the umask's
+    mode), not owner-only like a ``mkstemp`` file."""
+    old = os.umask(0o022)
+    try:
+        plain = tmp_path / "plain.txt"
+        plain.write_text("x")
+        path = save_checkpoint(tmp_path / "ckpt.pt", {"step": 1})
+    finally:
+        os.umask(old)
+    assert _mode(path) == _mode(plain) == 0o644
+
+
+def test_atomic_write_keeps_the_mode_of_the_file_it_replaces(tmp_path):
+    path = tmp_path / "record.json"
+    write_atomic(path, lambda tmp: tmp.write_text("1"))
+    os.chmod(path, 0o640)
+    write_atomic(path, lambda tmp: tmp.write_text("2"))
+    assert path.read_text() == "2" and _mode(path) == 0o640
 
 
 def _save_frozen(tmp_path):

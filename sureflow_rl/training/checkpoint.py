@@ -22,7 +22,8 @@ import os
 import pickle
 import random
 import re
-import tempfile
+import secrets
+import stat
 from pathlib import Path
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -203,12 +204,18 @@ def restore_training_state(
 def write_atomic(path: str | os.PathLike, write: Callable[[Path], Any]) -> Path:
     """Calls ``write(tmp)`` on a temporary file beside ``path``, syncs it and renames it to
     ``path`` (``os.replace`` is atomic on POSIX); on any error the temporary file is removed and
-    ``path`` is left as it was."""
+    ``path`` is left as it was.
+
+    The file gets the permissions a plain ``open(path, "w")`` would give it: those of the file it
+    replaces, else ``0o666`` less the process umask. (``tempfile.mkstemp`` alone would leave every
+    checkpoint, saved policy and result owner-only, ``0o600``, unreadable to a collaborator.)
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
+    tmp = _create_beside(path)
     try:
+        if path.exists():
+            os.chmod(tmp, stat.S_IMODE(path.stat().st_mode))
         write(Path(tmp))
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
@@ -218,6 +225,20 @@ def write_atomic(path: str | os.PathLike, write: Callable[[Path], Any]) -> Path:
             os.unlink(tmp)
         raise
     return path
+
+
+def _create_beside(path: Path) -> str:
+    """Creates a new, empty, uniquely named temporary file in ``path``'s directory and returns its
+    name. ``os.open`` with mode ``0o666`` lets the kernel apply the umask (changing the umask to
+    read it would race with other threads)."""
+    for _ in range(100):
+        tmp = os.path.join(path.parent, f".{path.name}.{secrets.token_hex(6)}.tmp")
+        try:
+            os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+        except FileExistsError:
+            continue
+        return tmp
+    raise FileExistsError(f"no free temporary name beside {path} after 100 tries")
 
 
 def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> Path:
