@@ -1,8 +1,8 @@
 """Benchmark: where the time of one Meta-World evaluation step goes (issue 12).
 
-Runs the evaluation path of the recipes -- :func:`sureflow_rl.collectors.episodes.task_env` (a
+Runs the evaluation path of the recipes -- :func:`sureflow_rl.evaluation.episodes.task_env` (a
 ``SerialEnv`` of ``num_envs`` copies under a ``TransformedEnv``, ``eval.parallel=false``) and
-:func:`~sureflow_rl.collectors.episodes.run_wave` (seeded per-row noise, ``env.rollout``) -- with
+:func:`~sureflow_rl.evaluation.episodes.run_wave` (seeded per-row noise, ``env.rollout``) -- with
 an untrained ``SUREFlowConfig.preset("cpu")`` actor (two cameras ``image`` + ``wrist_image`` at
 64 px, Meta-World's 4-d state and action, chunk 10, 10 Euler + 3 refinement steps) inside a
 ``MultiStepActorWrapper`` (one actor call per chunk of 10 actions, open loop), and splits the wall
@@ -206,7 +206,7 @@ def _time_waves(tiny: bool, settings: dict, steps: int, warmup: int, repeats: in
     """``settings``: name -> ``(num_envs, render_interval)``, ``"auto"`` the policy's chunk."""
     from torchrl.modules import MultiStepActorWrapper
 
-    from sureflow_rl.collectors.episodes import (
+    from sureflow_rl.evaluation.episodes import (
         EnvSpec,
         noise_modules,
         observation_interval,
@@ -422,7 +422,7 @@ def _state_only(tiny: bool) -> dict:
     """Render calls per env step: ``pixels=False`` and pixels on with a state-only policy."""
     import mujoco
 
-    from sureflow_rl.collectors.episodes import EnvSpec, task_env
+    from sureflow_rl.evaluation.episodes import EnvSpec, task_env
 
     counts = {"renderer": 0, "mjr_render": 0}
     saved_render, saved_mjr = mujoco.Renderer.render, mujoco.mjr_render

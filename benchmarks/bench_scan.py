@@ -12,6 +12,9 @@ d_state 64, expand 2, batch 64, L in {16, 64}) with three scan implementations, 
   fallback without a C++ compiler),
 * ``loop``: a plain eager per-step autograd loop (``exp(dt_t A)`` per step, no [B, L, D, N]),
 * ``mambapy``: ``mambapy.pscan`` (Blelloch parallel scan over materialized [B, L, D, N] tensors),
+* ``ours_<variant>``: the fused kernel built as each other ISA variant this machine can build
+  (``avx512``, ``avx2``, ``portable``: :func:`sureflow_rl.ops._cpu_build.buildable_variants`;
+  ``kernel`` in the results says which one the default build is),
 
 plus a training step of a paper-size :class:`MambaBackbone` (d 256, 5 layers, d_state 64,
 d_intermediate 256) vs an ``nn.TransformerEncoder`` of equal width/depth (8 heads,
@@ -39,11 +42,13 @@ from torch import nn
 
 from sureflow_rl.modules import mamba as mamba_mod
 from sureflow_rl.modules.mamba import Mamba, MambaBackbone
-from sureflow_rl.ops import cpu_kernels_available, selective_scan_fn
+from sureflow_rl.ops import _cpu_build, cpu_kernels_available, selective_scan_fn
 
 try:
+    from . import bench_kernels
     from ._timing import compare_ms, time_ms
 except ImportError:  # run as a script from benchmarks/
+    import bench_kernels
     from _timing import compare_ms, time_ms
 
 _has_mambapy = importlib.util.find_spec("mambapy") is not None
@@ -111,14 +116,20 @@ def _backend(name: str):
             os.environ["SUREFLOW_KERNEL_BACKEND"] = old
 
 
-def _in_context(step, scan_fn, backend: str):
-    """``step`` run with ``scan_fn`` as the mixer's scan and ``SUREFLOW_KERNEL_BACKEND=backend``."""
+def _in_context(step, scan_fn, backend: str, lib=None):
+    """``step`` run with ``scan_fn`` as the mixer's scan, ``SUREFLOW_KERNEL_BACKEND=backend``
+    and the fused kernels of ``lib`` (a :func:`~sureflow_rl.ops._cpu_build.load_kernel_variant`
+    library; ``None``: the default build)."""
 
     def run():
-        with _use_scan(scan_fn), _backend(backend):
+        with _use_scan(scan_fn), _backend(backend), _kernels(lib):
             step()
 
     return run
+
+
+def _kernels(lib):
+    return _cpu_build.use_kernels(lib) if lib is not None else contextlib.nullcontext()
 
 
 @contextlib.contextmanager
@@ -151,11 +162,20 @@ def _train_step(model, x):
     return step
 
 
-def run(quick: bool = False) -> dict:
-    """Run the benchmark; returns a JSON-serializable dict of results."""
+def run(quick: bool = False, tiny: bool = False, baseline: str | None = None) -> dict:
+    """Run the benchmark; returns a JSON-serializable dict of results.
+
+    Args:
+        quick: fewer repeats.
+        tiny: tiny sizes and single rounds (for tests: the figures mean nothing).
+        baseline: a git revision whose kernels (built with the default build's flags) are
+            timed in the mixer step too (``ours_baseline_ms``, ``baseline_over_ours``).
+    """
     torch.manual_seed(0)
     warmup, repeats = (1, 3) if quick else (2, 7)
     d_model, d_state, batch = 256, 64, 64
+    if tiny:
+        warmup, repeats, d_model, d_state, batch = 0, 1, 32, 8, 4
     results = {
         "config": {
             "d_model": d_model,
@@ -164,15 +184,27 @@ def run(quick: bool = False) -> dict:
             "batch": batch,
             "threads": torch.get_num_threads(),
             "quick": quick,
+            "tiny": tiny,
             "torch": torch.__version__,
         },
         "scan": [],
     }
     mixer = Mamba(d_model, d_state=d_state, expand=2)
-    impls = [("ours", None, "auto"), ("ours_torch", selective_scan_fn, "torch"),
-             ("loop", loop_scan, "auto")]
+    impls = [("ours", None, "auto", None), ("ours_torch", selective_scan_fn, "torch", None),
+             ("loop", loop_scan, "auto", None)]
     if _has_mambapy:
-        impls.append(("mambapy", mambapy_scan, "auto"))
+        impls.append(("mambapy", mambapy_scan, "auto", None))
+    # the other kernel variants this machine builds (the default one is "ours")
+    variants = []
+    if cpu_kernels_available():
+        results["kernel"] = _cpu_build.kernel_info()
+        variants = [v for v in _cpu_build.buildable_variants() if v != results["kernel"]["isa"]]
+        impls += [(f"ours_{v}", None, "auto", _cpu_build.load_kernel_variant(v))
+                  for v in variants]
+        if baseline is not None:
+            results["baseline"] = baseline
+            variants.append("baseline")
+            impls.append(("ours_baseline", None, "auto", bench_kernels.baseline_kernels(baseline)))
     else:
         results["note"] = (
             "mambapy not installed (pip install sureflow_rl[bench]): mambapy_ms skipped"
@@ -183,9 +215,9 @@ def run(quick: bool = False) -> dict:
         row = {"L": seqlen}
         outs = {}
         fns = {}
-        for name, fn, backend in impls:
-            fns[name] = _in_context(_train_step(mixer, x), fn, backend)
-            with _use_scan(fn), _backend(backend), torch.no_grad():
+        for name, fn, backend, lib in impls:
+            fns[name] = _in_context(_train_step(mixer, x), fn, backend, lib)
+            with _use_scan(fn), _backend(backend), _kernels(lib), torch.no_grad():
                 outs[name] = mixer(x)
         med, ratio = compare_ms(fns, warmup, repeats)  # interleaved rounds, "ours" first
         for name in fns:
@@ -195,10 +227,13 @@ def run(quick: bool = False) -> dict:
         row["torch_over_ours"] = ratio["ours_torch"]
         if "mambapy" in outs:
             row["mambapy_over_ours"] = ratio["mambapy"]
+        for v in variants:
+            row[f"{v}_over_ours"] = ratio[f"ours_{v}"]
+            row[f"max_abs_err_{v}_vs_loop"] = (outs[f"ours_{v}"] - outs["loop"]).abs().max().item()
         results["scan"].append(row)
 
     # backbone vs transformer, training step on a [64, 15, 256] token sequence
-    n_layer, d_inter, seqlen = 5, 256, 15
+    n_layer, d_inter, seqlen = (2, d_model, 15) if tiny else (5, 256, 15)
     x = torch.randn(batch, seqlen, d_model)
     backbone = MambaBackbone(
         d_model, n_layer, d_intermediate=d_inter, ssm_cfg={"d_state": d_state}
@@ -251,7 +286,8 @@ def run(quick: bool = False) -> dict:
 
 
 def _print_table(res: dict) -> None:
-    print(f"config: {res['config']}; fused CPU kernels: {res.get('fused_kernels')}")
+    print(f"config: {res['config']}; fused CPU kernels: {res.get('fused_kernels')} "
+          f"({res.get('kernel')})")
     if "note" in res:
         print(res["note"])
     hdr = f"{'L':>4} {'ours_ms':>9} {'torch_ms':>9} {'loop_ms':>9} {'mambapy_ms':>11} "
@@ -265,9 +301,13 @@ def _print_table(res: dict) -> None:
             f"{mp:>11.1f} {r['loop_over_ours']:>10.2f} {r['torch_over_ours']:>11.2f} {mr:>13.2f} "
             f"{r['max_abs_err_vs_loop']:>15.2e}"
         )
+        for v in (v for v in (*_cpu_build.KERNEL_VARIANTS, "baseline") if f"ours_{v}_ms" in r):
+            print(f"{'':>4} variant {v}: {r[f'ours_{v}_ms']:.1f} ms (x{r[f'{v}_over_ours']:.2f} "
+                  f"the default build's)")
     bb = res["backbone"]
     print(
-        f"backbone [{bb['batch']}, {bb['L']}, 256] x{bb['n_layer']} train step: "
+        f"backbone [{bb['batch']}, {bb['L']}, {res['config']['d_model']}] x{bb['n_layer']} "
+        f"train step: "
         f"mamba {bb['mamba_ms']:.1f} ms ({bb['mamba_params']} params), "
         f"transformer {bb['transformer_ms']:.1f} ms ({bb['transformer_params']} params), "
         f"ratio {bb['mamba_over_transformer']:.2f} (target <= 2); PyTorch scan "
@@ -283,10 +323,11 @@ if __name__ == "__main__":
     parser.add_argument("--quick", action="store_true", help="fewer repeats (~60 s)")
     parser.add_argument("--json", type=str, default=None, help="write results to this path")
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
+    parser.add_argument("--baseline", default=None, help="git revision whose kernels to time too")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    res = run(quick=args.quick)
+    res = run(quick=args.quick, baseline=args.baseline)
     _print_table(res)
     if args.json:
         with open(args.json, "w") as f:

@@ -3,6 +3,9 @@
 Sections (see ``docs/benchmarks.md`` for what each figure means):
 
 * ``scan``, ``backbone``: :mod:`bench_scan` (selective scan implementations, Mamba vs Transformer);
+* ``kernels``: :mod:`bench_kernels` (the fused scan kernels alone, forward and backward, for every
+  ISA variant the machine builds, against the CPU's FMA limit); ``--baseline REV`` adds the
+  kernels of another git revision to both;
 * ``inference``: :mod:`bench_inference` (paper-preset action chunk latency, encode / flow /
   refine split, cached vs naive encoding, sampler-step overhead);
 * ``train``: :mod:`bench_train` (training-step samples/s, paper and CPU presets);
@@ -43,26 +46,33 @@ import torch  # noqa: E402
 from _timing import machine_info  # noqa: E402
 
 _has_metaworld = importlib.util.find_spec("metaworld") is not None
-SECTIONS = ("scan", "inference", "train", "env", "eval", "shared")
+SECTIONS = ("scan", "kernels", "inference", "train", "env", "eval", "shared")
 
 
 def run_all(
-    quick: bool = False, sections=SECTIONS, tiny: bool = False, env_parallel: bool = True
+    quick: bool = False, sections=SECTIONS, tiny: bool = False, env_parallel: bool = True,
+    baseline: str | None = None,
 ) -> dict:
     """Runs the selected sections; returns the JSON-serializable results.
 
     Args:
         quick: the ``--quick`` sizes of every section.
-        sections: any of ``"scan"`` (gives both ``scan`` and ``backbone``), ``"inference"``,
-            ``"train"``, ``"env"``, ``"eval"``, ``"shared"``.
-        tiny: tiny sizes for the inference/train/env/eval sections (for tests; ``scan`` has
-            none).
+        sections: any of ``"scan"`` (gives both ``scan`` and ``backbone``), ``"kernels"``,
+            ``"inference"``, ``"train"``, ``"env"``, ``"eval"``, ``"shared"``.
+        tiny: tiny sizes for every section (for tests: the figures mean nothing).
         env_parallel: include ``ParallelEnv(2)`` in the ``env`` section.
+        baseline: a git revision whose scan kernels the ``scan`` and ``kernels`` sections time
+            too.
     """
     unknown = sorted(set(sections) - set(SECTIONS))
     if unknown:
         raise ValueError(f"Unknown benchmark sections {unknown}; valid: {list(SECTIONS)}.")
-    results: dict = {"machine": machine_info(), "quick": quick, "tiny": tiny, "seconds": {}}
+    from sureflow_rl._provenance import git_state
+
+    state = git_state()
+    results: dict = {"machine": machine_info(), "quick": quick, "tiny": tiny, "seconds": {},
+                     "command": " ".join(["python", *sys.argv]), "commit": state.commit,
+                     "dirty": state.dirty}
     t_all = time.perf_counter()
     for name in SECTIONS:
         if name not in sections:
@@ -72,13 +82,18 @@ def run_all(
         if name == "scan":
             import bench_scan
 
-            raw = bench_scan.run(quick)
+            raw = bench_scan.run(quick, tiny=tiny, baseline=baseline)
             results["scan"] = raw["scan"]
             results["backbone"] = raw["backbone"]
             results["scan_config"] = raw.get("config", {})
             results["scan_fused_kernels"] = raw.get("fused_kernels")
+            results["scan_kernel"] = raw.get("kernel")
             if "note" in raw:
                 results["scan_note"] = raw["note"]
+        elif name == "kernels":
+            import bench_kernels
+
+            results["kernels"] = bench_kernels.run(quick, baseline=baseline, tiny=tiny)
         elif name == "inference":
             import bench_inference
 
@@ -133,7 +148,12 @@ def print_table(res: dict) -> None:
         bench_scan._print_table({"config": res.get("scan_config", {}), "scan": res["scan"],
                                  "backbone": res["backbone"],
                                  "fused_kernels": res.get("scan_fused_kernels"),
+                                 "kernel": res.get("scan_kernel"),
                                  **({"note": res["scan_note"]} if "scan_note" in res else {})})
+    if "kernels" in res:
+        import bench_kernels
+
+        bench_kernels.print_table(res["kernels"])
     if "inference" in res:
         import bench_inference
 
@@ -172,10 +192,13 @@ def main(argv=None) -> dict:
     parser.add_argument("--sections", nargs="+", default=list(SECTIONS), choices=SECTIONS)
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
     parser.add_argument("--tiny", action="store_true", help="tiny sizes (smoke test)")
+    parser.add_argument("--baseline", default=None,
+                        help="git revision whose scan kernels the kernels section times too")
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    res = run_all(quick=args.quick, sections=args.sections, tiny=args.tiny)
+    res = run_all(quick=args.quick, sections=args.sections, tiny=args.tiny,
+                  baseline=args.baseline)
     print_table(res)
     if args.json:
         path = Path(args.json)

@@ -1,7 +1,8 @@
 """benchmarks/: every section runs at tiny sizes and reports positive float figures.
 
 The benchmark scripts run as scripts (a subprocess per run, ``benchmarks/`` on its own
-``sys.path`` as for any script); ``_timing``'s functions are loaded from their file.
+``sys.path`` as for any script: the ``slow`` tier); ``_timing``'s functions and ``run.py``'s
+argument parser are loaded from their files, in this process.
 """
 from __future__ import annotations
 
@@ -20,14 +21,14 @@ import torch
 _BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
-def _load_timing():
-    spec = importlib.util.spec_from_file_location("_bench_timing", _BENCH / "_timing.py")
+def _load(name: str, module_name: str):
+    spec = importlib.util.spec_from_file_location(module_name, _BENCH / name)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
 
 
-_timing = _load_timing()
+_timing = _load("_timing.py", "_bench_timing")
 
 
 def _script(name: str, *args: str, tmp_path: Path) -> dict:
@@ -79,6 +80,7 @@ def test_machine_info():
     assert _timing.is_noisy(3.0, 2) and not _timing.is_noisy(1.0, 2)
 
 
+@pytest.mark.slow
 def test_inference_tiny(tmp_path):
     res = _script("run.py", "--tiny", "--sections", "inference", tmp_path=tmp_path)
     inf = res["inference"]
@@ -95,6 +97,7 @@ def test_inference_tiny(tmp_path):
     assert "machine" in res and res["seconds"]["inference"] > 0
 
 
+@pytest.mark.slow
 def test_train_tiny(tmp_path):
     res = _script("bench_train.py", "--tiny", tmp_path=tmp_path)
     for name in ("paper", "cpu"):
@@ -102,6 +105,7 @@ def test_train_tiny(tmp_path):
     _check(res["paper_fwd_bwd"], ["forward_ms", "backward_ms", "backward_over_forward"])
 
 
+@pytest.mark.slow
 def test_env_tiny(tmp_path):
     pytest.importorskip("metaworld")
     res = _script("bench_env.py", "--tiny", "--no-parallel", tmp_path=tmp_path)
@@ -111,6 +115,7 @@ def test_env_tiny(tmp_path):
     _check(res, ["policy_over_serial2"])
 
 
+@pytest.mark.slow
 def test_eval_tiny(tmp_path):
     pytest.importorskip("metaworld")
     res = _script("run.py", "--tiny", "--sections", "eval", tmp_path=tmp_path)
@@ -154,21 +159,37 @@ def test_env_parallel_tiny(tmp_path):
 
 
 @pytest.mark.slow
-def test_scan_section_quick(tmp_path):
-    res = _script("run.py", "--quick", "--sections", "scan", tmp_path=tmp_path)
+def test_scan_and_kernel_sections_tiny(tmp_path):
+    """The scan section times every kernel variant the machine builds beside the default one;
+    the kernels section has a row per variant and length, each against its FMA limit."""
+    from sureflow_rl.ops import _cpu_build
+
+    res = _script("run.py", "--tiny", "--sections", "scan", "kernels", tmp_path=tmp_path)
     assert res["scan"] and "backbone" in res
+    others = [v for v in _cpu_build.buildable_variants() if v != res["scan_kernel"]["isa"]]
     for row in res["scan"]:
         _check(row, ["ours_ms", "loop_ms", "loop_over_ours"])
+        _check(row, [f"ours_{v}_ms" for v in others] + [f"{v}_over_ours" for v in others])
     _check(res["backbone"], ["mamba_ms", "transformer_ms", "mamba_over_transformer"])
+    rows = res["kernels"]["rows"]
+    assert sorted((r["variant"], r["L"]) for r in rows) == sorted(
+        (v, L) for v in _cpu_build.buildable_variants() for L in (16, 64))
+    for row in rows:
+        assert row["isa"] == row["variant"]
+        _check(row, ["fwd_ms", "bwd_ms", "fma_limit_ms", "over_limit"])
 
 
-def test_unknown_section_rejected(tmp_path):
-    proc = subprocess.run([sys.executable, str(_BENCH / "run.py"), "--sections", "bogus"],
-                          capture_output=True, text=True, cwd=tmp_path, timeout=300)
-    assert proc.returncode != 0 and "bogus" in proc.stderr, proc.stderr
+def test_unknown_section_rejected(tmp_path, monkeypatch, capsys):
+    run = _load("run.py", "_bench_run")
+    monkeypatch.chdir(tmp_path)  # where run.py writes its default ./benchmark_results.json
+    with pytest.raises(SystemExit) as exit_info:
+        run.main(["--sections", "bogus"])
+    stderr = capsys.readouterr().err
+    assert exit_info.value.code != 0 and "bogus" in stderr, stderr
     assert not list(tmp_path.iterdir())  # nothing ran, no results written
 
 
+@pytest.mark.slow
 def test_shared_tiny(tmp_path):
     res = _script("bench_shared.py", "--tiny", tmp_path=tmp_path)
     for name in ("idle_fixed", "idle_adaptive", "loaded_fixed", "loaded_adaptive"):

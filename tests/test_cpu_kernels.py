@@ -750,6 +750,7 @@ def test_dispatch_takes_fused_path(monkeypatch):
         assert "CausalConv1dFusedBackward" in type(causal_conv1d_fn(x, w, bb).grad_fn).__name__
 
 
+@pytest.mark.slow  # builds the kernels afresh
 def test_build_cache(fresh_ext):
     """A fresh cache gets exactly one library; a second build finds it and compiles nothing."""
     lib = _cpu_build.load_cpu_kernels()
@@ -769,37 +770,90 @@ def test_build_cache(fresh_ext):
     _close(out, selective_scan_ref(*args, **kwargs))
 
 
-@pytest.mark.skipif("avx512f" not in _cpu_build._cpu_flags(),
-                    reason="the default build is portable")
-def test_portable_vector_path_without_avx512(monkeypatch, fresh_ext):
-    """The generic vector code (other ISAs) computes the same as the reference here too."""
-    monkeypatch.setenv("SUREFLOW_CXXFLAGS", "-mno-avx512f")
-    lib = _cpu_build.load_cpu_kernels()
-    assert lib.sureflow_scan_abi_version() == _cpu_build._ABI_VERSION
-    for d, n in ((37, 6), (64, 16)):
-        ins = _inputs(b=2, d=d, n=n, seqlen=9)
-        keys = ["u", "delta", "A", "B", "C", "D", "z", "delta_bias"]
-        args = [ins[k] for k in keys]
-        out = scan_fused(*args, delta_softplus=True)
-        ref = scan_torch(*args, delta_softplus=True)
-        _close(out, ref)
-        w = torch.randn(out.shape)
-        g = torch.autograd.grad((out * w).sum(), args)
-        g_ref = torch.autograd.grad((ref * w).sum(), args)
-        for name, a, b in zip(keys, g, g_ref):
-            assert a.shape == b.shape, name
-            _close(a, b)
-    x, wgt = torch.randn(2, 37, 7), torch.randn(37, 4)
-    _close(causal_conv1d_fn(x, wgt, None, "silu"), causal_conv1d_ref(x, wgt, None, "silu"))
+# --- every ISA variant (avx512, avx2, portable) -----------------------------------------------
+
+def _expected_vec_bytes(variant: str) -> int:
+    """One hardware register: 64 bytes with AVX-512, 32 with AVX2; the portable build follows
+    the compiler's target (-march=native), 16 bytes on machines without AVX."""
+    flags = _cpu_build._cpu_flags().split()
+    if variant == "avx512" or (variant == "portable" and "avx512f" in flags):
+        return 64
+    if variant == "avx2" or (variant == "portable" and "avx" in flags):
+        return 32
+    return 16
 
 
+# The numerical checks every variant passes, as the default build does above: the vector lanes,
+# the scalar tail and state-group tails (SHAPES), float64, the exp over its range and its
+# saturation, softplus across torch's threshold, NaN propagation, the 2-thread accumulators,
+# dt_proj inside the kernel and the causal conv.
+VARIANT_CHECKS = {
+    **{f"scan-D{sh[0]}-N{sh[1]}-G{sh[2]}-B{sh[3]}": partial(
+        lambda shape: test_fused_matches_torch_scan(shape, "all"), sh) for sh in SHAPES},
+    "float64": lambda: test_fused_float64_matches_reference("all"),
+    "exp_accuracy": lambda: test_fused_exp_accuracy(),
+    "exp_saturation": lambda: test_fused_exp_saturation(1e30),
+    "softplus_f32": lambda: test_fused_softplus_over_its_whole_range(torch.float32),
+    "softplus_f64": lambda: test_fused_softplus_over_its_whole_range(torch.float64),
+    "nan": lambda: test_fused_nan_propagates(),
+    "two_threads": lambda: test_fused_multithread_matches_single_thread(None),
+    "dt_proj": lambda: test_dt_proj_fused_matches_explicit_delta(torch.float32, 20),
+    "conv": lambda: test_conv_fused_matches_ref((3, 37, 7, 3), "silu", True),
+}
+
+
+@pytest.fixture(scope="module")
+def _variant_libs():
+    """The variant libraries, built once per test session (in the kernel cache, so a second
+    session reuses them)."""
+    return {}
+
+
+@pytest.mark.slow  # builds a kernel variant (one compilation per variant and machine)
+@pytest.mark.parametrize("check", list(VARIANT_CHECKS))
+@pytest.mark.parametrize("variant", _cpu_build.KERNEL_VARIANTS)
+def test_every_kernel_variant_matches_the_reference(variant, check, threads, _variant_libs):
+    """Each ISA variant the machine can build reports its ISA class and vector width and
+    computes what the references do."""
+    if variant not in _cpu_build.buildable_variants():
+        pytest.skip(f"this CPU cannot run the {variant} kernels")
+    if variant not in _variant_libs:
+        _variant_libs[variant] = _cpu_build.load_kernel_variant(variant)
+    lib = _variant_libs[variant]
+    info = _cpu_build.kernel_info(lib)
+    assert info["isa"] == variant and info["vec_bytes"] == _expected_vec_bytes(variant), info
+    with _cpu_build.use_kernels(lib):
+        assert _cpu_build.load_cpu_kernels() is lib
+        VARIANT_CHECKS[check]()
+    assert _cpu_build.load_cpu_kernels() is not lib  # the default build is back
+
+
+def test_unknown_or_unbuildable_variant_raises():
+    with pytest.raises(ValueError, match="unknown kernel variant 'avx3'"):
+        _cpu_build.load_kernel_variant("avx3")
+    missing = [v for v in _cpu_build.KERNEL_VARIANTS if v not in _cpu_build.buildable_variants()]
+    for variant in missing:
+        with pytest.raises(ValueError, match=f"{variant}.*lacks"):
+            _cpu_build.load_kernel_variant(variant)
+
+
+def test_default_build_is_the_best_variant_of_the_machine():
+    info = _cpu_build.kernel_info()
+    assert info["isa"] == _cpu_build.buildable_variants()[0], info
+    assert info["vec_bytes"] == _expected_vec_bytes(info["isa"]), info
+
+
+@pytest.mark.slow  # builds the kernels afresh
 def test_portable_build_without_x86_intrinsics_or_openmp(monkeypatch, fresh_ext, threads):
     """The build of machines without x86 intrinsics or OpenMP (SUREFLOW_PORTABLE: no
-    <immintrin.h>, no MXCSR flush; -fno-openmp: the thread ranges run one after the other)
-    computes the same as the PyTorch scan, with the per-thread accumulators of 2 threads."""
-    monkeypatch.setenv("SUREFLOW_CXXFLAGS", "-DSUREFLOW_PORTABLE -mno-avx512f -fno-openmp")
+    <immintrin.h>, no MXCSR flush; -fno-openmp: the thread ranges run one after the other), at
+    the 16-byte lanes of NEON (SUREFLOW_VEC_BYTES), computes the same as the PyTorch scan, with
+    the per-thread accumulators of 2 threads."""
+    monkeypatch.setenv("SUREFLOW_CXXFLAGS",
+                       "-DSUREFLOW_PORTABLE -mno-avx512f -fno-openmp -DSUREFLOW_VEC_BYTES=16")
     lib = _cpu_build.load_cpu_kernels()
     assert lib.sureflow_scan_abi_version() == _cpu_build._ABI_VERSION
+    assert _cpu_build.kernel_info(lib) == {"isa": "portable", "vec_bytes": 16, "state_block": 4}
     torch.set_num_threads(2)
     ins = _inputs(b=MT["b"], d=MT["d"], seqlen=MT["seqlen"], n=MT["n"])
     _compare(_run(scan_fused, ins, "all", last_state=True),
@@ -836,6 +890,7 @@ def test_mixer_fused_equals_torch(monkeypatch, d_model, d_state):
             raise AssertionError(f"gradient of {name}: {err}") from None
 
 
+@pytest.mark.slow  # compiles with inductor
 def test_backbone_compiles_fullgraph_forward_and_backward():
     """The fused kernels are custom ops: torch.compile(fullgraph=True) traces a Mamba backbone
     (forward and backward, no graph break) and matches eager."""

@@ -30,6 +30,7 @@ Environment variables:
 """
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import hashlib
 import logging
@@ -39,12 +40,20 @@ import shutil
 import subprocess
 import tempfile
 import threading
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import torch
 
+from sureflow_rl._cache_root import cache_root
+
 __all__ = [
+    "KERNEL_VARIANTS",
+    "buildable_variants",
     "cpu_kernels_available",
+    "kernel_info",
+    "load_kernel_variant",
+    "use_kernels",
     "kernel_backend",
     "load_cpu_kernels",
     "compile_flags",
@@ -196,13 +205,6 @@ def compile_flags(machine: str, compiler: str, libomp: str | None = None) -> lis
             "-fno-math-errno", *link]
 
 
-def _cache_root() -> Path:
-    if os.environ.get("SUREFLOW_CACHE_DIR"):
-        return Path(os.environ["SUREFLOW_CACHE_DIR"])
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "sureflow_rl"
-
-
 def _compiler() -> str:
     candidates = [os.environ["CXX"]] if os.environ.get("CXX") else ["c++", "g++", "clang++"]
     for cxx in candidates:
@@ -244,14 +246,16 @@ def _first_errors(stderr: str, count: int = 12) -> str:
     return "\n".join(lines[start:start + count])
 
 
-def _build(cxx: str) -> Path:
-    files = [CSRC / name for name in (*_SOURCES, *_HEADERS)]
+def _build(cxx: str, extra_flags: Sequence[str] = (), sources: Path = CSRC) -> Path:
+    """Builds (or finds in the cache) the library from ``sources`` with the machine's flags,
+    ``SUREFLOW_CXXFLAGS`` and ``extra_flags``; returns its path."""
+    files = [sources / name for name in (*_SOURCES, *_HEADERS)]
     missing = [str(f) for f in files if not f.is_file()]
     if missing:
         raise CPUKernelsUnavailable(f"kernel sources {missing} are missing from the installation")
     proc = subprocess.run([cxx, "--version"], capture_output=True, text=True, check=False)
     version = "".join(proc.stdout.splitlines()[:1])
-    flags = _flags(proc.stdout)
+    flags = [*_flags(proc.stdout), *extra_flags]
     key = hashlib.sha256(
         b"\0".join(
             [f.read_bytes() for f in files]
@@ -259,25 +263,46 @@ def _build(cxx: str) -> Path:
                platform.machine().encode()]
         )
     ).hexdigest()[:16]
-    out_dir = _cache_root() / "cpu_kernels"
+    out_dir = cache_root() / "cpu_kernels"
     lib = out_dir / f"sureflow_cpu_kernels_{key}.so"
     if lib.is_file():
         return lib
     out_dir.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=lib.stem + ".", suffix=".tmp.so", dir=out_dir)
     os.close(fd)
-    cmd = [cxx, *flags, *(str(CSRC / name) for name in _SOURCES), "-o", tmp]
+    cmd = [cxx, *flags, *(str(sources / name) for name in _SOURCES), "-o", tmp]
     logger.info("building the fused CPU kernels: %s", " ".join(cmd))
     proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if proc.returncode != 0:
         os.unlink(tmp)
         raise CPUKernelsUnavailable(
-            f"compiling {list(_SOURCES)} in {CSRC} failed (exit {proc.returncode})\n"
+            f"compiling {list(_SOURCES)} in {sources} failed (exit {proc.returncode})\n"
             f"compiler: {cxx} ({version or 'no version line'}; {platform.machine()})\n"
             f"flags: {' '.join(flags)}\n"
             f"first error lines:\n{_first_errors(proc.stderr + proc.stdout)}"
         )
     os.replace(tmp, lib)  # atomic: concurrent builders each install a complete file
+    return lib
+
+
+def _load(path: Path) -> ctypes.CDLL:
+    """Loads a built library, checks its ABI and types its entry points."""
+    try:
+        lib = ctypes.CDLL(str(path))
+    except OSError as err:  # dlopen failure of a built file
+        raise CPUKernelsUnavailable(f"loading the fused kernel library failed: {err}") from err
+    lib.sureflow_scan_abi_version.restype = ctypes.c_int64
+    if lib.sureflow_scan_abi_version() != _ABI_VERSION:
+        raise CPUKernelsUnavailable(
+            f"{path} has ABI {lib.sureflow_scan_abi_version()}, expected {_ABI_VERSION}"
+        )
+    for name, struct in (
+        ("sureflow_scan_fwd", ScanArgs), ("sureflow_scan_bwd", ScanArgs),
+        ("sureflow_conv_fwd", ConvArgs), ("sureflow_conv_bwd", ConvArgs),
+    ):
+        fn = getattr(lib, name)
+        fn.restype = ctypes.c_int64
+        fn.argtypes = [ctypes.POINTER(struct), ctypes.c_int64]
     return lib
 
 
@@ -287,6 +312,9 @@ _LIB: ctypes.CDLL | None = None
 # re-raising one stored exception object appends every raise's frames to its ``__traceback__``,
 # and those frames keep each caller's locals (its tensors) alive, so memory grew with every call.
 _ERROR: str | None = None
+# the library :func:`use_kernels` routes every call to (None: the default build)
+_OVERRIDE: ctypes.CDLL | None = None
+_VARIANT_LIBS: dict[tuple[str, str], ctypes.CDLL] = {}
 
 
 def load_cpu_kernels() -> ctypes.CDLL:
@@ -305,6 +333,8 @@ def load_cpu_kernels() -> ctypes.CDLL:
         True
     """
     global _LIB, _ERROR
+    if _OVERRIDE is not None:
+        return _OVERRIDE
     if _LIB is not None:
         return _LIB
     if _ERROR is not None:
@@ -315,27 +345,135 @@ def load_cpu_kernels() -> ctypes.CDLL:
         if _ERROR is not None:
             raise CPUKernelsUnavailable(_ERROR)
         try:
-            path = _build(_compiler())
-            lib = ctypes.CDLL(str(path))
+            lib = _load(_build(_compiler()))
         except CPUKernelsUnavailable as err:
             _ERROR = str(err)
             raise
-        except OSError as err:  # dlopen failure of a built file
-            _ERROR = f"loading the fused kernel library failed: {err}"
-            raise CPUKernelsUnavailable(_ERROR) from err
-        lib.sureflow_scan_abi_version.restype = ctypes.c_int64
-        if lib.sureflow_scan_abi_version() != _ABI_VERSION:
-            _ERROR = f"{path} has ABI {lib.sureflow_scan_abi_version()}, expected {_ABI_VERSION}"
-            raise CPUKernelsUnavailable(_ERROR)
-        for name, struct in (
-            ("sureflow_scan_fwd", ScanArgs), ("sureflow_scan_bwd", ScanArgs),
-            ("sureflow_conv_fwd", ConvArgs), ("sureflow_conv_bwd", ConvArgs),
-        ):
-            fn = getattr(lib, name)
-            fn.restype = ctypes.c_int64
-            fn.argtypes = [ctypes.POINTER(struct), ctypes.c_int64]
         _LIB = lib
         return lib
+
+
+# The ISA classes of the kernels (cpu_simd.h says what each is). The default build is the best
+# class the machine has: -march=native decides.
+KERNEL_VARIANTS = ("avx512", "avx2", "portable")
+
+
+def _variant_flags(variant: str) -> tuple[str, ...]:
+    """Flags added to the default build's for a variant; none for the one the default build is,
+    so that both share one cached library."""
+    if variant == "avx2" and "avx512f" in _cpu_flags().split():
+        return ("-mno-avx512f",)
+    if variant == "portable":
+        return ("-DSUREFLOW_PORTABLE",)
+    return ()
+
+
+def buildable_variants(cpu_flags: str | None = None, machine: str | None = None) -> list[str]:
+    """The kernel variants (:data:`KERNEL_VARIANTS`) this machine can build and run.
+
+    ``avx512`` needs AVX-512 F and DQ, ``avx2`` AVX2 and FMA (both x86-64 only); ``portable`` (no
+    intrinsics) builds everywhere.
+
+    Args:
+        cpu_flags: the CPU's feature flags (default: this machine's ``/proc/cpuinfo``).
+        machine: ``platform.machine()`` (default: this machine's).
+
+    Examples:
+        >>> buildable_variants("fpu sse2 avx2 fma", "x86_64")
+        ['avx2', 'portable']
+        >>> buildable_variants("fp asimd", "aarch64")
+        ['portable']
+    """
+    flags = set((_cpu_flags() if cpu_flags is None else cpu_flags).split())
+    machine = (platform.machine() if machine is None else machine).lower()
+    out = []
+    if machine in ("x86_64", "amd64", "x64"):
+        if {"avx512f", "avx512dq"} <= flags:
+            out.append("avx512")
+        if {"avx2", "fma"} <= flags:
+            out.append("avx2")
+    return [*out, "portable"]
+
+
+def load_kernel_variant(variant: str, sources: str | os.PathLike | None = None) -> ctypes.CDLL:
+    """Builds (once per machine, cached like the default build) and loads one kernel variant.
+
+    For benchmarks and tests, which run every variant in one process: the library is routed to
+    by :func:`use_kernels`; the default build (:func:`load_cpu_kernels`) is left alone.
+
+    Args:
+        variant: one of :func:`buildable_variants`.
+        sources: a directory with the kernel sources (default: the installed ``csrc``), e.g. an
+            older revision's, to time it beside this one.
+
+    Raises:
+        ValueError: an unknown variant, or one this CPU cannot run.
+        CPUKernelsUnavailable: the build failed (the message names the compiler and the error).
+    """
+    if variant not in KERNEL_VARIANTS:
+        raise ValueError(f"unknown kernel variant {variant!r}; expected one of {KERNEL_VARIANTS}")
+    if variant not in buildable_variants():
+        raise ValueError(
+            f"kernel variant {variant!r} needs CPU features this machine lacks "
+            f"(it can build {buildable_variants()})"
+        )
+    src = Path(sources) if sources is not None else CSRC
+    key = (variant, str(src.resolve()))
+    with _LOCK:
+        if key not in _VARIANT_LIBS:
+            _VARIANT_LIBS[key] = _load(_build(_compiler(), _variant_flags(variant), src))
+        return _VARIANT_LIBS[key]
+
+
+def kernel_info(lib: ctypes.CDLL | None = None) -> dict:
+    """What a kernel library is: ``isa`` (``avx512``, ``avx2`` or ``portable``), ``vec_bytes``
+    (the bytes of one vector: 16 float lanes per 64) and ``state_block`` (state entries per
+    block); ``None`` for each where the library predates the query (an older revision's).
+
+    Args:
+        lib: a loaded library (default: :func:`load_cpu_kernels`).
+
+    Examples:
+        >>> kernel_info()["isa"] in KERNEL_VARIANTS
+        True
+    """
+    lib = load_cpu_kernels() if lib is None else lib
+    info: dict = {"isa": None, "vec_bytes": None, "state_block": None}
+    if hasattr(lib, "sureflow_kernel_isa"):
+        lib.sureflow_kernel_isa.restype = ctypes.c_char_p
+        info["isa"] = lib.sureflow_kernel_isa().decode()
+    for name in ("vec_bytes", "state_block"):
+        fn = getattr(lib, f"sureflow_kernel_{name}", None)
+        if fn is not None:
+            fn.restype = ctypes.c_int64
+            info[name] = int(fn())
+    return info
+
+
+@contextlib.contextmanager
+def use_kernels(lib: ctypes.CDLL) -> Iterator[ctypes.CDLL]:
+    """Routes every fused-kernel call of this process to ``lib`` (from
+    :func:`load_kernel_variant`) for the duration.
+
+    Examples:
+        >>> import torch
+        >>> from sureflow_rl.ops import selective_scan_fn
+        >>> u, dt = torch.randn(1, 20, 5), torch.randn(1, 20, 5)
+        >>> A, Bm, Cm = -torch.rand(20, 4), torch.randn(1, 4, 5), torch.randn(1, 4, 5)
+        >>> best = buildable_variants()[0]  # the default build's: no second compilation
+        >>> with use_kernels(load_kernel_variant(best)) as lib:
+        ...     out = selective_scan_fn(u, dt, A, Bm, Cm, backend="fused")
+        >>> torch.allclose(out, selective_scan_fn(u, dt, A, Bm, Cm, backend="torch"), atol=1e-5)
+        True
+        >>> kernel_info(lib)["isa"] == best
+        True
+    """
+    global _OVERRIDE
+    old, _OVERRIDE = _OVERRIDE, lib
+    try:
+        yield lib
+    finally:
+        _OVERRIDE = old
 
 
 _WARNED_FALLBACK = False

@@ -12,9 +12,9 @@
 #ifdef _OPENMP
 #include <omp.h>
 #endif
-// x86 intrinsics (the MXCSR denormal flush, the AVX-512 exp and reciprocal) where the compiler
-// has them; everything else is the portable vector-extension path. SUREFLOW_PORTABLE forces the
-// portable path on x86 too, so that it is built and tested on x86 machines.
+// x86 intrinsics (the MXCSR denormal flush, the AVX-512 / AVX2 exp and reciprocal) where the
+// compiler has them; everything else is the portable vector-extension path. SUREFLOW_PORTABLE
+// forces the portable path on x86 too, so that it is built and tested on x86 machines.
 #if (defined(__SSE__) || defined(__x86_64__)) && !defined(SUREFLOW_PORTABLE)
 #define SUREFLOW_X86 1
 #include <immintrin.h>
@@ -22,17 +22,49 @@
 #define SUREFLOW_X86 0
 #endif
 
+// Lane width: one hardware vector register (64 bytes with AVX-512, 32 with AVX, 16 otherwise:
+// SSE, NEON). Why not always 64 bytes: where the register is narrower the compiler splits every
+// 64-byte value into 2 (AVX2) or 4 (NEON) registers, and the block code, sized for AVX-512's 32
+// registers, then needs more than the 16 of AVX2: the states spill to the stack on every time
+// step (docs/benchmarks.md has the measurement). SUREFLOW_VEC_BYTES overrides it.
+#ifndef SUREFLOW_VEC_BYTES
+#if defined(__AVX512F__)
+#define SUREFLOW_VEC_BYTES 64
+#elif defined(__AVX__)
+#define SUREFLOW_VEC_BYTES 32
+#else
+#define SUREFLOW_VEC_BYTES 16
+#endif
+#endif
+
+// The ISA class of the build, reported by sureflow_kernel_isa(): its exp and reciprocal.
+//   avx512: AVX-512 F + DQ intrinsics on 64-byte vectors (vreduceps / vscalefps exp, vrcp14ps)
+//   avx2: AVX2 + FMA intrinsics on 32-byte vectors (vroundps exp, vrcpps)
+//   portable: plain vector arithmetic (any compiler with GCC vector extensions)
+#if SUREFLOW_X86 && defined(__AVX512F__) && defined(__AVX512DQ__) && SUREFLOW_VEC_BYTES == 64
+#define SUREFLOW_ISA_AVX512 1
+#define SUREFLOW_ISA_NAME "avx512"
+#elif SUREFLOW_X86 && defined(__AVX2__) && defined(__FMA__) && SUREFLOW_VEC_BYTES == 32
+#define SUREFLOW_ISA_AVX2 1
+#define SUREFLOW_ISA_NAME "avx2"
+#else
+#define SUREFLOW_ISA_NAME "portable"
+#endif
+#ifndef SUREFLOW_ISA_AVX512
+#define SUREFLOW_ISA_AVX512 0
+#endif
+#ifndef SUREFLOW_ISA_AVX2
+#define SUREFLOW_ISA_AVX2 0
+#endif
+
 namespace sureflow_simd {
 
-// Lane types: V is either a GCC/Clang vector extension type (one 64-byte SIMD register on
-// AVX-512; the compiler splits it on narrower ISAs) or a plain scalar (channels left over when
-// D / G is not a multiple of the vector width). All block code is written once for both.
-#ifndef SUREFLOW_VEC_BYTES
-#define SUREFLOW_VEC_BYTES 64
-#endif
-typedef float v16f __attribute__((vector_size(SUREFLOW_VEC_BYTES)));
-typedef int32_t v16i __attribute__((vector_size(SUREFLOW_VEC_BYTES)));
-typedef double v8d __attribute__((vector_size(SUREFLOW_VEC_BYTES)));
+// Lane types: V is either a GCC/Clang vector extension type of SUREFLOW_VEC_BYTES (one SIMD
+// register) or a plain scalar (channels left over when D / G is not a multiple of the vector
+// width). All block code is written once for both.
+typedef float vfloat __attribute__((vector_size(SUREFLOW_VEC_BYTES)));
+typedef int32_t vint __attribute__((vector_size(SUREFLOW_VEC_BYTES)));
+typedef double vdouble __attribute__((vector_size(SUREFLOW_VEC_BYTES)));
 
 template <typename T, typename V>
 constexpr int lanes() {
@@ -133,8 +165,8 @@ inline V exp_poly(V x, VI (*round_bits)(V&)) {
   return p * scale;
 }
 
-inline v16i round_bits_v(v16f& kf) {
-  v16i k;
+inline vint round_bits_v(vfloat& kf) {
+  vint k;
   std::memcpy(&k, &kf, sizeof(k));
   kf -= 12582912.0f;
   return (k - (0x4B400000 - 127)) << 23;
@@ -147,19 +179,13 @@ inline int32_t round_bits_s(float& kf) {
   return (k - (0x4B400000 - 127)) << 23;
 }
 
-// the AVX-512 2^x exp below needs AVX512DQ (vreduceps); other builds use exp_poly
-#if SUREFLOW_X86 && defined(__AVX512F__) && defined(__AVX512DQ__) && SUREFLOW_VEC_BYTES == 64
-#define SUREFLOW_EXP2_AVX512 1
-#else
-#define SUREFLOW_EXP2_AVX512 0
-#endif
-#if !SUREFLOW_EXP2_AVX512
-inline v16f exp_v(v16f x) { return exp_poly<v16f, v16i>(x, round_bits_v); }
+#if !SUREFLOW_ISA_AVX512 && !SUREFLOW_ISA_AVX2
+inline vfloat exp_v(vfloat x) { return exp_poly<vfloat, vint>(x, round_bits_v); }
 #endif
 inline float exp_v(float x) { return exp_poly<float, int32_t>(x, round_bits_s); }
 inline double exp_v(double x) { return std::exp(x); }
-inline v8d exp_v(v8d x) {
-  for (int i = 0; i < int(sizeof(v8d) / sizeof(double)); ++i) x[i] = std::exp(x[i]);
+inline vdouble exp_v(vdouble x) {
+  for (int i = 0; i < int(sizeof(vdouble) / sizeof(double)); ++i) x[i] = std::exp(x[i]);
   return x;
 }
 
@@ -182,56 +208,92 @@ inline void exp_scaled_many(V* x) {
   exp_many<K>(x);
 }
 
-#if SUREFLOW_EXP2_AVX512
-// AVX-512 float: exp(a) = 2^x with x = a log2(e) given. f = x - floor(x) in [0, 1] in one
-// vreduceps (rounded once: tiny negative x give f = 1), 2^f by a degree-6 minimax polynomial
-// (approximation error 2e-9), and vscalefps(p, x) multiplies by 2^floor(x) itself. 9 operations
-// against 15 for exp_poly (Cody-Waite reduction, clamps), and no clamp is needed: vreduceps gives
-// f = 0 for
-// |x| >= 2^23 and for +-inf, so vscalefps returns exactly 0 / inf there, and NaN stays NaN. The
-// cost is the rounding of x = a log2(e): relative |a| 1.2e-7 instead of |a| 6e-8 for exp(a) from
-// a rounded a. For a <= 0 (exp(dt A), A < 0) that is an absolute error <= 5e-8, since
-// |a| exp(a) <= 1/e.
+#if SUREFLOW_ISA_AVX512 || SUREFLOW_ISA_AVX2
+// exp(a) = 2^x with x = a log2(e) given: 2^x = 2^floor(x) 2^f, f = x - floor(x) in [0, 1], 2^f by
+// a degree-6 minimax polynomial (approximation error 2e-9). The cost is the rounding of
+// x = a log2(e): relative |a| 1.2e-7 instead of |a| 6e-8 for exp(a) from a rounded a. For a <= 0
+// (exp(dt A), A < 0) that is an absolute error <= 5e-8, since |a| exp(a) <= 1/e.
 template <>
-struct ExpArg<v16f> {
+struct ExpArg<vfloat> {
   static constexpr double scale = 1.44269504088896341;
 };
 
-// The K polynomial chains run stage by stage, so that K independent operations are ready at
-// every step (a single chain of ~9 dependent operations otherwise stalls the out-of-order core).
 template <int K>
-inline void exp_scaled_many(v16f* x) {
-  v16f f[K], p[K];
-  // imm 0x09: keep 0 fraction bits, round toward -inf, suppress precision exceptions
-  for (int j = 0; j < K; ++j) f[j] = (v16f)_mm512_reduce_ps((__m512)x[j], 0x09);
+inline void exp2_poly_stages(const vfloat* f, vfloat* p) {
+  // The K polynomial chains run stage by stage, so that K independent operations are ready at
+  // every step (a single chain of dependent operations otherwise stalls the out-of-order core).
   for (int j = 0; j < K; ++j) p[j] = f[j] * 2.161300711e-4f + 1.246781565e-3f;
   for (int j = 0; j < K; ++j) p[j] = p[j] * f[j] + 9.675455483e-3f;
   for (int j = 0; j < K; ++j) p[j] = p[j] * f[j] + 5.548527829e-2f;
   for (int j = 0; j < K; ++j) p[j] = p[j] * f[j] + 2.402293062e-1f;
   for (int j = 0; j < K; ++j) p[j] = p[j] * f[j] + 6.931470444e-1f;
   for (int j = 0; j < K; ++j) p[j] = p[j] * f[j] + 1.0f;
-  for (int j = 0; j < K; ++j) x[j] = (v16f)_mm512_scalef_ps((__m512)p[j], (__m512)x[j]);
+}
+#endif
+
+#if SUREFLOW_ISA_AVX512
+// AVX-512: f in one vreduceps (rounded once: tiny negative x give f = 1), and vscalefps(p, x)
+// multiplies by 2^floor(x) itself. 9 operations against 15 for exp_poly (Cody-Waite reduction,
+// clamps), and no clamp is needed: vreduceps gives f = 0 for |x| >= 2^23 and for +-inf, so
+// vscalefps returns exactly 0 / inf there, and NaN stays NaN.
+template <int K>
+inline void exp_scaled_many(vfloat* x) {
+  vfloat f[K], p[K];
+  // imm 0x09: keep 0 fraction bits, round toward -inf, suppress precision exceptions
+  for (int j = 0; j < K; ++j) f[j] = (vfloat)_mm512_reduce_ps((__m512)x[j], 0x09);
+  exp2_poly_stages<K>(f, p);
+  for (int j = 0; j < K; ++j) x[j] = (vfloat)_mm512_scalef_ps((__m512)p[j], (__m512)x[j]);
+}
+#endif
+
+#if SUREFLOW_ISA_AVX2
+// AVX2 has neither vreduceps nor vscalefps: x is clamped to [-127, 128], k = floor(x) by
+// vroundps, and 2^k is built in the exponent field, (k + 127) << 23. The clamp makes the ends
+// exact: k = -127 gives the bit pattern of +0 (so exp(a) = 0 below a ~ -87.3, where the kernels
+// flush denormals anyway) and k = 128 that of +inf. 13 operations against 15 for exp_poly, with
+// one rounding of the argument instead of the Cody-Waite split. NaN stays NaN: vmaxps / vminps
+// return their second operand when either is NaN, and the clamp bounds are the first.
+template <int K>
+inline void exp_scaled_many(vfloat* x) {
+  vfloat f[K], p[K];
+  __m256i k[K];
+  for (int j = 0; j < K; ++j) {
+    const __m256 c = _mm256_min_ps(_mm256_set1_ps(128.0f),
+                                   _mm256_max_ps(_mm256_set1_ps(-127.0f), (__m256)x[j]));
+    const __m256 fl = _mm256_round_ps(c, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
+    f[j] = (vfloat)_mm256_sub_ps(c, fl);
+    k[j] = _mm256_cvtps_epi32(fl);
+  }
+  exp2_poly_stages<K>(f, p);
+  for (int j = 0; j < K; ++j) {
+    const __m256i bits = _mm256_slli_epi32(_mm256_add_epi32(k[j], _mm256_set1_epi32(127)), 23);
+    x[j] = p[j] * (vfloat)_mm256_castsi256_ps(bits);
+  }
 }
 #endif
 
 // 1 / d for d in [1, 2] (the denominators below). Why not a division: vdivps on 16 floats has a
-// throughput of ~16 cycles, and the softplus / sigmoid / log1p of the scan's per-element
-// prologue ran three of them per element (measured: replacing them cut the backward's
-// non-scan time by ~10 %).
-// AVX-512: vrcp14ps (relative error 2^-14) and one Newton step, error ~1 ulp.
-inline v16f recip_12(v16f d) {
-#if SUREFLOW_X86 && defined(__AVX512F__) && SUREFLOW_VEC_BYTES == 64
-  const v16f r = (v16f)_mm512_rcp14_ps((__m512)d);
+// throughput of ~16 cycles (8 floats: ~5-10 on AVX2 cores), and the softplus / sigmoid / log1p of
+// the scan's per-element prologue ran three of them per element (measured: replacing them cut
+// the backward's non-scan time by ~10 %).
+// AVX-512: vrcp14ps (relative error 2^-14) and one Newton step, error ~1 ulp. AVX2: vrcpps
+// (1.5 2^-12) and one Newton step, relative error below 2.5e-7.
+inline vfloat recip_12(vfloat d) {
+#if SUREFLOW_ISA_AVX512
+  const vfloat r = (vfloat)_mm512_rcp14_ps((__m512)d);
+  return r + r * (1.0f - d * r);
+#elif SUREFLOW_ISA_AVX2
+  const vfloat r = (vfloat)_mm256_rcp_ps((__m256)d);
   return r + r * (1.0f - d * r);
 #else
   return 1.0f / d;
 #endif
 }
 
-#if SUREFLOW_EXP2_AVX512
-// AVX-512 exp of one vector through exp_scaled_many's 2^x
-inline v16f exp_v(v16f x) {
-  x *= float(ExpArg<v16f>::scale);
+#if SUREFLOW_ISA_AVX512 || SUREFLOW_ISA_AVX2
+// exp of one vector through exp_scaled_many's 2^x
+inline vfloat exp_v(vfloat x) {
+  x *= float(ExpArg<vfloat>::scale);
   exp_scaled_many<1>(&x);
   return x;
 }
@@ -244,9 +306,9 @@ inline V sigmoid(V x) {
 
 // sigmoid from e = exp(-|x|), so that the denominator 1 + e stays in [1, 2]
 template <>
-inline v16f sigmoid<v16f>(v16f x) {
-  const v16f e = exp_v(x < 0.0f ? x : -x);
-  const v16f r = recip_12(1.0f + e);
+inline vfloat sigmoid<vfloat>(vfloat x) {
+  const vfloat e = exp_v(x < 0.0f ? x : -x);
+  const vfloat r = recip_12(1.0f + e);
   return x < 0.0f ? e * r : r;
 }
 
@@ -273,28 +335,28 @@ inline V softplus_grad_v(V x) {
 // log(1 + y) for y in [0, 1]: m = 1 + y = 2^e f with f in [sqrt(1/2), sqrt(2)], log f = 2 atanh(s)
 // with s = (f - 1) / (f + 1), |s| <= 0.172, by its series to s^9 (truncation < 1e-9); Kahan's
 // correction y / (m - 1) restores the bits of y lost in 1 + y.
-inline v16f log1p_01(v16f y) {
-  const v16f m = 1.0f + y;
-  const v16f half = m * 0.5f;
-  const v16f f = m > 1.41421356f ? half : m;
-  const v16f e = m > 1.41421356f ? splat<v16f>(0.693147180559945f) : splat<v16f>(0.0f);
-  const v16f s = (f - 1.0f) * recip_12(f + 1.0f);
-  const v16f s2 = s * s;
-  v16f p = s2 * (1.0f / 9.0f) + (1.0f / 7.0f);
+inline vfloat log1p_01(vfloat y) {
+  const vfloat m = 1.0f + y;
+  const vfloat half = m * 0.5f;
+  const vfloat f = m > 1.41421356f ? half : m;
+  const vfloat e = m > 1.41421356f ? splat<vfloat>(0.693147180559945f) : splat<vfloat>(0.0f);
+  const vfloat s = (f - 1.0f) * recip_12(f + 1.0f);
+  const vfloat s2 = s * s;
+  vfloat p = s2 * (1.0f / 9.0f) + (1.0f / 7.0f);
   p = p * s2 + (1.0f / 5.0f);
   p = p * s2 + (1.0f / 3.0f);
   p = p * s2 + 1.0f;
-  const v16f logm = e + 2.0f * s * p;
-  const v16f den = m - 1.0f;  // in [0, 1]: a true division (taken for den != 0 only)
+  const vfloat logm = e + 2.0f * s * p;
+  const vfloat den = m - 1.0f;  // in [0, 1]: a true division (taken for den != 0 only)
   return den == 0.0f ? y : logm * (y / den);
 }
 
 template <>
-inline v16f softplus_v<float, v16f>(v16f x) {
+inline vfloat softplus_v<float, vfloat>(vfloat x) {
   // max(x, 0) + log1p(exp(-|x|)): the same function, with the log1p argument in [0, 1]
-  const v16f ax = x < 0.0f ? -x : x;
-  const v16f pos = x < 0.0f ? splat<v16f>(0.0f) : x;
-  const v16f sp = pos + log1p_01(exp_v(-ax));
+  const vfloat ax = x < 0.0f ? -x : x;
+  const vfloat pos = x < 0.0f ? splat<vfloat>(0.0f) : x;
+  const vfloat sp = pos + log1p_01(exp_v(-ax));
   return x > 20.0f ? x : sp;
 }
 
@@ -307,12 +369,12 @@ inline V softplus_with_grad(V x, V* grad) {
 
 // float vectors: one exp(-|x|) serves both (sigmoid(x) = 1 / (1 + e) or e / (1 + e))
 template <>
-inline v16f softplus_with_grad<float, v16f>(v16f x, v16f* grad) {
-  const v16f neg = x < 0.0f ? x : -x;
-  const v16f e = exp_v(neg);
-  const v16f r = recip_12(1.0f + e);
-  *grad = x > 20.0f ? splat<v16f>(1.0f) : (x < 0.0f ? e * r : r);
-  const v16f pos = x < 0.0f ? splat<v16f>(0.0f) : x;
+inline vfloat softplus_with_grad<float, vfloat>(vfloat x, vfloat* grad) {
+  const vfloat neg = x < 0.0f ? x : -x;
+  const vfloat e = exp_v(neg);
+  const vfloat r = recip_12(1.0f + e);
+  *grad = x > 20.0f ? splat<vfloat>(1.0f) : (x < 0.0f ? e * r : r);
+  const vfloat pos = x < 0.0f ? splat<vfloat>(0.0f) : x;
   return x > 20.0f ? x : pos + log1p_01(e);
 }
 
@@ -320,11 +382,11 @@ template <typename T>
 struct VecOf;
 template <>
 struct VecOf<float> {
-  using type = v16f;
+  using type = vfloat;
 };
 template <>
 struct VecOf<double> {
-  using type = v8d;
+  using type = vdouble;
 };
 
 // Runs fn(thread_index, begin, end) over [0, n) split into contiguous ranges, one per thread.

@@ -13,10 +13,11 @@
 // transposed views need no copy); A_t and dA_t are A / dA transposed to [N, D]; Bm, Cm, dB, dC
 // are [B, G, L, N] contiguous (channel d reads group d / (D / G)); last_state, dlast [B, D, N].
 //
-// Vectorization: W consecutive channels of one (batch, group) form a block (W = 16 floats / 8
-// doubles: one 64-byte vector, a GCC/Clang vector extension type, so the same code compiles for
-// any ISA; AVX-512 gets a dedicated exp). Channels left over when D / G is not a multiple of W run
-// the same code with one lane.
+// Vectorization: W consecutive channels of one (batch, group) form a block (W = the float /
+// double lanes of one vector register, SUREFLOW_VEC_BYTES in cpu_simd.h: 16 / 8 with AVX-512,
+// 8 / 4 with AVX2; a GCC/Clang vector extension type, so the same code compiles for any ISA; the
+// exp and reciprocal have AVX-512 and AVX2 intrinsic versions). Channels left over when D / G is
+// not a multiple of W run the same code with one lane.
 //
 // Forward: items are blocks; groups of kNB state entries n outer, time inner: the kNB states
 // stay in registers, y_t accumulates in an [L][W] buffer. Nothing of size [B, L, D, N] is stored.
@@ -168,8 +169,13 @@ inline void scatter(const T* src, T* x, Strides s, int64_t b, int64_t d0, int64_
     for (int64_t t = 0; t < L; ++t) base[w * s.d + t * s.l] = src[t * W + w];
 }
 
-constexpr int kMaxLanes = 16;
-constexpr int kNB = 4;  // state entries n processed together (shares the per-t loads and stores)
+constexpr int kMaxLanes = lanes<float, vfloat>();  // float lanes of one vector
+// State entries n processed together: they share the per-t loads and stores, and their exp
+// chains run side by side. SUREFLOW_STATE_BLOCK overrides it (the benchmarks compare them).
+#ifndef SUREFLOW_STATE_BLOCK
+#define SUREFLOW_STATE_BLOCK 4
+#endif
+constexpr int kNB = SUREFLOW_STATE_BLOCK;
 
 // Copies the block's columns of A_t [N, D] into a contiguous [N][W] buffer. Why: rows of A_t are
 // D * 4 bytes apart (2 KB at D = 512), which maps all N rows onto two L1 sets; reading them in
@@ -388,6 +394,26 @@ inline void bwd_states(int64_t n0, int64_t L, int64_t N, int64_t D, const BlockD
   }
 }
 
+// State entries per tile of the backward. AVX-512 builds: always kNB (tuned there). Others: the
+// largest of kNB, 2, 1 whose four [NB][L][kMaxLanes] float tiles (states, exp(dt A), dB and dC
+// lane partials) fit in 16 KB, half of a 32 KB L1 data cache, beside the block's per-t rows.
+// Why: at L = 64 with kNB = 4 and 8 lanes the tiles are 32 KB and the adjoint loop runs from
+// L2. Measured on an AVX2 EPYC (2 threads, [64, 512, 64] x 64, interleaved): the backward took
+// 181 ms with 2 entries per tile, 209 ms with 4 and 201 ms with 1; at L = 16 (8 KB of tiles)
+// 40 ms with 4 and 43 ms with 2 (each tile pass reloads and restores the block's per-t rows).
+inline int bwd_state_block(int64_t L) {
+#if SUREFLOW_ISA_AVX512
+  (void)L;
+  return kNB;
+#else
+  constexpr int64_t kTileBudget = 16 << 10;
+  for (int nb : {kNB, 2}) {
+    if (nb <= kNB && 4 * nb * L * kMaxLanes * int64_t(sizeof(float)) <= kTileBudget) return nb;
+  }
+  return 1;
+#endif
+}
+
 // Gathers one block's inputs (and applies the z gate: writes dz, turns dout into dy).
 template <typename T, typename V>
 void bwd_prepare(const ScanArgs& a, int64_t b, BlockData<T>& blk, T* zbuf, T* ybuf, T* wbuf) {
@@ -531,6 +557,7 @@ void scan_bwd(const ScanArgs& a) {
   const int64_t D = a.dim, L = a.seqlen, N = a.dstate, G = a.groups, H = D / G;
   const int64_t n_items = a.batch * G;
   const int64_t nthreads = std::max<int64_t>(1, std::min(a.nthreads, n_items));
+  const int nb = bwd_state_block(L);
   // blocks of one group: full vector blocks, then one single-lane block per leftover channel
   const int64_t full = H / Wv, n_blocks = full + H % Wv;
   // per-thread accumulators: [dA_t (N*D) | dD (D) | d(delta_bias) (D) | d_dt_wt (R*D)]
@@ -600,7 +627,11 @@ void scan_bwd(const ScanArgs& a) {
         }
       };
       int64_t n0 = 0;
-      for (; n0 + kNB <= N; n0 += kNB) run_group(std::integral_constant<int, kNB>{}, n0);
+      if (nb == kNB) {
+        for (; n0 + kNB <= N; n0 += kNB) run_group(std::integral_constant<int, kNB>{}, n0);
+      } else if (nb == 2) {
+        for (; n0 + 2 <= N; n0 += 2) run_group(std::integral_constant<int, 2>{}, n0);
+      }
       for (; n0 < N; ++n0) run_group(std::integral_constant<int, 1>{}, n0);
       for (const BlockData<T>& blk : blocks) {
         if (blk.width == Wv) {
@@ -633,6 +664,12 @@ void scan_bwd(const ScanArgs& a) {
 
 // ABI version: bump when ScanArgs / ConvArgs change (checked by the Python loader).
 extern "C" int64_t sureflow_scan_abi_version() { return 6; }
+
+// What the build is (sureflow_rl.ops._cpu_build.kernel_info): its ISA class, the bytes of one
+// vector and the state entries per block.
+extern "C" const char* sureflow_kernel_isa() { return SUREFLOW_ISA_NAME; }
+extern "C" int64_t sureflow_kernel_vec_bytes() { return SUREFLOW_VEC_BYTES; }
+extern "C" int64_t sureflow_kernel_state_block() { return kNB; }
 
 SUREFLOW_DTYPE_ENTRY(sureflow_scan_fwd, scan_fwd, ScanArgs)
 SUREFLOW_DTYPE_ENTRY(sureflow_scan_bwd, scan_bwd, ScanArgs)
