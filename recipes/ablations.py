@@ -10,7 +10,7 @@ Paper Table III (FCM / MGAD / URFlow) and Table IV (lambda_u, K)::
                           'model.preset=tiny', 'env.image_size=32']" \
         'variants=[full,fcm]' 'lambda_u=[]' 'refine_steps=[2]' out_dir=/tmp/abl   # smoke test
 
-Every training run is ``recipes/train.py``'s ``Trainer`` (in process) on the training config
+Every training run is the main job's ``Trainer`` (in process) on the training config
 ``train_config_name`` (default ``config``, i.e. recipes/config.yaml) composed with
 ``train_overrides`` and the run's own overrides, into ``<out_dir>/<run>/`` -- a normal run
 directory (checkpoints, results.json, plots) that ``recipes/eval.py checkpoint=<out_dir>/<run>``
@@ -40,6 +40,8 @@ from typing import Any
 import hydra
 import utils  # recipes/utils.py: the script's directory is on sys.path
 from omegaconf import DictConfig, OmegaConf
+
+from sureflow_rl.training import load_trained_policy
 
 log = logging.getLogger("sureflow_rl.ablations")
 
@@ -87,9 +89,8 @@ def count_parameters(actor) -> int:
 
 
 def train_run(name: str, train_cfg: DictConfig, out_dir: Path, reuse: bool) -> dict[str, Any]:
-    """Trains + evaluates one run with ``train.py``'s Trainer (or reuses a finished one)."""
-    import train as train_recipe
-
+    """Trains + evaluates one run with the main job's Trainer (``utils.make_trainer``), or
+    reuses a finished one."""
     run_dir = out_dir / name
     cfg = train_cfg.copy()
     cfg.out_dir = str(run_dir)
@@ -101,11 +102,12 @@ def train_run(name: str, train_cfg: DictConfig, out_dir: Path, reuse: bool) -> d
             log.info("ablation %s: reusing %s", name, run_dir)
             return previous
     t0 = time.perf_counter()
-    trainer = train_recipe.Trainer(cfg)
+    trainer = utils.make_trainer(cfg)
     trainer.train()
     train_time = time.perf_counter() - t0
-    results = trainer.evaluate(train_time)
-    train_recipe.write_outputs(trainer.out_dir, results, trainer.history)
+    results = trainer.evaluate(train_time,
+                               compare_refinement=bool(cfg.eval.compare_refinement))
+    utils.write_outputs(trainer.out_dir, results, trainer.history)
     entry = {
         "name": name,
         "run_dir": str(run_dir),
@@ -129,7 +131,7 @@ def train_run(name: str, train_cfg: DictConfig, out_dir: Path, reuse: bool) -> d
 
 def eval_refine_steps(full: Mapping[str, Any], ks: Sequence[int]) -> list[dict[str, Any]]:
     """Table IV K rows: the full model evaluated with K refinement iterations (same seeds)."""
-    actor, payload = utils.load_trained_policy(full["run_dir"])
+    actor, payload = load_trained_policy(full["run_dir"])
     cfg = OmegaConf.create(payload["config"])
     tasks = utils.resolve_tasks(cfg)
     rows = []

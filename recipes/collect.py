@@ -7,7 +7,7 @@ with the same request are reused, so any task list collects only what is missing
 
 Examples:
     python recipes/collect.py env.simulator=metaworld env.tasks=[reach-v3,push-v3] \\
-        demos_per_task=10 out_dir=demos
+        demos_per_task=10
     python recipes/collect.py env.simulator=robosuite env.tasks=[Lift] demos_per_task=5
     # dm_control has no scripted expert: random-policy episodes, no success filter
     python recipes/collect.py env.simulator=dm_control env.tasks=[cartpole-swingup] policy=random \\

@@ -16,7 +16,7 @@ env:
   max_episode_steps: null   # null: the env's default (Meta-World 500)
   kwargs: {}                # extra make_env options (camera=..., wrist_camera=..., ...)
 demos_per_task: 10
-out_dir: demos              # the per-task cache root: <out_dir>/<simulator>/<task>/<request>/
+out_dir: null               # the per-task cache root (<out_dir>/<simulator>/<task>/<request>/); null: ~/.cache/sureflow_rl/demos
 seed: 0
 num_envs: 1
 parallel: true              # ParallelEnv (true) or SerialEnv (false) when num_envs > 1

@@ -20,8 +20,10 @@ dataset:
   source: scripted      # scripted | hdf5 | dir
   demos_per_task: 10
   # source=scripted: the per-task demonstration cache (<dir>/<simulator>/<task>/<request>/), shared
-  # by every task list and request; source=hdf5 / dir: a dataset directory of its own (set it)
-  dir: demos
+  # by every task list and request; null: the user cache, ~/.cache/sureflow_rl/demos
+  # ($SUREFLOW_CACHE_DIR/demos), shared by every checkout. source=hdf5 / dir: a dataset
+  # directory of its own (required)
+  dir: null
   hdf5_dir: null        # for source=hdf5: a directory of LIBERO/robomimic *.hdf5 files
   num_envs: 2
   stop_after_success: 10

@@ -6,7 +6,7 @@
     python recipes/eval.py checkpoint=outputs/main/checkpoints/ckpt_000001500.pt
     python recipes/eval.py checkpoint=outputs/main 'tasks=[reach-v3]' episodes=50
     # paper analyses (a), (b), (c)
-    python recipes/eval.py checkpoint=outputs/main 'sweep.tau=[0.6,0.8,0.9]' \
+    python recipes/eval.py checkpoint=outputs/main 'sweep.refine_tau=[0.6,0.8,0.9]' \
         'sweep.horizon=[100,200,300]'
     python recipes/eval.py checkpoint=outputs/main 'sweep.refine_steps=[2,3,5]' \
         'sweep.flow_steps=[10,70]'
@@ -32,7 +32,7 @@ group, refinement activation rate and log-variance statistics, calibration), ``r
 line per run and task), ``table.md`` (Table I / II-shaped summaries) and PNG plots:
 ``success_per_task.png``, ``success_vs_horizon.png`` (a), ``activation_vs_tau.png`` (b),
 ``heatmap_tau_horizon.png`` (c), ``success_vs_<K|flow_steps|replan_interval>.png`` and
-``reliability.png`` (log-variance calibration, ``sureflow_rl.objectives.calibration``). See
+``reliability.png`` (log-variance calibration, ``sureflow_rl.evaluation.calibration``). See
 docs/evaluation.md and docs/policy.md.
 """
 from __future__ import annotations
@@ -53,12 +53,13 @@ import utils  # recipes/utils.py: the script's directory is on sys.path
 from omegaconf import DictConfig, OmegaConf
 
 from sureflow_rl.modules.sampling import REFINE_METHODS
-from sureflow_rl.objectives import calibration
-from sureflow_rl.training import PolicySpec
+from sureflow_rl.evaluation import calibration
+from sureflow_rl.training import PolicySpec, load_trained_policy
 
 log = logging.getLogger("sureflow_rl.eval")
 
-SWEEP_DIMS = ("perturbation", "horizon", "replan_interval", "flow_steps", "refine_steps", "tau")
+SWEEP_DIMS = ("perturbation", "horizon", "replan_interval", "flow_steps", "refine_steps",
+              "refine_tau")
 
 
 # ---------------------------------------------------------------------------- configuration
@@ -120,7 +121,7 @@ def sweep_runs(cfg: DictConfig, actor, base: DictConfig) -> list[dict[str, Any]]
     ``refine_method``: the refinement of a run with refinement on, ``None`` with it off)."""
     sweep = cfg.sweep
     urflow = bool(actor.config.use_urflow)
-    taus = _list(sweep.tau, float(actor.refine_tau))
+    taus = _list(sweep.refine_tau, float(actor.refine_tau))
     ks = _list(sweep.refine_steps, int(actor.refine_steps))
     methods = [str(m) for m in _list(sweep.get("refine_method"), str(actor.refine_method))]
     unknown = [m for m in methods if m not in REFINE_METHODS]
@@ -129,11 +130,12 @@ def sweep_runs(cfg: DictConfig, actor, base: DictConfig) -> list[dict[str, Any]]
             f"sweep.refine_method: unknown {unknown}; valid: {list(REFINE_METHODS)}."
         )
     if not urflow:
-        if (sweep.tau is not None or sweep.refine_steps is not None
+        if (sweep.refine_tau is not None or sweep.refine_steps is not None
                 or sweep.get("refine_method") is not None):
             raise utils.ConfigError(
-                "sweep.tau / sweep.refine_steps / sweep.refine_method given, but the checkpoint "
-                "has no log-variance head (use_urflow=false): there is no refinement to sweep."
+                "sweep.refine_tau / sweep.refine_steps / sweep.refine_method given, but the "
+                "checkpoint has no log-variance head (use_urflow=false): there is no "
+                "refinement to sweep."
             )
         taus, ks = [None], [0]
     outer = itertools.product(
@@ -148,13 +150,14 @@ def sweep_runs(cfg: DictConfig, actor, base: DictConfig) -> list[dict[str, Any]]
         if urflow:
             on_ks = [int(k) for k in ks if int(k) > 0]
             for k, tau, method in itertools.product(on_ks, taus, methods):
-                runs.append(dict(common, refine=True, refine_steps=k, tau=float(tau),
+                runs.append(dict(common, refine=True, refine_steps=k, refine_tau=float(tau),
                                  refine_method=method))
             if bool(sweep.compare_refinement) or len(on_ks) < len(ks):  # K=0 is "refinement off"
-                runs.append(dict(common, refine=False, refine_steps=0, tau=None,
+                runs.append(dict(common, refine=False, refine_steps=0, refine_tau=None,
                                  refine_method=None))
         else:
-            runs.append(dict(common, refine=False, refine_steps=0, tau=None, refine_method=None))
+            runs.append(dict(common, refine=False, refine_steps=0, refine_tau=None,
+                             refine_method=None))
     return runs
 
 
@@ -172,7 +175,7 @@ def run_one(
     ecfg.env.kwargs = kwargs
     actor.set_sampling(flow_steps=setting["flow_steps"])
     if setting["refine"]:
-        actor.set_sampling(refine_steps=setting["refine_steps"], tau=setting["tau"],
+        actor.set_sampling(refine_steps=setting["refine_steps"], refine_tau=setting["refine_tau"],
                            refine_method=setting.get("refine_method"))
     t0 = time.perf_counter()
     res = utils.evaluate_actor(
@@ -203,7 +206,7 @@ def _is_base(
     return (
         row["refine"] == (actor_base["refine_steps"] > 0)
         and (not row["refine"] or (row["refine_steps"] == actor_base["refine_steps"]
-                                   and row["tau"] == actor_base["tau"]
+                                   and row["refine_tau"] == actor_base["refine_tau"]
                                    and row.get("refine_method", "paper")
                                    == actor_base.get("refine_method", "paper")))
         and row["flow_steps"] == actor_base["flow_steps"]
@@ -263,7 +266,8 @@ def _clean(obj: Any) -> Any:
 
 
 def _label(row: Mapping[str, Any]) -> str:
-    ref = f"URFlow K={row['refine_steps']} tau={row['tau']}" if row["refine"] else "no refinement"
+    ref = (f"URFlow K={row['refine_steps']} tau={row['refine_tau']}" if row["refine"]
+           else "no refinement")
     if row["refine"] and row.get("refine_method", "paper") != "paper":
         ref += f" ({row['refine_method']})"
     parts = [ref, f"N={row['flow_steps']}", f"H={row['horizon']}"]
@@ -283,7 +287,7 @@ def format_tables(results: Mapping[str, Any]) -> str:
     lines = ["## All runs", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         cells = [r["perturbation"], r["horizon"], r["replan_interval"], r["flow_steps"],
-                 r["refine_steps"], r["tau"], "on" if r["refine"] else "off",
+                 r["refine_steps"], r["refine_tau"], "on" if r["refine"] else "off",
                  r.get("refine_method"), r["success_rate"],
                  *[r["groups"].get(g) for g in groups],
                  r["activation_rate"], r["refinement"].get("logvar_mean")]
@@ -312,7 +316,8 @@ def format_tables(results: Mapping[str, Any]) -> str:
         same = ("horizon", "replan_interval", "flow_steps")
         for p in perts:
             on = next(r for r in rows if r["perturbation"] == p
-                      and all(r[d] == first[d] for d in (*same, "refine", "refine_steps", "tau"))
+                      and all(r[d] == first[d]
+                              for d in (*same, "refine", "refine_steps", "refine_tau"))
                       and r.get("refine_method") == first.get("refine_method"))
             no = next((r for r in rows if r["perturbation"] == p and not r["refine"]
                        and all(r[d] == first[d] for d in same)), None)
@@ -339,8 +344,8 @@ def format_tables(results: Mapping[str, Any]) -> str:
 
 
 def write_csv(path: Path, rows: Sequence[Mapping[str, Any]]) -> None:
-    cols = ["perturbation", "horizon", "replan_interval", "flow_steps", "refine_steps", "tau",
-            "refine"]
+    cols = ["perturbation", "horizon", "replan_interval", "flow_steps", "refine_steps",
+            "refine_tau", "refine"]
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow([*cols, "refine_method", "task", "success_rate", "episodes", "mean_length",
@@ -379,7 +384,7 @@ def make_plots(out_dir: Path, results: Mapping[str, Any]) -> list[str]:
     on_rows = [r for r in rows if r["refine"]]
     k0 = (first["refine_steps"] if first["refine"]
           else (on_rows[0]["refine_steps"] if on_rows else 0))
-    taus = sorted({r["tau"] for r in on_rows})
+    taus = sorted({r["refine_tau"] for r in on_rows})
     horizons = sorted({r["horizon"] for r in rows})
     fixed = dict(perturbation=pert, replan_interval=replan, flow_steps=flow)
     note = (f"N={flow}, K={k0}" + (f", replan={replan}" if replan is not None else "")
@@ -409,7 +414,7 @@ def make_plots(out_dir: Path, results: Mapping[str, Any]) -> list[str]:
     if len(horizons) > 1:  # (a) success vs horizon, with / without refinement
         fig, ax = plt.subplots(figsize=(5.5, 3.8))
         for tau in taus:
-            sel = sorted(_select(rows, refine=True, refine_steps=k0, tau=tau, **fixed),
+            sel = sorted(_select(rows, refine=True, refine_steps=k0, refine_tau=tau, **fixed),
                          key=lambda r: r["horizon"])
             ax.plot([r["horizon"] for r in sel], [r["success_rate"] for r in sel], "o-",
                     label=f"URFlow tau={tau}")
@@ -427,8 +432,8 @@ def make_plots(out_dir: Path, results: Mapping[str, Any]) -> list[str]:
         fig, ax = plt.subplots(figsize=(5.5, 3.8))
         for h in horizons:
             sel = sorted(_select(rows, refine=True, refine_steps=k0, horizon=h, **fixed),
-                         key=lambda r: r["tau"])
-            ax.plot([r["tau"] for r in sel], [r["activation_rate"] for r in sel], "o-",
+                         key=lambda r: r["refine_tau"])
+            ax.plot([r["refine_tau"] for r in sel], [r["activation_rate"] for r in sel], "o-",
                     label=f"horizon {h}")
         ax.set_xlabel("tau (log-variance threshold)")
         ax.set_ylabel("refinement activation rate\n(fraction of chunk entries refined)")
@@ -439,7 +444,8 @@ def make_plots(out_dir: Path, results: Mapping[str, Any]) -> list[str]:
         grid = torch.full((len(taus), len(horizons)), float("nan"))
         for i, tau in enumerate(taus):
             for j, h in enumerate(horizons):
-                sel = _select(rows, refine=True, refine_steps=k0, tau=tau, horizon=h, **fixed)
+                sel = _select(rows, refine=True, refine_steps=k0, refine_tau=tau, horizon=h,
+                              **fixed)
                 if sel:
                     grid[i, j] = sel[0]["success_rate"]
         fig, ax = plt.subplots(figsize=(1.2 * len(horizons) + 2.5, 0.7 * len(taus) + 2))
@@ -462,7 +468,8 @@ def make_plots(out_dir: Path, results: Mapping[str, Any]) -> list[str]:
         values = list(dict.fromkeys(r[dim] for r in rows if r["refine"] == first["refine"]))
         if len(values) < 2:
             continue
-        keep = {k: v for k, v in dict(fixed, horizon=first["horizon"], tau=first["tau"],
+        keep = {k: v for k, v in dict(fixed, horizon=first["horizon"],
+                                      refine_tau=first["refine_tau"],
                                       refine_steps=first["refine_steps"]).items() if k != dim}
         sel = [r for r in _select(rows, refine=first["refine"], **keep)]
         fig, ax = plt.subplots(figsize=(5, 3.5))
@@ -506,7 +513,8 @@ def run_calibration(cfg: DictConfig, actor, payload: Mapping[str, Any]) -> dict[
                 "calibration.dataset_dir=... or calibration.enabled=false)."
             )
         dataset = DemonstrationDataset.load(directory)
-        in_training = Path(directory).resolve() == Path(train_dir).resolve()
+        in_training = (train_dir is not None
+                       and Path(directory).resolve() == Path(train_dir).resolve())
     spec = PolicySpec.from_dict(payload["policy_spec"])
     keys = [*spec.image_keys.values(), spec.state_key]
     c = cfg.calibration
@@ -524,7 +532,7 @@ def evaluate_checkpoint(cfg: DictConfig) -> dict[str, Any]:
     if cfg.num_threads:
         torch.set_num_threads(int(cfg.num_threads))
     device = utils.resolve_device(cfg.device)
-    actor, payload = utils.load_trained_policy(
+    actor, payload = load_trained_policy(
         cfg.checkpoint, use_ema=bool(cfg.use_ema), device=device,
         task_encoder=str(cfg.task_encoder),
     )
@@ -534,7 +542,7 @@ def evaluate_checkpoint(cfg: DictConfig) -> dict[str, Any]:
     base = base_config(train_cfg, cfg, out_dir)
     tasks = utils.resolve_tasks(base)
     actor_base = {"flow_steps": actor.flow_steps, "refine_steps": actor.refine_steps,
-                  "tau": actor.refine_tau, "refine_method": actor.refine_method}
+                  "refine_tau": actor.refine_tau, "refine_method": actor.refine_method}
     runs = sweep_runs(cfg, actor, base)
     log.info("checkpoint %s (step %d): %d evaluation runs x %d tasks x %d episodes",
              payload.get("_path"), payload["step"], len(runs), len(tasks),

@@ -1,6 +1,6 @@
 # Evaluation of a saved SUREFlow checkpoint (recipes/eval.py). See docs/evaluation.md.
 #   python recipes/eval.py checkpoint=outputs/main                        # = train-time final eval
-#   python recipes/eval.py checkpoint=outputs/main 'sweep.tau=[0.6,0.8,0.9]' \
+#   python recipes/eval.py checkpoint=outputs/main 'sweep.refine_tau=[0.6,0.8,0.9]' \
 #       'sweep.horizon=[100,200,300]' out_dir=outputs/main/eval_tau_horizon  # paper analyses (a)-(c)
 # Every null below means "what the checkpoint's training config says", so that a plain
 # `eval.py checkpoint=X` reproduces the training run's final evaluation (same seeds -> same SR).
@@ -28,7 +28,7 @@ video: false
 compile_velocity: false # torch.compile the velocity field (one graph; ~10 s once, ~1.5x faster steps on CPU)
 
 sweep:                  # the evaluation grid: the product of all lists (null: the checkpoint's value)
-  tau: null             # refinement threshold(s) on the log-variance, e.g. [0.6, 0.8, 0.9]
+  refine_tau: null      # refinement threshold(s) tau on the log-variance, e.g. [0.6, 0.8, 0.9]
   refine_steps: null    # URFlow refinement iterations K, e.g. [2, 3, 5]
   refine_method: null   # paper (Alg. 1 as written) | renoise (along the flow), e.g. [paper, renoise]
   flow_steps: null      # Euler steps, e.g. [10, 35, 70]

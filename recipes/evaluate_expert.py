@@ -14,7 +14,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from sureflow_rl.collectors.evaluation import evaluate
+from sureflow_rl.evaluation.runner import evaluate
 
 
 @hydra.main(config_path=".", config_name="evaluate_expert", version_base="1.3")

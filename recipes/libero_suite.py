@@ -18,7 +18,7 @@ Stages (``stages``, in order; each skips what is already done):
   with URFlow refinement on and off, on the same init states and seeds.
 - ``libero_pro``: the same checkpoint under the LIBERO-PRO perturbations (``libero_pro``).
 
-Records are :class:`~sureflow_rl.collectors.table1.EvaluationRecord` s in
+Records are :class:`~sureflow_rl.evaluation.records.EvaluationRecord` s in
 ``<results_dir>/seed<seed>/<suite>.json`` (LIBERO-PRO: ``condition`` = the perturbation); after
 each stage: ``summary.json`` (expert rates, per-episode outcomes with their init state, success
 per task and suite with 95% intervals, paired tests, the LIBERO-PRO table, success vs horizon:
@@ -39,31 +39,22 @@ from typing import Any
 import hydra
 import utils  # recipes/utils.py: the script's directory is on sys.path
 from omegaconf import DictConfig, OmegaConf
-from run_records import (
+
+from sureflow_rl.evaluation.published import PUBLISHED_LIBERO_PRO, PUBLISHED_LIBERO_TABLE1
+from sureflow_rl.evaluation.records import EvaluationRecord, pooled_success_within, record_key
+from sureflow_rl.evaluation.statistics import wilson_interval
+from sureflow_rl.evaluation.tables import format_paired, summarize_table1
+from sureflow_rl.training.run_records import (
     Invocations,
     RecordStore,
     SeedLogs,
     check_setting,
-    check_stages,
     command_line,
-    evaluate_record,
     evaluation_setting,
     git_commit,
     machine,
     read_json,
-    trained_actor,
     write_json,
-)
-
-from sureflow_rl.collectors.statistics import wilson_interval
-from sureflow_rl.collectors.table1 import (
-    PUBLISHED_LIBERO_PRO,
-    PUBLISHED_LIBERO_TABLE1,
-    EvaluationRecord,
-    format_paired,
-    pooled_success_within,
-    record_key,
-    summarize_table1,
 )
 
 log = logging.getLogger("sureflow_rl.libero_suite")
@@ -124,6 +115,17 @@ def init_state_count(suite: str, task: str, perturbation: str = "") -> int:
     return len(load_libero_init_states(resolve_libero_task(task, suite, perturbation or None)))
 
 
+def episode_init_states(record: EvaluationRecord) -> dict[str, Any]:
+    """The init state each episode of ``record`` started from: as the env reported it, or, for
+    a record written before envs reported it, ``i % count`` (how ``init_state_mode="episode"``
+    chooses), marked ``init_states_reported: false``."""
+    if record.init_state_indices:
+        return {"init_states": list(record.init_state_indices), "init_states_reported": True}
+    count = init_state_count(record.group, record.task, record.condition)
+    return {"init_states": [i % count for i in range(len(record.successes))],
+            "init_states_reported": False}
+
+
 class LiberoRun:
     """Runs the stages for one training seed (module docstring)."""
 
@@ -151,7 +153,7 @@ class LiberoRun:
             "env.max_episode_steps": budget,
             # evaluation episode i starts from the suite's init state i
             "env.kwargs": {"suite": suite, "init_state_mode": "episode"},
-            "dataset.source": "scripted", "dataset.dir": str(cfg.demos_dir),
+            "dataset.source": "scripted", "dataset.dir": cfg.demos_dir,
             "dataset.demos_per_task": int(cfg.demos_per_task),
             "dataset.env_kwargs": {"init_state_mode": "sampled"},
             "dataset.num_envs": 1,  # the expert reads its env's simulator
@@ -223,11 +225,11 @@ class LiberoRun:
         return record_key(MODEL, KIND, task, self.seed, setting, step, condition)
 
     def _trained_actor(self, suite: str, tcfg: DictConfig, steps: int, task_encoder: str):
-        return trained_actor(self.logs, suite, tcfg, steps, task_encoder)
+        return utils.trained_actor(self.logs, suite, tcfg, steps, task_encoder)
 
     def _evaluate(self, actor, tcfg, suite, task, setting, step, condition, episodes) -> None:
         with evaluation_setting(actor, setting) as refine:
-            rec = evaluate_record(
+            rec = utils.evaluate_record(
                 actor, tcfg, task, refine=refine, episodes=episodes, model=MODEL, kind=KIND,
                 group=suite, seed=self.seed, setting=setting, train_step=int(step), final=True,
                 condition=condition,
@@ -428,10 +430,9 @@ def write_summary(cfg: DictConfig, store: RecordStore, runs: Sequence[LiberoRun]
                  else {"table": {}, "paired": {}, "per_task": {}, "model_comparisons": []}),
         "libero_pro": libero_pro_table(records, cfg),
         "success_vs_horizon": horizon_analysis(records, cfg),
-        # episode i of a task started from init state i (init_state_mode="episode")
-        "episodes": [{**{k: v for k, v in r.to_dict().items() if k != "refinement_trace"},
-                      "init_states": [i % init_state_count(r.group, r.task, r.condition)
-                                      for i in range(len(r.successes))]}
+        "episodes": [{**{k: v for k, v in r.to_dict().items()
+                         if k not in ("refinement_trace", "init_state_indices")},
+                      **episode_init_states(r)}
                      for r in records],
     }
     write_json(out / "summary.json", summary)
@@ -511,7 +512,7 @@ def make_plots(out: Path, summary: dict[str, Any], cfg: DictConfig) -> None:
 @hydra.main(config_path=".", config_name="libero_suite", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
-    check_stages(cfg, STAGES)
+    utils.check_stages(cfg, STAGES)
     for field in ("eval.settings", "libero_pro.settings"):
         for setting in OmegaConf.select(cfg, field):
             check_setting(str(setting), field)

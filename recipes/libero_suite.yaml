@@ -14,7 +14,7 @@ seeds: [0]
 suites: [libero_spatial]             # libero_spatial | libero_object | libero_10 (its `tasks`)
 work_dir: outputs/libero_suite       # checkpoints and saved policies (large; not committed)
 results_dir: results/libero          # JSON records, summary.json, tables, PNGs
-demos_dir: demos                     # the per-task demonstration cache (shared with train.py)
+demos_dir: null                      # the per-task demonstration cache (null: ~/.cache/sureflow_rl/demos, shared with train.py)
 demos_per_task: 20                   # scripted, from freshly sampled placements (the paper: 50 human demos)
 limit_tasks: null                    # an int: only the first N tasks of each suite (smoke runs)
 tasks:                               # per suite, the task indices run (absent: all of them)

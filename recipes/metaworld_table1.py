@@ -1,6 +1,6 @@
 """The paper's Table I on Meta-World (DP3 protocol) and the URFlow study, in one resumable command.
 
-    python recipes/metaworld_table1.py                  # cpu preset (2 cores: see the README)
+    python recipes/metaworld_table1.py                  # cpu preset (2 cores: results/README.md)
     python recipes/metaworld_table1.py preset=paper     # the paper's sizes, on a GPU
     python recipes/metaworld_table1.py 'stages=[collect,core]' 'seeds=[0,1,2]'
 
@@ -18,7 +18,7 @@ Stages (``stages``, in order; each skips what is already done):
 - ``single_task``: one policy per task (like the published baselines), evaluated every
   ``eval_every`` steps with refinement on and off (the top-5 figure) and at the end.
 
-Every evaluation is one :class:`~sureflow_rl.collectors.table1.EvaluationRecord` in
+Every evaluation is one :class:`~sureflow_rl.evaluation.records.EvaluationRecord` in
 ``<results_dir>/seed<seed>/<group>.json`` (written atomically as soon as it is done: an interrupted
 run resumes at the next one); training resumes from the newest checkpoint under ``work_dir``.
 After each stage: ``<results_dir>/summary.json`` (figures with 95% intervals, paired tests, every
@@ -35,34 +35,29 @@ from pathlib import Path
 from typing import Any
 
 import hydra
-import table1_plots
 import utils  # recipes/utils.py: the script's directory is on sys.path
 from omegaconf import DictConfig, OmegaConf
-from run_records import (
-    Invocations,
-    RecordStore,
-    SeedLogs,
-    check_stages,
-    command_line,
-    evaluate_record,
-    evaluation_setting,
-    git_commit,
-    machine,
-    trained_actor,
-    write_json,
-)
 
-from sureflow_rl.collectors.table1 import (
-    EvaluationRecord,
+from sureflow_rl.evaluation.records import EvaluationRecord, pooled_success_within, record_key
+from sureflow_rl.evaluation.tables import (
     format_like_with_like,
     format_paired,
     format_table1,
     like_with_like,
-    pooled_success_within,
-    record_key,
     summarize_table1,
 )
 from sureflow_rl.envs import METAWORLD_GROUPS
+from sureflow_rl.plots import make_plots
+from sureflow_rl.training.run_records import (
+    Invocations,
+    RecordStore,
+    SeedLogs,
+    command_line,
+    evaluation_setting,
+    git_commit,
+    machine,
+    write_json,
+)
 
 log = logging.getLogger("sureflow_rl.table1")
 
@@ -103,7 +98,7 @@ class Table1Run:
             "resume": True, "state_only": False,
             "env.simulator": "metaworld", "env.group": None, "env.tasks": list(tasks),
             "env.max_episode_steps": int(cfg.demos_max_steps),
-            "dataset.source": "scripted", "dataset.dir": str(cfg.demos_dir),
+            "dataset.source": "scripted", "dataset.dir": cfg.demos_dir,
             "dataset.demos_per_task": int(cfg.demos_per_task),
             "train.steps": int(steps), "train.eval_every": 0, "logger.backend": "csv",
             "eval.episodes_per_task": int(cfg.eval.episodes),
@@ -126,7 +121,7 @@ class Table1Run:
         if self.store.has(key):
             return
         with evaluation_setting(actor, setting) as refine:
-            rec = evaluate_record(
+            rec = utils.evaluate_record(
                 actor, tcfg, task, refine=refine, model=model, kind=kind, group=group,
                 seed=self.seed, setting=setting, train_step=int(step), final=bool(final),
             )
@@ -156,12 +151,10 @@ class Table1Run:
                           setting=setting, step=steps, final=True)
 
     def _trained_actor(self, name: str, tcfg: DictConfig, steps: int):
-        return trained_actor(self.logs, name, tcfg, steps)
+        return utils.trained_actor(self.logs, name, tcfg, steps)
 
     def _trainer(self, tcfg: DictConfig):
-        import train as train_recipe
-
-        return train_recipe.Trainer(tcfg)
+        return utils.make_trainer(tcfg)
 
     def _log_training(self, name: str, trainer, seconds: float) -> None:
         self.logs.log_training(name, trainer, seconds)
@@ -203,12 +196,23 @@ class Table1Run:
     def _analysis_groups(self, name: str) -> list[str]:
         return [g for g in self.cfg.analysis[name] if g in self.groups]
 
+    def collect(self, tasks: Sequence[str]) -> None:
+        """Collects (or reuses) the demonstrations; writes ``collection/seed<seed>.json``: per
+        task and kept episode its attempt, seed and length (the evaluation episodes' seeds come
+        from another stream, :func:`sureflow_rl.evaluation.episode_seed`)."""
+        summary = utils.collect_scripted(self.train_config("collect", tasks, 1, "sureflow"), tasks)
+        path = Path(self.cfg.results_dir) / "collection" / f"seed{self.seed}.json"
+        if summary.reused and path.is_file():
+            return  # keep the record of the run that collected them (its times)
+        write_json(path, {"demos_per_task": int(self.cfg.demos_per_task),
+                          "source": "scripted expert", **summary.to_dict()})
+
     def run(self, stage: str) -> None:
         a = self.cfg.analysis
         with self.stage(stage):
             if stage == "collect":
                 tasks = [t for g in self.groups.values() for t in g]
-                utils.collect_scripted(self.train_config("collect", tasks, 1, "sureflow"), tasks)
+                self.collect(tasks)
             elif stage == "core":
                 for g in self.groups:
                     self.multi_task_policy(g, "sureflow", ("refine", "no_refine"))
@@ -311,14 +315,14 @@ def write_summary(cfg: DictConfig, store: RecordStore, runs: Sequence[Table1Run]
             + format_paired(summary) + LIKE_WITH_LIKE
             + format_like_with_like(summary["like_with_like"]))
     (out / "table.md").write_text(text)
-    table1_plots.make_plots(out, summary, {f"seed{r.seed}": r.training for r in runs})
+    make_plots(out, summary, {f"seed{r.seed}": r.training for r in runs})
     return summary
 
 
 @hydra.main(config_path=".", config_name="metaworld_table1", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
-    check_stages(cfg, STAGES)
+    utils.check_stages(cfg, STAGES)
     preset = cfg.presets[cfg.preset]
     header = {
         "benchmark": "metaworld", "protocol": "DP3 (10 demos, 20 episodes, success at any step)",

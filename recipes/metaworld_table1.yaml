@@ -13,7 +13,7 @@ preset: cpu
 seeds: [0]                 # training seeds (DP3: 3); every output names its seed
 work_dir: outputs/metaworld_table1   # checkpoints and saved policies (large; not committed)
 results_dir: results/metaworld       # per-(group, seed) JSON, summary.json, table.md, PNGs
-demos_dir: demos                     # the per-task demonstration cache (shared with train.py)
+demos_dir: null                      # the per-task demonstration cache (null: ~/.cache/sureflow_rl/demos, shared with train.py)
 demos_per_task: 10
 demos_max_steps: ${eval.max_steps}   # the demonstrations' episode limit
 train_config_name: config            # the training config every policy starts from

@@ -1,16 +1,21 @@
 """Builders for the SUREFlow training / evaluation recipes (TorchRL sota-implementations layout).
 
 ``make_dataset``, ``make_replay_buffer``, ``make_actor``, ``make_loss``, ``make_optimizer``,
-``make_logger``, ``make_eval_policy`` and ``evaluate_actor`` take the hydra config and call the
-package's public API; the policy description, the saved-policy format and the training checkpoint
-schema live in the package (``sureflow_rl.PolicySpec``, ``save_policy`` / ``load_policy``,
-``sureflow_rl.training.training_state``).
+``make_logger``, ``make_trainer``, ``make_eval_policy`` and ``evaluate_actor`` take the hydra
+config and call the package's public API; the training loop, the policy description, the
+saved-policy format, the training checkpoint schema and the run records live in the package
+(``sureflow_rl.training.Trainer``, ``sureflow_rl.PolicySpec``, ``save_policy`` / ``load_policy``
+/ ``load_trained_policy``, ``sureflow_rl.training.training_state``,
+``sureflow_rl.training.run_records``). This is the one module a recipe imports besides the
+package: recipes never import one another.
 """
 from __future__ import annotations
 
 import difflib
+import json
 import logging
 import os
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -23,18 +28,10 @@ from sureflow_rl.data import (
     make_demo_replay_buffer,
 )
 from sureflow_rl.modules import SUREFlowActor
-from sureflow_rl.training import (
-    PolicySpec,
-    load_policy,
-    policy_from_checkpoint,
-    read_policy_config,
-)
+from sureflow_rl.training import PolicySpec, Trainer, load_trained_policy
+from sureflow_rl.training.run_records import ConfigError, SeedLogs
 
 log = logging.getLogger("sureflow_rl.recipes")
-
-
-class ConfigError(ValueError):
-    """A bad value in the recipe configuration (the message names the config field)."""
 
 
 def _container(node: Any) -> dict[str, Any]:
@@ -101,8 +98,9 @@ def collection_env_kwargs(cfg: DictConfig) -> dict[str, Any]:
 def make_dataset(cfg: DictConfig, tasks: Sequence[str]) -> DemonstrationDataset:
     """Generates (or reuses) scripted demonstrations, imports HDF5 files, or loads a directory.
 
-    ``source=scripted``: ``dataset.dir`` is the per-task demonstration cache (any task list reuses
-    the tasks already there and collects the others); the result is the multi-task dataset over
+    ``source=scripted``: ``dataset.dir`` is the per-task demonstration cache (null: the user
+    cache, ``~/.cache/sureflow_rl/demos``; any task list reuses the tasks already there and
+    collects the others); the result is the multi-task dataset over
     ``tasks`` in that order (``task_id`` = index in ``tasks``), concatenated in RAM when
     ``dataset.in_memory`` (the replay buffer copies it to RAM anyway), memory-mapped otherwise.
     """
@@ -110,6 +108,8 @@ def make_dataset(cfg: DictConfig, tasks: Sequence[str]) -> DemonstrationDataset:
     if source == "scripted":
         summary = collect_scripted(cfg, tasks)
         return summary.dataset(in_memory=bool(cfg.dataset.in_memory))
+    if source in ("hdf5", "dir") and not cfg.dataset.dir:
+        raise ConfigError(f"dataset.source={source} needs dataset.dir (a dataset directory).")
     if source == "hdf5":
         from sureflow_rl.data.hdf5 import import_hdf5
 
@@ -129,7 +129,8 @@ def make_dataset(cfg: DictConfig, tasks: Sequence[str]) -> DemonstrationDataset:
 
 
 def collect_scripted(cfg: DictConfig, tasks: Sequence[str]):
-    """Collects (or reuses from the cache ``dataset.dir``) the scripted demonstrations of
+    """Collects (or reuses from the cache ``dataset.dir``; null: the user cache) the scripted
+    demonstrations of
     ``tasks`` that ``make_dataset`` trains on; returns the ``CollectionSummary``."""
     from sureflow_rl.collectors import collect_demonstrations
 
@@ -137,7 +138,7 @@ def collect_scripted(cfg: DictConfig, tasks: Sequence[str]):
         cfg.env.simulator,
         list(tasks),
         int(cfg.dataset.demos_per_task),
-        Path(cfg.dataset.dir),
+        cfg.dataset.dir,  # None: the user cache (sureflow_rl.collectors.cache.default_cache_dir)
         pixels=not cfg.state_only,
         image_size=int(cfg.env.image_size),
         seed=int(cfg.seed),
@@ -290,7 +291,7 @@ def evaluate_actor(
     episode's noise through ``actor.seed_noise``, so the outcomes do not depend on
     ``eval.num_envs``) or ``deterministic`` (``z = 0``).
     """
-    from sureflow_rl.collectors.evaluation import NOISE_MODES, evaluate
+    from sureflow_rl.evaluation.runner import NOISE_MODES, evaluate
 
     noise = cfg.eval.get("noise")
     if noise not in NOISE_MODES:
@@ -371,39 +372,138 @@ def set_threads(cfg: DictConfig):
     return None
 
 
-# ---------------------------------------------------------------------------- policies
-def load_trained_policy(
-    path: str | os.PathLike, *, use_ema: bool = True, device: str | torch.device = "cpu",
-    task_encoder: str = "saved",
-) -> tuple[SUREFlowActor, dict[str, Any]]:
-    """The actor of a saved-policy directory, a run directory or a training checkpoint.
+# ---------------------------------------------------------------------------- training
+def make_trainer(cfg: DictConfig) -> Trainer:
+    """The :class:`~sureflow_rl.training.Trainer` of ``cfg`` (``recipes/config.yaml``'s
+    schema): threads, seed, device, DDP, tasks, dataset, actor, replay buffer, loss, optimizer,
+    logger and evaluation; resumed from ``out_dir/checkpoints`` when ``cfg.resume``."""
+    from sureflow_rl.training import distributed as dist_utils
 
-    A saved policy (``config.json``) loads with :func:`~sureflow_rl.load_policy` (its
-    ``task_encoder``: ``"saved"`` knows only the trained instructions, ``"original"`` rebuilds the
-    frozen text encoder, which LIBERO-PRO's reworded instructions need); its metadata
-    (written by train.py / ``export_policy``) gives the training config and step. A run directory
-    or a ``ckpt_<step>.pt`` loads the (newest) training checkpoint with
-    :func:`~sureflow_rl.policy_from_checkpoint` (``use_ema`` picks the weights).
+    threads = set_threads(cfg)  # an adaptive thread count, or None (fixed)
+    torch.manual_seed(int(cfg.seed))
+    Path(cfg.out_dir).mkdir(parents=True, exist_ok=True)
+    device = resolve_device(cfg.device)
+    # DDP (train.distributed, auto = on under torchrun): one process per GPU (cuda:LOCAL_RANK,
+    # NCCL) or per CPU process (Gloo); rank 0 alone logs, checkpoints and evaluates
+    distributed = resolve_distributed(cfg)
+    if distributed:
+        device = dist_utils.init_distributed(device=device)
+    tasks = resolve_tasks(cfg)
+    with dist_utils.main_process_first():  # rank 0 collects / imports the demos first
+        dataset = make_dataset(cfg, tasks)
+    actor, spec = make_actor(cfg, dataset, device)
+    rb, rb_generator = make_replay_buffer(cfg, dataset, spec)
+    loss = make_loss(cfg, actor)
+    optim, sched = make_optimizer(cfg, actor)
 
-    Returns:
-        ``(actor in eval mode, payload)``: ``payload`` has ``config`` (the training config),
-        ``step``, ``policy_spec`` and ``_path``.
-    """
-    p = Path(path)
-    if (p / "config.json").is_file():
-        if not use_ema:
-            raise ConfigError(
-                f"use_ema=false: {p} is a saved policy (one set of weights); give the run "
-                "directory or a checkpoint to evaluate the raw weights."
-            )
-        actor = load_policy(p, device=device, task_encoder=task_encoder)
-        meta = read_policy_config(p).get("metadata") or {}
-        if not meta.get("config"):
-            raise ConfigError(
-                f"{p / 'config.json'} has no metadata.config (the training config the "
-                "evaluation starts from): evaluate the run directory or checkpoint instead."
-            )
-        payload = {"config": meta["config"], "step": int(meta.get("step", -1)),
-                   "policy_spec": PolicySpec.from_actor(actor).to_dict(), "_path": str(p)}
-        return actor, payload
-    return policy_from_checkpoint(p, use_ema=use_ema, device=device)
+    def evaluate_fn(policy, *, refine: bool = True, episodes: int | None = None):
+        return evaluate_actor(policy, cfg, tasks, refine=refine, episodes=episodes)
+
+    trainer = Trainer(
+        actor, loss, rb, optim, sched, spec=spec, steps=int(cfg.train.steps),
+        out_dir=cfg.out_dir, tasks=tasks, device=device, replay_buffer_generator=rb_generator,
+        ema_decay=float(cfg.train.ema_decay), keep_checkpoints=int(cfg.train.keep_checkpoints),
+        log_every=int(cfg.train.log_every), ckpt_every=int(cfg.train.ckpt_every or 0),
+        grad_clip=float(cfg.optim.grad_clip) if cfg.optim.grad_clip else None,
+        amp=bool(cfg.train.amp), compile=bool(cfg.train.compile), distributed=distributed,
+        logger=make_logger(cfg) if dist_utils.is_main_process() else None, threads=threads,
+        evaluate_fn=evaluate_fn, eval_every=int(cfg.train.eval_every or 0),
+        eval_episodes=min(5, int(cfg.eval.episodes_per_task)),
+        config=OmegaConf.to_container(cfg, resolve=True),
+    )
+    if cfg.resume:
+        trainer.resume()
+        dist_utils.assert_same_on_all_ranks(trainer.step, "resumed step")
+    return trainer
+
+
+def write_outputs(out_dir: Path, results: dict, history: list[dict]) -> None:
+    """``results.json``, ``results.csv``, ``success.png`` (95% intervals) and ``training.png``
+    of a training run (``recipes/train.py``, ``recipes/ablations.py``)."""
+    from sureflow_rl.plots import plot_success, plot_training
+
+    (out_dir / "results.json").write_text(json.dumps(results, indent=2))
+    with open(out_dir / "results.csv", "w") as f:
+        f.write("task,success_rate,success_rate_no_refine,episodes\n")
+        for name, r in results["tasks"].items():
+            f.write(f"{name},{r['success_rate']:.4f},"
+                    f"{r.get('success_rate_no_refine', float('nan')):.4f},{r['episodes']}\n")
+    plot_success(out_dir / "success.png", results)
+    plot_training(out_dir / "training.png", history)
+
+
+def format_table(results: dict) -> str:
+    """The per-task table printed after a training run, with the paired comparison of
+    refinement on and off."""
+    lines = [f"{'task':28s} {'SR (refine)':>12s} {'SR (no refine)':>15s} {'episodes':>9s}"]
+    for name, r in results["tasks"].items():
+        off = r.get("success_rate_no_refine")
+        lines.append(f"{name:28s} {r['success_rate']:12.2f} "
+                     f"{'' if off is None else f'{off:.2f}':>15s} {r['episodes']:9d}")
+    off = results.get("mean_success_rate_no_refine")
+    lines.append(f"{'mean':28s} {results['mean_success_rate']:12.3f} "
+                 f"{'' if off is None else f'{off:.3f}':>15s}")
+    cmp = results.get("refinement_comparison")
+    if cmp is not None:
+        o = cmp["overall"]
+        lines.append(
+            f"refinement on - off: {o['difference']:+.3f} (95% CI {o['difference_ci'][0]:+.3f} "
+            f"to {o['difference_ci'][1]:+.3f}, paired over {o['n']} episodes; discordant "
+            f"{o['discordant'][0]} / {o['discordant'][1]}, exact McNemar p = {o['mcnemar_p']:.3g})"
+        )
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------- benchmark runs
+def check_stages(cfg: DictConfig, stages: tuple[str, ...]) -> None:
+    """``cfg.preset`` is one of ``cfg.presets`` and every ``cfg.stages`` entry one of ``stages``."""
+    if cfg.preset not in cfg.presets:
+        raise ConfigError(f"preset={cfg.preset!r}; valid: {list(cfg.presets)}.")
+    for stage in cfg.stages:
+        if stage not in stages:
+            raise ConfigError(f"stages: unknown stage {stage!r}; valid: {stages}.")
+
+
+def trained_actor(logs: SeedLogs, name: str, tcfg: DictConfig, steps: int,
+                  task_encoder: str = "saved"):
+    """The policy ``name`` trained to ``steps``: loaded when ``logs`` says it is done and its
+    saved policy exists (``task_encoder`` as in ``load_trained_policy``: ``"original"`` embeds
+    instructions it was not trained on), else trained (resuming from its newest checkpoint) and
+    logged."""
+    policy_dir = Path(tcfg.out_dir) / "policy"
+    entry = logs.training.get(name)
+    if entry and entry["steps"] == steps and (policy_dir / "config.json").is_file():
+        actor, _ = load_trained_policy(policy_dir, task_encoder=task_encoder)
+        return actor
+    trainer = make_trainer(tcfg)
+    t0 = time.perf_counter()
+    trainer.train()
+    logs.log_training(name, trainer, time.perf_counter() - t0)
+    return trainer.ema.module
+
+
+def evaluate_record(actor: SUREFlowActor, tcfg: DictConfig, task: str, *, refine: bool,
+                    episodes: int | None = None, **fields):
+    """Evaluates ``actor`` on ``task`` (:func:`evaluate_actor`) with the refinement trace
+    recorded; ``fields`` are the record's identity (model, kind, group, seed, setting, ...).
+
+    The record also carries the git commit of the package source and whether it was dirty
+    (:func:`sureflow_rl._provenance.git_state`, computed once per process) and the init state
+    of every episode as the env reported it (empty for envs that report none)."""
+    from sureflow_rl._provenance import git_state
+    from sureflow_rl.evaluation.refinement_trace import RefinementTrace
+    from sureflow_rl.evaluation.records import EvaluationRecord
+
+    t0 = time.perf_counter()
+    with RefinementTrace(actor) as trace:
+        res = evaluate_actor(actor, tcfg, [task], refine=refine, episodes=episodes)
+    r = res.per_task[task]
+    return EvaluationRecord(
+        task=task, episode_seeds=list(r.seeds), successes=list(r.successes),
+        lengths=list(r.lengths), refinement=dict(res.refinement),
+        refinement_trace=(trace.per_episode(int(tcfg.eval.num_envs), len(r.seeds), r.lengths,
+                                            int(actor.config.chunk)) if refine else []),
+        time_s=time.perf_counter() - t0, max_steps=int(tcfg.eval.max_steps),
+        render_interval=int(res.render_interval), commit=git_state().commit,
+        dirty=git_state().dirty, init_state_indices=list(r.init_state_indices), **fields,
+    )

@@ -4,7 +4,7 @@ SUREFlow: State-space Uncertainty-aware REsidual Flow matching. The names below 
 user needs to train, save, load and evaluate a policy; they are imported on first use, so
 ``import sureflow_rl`` stays cheap and the optional dependencies (simulators, text encoders) stay
 optional. The subpackages hold the rest: ``modules``, ``objectives``, ``training``, ``data``,
-``collectors``, ``envs``.
+``collectors``, ``evaluation``, ``envs``.
 
 Examples:
     Train a few steps on a small demonstration dataset, save the policy, load it, sample:
@@ -54,6 +54,7 @@ _EXPORTS = {
     "make_task_encoder": "sureflow_rl.modules",
     # training
     "URFlowLoss": "sureflow_rl.objectives",
+    "Trainer": "sureflow_rl.training",
     "make_ema": "sureflow_rl.training",
     "make_lr_scheduler": "sureflow_rl.training",
     "CheckpointManager": "sureflow_rl.training",
@@ -66,14 +67,15 @@ _EXPORTS = {
     "load_policy": "sureflow_rl.training",
     "export_policy": "sureflow_rl.training",
     "policy_from_checkpoint": "sureflow_rl.training",
+    "load_trained_policy": "sureflow_rl.training",
     # data
     "DemonstrationDataset": "sureflow_rl.data",
     "make_demo_replay_buffer": "sureflow_rl.data",
     "compute_normalization_stats": "sureflow_rl.data",
     # demonstrations and evaluation in the simulators
     "collect_demonstrations": "sureflow_rl.collectors",
-    "evaluate": "sureflow_rl.collectors",
-    "EvaluationResult": "sureflow_rl.collectors",
+    "evaluate": "sureflow_rl.evaluation",
+    "EvaluationResult": "sureflow_rl.evaluation",
     "make_env": "sureflow_rl.envs",
     "list_tasks": "sureflow_rl.envs",
 }
@@ -81,7 +83,9 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 
-_SUBPACKAGES = ("collectors", "data", "envs", "modules", "objectives", "ops", "training")
+_SUBPACKAGES = (
+    "collectors", "data", "envs", "evaluation", "modules", "objectives", "ops", "training",
+)
 
 
 def __getattr__(name: str) -> Any:

@@ -81,12 +81,13 @@ def _write_demo_datasets(root) -> None:
 @pytest.fixture(autouse=True)
 def _demo_example_datasets(request, doctest_namespace, tmp_path_factory):
     """``demo_dir`` for the examples of :mod:`sureflow_rl` (the package docstring),
-    :mod:`sureflow_rl.data.storage`, :mod:`sureflow_rl.data.replay_buffer` and
-    :mod:`sureflow_rl.training.saved_policy` (see :func:`_write_demo_datasets`)."""
+    :mod:`sureflow_rl.data.storage`, :mod:`sureflow_rl.data.replay_buffer`,
+    :mod:`sureflow_rl.training.saved_policy` and :mod:`sureflow_rl.training.trainer` (see
+    :func:`_write_demo_datasets`)."""
     name = request.node.name
     wanted = name == "sureflow_rl" or name.startswith(
         ("sureflow_rl.data.storage", "sureflow_rl.data.replay_buffer",
-         "sureflow_rl.training.saved_policy")
+         "sureflow_rl.training.saved_policy", "sureflow_rl.training.trainer")
     )
     if wanted and "demo_dir" not in doctest_namespace:
         root = tmp_path_factory.mktemp("demos")

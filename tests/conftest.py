@@ -1,11 +1,17 @@
 from __future__ import annotations
 
+import importlib
 import os
+import sys
+from pathlib import Path
+from types import ModuleType
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import pytest
 import torch
+
+RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 
 
 def pytest_collection_modifyitems(config, items):
@@ -37,3 +43,41 @@ def fresh_ext(monkeypatch, tmp_path):
     monkeypatch.setenv("SUREFLOW_CACHE_DIR", str(cache))
     return cache
 
+
+# ------------------------------------------------------------------ recipes, in-process
+# Config and argument errors of the recipes are checked in this process: a subprocess per check
+# would import torch, torchrl and hydra again (seconds each). Whole recipe runs stay subprocesses
+# (the `slow` tier), as a user runs them.
+
+
+def import_recipe(name: str) -> ModuleType:
+    """``recipes/<name>.py`` as a module, with ``recipes/`` on ``sys.path`` as for a script (the
+    recipes import ``utils`` and each other's helpers by file name); imported once per session."""
+    if str(RECIPES) not in sys.path:
+        sys.path.insert(0, str(RECIPES))
+    return importlib.import_module(name)
+
+
+def compose_recipe(name: str, overrides=()):
+    """The hydra config ``recipes/<name>.yaml`` with ``overrides``, as ``python
+    recipes/<name>.py <overrides>`` composes it."""
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(RECIPES), version_base="1.3"):
+        return compose(name, overrides=list(overrides))
+
+
+# the config a recipe's hydra.main names, where it is not the recipe's own name
+_RECIPE_CONFIG = {"train": "config"}
+
+
+def run_recipe(name: str, overrides=()):
+    """Calls the undecorated ``main`` of ``recipes/<name>.py`` with its config composed with
+    ``overrides``; torch's thread count, which a recipe sets, is restored afterwards."""
+    main = import_recipe(name).main
+    cfg = compose_recipe(_RECIPE_CONFIG.get(name, name), overrides)
+    threads = torch.get_num_threads()
+    try:
+        return getattr(main, "__wrapped__", main)(cfg)
+    finally:
+        torch.set_num_threads(threads)

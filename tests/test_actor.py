@@ -84,14 +84,14 @@ def test_refinement_only_where_uncertain_and_tau_inf_noop():
     ctx = actor.encode(obs)
     noise = torch.randn(2, 10, 7)
     base, _ = actor.sample(ctx, noise=noise, refine_steps=0)
-    inf, stats_inf = actor.sample(ctx, noise=noise, tau=float("inf"))
+    inf, stats_inf = actor.sample(ctx, noise=noise, refine_tau=float("inf"))
     assert torch.equal(base, inf) and torch.all(stats_inf["fraction"] == 0)
     # make s > tau on dimension 0 only: refinement must touch only that dimension
     with torch.no_grad():
         head = actor.network.heads.log_variance
         head.weight.zero_()
         head.bias.copy_(torch.tensor([5.0, -5, -5, -5, -5, -5, -5]))
-    refined, stats = actor.sample(ctx, noise=noise, tau=0.9)
+    refined, stats = actor.sample(ctx, noise=noise, refine_tau=0.9)
     base, _ = actor.sample(ctx, noise=noise, refine_steps=0)
     changed = refined != base
     assert changed[..., 0].all() and not changed[..., 1:].any()
@@ -262,6 +262,7 @@ def test_velocity_tensor_path_equals_tensordict_path(use_urflow):
     assert calls and torch.equal(v2, v)
 
 
+@pytest.mark.slow  # compiles with inductor
 def test_compile_velocity_matches_eager_and_falls_back():
     """torch.compile of the velocity field (one graph, fused CPU kernels as custom ops)."""
     actor = make_actor()

@@ -1,4 +1,4 @@
-"""sureflow_rl.objectives.calibration: metrics on synthetic residuals, held-out chunks, and the
+"""sureflow_rl.evaluation.calibration: metrics on synthetic residuals, held-out chunks, and the
 residuals of the loss on dataset chunks."""
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from tensordict import TensorDict
 
 from sureflow_rl.data import DemoChunkTransform, DemonstrationDataset
 from sureflow_rl.modules import LearnedTaskEncoder, SUREFlowActor, SUREFlowConfig
-from sureflow_rl.objectives import calibration
+from sureflow_rl.evaluation import calibration
 
 OBS_KEYS = [("observation", "image"), ("observation", "wrist_image"), ("observation", "state")]
 

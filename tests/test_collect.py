@@ -7,11 +7,13 @@ from pathlib import Path
 import pytest
 import torch
 from tensordict.nn import TensorDictModule
-from torchrl.envs import StepCounter, TransformedEnv
+from torchrl.data import Unbounded
+from torchrl.envs import StepCounter, TransformedEnv, Transform
 from torchrl.envs.custom import ToyVLAEnv
 
-from sureflow_rl.collectors import StopAfterSuccess, collect_demonstrations, task_seed
+from sureflow_rl.collectors import collect_demonstrations, task_seed
 from sureflow_rl.data import DemonstrationDataset, DemonstrationDatasetError
+from sureflow_rl.envs.transforms import StopAfterSuccess
 
 SUCCESS_STEPS = 3
 
@@ -251,11 +253,11 @@ def test_same_demonstrations_for_any_num_envs(tmp_path, policy):
 
 def test_lost_race_reuses_the_other_entry(tmp_path, monkeypatch):
     """Two runs sharing the cache: the second to rename its entry into place keeps the first's."""
-    from sureflow_rl.collectors import demonstrations
+    from sureflow_rl.collectors import cache
 
     winner = _collect(tmp_path / "winner")
     root = tmp_path / "shared"
-    rename = demonstrations._rename_into_place
+    rename = cache.rename_into_place
 
     def rename_after_the_other_run(tmp, final):
         # the other run moves its (identical) entry into place just before this one does
@@ -263,7 +265,7 @@ def test_lost_race_reuses_the_other_entry(tmp_path, monkeypatch):
         shutil.copytree(tmp_path / "winner" / rel, final, dirs_exist_ok=True)
         return rename(tmp, final)
 
-    monkeypatch.setattr(demonstrations, "_rename_into_place", rename_after_the_other_run)
+    monkeypatch.setattr(cache, "rename_into_place", rename_after_the_other_run)
     summary = _collect(root)
     assert {t: _entry(summary, t) for t in ("a", "b")} == {
         t: root / _entry(winner, t).relative_to(tmp_path / "winner") for t in ("a", "b")
@@ -345,19 +347,29 @@ def test_cache_entry_names_are_stable():
     """The digests name entries already on disk: a refactoring that changes them orphans every
     existing cache (the values were computed by the flat-argument implementation)."""
     from sureflow_rl.collectors import CollectionRequest
-    from sureflow_rl.collectors.demonstrations import _entry_path
+    from sureflow_rl.collectors.cache import entry_path, legacy_request
 
     def name(request, task):
-        return _entry_path(Path("root"), request.task_request(task)).relative_to("root").as_posix()
+        return entry_path(Path("root"), request.task_request(task)).relative_to("root").as_posix()
 
+    def legacy_name(request, task):
+        key = legacy_request(request.task_request(task))
+        return entry_path(Path("root"), key).relative_to("root").as_posix()
+
+    # the scripted expert's entries: named with its version, found under the names they had
+    # before the key carried the version
     state = CollectionRequest("metaworld", 1, pixels=False, max_episode_steps=100)
-    assert name(state, "reach-v3") == "metaworld/reach-v3/state_1demos_seed0_e9d62787958c21cf"
+    assert name(state, "reach-v3") == "metaworld/reach-v3/state_1demos_seed0_1dbc522d55b4338f"
+    assert legacy_name(state, "reach-v3") == (
+        "metaworld/reach-v3/state_1demos_seed0_e9d62787958c21cf")
     px = CollectionRequest("metaworld", 1, image_size=32, max_episode_steps=60,
                            stop_after_success=2)
-    assert name(px, "reach-v3") == "metaworld/reach-v3/px32_1demos_seed0_2de98d15636498b0"
+    assert legacy_name(px, "reach-v3") == "metaworld/reach-v3/px32_1demos_seed0_2de98d15636498b0"
+    # no expert, no version field: the name is unchanged
     rand = CollectionRequest("toy", 3, policy="random", require_success=False,
                              stop_after_success=None, max_episode_steps=7, env_kwargs={"x": 1})
     assert name(rand, "a") == "toy/a/px64_3demos_seed0_a9e3efbe19edd880"
+    assert legacy_request(rand.task_request("a")) is None
 
 
 def test_collect_request_equals_the_flat_call(tmp_path):
@@ -390,3 +402,124 @@ def test_libero_expert_refuses_a_batched_env_naming_the_task():
     with pytest.raises(ValueError, match=r"LIBERO task 'put_it_away'.*num_envs=1"):
         make_collection_policy("expert", "libero", "put_it_away", env)
     assert env.is_closed  # the refusal came before any worker (and its simulator) was built
+
+
+def test_default_cache_is_the_user_cache_not_the_working_directory(tmp_path, monkeypatch):
+    monkeypatch.setenv("SUREFLOW_CACHE_DIR", str(tmp_path / "user_cache"))
+    workdir = tmp_path / "work"
+    workdir.mkdir()
+    monkeypatch.chdir(workdir)
+    summary = collect_demonstrations("toy", ["a"], 2, env_factory=toy_env, policy=oracle,
+                                     progress=False, stop_after_success=None)
+    assert summary.path == str(tmp_path / "user_cache" / "demos")
+    assert Path(summary.per_task["a"].path).is_relative_to(tmp_path / "user_cache" / "demos")
+    assert f"cache: {summary.path}" in summary.table()
+    assert list(workdir.iterdir()) == []  # nothing under the working directory
+    # another working directory reuses it
+    other = tmp_path / "other"
+    other.mkdir()
+    monkeypatch.chdir(other)
+    again = collect_demonstrations("toy", ["a"], 2, env_factory=toy_env, policy=oracle,
+                                   progress=False, stop_after_success=None)
+    assert again.reused and again.per_task["a"].path == summary.per_task["a"].path
+
+
+@pytest.fixture
+def toy_expert(monkeypatch):
+    """``policy="expert"`` on the ``toy`` simulator: the oracle, at version 1."""
+    from sureflow_rl.collectors import experts, policies
+
+    monkeypatch.setitem(policies.EXPERT_VERSIONS, "toy", 1)
+    monkeypatch.setattr(experts, "make_expert", lambda simulator, task, **kw: oracle(task, None))
+    return policies.EXPERT_VERSIONS
+
+
+def _collect_expert(path):
+    return collect_demonstrations("toy", ["a"], 2, path, env_factory=toy_env, policy="expert",
+                                  progress=False, stop_after_success=None)
+
+
+def test_a_new_expert_version_never_reuses_old_demonstrations(tmp_path, toy_expert):
+    first = _collect_expert(tmp_path)
+    request = DemonstrationDataset.load(first.per_task["a"].path).metadata["request"]
+    assert request["expert_version"] == 1
+    toy_expert["toy"] = 2
+    bumped = _collect_expert(tmp_path)
+    assert not bumped.reused and bumped.per_task["a"].path != first.per_task["a"].path
+    toy_expert["toy"] = 1
+    assert _collect_expert(tmp_path).per_task["a"].path == first.per_task["a"].path
+
+
+def test_an_entry_cached_before_the_expert_version_is_reused(tmp_path, toy_expert, monkeypatch):
+    from sureflow_rl.collectors import demonstrations
+
+    with monkeypatch.context() as m:
+        # the entry as it was written before the key named the expert's version
+        m.setattr(demonstrations, "expert_version", lambda policy, simulator: None)
+        old = _collect_expert(tmp_path)
+    assert "expert_version" not in DemonstrationDataset.load(
+        old.per_task["a"].path).metadata["request"]
+    new = _collect_expert(tmp_path)
+    assert new.reused and new.per_task["a"].path == old.per_task["a"].path
+    toy_expert["toy"] = 2
+    assert not _collect_expert(tmp_path).reused  # another version never reads it
+
+
+def test_episode_records_name_each_kept_attempt(tmp_path):
+    summary = collect_demonstrations(
+        "toy", ["a"], 3, tmp_path, env_factory=toy_env, policy=picky_oracle, progress=False,
+        stop_after_success=None, max_attempts_factor=4,
+    )
+    stats = summary.per_task["a"]
+    assert stats.failures > 0  # some attempts fail: kept attempts are not 0..n-1
+    records = stats.episodes
+    ds = summary.dataset()
+    assert [r["length"] for r in records] == ds.episode_lengths.tolist()
+    assert [r["seed"] for r in records] == [task_seed(0, "a", r["attempt"]) for r in records]
+    assert len({r["attempt"] for r in records}) == 3
+    assert max(r["attempt"] for r in records) < stats.attempts
+    # they are stored with the entry: a reused entry and the summary's JSON carry them
+    reused = collect_demonstrations(
+        "toy", ["a"], 3, tmp_path, env_factory=toy_env, policy=picky_oracle, progress=False,
+        stop_after_success=None, max_attempts_factor=4,
+    )
+    assert reused.reused and reused.per_task["a"].episodes == records
+    assert reused.to_dict()["per_task"]["a"]["episodes"] == records
+
+
+class _StartsFrom(Transform):
+    """Writes ``init_state_index`` (the attempt's seed mod 50, like a suite init state) and a
+    2-d ``placement`` at every reset and step, as LIBERO's env reports where an episode began."""
+
+    def __init__(self):
+        super().__init__(in_keys=[], out_keys=["init_state_index", "placement"])
+        self._start = 0
+
+    def _reset(self, tensordict, tensordict_reset):
+        self._start += 1
+        return self._write(tensordict_reset)
+
+    def _step(self, tensordict, next_tensordict):
+        return self._write(next_tensordict)
+
+    def _write(self, td):
+        td.set("init_state_index", torch.tensor(self._start, dtype=torch.int64))
+        td.set("placement", torch.tensor([0.5, float(self._start)]))
+        return td
+
+    def transform_observation_spec(self, observation_spec):
+        observation_spec["init_state_index"] = Unbounded(shape=(), dtype=torch.int64)
+        observation_spec["placement"] = Unbounded(shape=(2,), dtype=torch.float32)
+        return observation_spec
+
+
+def test_episode_records_carry_where_the_env_says_each_episode_started(tmp_path):
+    def env_with_start(task, seed):
+        return toy_env(task, seed).append_transform(_StartsFrom())
+
+    summary = collect_demonstrations("toy", ["a"], 2, tmp_path, env_factory=env_with_start,
+                                     policy=oracle, progress=False, stop_after_success=None)
+    records = summary.per_task["a"].episodes
+    starts = [r["init_state_index"] for r in records]
+    assert len(set(starts)) == 2  # one value per episode, read at its first step
+    assert [r["placement"] for r in records] == [[0.5, float(i)] for i in starts]

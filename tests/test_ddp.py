@@ -6,14 +6,13 @@ parameters, ``convert_to_functional``) trains exactly as averaging the gradients
 1e-6, and both equal one single-process run on the global batch (the per-rank noise is the
 global batch's, ``shard_random``; the per-rank losses are reweighted, ``shard_loss_weight``). The
 hand all-reduce lives here only, as the reference. The replay-buffer shards
-(``RankShardSampler``) are checked on their own; the recipe's DDP switch is checked by running
-``recipes/train.py`` as a script.
+(``RankShardSampler``) are checked on their own; the recipe's ``train.distributed`` values by
+calling ``recipes/train.py``'s ``main`` in this process.
 """
 from __future__ import annotations
 
 import os
 import socket
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -24,8 +23,6 @@ import torch.distributed as dist
 from tensordict import TensorDict
 
 from sureflow_rl.training import distributed as dist_utils
-
-ROOT = Path(__file__).resolve().parents[1]
 
 pytestmark = pytest.mark.skipif(
     not (dist.is_available() and dist.is_gloo_available()),
@@ -121,6 +118,7 @@ def _spawn(tmp_path: Path, timeout: float = 120.0) -> None:
                 p.kill()
 
 
+@pytest.mark.slow  # starts two processes (the DDP ranks)
 def test_ddp_over_the_loss_equals_hand_all_reduce(tmp_path):
     _spawn(tmp_path)
     ranks = [torch.load(tmp_path / f"rank{r}.pt", weights_only=False) for r in range(WORLD)]
@@ -171,18 +169,14 @@ def test_rank_shard_sampler_and_noise_slices():
     assert parts[0][2].shape == (3,)
 
 
-def _run_recipe(tmp_path, *overrides, env=None):
-    return subprocess.run(
-        [sys.executable, str(ROOT / "recipes" / "train.py"), f"out_dir={tmp_path}",
-         "logger.backend=", *overrides],
-        capture_output=True, text=True, cwd=ROOT, env=env, timeout=120,
-    )
+@pytest.mark.parametrize("value, shown", [("true", "train.distributed=true"),
+                                          ("sometimes", "sometimes")])
+def test_train_distributed_config_values(tmp_path, monkeypatch, value, shown):
+    """recipes/train.py refuses train.distributed=true outside torchrun and an unknown value."""
+    from conftest import run_recipe
 
-
-def test_train_distributed_config_values(tmp_path):
-    env = {k: v for k, v in os.environ.items() if k not in ("RANK", "WORLD_SIZE")}
-    res = _run_recipe(tmp_path / "a", "train.distributed=true", env=env)
-    assert res.returncode != 0
-    assert "train.distributed=true" in res.stderr + res.stdout
-    res = _run_recipe(tmp_path / "b", "train.distributed=sometimes", env=env)
-    assert res.returncode != 0 and "sometimes" in res.stderr + res.stdout
+    monkeypatch.delenv("RANK", raising=False)
+    monkeypatch.delenv("WORLD_SIZE", raising=False)
+    with pytest.raises(ValueError, match=shown):
+        run_recipe("train", [f"out_dir={tmp_path}", "logger.backend=",
+                             f"train.distributed={value}"])

@@ -1,17 +1,19 @@
-"""recipes/eval.py and recipes/ablations.py run as scripts, and the paper configs
-(recipes/configs/)."""
+"""recipes/eval.py and recipes/ablations.py run as scripts on a tiny trained run (the ``slow``
+tier; eval.py's config errors through its ``main`` in this process), eval.py's table writers,
+and the paper configs (recipes/configs/)."""
 from __future__ import annotations
 
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
+from conftest import compose_recipe, import_recipe, run_recipe
 from tensordict import TensorDict
 
 from sureflow_rl.data import DemonstrationWriter
@@ -49,18 +51,12 @@ def _train_overrides(tmp: Path) -> list[str]:
     ]
 
 
-def _script(name: str, *overrides: str, check: bool = True) -> subprocess.CompletedProcess:
+def _script(name: str, *overrides: str) -> subprocess.CompletedProcess:
     proc = subprocess.run([sys.executable, str(RECIPES / name), *overrides], cwd=ROOT,
                           env=dict(os.environ, MUJOCO_GL="egl"), capture_output=True, text=True,
                           timeout=600)
-    if check:
-        assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.returncode == 0, proc.stderr[-3000:]
     return proc
-
-
-def _compose(name: str, overrides: list[str]):
-    with initialize_config_dir(config_dir=str(RECIPES), version_base="1.3"):
-        return compose(name, overrides=overrides)
 
 
 @pytest.fixture(scope="module")
@@ -79,7 +75,7 @@ def _evaluate(checkpoint: Path, out: Path, *overrides: str) -> dict:
 
 def _base_run(res: dict) -> dict:
     """The run at the checkpoint's own settings (refinement on, tau 0.9, horizon 8)."""
-    base = [r for r in res["runs"] if r["refine"] and r["tau"] == 0.9 and r["horizon"] == 8]
+    base = [r for r in res["runs"] if r["refine"] and r["refine_tau"] == 0.9 and r["horizon"] == 8]
     assert len(base) == 1
     return base[0]
 
@@ -90,11 +86,12 @@ def _assert_same_episodes(row: dict, train_results: dict) -> None:
         assert row["per_task"][TASK][key] == train[key], key
 
 
+@pytest.mark.slow  # the `trained` run: recipes/train.py as a script
 def test_eval_run_dir_reproduces_the_train_time_evaluation(trained):
     tmp, run_dir, train_results = trained
     out = tmp / "eval"
     res = _evaluate(run_dir, out, "calibration.num_samples=16", "calibration.draws=2",
-                    "sweep.tau=[0.0,0.9]", "sweep.horizon=[4,8]")
+                    "sweep.refine_tau=[0.0,0.9]", "sweep.horizon=[4,8]")
     # 2 tau x 2 horizons + refinement off per horizon
     assert len(res["runs"]) == 6
     base = _base_run(res)
@@ -110,7 +107,8 @@ def test_eval_run_dir_reproduces_the_train_time_evaluation(trained):
     # the initial noise setting (config.yaml: eval.noise=random) is recorded everywhere
     assert res["noise"] == base["noise"] == train_results["noise"] == "random"
     # tau is a threshold on the log-variance: a lower tau refines at least as many entries
-    acts = {(r["tau"], r["horizon"]): r["activation_rate"] for r in res["runs"] if r["refine"]}
+    acts = {(r["refine_tau"], r["horizon"]): r["activation_rate"]
+            for r in res["runs"] if r["refine"]}
     assert acts[(0.0, 8)] >= acts[(0.9, 8)]
     for name in ("results.json", "results.csv", "table.md", "success_vs_horizon.png",
                  "activation_vs_tau.png", "heatmap_tau_horizon.png", "reliability.png"):
@@ -119,6 +117,7 @@ def test_eval_run_dir_reproduces_the_train_time_evaluation(trained):
     assert 0 <= res["calibration"]["coverage_1sigma"] <= 1
 
 
+@pytest.mark.slow  # the `trained` run: recipes/train.py as a script
 @pytest.mark.parametrize("which", ["policy", "checkpoint"])
 def test_eval_accepts_a_saved_policy_or_a_checkpoint(trained, which):
     """The saved policy train.py writes and its final checkpoint evaluate like the run."""
@@ -132,6 +131,7 @@ def test_eval_accepts_a_saved_policy_or_a_checkpoint(trained, which):
     assert res["train_time_comparison"]["match"]
 
 
+@pytest.mark.slow  # the `trained` run: recipes/train.py as a script
 def test_eval_noise_override(trained):
     tmp, run_dir, _ = trained
     res = _evaluate(run_dir, tmp / "eval_det", "noise=deterministic", "calibration.enabled=false",
@@ -139,13 +139,14 @@ def test_eval_noise_override(trained):
     assert res["noise"] == res["runs"][0]["noise"] == "deterministic"
 
 
+@pytest.mark.slow  # the `trained` run: recipes/train.py as a script
 def test_eval_noise_is_validated(trained):
     tmp, run_dir, _ = trained
-    proc = _script("eval.py", f"checkpoint={run_dir}", f"out_dir={tmp / 'e'}", "noise=zero",
-                   check=False)
-    assert proc.returncode != 0 and "eval.noise='zero'" in proc.stderr
+    with pytest.raises(ValueError, match=re.escape("eval.noise='zero'")):
+        run_recipe("eval", [f"checkpoint={run_dir}", f"out_dir={tmp / 'e'}", "noise=zero"])
 
 
+@pytest.mark.slow  # the `trained` run: recipes/train.py as a script
 def test_checkpoint_without_a_noise_setting_is_explained(trained):
     """A checkpoint whose config has no eval.noise was evaluated with z = 0: the error says so."""
     tmp, run_dir, _ = trained
@@ -155,11 +156,11 @@ def test_checkpoint_without_a_noise_setting_is_explained(trained):
     old = tmp / "old" / "checkpoints"
     old.mkdir(parents=True)
     torch.save(payload, old / ckpt.name)
-    proc = _script("eval.py", f"checkpoint={old.parent}", f"out_dir={tmp / 'e_old'}",
-                   check=False)
-    assert proc.returncode != 0 and "noise=deterministic" in proc.stderr
+    with pytest.raises(ValueError, match="noise=deterministic"):
+        run_recipe("eval", [f"checkpoint={old.parent}", f"out_dir={tmp / 'e_old'}"])
 
 
+@pytest.mark.slow  # the `trained` run: recipes/train.py as a script
 def test_ablations_smoke(trained):
     tmp, _, _ = trained
     out = tmp / "abl"
@@ -186,7 +187,7 @@ def test_paper_configs_compose():
     from sureflow_rl.envs.libero import LIBERO_MAX_EPISODE_STEPS, LIBERO_PRO_PERTURBATIONS
     from sureflow_rl.modules import SUREFlowConfig
 
-    mw = _compose("configs/metaworld_dp3", ["env.group=hard"])
+    mw = compose_recipe("configs/metaworld_dp3", ["env.group=hard"])
     assert list(list_tasks(mw.env.simulator, group=mw.env.group)) == list(
         METAWORLD_GROUPS["hard"]
     )
@@ -194,7 +195,7 @@ def test_paper_configs_compose():
     assert mw.out_dir == "outputs/metaworld_dp3_hard" and mw.train.steps == 20000
     assert mw.train.batch_size == 64  # the rest comes from config.yaml
 
-    lib = _compose("configs/libero", ["libero.suite=libero_object"])
+    lib = compose_recipe("configs/libero", ["libero.suite=libero_object"])
     assert lib.env.simulator == "libero" and lib.dataset.source == "hdf5"
     assert (lib.optim.lr, lib.optim.weight_decay, lib.train.batch_size) == (1e-4, 0.05, 256)
     assert lib.env.max_episode_steps == LIBERO_MAX_EPISODE_STEPS["libero_object"]
@@ -204,46 +205,37 @@ def test_paper_configs_compose():
     sampler = (net.chunk, net.flow_steps, net.refine_tau, net.refine_steps, net.d_model)
     assert sampler == (10, 70, 0.9, 3, 256)
     for suite in ("libero_spatial", "libero_goal", "libero_10"):
-        assert len(_compose("configs/libero", [f"libero.suite={suite}"]).env.tasks) == 10
+        assert len(compose_recipe("configs/libero", [f"libero.suite={suite}"]).env.tasks) == 10
 
-    pro = _compose("configs/libero_pro_eval", ["checkpoint=/x"])
+    pro = compose_recipe("configs/libero_pro_eval", ["checkpoint=/x"])
     assert list(pro.sweep.perturbation) == [None, *LIBERO_PRO_PERTURBATIONS]
     assert pro.episodes == 50 and pro.sweep.compare_refinement and pro.checkpoint == "/x"
 
 
 # Table II shape from synthetic runs (no LIBERO here), through eval.py's own table / CSV / plot
-# writers; the recipe's directory is the working directory, as for `python eval.py`.
-_TABLE_CHECK = r"""
-import json, sys
-from pathlib import Path
-import eval as eval_recipe
-
-def row(pert, refine, sr):
+# writers
+def _table_row(pert, refine, sr):
     return {"perturbation": pert, "horizon": 220, "replan_interval": None, "flow_steps": 70,
-            "refine": refine, "refine_steps": 3 if refine else 0, "tau": 0.9 if refine else None,
+            "refine": refine, "refine_steps": 3 if refine else 0,
+            "refine_tau": 0.9 if refine else None,
             "success_rate": sr, "groups": {}, "activation_rate": 0.1 if refine else 0.0,
             "refinement": {"logvar_mean": -1.0}, "episodes_per_task": 2,
             "per_task": {t: {"success_rate": sr, "successes": [True, False], "lengths": [5, 9],
                              "mean_length": 7.0, "seeds": [1, 2]} for t in ("a", "b")}}
 
-out = Path(sys.argv[1])
-perts = [None, "object", "position"]
-runs = [r for p, v in zip(perts, (0.9, 0.5, 0.25)) for r in (row(p, True, v), row(p, False, v / 2))]
-results = {"runs": runs, "primary_run": 0}
-eval_recipe.write_csv(out / "r.csv", runs)
-print(json.dumps({"md": eval_recipe.format_tables(results),
-                  "plots": eval_recipe.make_plots(out, results)}))
-"""
-
 
 def test_perturbation_table_shape(tmp_path):
-    proc = subprocess.run([sys.executable, "-c", _TABLE_CHECK, str(tmp_path)], cwd=RECIPES,
-                          capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    out = json.loads(proc.stdout.strip().splitlines()[-1])
-    table = out["md"].split("## Perturbations")[1].strip().splitlines()
+    eval_recipe = import_recipe("eval")
+    perts = [None, "object", "position"]
+    runs = [r for p, v in zip(perts, (0.9, 0.5, 0.25))
+            for r in (_table_row(p, True, v), _table_row(p, False, v / 2))]
+    results = {"runs": runs, "primary_run": 0}
+    eval_recipe.write_csv(tmp_path / "r.csv", runs)
+    md = eval_recipe.format_tables(results)
+    plots = eval_recipe.make_plots(tmp_path, results)
+    table = md.split("## Perturbations")[1].strip().splitlines()
     assert table[2].startswith("| perturbation | a | b | mean | mean (no refinement) |")
     assert [line.split(" | ")[0] for line in table[4:7]] == ["| none", "| object", "| position"]
     assert table[5].endswith("| 0.500 | 0.250 |")
     assert len((tmp_path / "r.csv").read_text().splitlines()) == 1 + 6 * 3
-    assert out["plots"] == ["success_per_task.png"]
+    assert plots == ["success_per_task.png"]

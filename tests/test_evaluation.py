@@ -13,8 +13,8 @@ from torchrl.envs import StepCounter, TransformedEnv
 from torchrl.envs.custom import ToyVLAEnv
 from torchrl.modules import MultiStepActorWrapper
 
-from sureflow_rl.collectors.evaluation import EvaluationError, episode_seed, evaluate
-from sureflow_rl.collectors.seeding import name_seed
+from sureflow_rl.evaluation.runner import EvaluationError, episode_seed, evaluate
+from sureflow_rl.envs.seeding import name_seed
 
 
 def toy_env(task: str, seed: int):
@@ -268,7 +268,7 @@ def test_policy_error_propagates_unchanged(num_envs, parallel):
 
 # -- the policy as a saved-policy directory; the run as a dataclass ---------------------------
 def test_saved_policy_directory_evaluates_like_the_actor(tmp_path):
-    from sureflow_rl.collectors import SavedPolicy
+    from sureflow_rl.evaluation import SavedPolicy
 
     training = pytest.importorskip("sureflow_rl.training")
     if not hasattr(training, "save_policy"):
@@ -285,7 +285,7 @@ def test_saved_policy_directory_evaluates_like_the_actor(tmp_path):
 
 
 def test_evaluate_task_runs_one_task_of_a_run():
-    from sureflow_rl.collectors import EnvSpec, EvaluationRun, evaluate_task
+    from sureflow_rl.evaluation import EnvSpec, EvaluationRun, evaluate_task
 
     run = EvaluationRun(oracle(), EnvSpec("toy", env_factory=toy_env), episodes=3, seed=2,
                         num_envs=2, parallel=False, noise="deterministic")
@@ -295,3 +295,81 @@ def test_evaluate_task_runs_one_task_of_a_run():
     assert (one.seeds, one.successes, one.lengths) == (ref.seeds, ref.successes, ref.lengths)
     with pytest.raises(ValueError, match="num_envs"):
         EvaluationRun(oracle(), EnvSpec("toy"), episodes=1, num_envs=0)
+
+
+# -- the init state each episode started from, as the env reports it ---------------------------
+class _InitStateToy(ToyVLAEnv):
+    """Reports ``init_state_index`` like LIBERO's ``init_state_mode="episode"``: the episode
+    index set by the harness modulo ``COUNT`` (-1 before any index is set)."""
+
+    COUNT = 3
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        from torchrl.data import Unbounded
+
+        self._episode: int | None = None
+        self._index = -1
+        self.observation_spec["init_state_index"] = Unbounded(shape=(), dtype=torch.int64)
+
+    def set_episode_index(self, index: int) -> None:
+        self._episode = int(index)
+
+    def _reset(self, tensordict=None, **kwargs):
+        self._index = -1 if self._episode is None else self._episode % self.COUNT
+        return super()._reset(tensordict, **kwargs)
+
+    def _obs(self, state):
+        out = super()._obs(state)
+        out["init_state_index"] = torch.tensor(self._index, dtype=torch.int64)
+        return out
+
+
+def init_state_env(task: str, seed: int):
+    env = _InitStateToy(action_dim=2, state_dim=4, success_steps=3, image_shape=(3, 8, 8))
+    return TransformedEnv(env, StepCounter(15))
+
+
+@pytest.mark.parametrize("num_envs", [1, 2])
+def test_evaluate_records_the_init_state_each_episode_reported(num_envs):
+    result = evaluate(oracle(), "toy", ["a"], 5, env_factory=init_state_env, num_envs=num_envs,
+                      parallel=False, noise="deterministic")
+    r = result.per_task["a"]
+    assert r.init_state_indices == [0, 1, 2, 0, 1]  # episode i: i % COUNT, one per episode
+    assert result.to_dict()["per_task"]["a"]["init_state_indices"] == [0, 1, 2, 0, 1]
+
+
+def test_evaluate_records_no_init_states_for_an_env_without_the_key():
+    r = evaluate(oracle(), "toy", ["a"], 3, env_factory=toy_env, parallel=False,
+                 noise="deterministic").per_task["a"]
+    assert r.init_state_indices == [] and len(r.successes) == 3
+
+
+def test_ray_episode_runner_reports_the_init_state():
+    """The body of evaluate_on_ray's actor, run in this process (no Ray needed)."""
+    from sureflow_rl.evaluation import EnvSpec
+    from sureflow_rl.evaluation.ray import _EpisodeRunner
+
+    runner = _EpisodeRunner(oracle(), EnvSpec("toy", env_factory=init_state_env),
+                            noise="deterministic", num_threads=0)
+    plain = _EpisodeRunner(oracle(), EnvSpec("toy", env_factory=toy_env),
+                           noise="deterministic", num_threads=0)
+    try:
+        assert runner.run("a", 1, 2, episode=4)[3] == 1  # 4 % COUNT
+        assert plain.run("a", 1, 2, episode=4)[3] is None
+    finally:
+        runner.close()
+        plain.close()
+
+
+def test_evaluation_leaves_the_thread_count_alone():
+    """Closing a SerialEnv / ParallelEnv raises torch's thread count (TorchRL); an evaluation
+    must leave the caller's, or every evaluation after the first computes with another one."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        evaluate(oracle(), "toy", ["a", "b"], 2, env_factory=toy_env, num_envs=2, parallel=False,
+                 noise="deterministic")
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(threads)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -70,6 +71,17 @@ def test_fast_render_xml_settings():
 def libero():
     pytest.importorskip("libero")
     return libero_mod
+
+
+@contextmanager
+def _state_env(libero, **kwargs):
+    """Task 0 of the suite without cameras or rendering (states only), closed afterwards."""
+    env = libero.make_libero_env(0, suite=SUITE, image_size=8, wrist_camera=None,
+                                 render_images=False, **kwargs)
+    try:
+        yield env
+    finally:
+        env.close()
 
 
 @pytest.fixture(scope="module")
@@ -284,9 +296,7 @@ def test_missing_perturbed_bddl_and_asset_raise(libero, tmp_path, monkeypatch):
 def test_sampled_placements_are_seeded_and_not_init_states(libero):
     import numpy as np
 
-    env = libero.make_libero_env(0, suite=SUITE, image_size=8, wrist_camera=None,
-                                 render_images=False, init_state_mode="sampled")
-    try:
+    with _state_env(libero, init_state_mode="sampled") as env:
         qpos = []
         for seed in (1, 2, 1):
             env.set_seed(seed)
@@ -302,19 +312,14 @@ def test_sampled_placements_are_seeded_and_not_init_states(libero):
             env.init_state_id = i
             env.reset()
             assert not np.allclose(env.sim.data.qpos, qpos[0], atol=1e-3), i
-    finally:
-        env.close()
 
 
 @pytest.mark.libero
 def test_episode_mode_restores_the_episodes_init_state(libero):
     import numpy as np
 
-    env = libero.make_libero_env(0, suite=SUITE, image_size=8, wrist_camera=None,
-                                 render_images=False, init_state_mode="episode")
-    fixed = libero.make_libero_env(0, suite=SUITE, image_size=8, wrist_camera=None,
-                                   render_images=False, init_state_id=3)
-    try:
+    with (_state_env(libero, init_state_mode="episode") as env,
+          _state_env(libero, init_state_id=3) as fixed):
         with pytest.raises(RuntimeError, match="set_episode_index"):
             env.reset()
         env.set_episode_index(53)  # 53 % 50
@@ -322,14 +327,11 @@ def test_episode_mode_restores_the_episodes_init_state(libero):
         fixed.reset()
         assert env.init_state_index == 3
         np.testing.assert_allclose(env.sim.data.qpos, fixed.sim.data.qpos)
-    finally:
-        env.close()
-        fixed.close()
 
 
 @pytest.mark.libero
 def test_evaluate_starts_episode_i_from_init_state_i(libero, monkeypatch):
-    from sureflow_rl.collectors import evaluate
+    from sureflow_rl.evaluation import evaluate
 
     seen = []
     cls = libero._libero_env_class()
@@ -346,6 +348,84 @@ def test_evaluate_starts_episode_i_from_init_state_i(libero, monkeypatch):
                                   "pixels": False, "init_state_mode": "episode"})
     assert sorted(seen) == [0, 1, 2, 3]  # the last wave's spare row runs episode 3
     assert len(result.per_task[task].successes) == 3
+    assert result.per_task[task].init_state_indices == [0, 1, 2]  # as the env reported them
+
+
+@pytest.mark.libero
+@pytest.mark.parametrize("mode", ["episode", "sampled"])
+def test_env_reports_the_init_state_index(libero, mode):
+    import torch
+
+    from sureflow_rl.envs import INIT_STATE_INDEX_KEY as KEY
+
+    with _state_env(libero, init_state_mode=mode) as env:
+        assert env.observation_spec[KEY].dtype == torch.int64
+        count = len(env.init_states)
+        for episode in (0, 1, count + 3):
+            env.set_seed(episode)
+            env.set_episode_index(episode)
+            td = env.reset()
+            expected = episode % count if mode == "episode" else -1
+            assert td[KEY].item() == expected, episode
+            assert env.init_state_index == (None if mode == "sampled" else expected)
+            td = env.rand_step(td)  # every step of the episode reports it too
+            assert td["next", KEY].item() == expected, episode
+
+
+@pytest.mark.libero
+def test_env_reports_the_placement_an_episode_started_from(libero):
+    import torch
+
+    with _state_env(libero, init_state_mode="episode") as env:
+        init = torch.as_tensor(env.init_states, dtype=torch.float64)
+        env.set_episode_index(3)
+        td = env.reset()
+        assert td[libero.PLACEMENT_KEY].dtype == torch.float64
+        assert torch.equal(td[libero.PLACEMENT_KEY], init[3])  # the restored init state
+    with _state_env(libero, init_state_mode="sampled") as env:
+        placements = []
+        for seed in (0, 1):
+            env.set_seed(seed)
+            placements.append(env.reset()[libero.PLACEMENT_KEY])
+        assert not torch.equal(*placements)  # drawn by the suite's sampler, per seed
+        # a sampled placement is none of the evaluation init states
+        assert (init[:, None] - torch.stack(placements)[None]).norm(dim=-1).min() > 1e-3
+
+
+@pytest.mark.libero
+def test_collection_records_the_placement_of_every_demonstration(libero, tmp_path):
+    from sureflow_rl.collectors import collect_demonstrations
+
+    task = libero.list_libero_tasks(SUITE)[1]
+    summary = collect_demonstrations(
+        "libero", [task], 1, tmp_path, pixels=False, image_size=8, progress=False,
+        env_kwargs={"suite": SUITE, "init_state_mode": "sampled", "wrist_camera": None},
+    )
+    (record,) = summary.per_task[task].episodes
+    assert record["init_state_index"] == -1 and len(record["placement"]) > 0
+    assert set(record) >= {"attempt", "seed", "length"}
+
+
+@pytest.mark.libero
+def test_no_committed_demonstration_started_from_an_evaluation_init_state(libero):
+    """Train/test disjointness read from the data: every placement of the committed collection
+    record against every init state of its task (the evaluation starts episode i from init
+    state i): none is within 1e-3 of one."""
+    import json
+
+    import numpy as np
+
+    path = Path(__file__).resolve().parents[1] / "results" / "libero" / "collection"
+    per_task = json.loads((path / f"{SUITE}.json").read_text())["per_task"]
+    assert sorted(per_task) == sorted(libero.list_libero_tasks(SUITE))
+    for task, record in per_task.items():
+        init = libero.load_libero_init_states(libero.resolve_libero_task(task, SUITE))
+        placements = np.array([e["placement"] for e in record["episodes"]])
+        assert len(placements) == record["successes"] and placements.shape[1] == init.shape[1]
+        assert all(e["init_state_index"] == -1 for e in record["episodes"])
+        # [demos, init states]: the largest coordinate difference of each pair
+        gap = np.abs(placements[:, None, :] - init[None, :, :]).max(axis=-1)
+        assert gap.min() > 1e-3, task
 
 
 @pytest.mark.libero

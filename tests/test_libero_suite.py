@@ -1,10 +1,11 @@
 """recipes/libero_suite.py run as a script in the LIBERO venv (tiny preset, one task, every
-stage): its outputs, and that a second run recomputes nothing. ``libero``-marked: runs in
-``bash scripts/libero_env.sh``."""
+stage): its outputs, and that a second run recomputes nothing; its config errors through its
+``main``, in this process. ``libero``-marked: runs in ``bash scripts/libero_env.sh``."""
 from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -40,6 +41,7 @@ def run(tmp_path_factory):
 
 
 @pytest.mark.libero
+@pytest.mark.slow  # the recipe run as a script
 def test_every_stage_writes_its_results(run):
     summary = json.loads((run / "results" / "summary.json").read_text())
     expert = summary["expert"]["libero_spatial"]["tasks"][TASK]
@@ -50,7 +52,8 @@ def test_every_stage_writes_its_results(run):
                         | {(s, "object") for s in ("refine", "no_refine")})
     # refinement on and off from the same init states and seeds
     assert eps["refine", ""]["episode_seeds"] == eps["no_refine", ""]["episode_seeds"]
-    assert eps["refine", ""]["init_states"] == [0, 1]
+    assert eps["refine", ""]["init_states"] == [0, 1]  # as the env reported them
+    assert eps["refine", ""]["init_states_reported"]
     assert all(n <= 20 for e in eps.values() for n in e["lengths"])  # eval.max_steps
     pro = summary["libero_pro"]["libero_spatial"]
     assert pro["average_over"] == {"refine": ["object"], "no_refine": ["object"]}
@@ -70,19 +73,20 @@ def test_every_stage_writes_its_results(run):
 
 @pytest.mark.libero
 def test_an_unknown_setting_fails_before_any_stage(tmp_path):
+    """The recipe's ``main``, in this process, refuses the setting before any stage."""
     pytest.importorskip("libero")
-    proc = subprocess.run(
-        [sys.executable, str(SCRIPT), "libero_pro.settings=[refine,bogus]",
-         f"results_dir={tmp_path / 'results'}", f"work_dir={tmp_path / 'work'}",
-         f"demos_dir={tmp_path / 'demos'}"],
-        cwd=ROOT, env=dict(os.environ, MUJOCO_GL="egl"), capture_output=True, text=True,
-        timeout=300)
-    assert proc.returncode != 0
-    assert "libero_pro.settings: unknown evaluation setting 'bogus'" in proc.stderr
+    from conftest import run_recipe
+
+    with pytest.raises(ValueError, match=re.escape(
+            "libero_pro.settings: unknown evaluation setting 'bogus'")):
+        run_recipe("libero_suite", [
+            "libero_pro.settings=[refine,bogus]", f"results_dir={tmp_path / 'results'}",
+            f"work_dir={tmp_path / 'work'}", f"demos_dir={tmp_path / 'demos'}"])
     assert not (tmp_path / "results").exists()
 
 
 @pytest.mark.libero
+@pytest.mark.slow  # the recipe run as a script
 def test_success_vs_horizon_ends_at_the_success_rate(run):
     summary = json.loads((run / "results" / "summary.json").read_text())
     entry = summary["success_vs_horizon"]["libero_spatial"]
@@ -114,6 +118,7 @@ def test_tasks_picks_a_suites_tasks_by_index(monkeypatch):
 
 
 @pytest.mark.libero
+@pytest.mark.slow  # the recipe run as a script
 def test_second_run_recomputes_nothing(run):
     before = (run / "results" / "seed0" / "libero_spatial.json").read_text()
     demos = sorted(p.name for p in (run / "demos" / "libero").rglob("*"))
@@ -125,6 +130,7 @@ def test_second_run_recomputes_nothing(run):
 
 
 @pytest.mark.libero
+@pytest.mark.slow  # the recipe run as a script
 def test_a_reworded_instruction_is_embedded_by_the_loaded_policy(run, tmp_path):
     """LIBERO-PRO `semantic` rewords the instruction; the policy trained by an earlier run is
     loaded from disk, whose saved embedding table knows only the trained instructions."""
@@ -138,6 +144,7 @@ def test_a_reworded_instruction_is_embedded_by_the_loaded_policy(run, tmp_path):
 
 
 @pytest.mark.libero
+@pytest.mark.slow  # the recipe run as a script
 def test_a_run_of_another_suite_keeps_the_earlier_suites_tables(run, tmp_path):
     results = tmp_path / "results"
     shutil.copytree(run / "results", results)

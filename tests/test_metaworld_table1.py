@@ -1,5 +1,6 @@
-"""recipes/metaworld_table1.py run as a script (tiny preset, one task): its outputs, and that a
-second run recomputes nothing."""
+"""recipes/metaworld_table1.py run as a script (tiny preset, one task; the ``slow`` tier): its
+outputs, and that a second run recomputes nothing; its config errors through its ``main``, in
+this process."""
 from __future__ import annotations
 
 import json
@@ -39,6 +40,7 @@ def _records(tmp: Path) -> list[dict]:
     return json.loads((tmp / "results" / "seed0" / "hard.json").read_text())["records"]
 
 
+@pytest.mark.slow  # the recipe run as a script
 def test_every_evaluation_is_a_record_with_per_episode_outcomes(run):
     tmp, _ = run
     records = _records(tmp)
@@ -60,6 +62,7 @@ def test_every_evaluation_is_a_record_with_per_episode_outcomes(run):
             == by["multi_task", "no_refine", 4]["episode_seeds"])
 
 
+@pytest.mark.slow  # the recipe run as a script
 def test_summary_holds_the_table_and_the_paired_tests(run):
     tmp, first = run
     summary = json.loads((tmp / "results" / "summary.json").read_text())
@@ -84,6 +87,7 @@ def test_summary_holds_the_table_and_the_paired_tests(run):
         assert (tmp / "results" / png).stat().st_size > 0, png
 
 
+@pytest.mark.slow  # the recipe run as a script
 def test_a_second_run_recomputes_nothing(run):
     tmp, _ = run
     before = _records(tmp)
@@ -96,6 +100,20 @@ def test_a_second_run_recomputes_nothing(run):
 
 
 def test_unknown_stage_is_an_error(tmp_path):
-    cmd = [sys.executable, str(SCRIPT), "stages=[core,bogus]", f"results_dir={tmp_path}"]
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert proc.returncode != 0 and "bogus" in proc.stderr
+    from conftest import run_recipe
+
+    with pytest.raises(ValueError, match="bogus"):
+        run_recipe("metaworld_table1", ["stages=[core,bogus]", f"results_dir={tmp_path / 'r'}"])
+    assert not (tmp_path / "r").exists()  # refused before any stage or record
+
+
+@pytest.mark.slow  # the recipe run as a script
+def test_collection_record_names_each_demonstration_seed(run):
+    tmp, _ = run
+    record = json.loads((tmp / "results" / "collection" / "seed0.json").read_text())
+    task = record["per_task"]["assembly-v3"]
+    assert len(task["episodes"]) == task["successes"] == 2
+    assert all(set(e) >= {"attempt", "seed", "length"} for e in task["episodes"])
+    # the evaluation episodes ran on other seeds than the demonstrations
+    evaluated = {s for r in _records(tmp) for s in r["episode_seeds"]}
+    assert not evaluated & {e["seed"] for e in task["episodes"]}

@@ -3,9 +3,9 @@ from __future__ import annotations
 
 import pytest
 
-from sureflow_rl.collectors import ray_evaluation
-from sureflow_rl.collectors.evaluation import EvaluationResult, episode_seed, evaluate
-from sureflow_rl.collectors.ray_evaluation import evaluate_on_ray
+from sureflow_rl.evaluation import ray as ray_evaluation
+from sureflow_rl.evaluation.runner import EvaluationResult, episode_seed, evaluate
+from sureflow_rl.evaluation.ray import evaluate_on_ray
 
 TASKS = ["reach-v3", "push-v3"]
 KWARGS = {"pixels": False}
@@ -121,7 +121,7 @@ def test_ray_loads_a_saved_policy_directory_in_the_workers(local_ray, tmp_path):
     the outcomes of the in-memory actor."""
     from torchrl.modules import MultiStepActorWrapper
 
-    from sureflow_rl.collectors import SavedPolicy
+    from sureflow_rl.evaluation import SavedPolicy
     from sureflow_rl.training import save_policy
 
     env_factory, actor = _toy_sureflow()

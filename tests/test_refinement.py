@@ -2,9 +2,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 import torch
@@ -120,14 +117,18 @@ def test_config_keeps_the_method_and_old_dicts_load_as_paper():
 
 
 def test_paper_output_matches_the_stored_expectation():
-    """The "paper" chunk (the default) is bitwise the one Alg. 1's sampler gave before.
+    """The "paper" chunk is the default's, bitwise, and the one Alg. 1's sampler gave before.
 
-    The numbers come from the pinned torch (constraints.txt) with the tiny preset at seed 0.
+    The numbers come from the pinned torch (constraints.txt) with the tiny preset at seed 0 on an
+    AVX-512 CPU; CPUs with other vector widths (AVX2) round the matmuls' sums differently in the
+    last bits (measured: 1e-7 relative), hence the tolerance against them. The default and
+    "paper" run on the same machine and must agree bitwise.
     """
     expected_first = torch.tensor([
         [-1.0477339029312134, 1.2307088375091553, -2.0154192447662354],
         [-0.9998124241828918, 1.4617044925689697, 0.5795702934265137],
     ])
+    chunks = []
     for method in (None, "paper"):
         torch.manual_seed(0)
         actor = make_actor()
@@ -138,10 +139,13 @@ def test_paper_output_matches_the_stored_expectation():
         ctx = torch.randn(2, cfg.num_context_tokens, cfg.d_model,
                           generator=torch.Generator().manual_seed(1))
         with torch.no_grad():
-            chunk, stats = actor.sample(ctx, generator=torch.Generator().manual_seed(2), tau=0.9)
-        assert torch.equal(chunk[:, 0, :3], expected_first)
-        assert chunk.double().abs().sum().item() == 133.77317249029875
+            chunk, stats = actor.sample(ctx, generator=torch.Generator().manual_seed(2),
+                                        refine_tau=0.9)
+        torch.testing.assert_close(chunk[:, 0, :3], expected_first, rtol=1e-5, atol=1e-6)
+        assert chunk.double().abs().sum().item() == pytest.approx(133.77317249029875, rel=1e-6)
         assert torch.allclose(stats["fraction"], torch.full((2,), 2 / 7))
+        chunks.append(chunk)
+    assert torch.equal(chunks[0], chunks[1])
 
 
 def test_actor_renoise_keeps_certain_dimensions_bitwise():
@@ -159,7 +163,7 @@ def test_actor_renoise_keeps_certain_dimensions_bitwise():
 
 
 def test_actor_renoise_is_deterministic_for_a_seeded_generator():
-    actor = make_actor().set_sampling(refine_method="renoise", tau=-10.0)
+    actor = make_actor().set_sampling(refine_method="renoise", refine_tau=-10.0)
     obs = make_obs(actor.config, 2)
     def run(seed):
         with torch.no_grad():
@@ -171,7 +175,7 @@ def test_actor_renoise_is_deterministic_for_a_seeded_generator():
 
 
 def test_actor_renoise_per_row_seeds_ignore_the_other_rows():
-    actor = make_actor().set_sampling(refine_method="renoise", tau=-10.0)
+    actor = make_actor().set_sampling(refine_method="renoise", refine_tau=-10.0)
     obs = make_obs(actor.config, 3)
     seeds = [21, 22, 23]
     with torch.no_grad():
@@ -210,34 +214,24 @@ def test_saved_policy_keeps_the_method_and_old_files_load_as_paper(tmp_path):
     assert load_policy(path).refine_method == "paper"
 
 
-# recipes/eval.py's sweep over the method, on a stand-in actor (no checkpoint needed); the
-# recipe's directory is the working directory, as for `python eval.py`
-_SWEEP_CHECK = r"""
-import json, types
-from omegaconf import OmegaConf
-import eval as eval_recipe
-
-cfg = OmegaConf.load("eval.yaml")
-cfg.sweep.refine_method = ["paper", "renoise"]
-base = OmegaConf.create({"env": {"kwargs": {}}, "eval": {"max_steps": 50, "replan_interval": None}})
-actor = types.SimpleNamespace(config=types.SimpleNamespace(use_urflow=True), refine_tau=0.9,
-                              refine_steps=3, refine_method="paper", flow_steps=10)
-runs = eval_recipe.sweep_runs(cfg, actor, base)
-cfg.sweep.refine_method = ["langevin"]
-try:
-    eval_recipe.sweep_runs(cfg, actor, base)
-    error = ""
-except Exception as err:
-    error = str(err)
-print(json.dumps({"methods": [r["refine_method"] for r in runs], "error": error}))
-"""
-
-
 def test_eval_recipe_sweeps_the_method():
-    root = Path(__file__).resolve().parents[1]
-    proc = subprocess.run([sys.executable, "-c", _SWEEP_CHECK], cwd=root / "recipes",
-                          capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    out = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert out["methods"] == ["paper", "renoise", None]  # + refinement off (compare_refinement)
-    assert "langevin" in out["error"] and "renoise" in out["error"]
+    """recipes/eval.py's sweep over the method, on a stand-in actor (no checkpoint needed)."""
+    import types
+
+    from conftest import RECIPES, import_recipe
+    from omegaconf import OmegaConf
+
+    eval_recipe = import_recipe("eval")
+    cfg = OmegaConf.load(RECIPES / "eval.yaml")
+    cfg.sweep.refine_method = ["paper", "renoise"]
+    base = OmegaConf.create({"env": {"kwargs": {}},
+                             "eval": {"max_steps": 50, "replan_interval": None}})
+    actor = types.SimpleNamespace(config=types.SimpleNamespace(use_urflow=True), refine_tau=0.9,
+                                  refine_steps=3, refine_method="paper", flow_steps=10)
+    runs = eval_recipe.sweep_runs(cfg, actor, base)
+    # + refinement off (compare_refinement)
+    assert [r["refine_method"] for r in runs] == ["paper", "renoise", None]
+    cfg.sweep.refine_method = ["langevin"]
+    with pytest.raises(ValueError, match="langevin") as err:
+        eval_recipe.sweep_runs(cfg, actor, base)
+    assert "renoise" in str(err.value)

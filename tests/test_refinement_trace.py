@@ -5,7 +5,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from sureflow_rl.collectors.refinement_trace import RefinementTrace
+from sureflow_rl.evaluation.refinement_trace import RefinementTrace
 from sureflow_rl.modules import SUREFlowActor, SUREFlowConfig
 
 

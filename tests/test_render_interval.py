@@ -8,8 +8,8 @@ from tensordict.nn import TensorDictModule
 from torchrl.envs.utils import check_env_specs
 from torchrl.modules import MultiStepActorWrapper
 
-from sureflow_rl.collectors.episodes import EnvSpec, SavedPolicy, observation_interval
-from sureflow_rl.collectors.evaluation import EvaluationRun, evaluate
+from sureflow_rl.evaluation.episodes import EnvSpec, SavedPolicy, observation_interval
+from sureflow_rl.evaluation.runner import EvaluationRun, evaluate
 from sureflow_rl.envs import SimulatorEnv, make_env
 
 pytest.importorskip("metaworld")

@@ -1,5 +1,5 @@
-"""recipes/run_records.py: the per-seed stage-time log survives a run killed mid-stage; an
-evaluation setting sets the sampler and restores it."""
+"""sureflow_rl.training.run_records: the per-seed stage-time log survives a run killed
+mid-stage; an evaluation setting sets the sampler and restores it."""
 from __future__ import annotations
 
 import json
@@ -8,22 +8,14 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture
-def run_records(monkeypatch):
-    monkeypatch.syspath_prepend(str(ROOT / "recipes"))
-    import run_records
-
-    return run_records
+from sureflow_rl.training import run_records
 
 
 def _on_disk(seed_dir: Path) -> dict[str, float]:
     return json.loads((seed_dir / "stages.json").read_text())
 
 
-def test_flush_writes_the_open_stage_time_before_the_stage_ends(run_records, tmp_path):
+def test_flush_writes_the_open_stage_time_before_the_stage_ends(tmp_path):
     logs = run_records.SeedLogs(tmp_path)
     with logs.stage("single_task"):
         time.sleep(0.05)
@@ -32,7 +24,7 @@ def test_flush_writes_the_open_stage_time_before_the_stage_ends(run_records, tmp
         assert _on_disk(tmp_path)["single_task"] >= 0.05
 
 
-def test_stage_time_adds_up_over_resumed_runs(run_records, tmp_path):
+def test_stage_time_adds_up_over_resumed_runs(tmp_path):
     first = run_records.SeedLogs(tmp_path)
     with first.stage("core"):
         time.sleep(0.05)
@@ -51,7 +43,7 @@ def test_stage_time_adds_up_over_resumed_runs(run_records, tmp_path):
     assert 0.05 <= added <= block
 
 
-def test_a_stage_inside_a_stage_is_an_error(run_records, tmp_path):
+def test_a_stage_inside_a_stage_is_an_error(tmp_path):
     logs = run_records.SeedLogs(tmp_path)
     with logs.stage("core"):
         with pytest.raises(RuntimeError, match="inside stage 'core'"):
@@ -70,7 +62,7 @@ def _actor():
     ("renoise", True, "renoise", None), ("tau0.6", True, "paper", 0.6),
 ])
 def test_an_evaluation_setting_samples_as_named_and_restores_the_sampler(
-        run_records, setting, refines, method, tau):
+        setting, refines, method, tau):
     actor = _actor()
     before = (actor.refine_method, actor.refine_tau)
     with run_records.evaluation_setting(actor, setting) as refine:
@@ -80,7 +72,7 @@ def test_an_evaluation_setting_samples_as_named_and_restores_the_sampler(
     assert (actor.refine_method, actor.refine_tau) == before
 
 
-def test_an_evaluation_setting_is_restored_when_the_evaluation_raises(run_records):
+def test_an_evaluation_setting_is_restored_when_the_evaluation_raises():
     actor = _actor()
     before = (actor.refine_method, actor.refine_tau)
     with pytest.raises(RuntimeError, match="mid-evaluation"):
@@ -90,8 +82,6 @@ def test_an_evaluation_setting_is_restored_when_the_evaluation_raises(run_record
 
 
 @pytest.mark.parametrize("setting", ["refined", "tau", "tau-1", "tauX"])
-def test_an_unknown_evaluation_setting_names_the_field(run_records, setting):
-    import utils
-
-    with pytest.raises(utils.ConfigError, match=f"libero_pro.settings: .*'{setting}'"):
+def test_an_unknown_evaluation_setting_names_the_field(setting):
+    with pytest.raises(run_records.ConfigError, match=f"libero_pro.settings: .*'{setting}'"):
         run_records.check_setting(setting, "libero_pro.settings")

@@ -2,6 +2,7 @@
 top-level API."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import pickle
@@ -29,6 +30,9 @@ from sureflow_rl.modules import LearnedTaskEncoder, PrecomputedTaskEncoder, Task
 from sureflow_rl.training import (
     CheckpointManager,
     load_checkpoint,
+    load_trained_policy,
+    policy_from_checkpoint,
+    read_policy_config,
     restore_training_state,
     training_state,
 )
@@ -82,7 +86,7 @@ def _chunk(actor, seed: int = 3) -> torch.Tensor:
 
 def test_round_trip_gives_bitwise_equal_chunks(tmp_path):
     actor = _actor()
-    actor.set_sampling(flow_steps=3, refine_steps=2, tau=0.5)
+    actor.set_sampling(flow_steps=3, refine_steps=2, refine_tau=0.5)
     loaded = load_policy(save_policy(actor, tmp_path / "policy"))
     assert torch.equal(_chunk(loaded), _chunk(actor))
     assert (loaded.flow_steps, loaded.refine_steps, loaded.refine_tau) == (3, 2, 0.5)
@@ -92,7 +96,7 @@ def test_round_trip_gives_bitwise_equal_chunks(tmp_path):
 def test_config_json_is_versioned_and_layout(tmp_path):
     save_policy(_actor(), tmp_path / "p", metadata={"step": 7})
     config = json.loads((tmp_path / "p" / "config.json").read_text())
-    assert config["format"] == "sureflow_rl.policy" and config["format_version"] == 1
+    assert config["format"] == "sureflow_rl.policy" and config["format_version"] == 2
     assert config["task_encoder"]["kind"] == "learned" and config["metadata"] == {"step": 7}
     assert config["instructions"] == TASKS
     assert sorted(p.name for p in (tmp_path / "p").iterdir()) == ["config.json",
@@ -118,7 +122,7 @@ def test_loading_never_unpickles(tmp_path, monkeypatch):
     assert isinstance(load_policy(directory), SUREFlowActor)
 
 
-@pytest.mark.parametrize("version, hint", [(2, "upgrade sureflow_rl"), (0, "export_policy")])
+@pytest.mark.parametrize("version, hint", [(3, "upgrade sureflow_rl"), (0, "export_policy")])
 def test_other_format_version_is_refused(tmp_path, version, hint):
     directory = save_policy(_actor(), tmp_path / "p")
     path = directory / "config.json"
@@ -308,3 +312,130 @@ def test_top_level_api_is_lazy():
     assert sureflow_rl.load_policy is sureflow_rl.training.load_policy
     with pytest.raises(AttributeError, match="no_such_name"):
         sureflow_rl.no_such_name  # noqa: B018
+
+
+# ---------------------------------------------------------------------------- sampler names
+def _as_version_1(directory) -> dict:
+    """Rewrites ``directory``'s config.json as format version 1 wrote it: the sampler's
+    threshold and step size under ``tau`` / ``eta``."""
+    path = directory / "config.json"
+    config = json.loads(path.read_text())
+    sampling = config["sampling"]
+    sampling["tau"] = sampling.pop("refine_tau")
+    sampling["eta"] = sampling.pop("refine_eta")
+    config["format_version"] = 1
+    path.write_text(json.dumps(config))
+    return config
+
+
+def test_the_saved_sampler_settings_have_the_config_names(tmp_path):
+    actor = _actor().set_sampling(refine_tau=0.4, refine_eta=0.2)
+    sampling = json.loads((save_policy(actor, tmp_path / "p") / "config.json").read_text())[
+        "sampling"]
+    assert (sampling["refine_tau"], sampling["refine_eta"]) == (0.4, 0.2)
+    assert not {"tau", "eta"} & set(sampling)
+    # the same names as the network config the policy is rebuilt from
+    config_fields = {f.name for f in dataclasses.fields(SUREFlowConfig)}
+    assert {"refine_tau", "refine_eta", "refine_steps"} <= config_fields
+
+
+def test_a_version_1_policy_still_loads_its_sampler_settings(tmp_path):
+    actor = _actor().set_sampling(flow_steps=3, refine_steps=2, refine_tau=0.5, refine_eta=0.25)
+    directory = save_policy(actor, tmp_path / "p")
+    config = _as_version_1(directory)
+    assert config["sampling"]["tau"] == 0.5 and "refine_tau" not in config["sampling"]
+    loaded = load_policy(directory)
+    assert (loaded.refine_tau, loaded.refine_eta, loaded.refine_steps) == (0.5, 0.25, 2)
+    assert torch.equal(_chunk(loaded), _chunk(actor))
+    # read back under the current names
+    assert read_policy_config(directory)["sampling"]["refine_tau"] == 0.5
+
+
+def test_a_version_1_policy_with_an_infinite_threshold_loads(tmp_path):
+    actor = _actor().set_sampling(refine_tau=float("inf"))
+    directory = save_policy(actor, tmp_path / "p")
+    assert _as_version_1(directory)["sampling"]["tau"] == "inf"
+    assert load_policy(directory).refine_tau == float("inf")
+
+
+# ---------------------------------------------------------------------------- from_pretrained
+def test_save_pretrained_round_trip_gives_identical_outputs(tmp_path):
+    actor = _actor().set_sampling(flow_steps=3, refine_steps=2, refine_tau=0.5)
+    loaded = SUREFlowActor.from_pretrained(actor.save_pretrained(tmp_path / "p"))
+    assert isinstance(loaded, SUREFlowActor) and not loaded.training
+    assert torch.equal(_chunk(loaded), _chunk(actor))
+    assert (loaded.flow_steps, loaded.refine_steps, loaded.refine_tau) == (3, 2, 0.5)
+
+
+def test_save_pretrained_writes_what_save_policy_writes(tmp_path):
+    actor = _actor()
+    a = actor.save_pretrained(tmp_path / "a", metadata={"step": 3})
+    b = save_policy(actor, tmp_path / "b", metadata={"step": 3})
+    assert sorted(p.name for p in a.iterdir()) == sorted(p.name for p in b.iterdir())
+    for path in a.iterdir():
+        assert path.read_bytes() == (b / path.name).read_bytes(), path.name
+
+
+def test_from_pretrained_reads_what_load_policy_reads(tmp_path):
+    actor, directory = _save_frozen(tmp_path)  # a frozen text encoder: the saved embeddings
+    via_method = SUREFlowActor.from_pretrained(directory)
+    via_function = load_policy(directory)
+    assert type(via_method.task_encoder) is type(via_function.task_encoder)
+    for (ka, a), (kb, b) in zip(via_method.state_dict().items(),
+                                via_function.state_dict().items()):
+        assert ka == kb and torch.equal(a, b), ka
+    assert torch.equal(_chunk(via_method), _chunk(via_function))
+
+
+def test_from_pretrained_passes_load_policy_options(tmp_path):
+    actor, directory = _save_frozen(tmp_path)
+    with pytest.raises(ValueError, match="task_encoder='bogus'"):
+        SUREFlowActor.from_pretrained(directory, task_encoder="bogus")
+    assert SUREFlowActor.from_pretrained(directory, device="cpu").refine_tau == actor.refine_tau
+
+
+def test_from_pretrained_of_a_subclass_refuses_a_plain_actor(tmp_path):
+    class OtherActor(SUREFlowActor):
+        pass
+
+    directory = _actor().save_pretrained(tmp_path / "p")
+    with pytest.raises(TypeError, match="not a OtherActor"):
+        OtherActor.from_pretrained(directory)
+
+
+# ---------------------------------------------------------------------------- load_trained_policy
+def test_load_trained_policy_of_a_saved_policy_gives_its_training_config(tmp_path):
+    actor = _actor()
+    directory = save_policy(actor, tmp_path / "p",
+                            metadata={"step": 7, "config": {"seed": 3, "train": {"steps": 7}}})
+    loaded, payload = load_trained_policy(directory)
+    assert payload["config"] == {"seed": 3, "train": {"steps": 7}} and payload["step"] == 7
+    assert payload["_path"] == str(directory)
+    assert PolicySpec.from_dict(payload["policy_spec"]).config == actor.config
+    assert torch.equal(_chunk(loaded), _chunk(actor)) and not loaded.training
+
+
+def test_load_trained_policy_of_a_checkpoint_picks_the_weights(tmp_path):
+    actor = _actor()
+    path, ema_actor = _checkpoint(tmp_path, actor)
+    for target in (path, tmp_path):  # the checkpoint file, the run directory
+        ema, payload = load_trained_policy(target)
+        assert torch.equal(_chunk(ema), _chunk(ema_actor.eval()))
+        assert payload["step"] == 5 and payload["config"] == {"seed": 0}
+    raw, _ = load_trained_policy(path, use_ema=False)
+    expected, _ = policy_from_checkpoint(path, use_ema=False)
+    assert torch.equal(_chunk(raw), _chunk(expected))
+    assert not torch.equal(_chunk(raw), _chunk(ema_actor.eval()))
+
+
+def test_load_trained_policy_refuses_raw_weights_of_a_saved_policy(tmp_path):
+    directory = save_policy(_actor(), tmp_path / "p", metadata={"config": {"seed": 0}})
+    with pytest.raises(ValueError, match="use_ema=False.*one set of weights"):
+        load_trained_policy(directory, use_ema=False)
+
+
+def test_load_trained_policy_needs_the_training_config(tmp_path):
+    directory = save_policy(_actor(), tmp_path / "p", metadata={"step": 1})
+    with pytest.raises(PolicyFormatError, match="no metadata.config") as err:
+        load_trained_policy(directory)
+    assert str(directory / "config.json") in str(err.value)

@@ -1,12 +1,12 @@
-"""Success-rate intervals and paired tests (sureflow_rl.collectors.statistics)."""
+"""Success-rate intervals and paired tests (sureflow_rl.evaluation.statistics)."""
 from __future__ import annotations
 
 import math
 
 import pytest
 
-from sureflow_rl.collectors import EvaluationResult, TaskEvaluation
-from sureflow_rl.collectors.statistics import (
+from sureflow_rl.evaluation import EvaluationResult, TaskEvaluation
+from sureflow_rl.evaluation.statistics import (
     bootstrap_group_mean,
     bootstrap_top_k,
     compare_evaluations,

@@ -1,23 +1,26 @@
-"""Table I from evaluation records (sureflow_rl.collectors.table1) and its statistics."""
+"""Table I from evaluation records (sureflow_rl.evaluation: records, tables, published) and its
+statistics."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from sureflow_rl.collectors.statistics import (
+from sureflow_rl.evaluation.statistics import (
     bootstrap_group_mean,
     bootstrap_mean_of_groups,
     paired_comparison,
 )
-from sureflow_rl.collectors.table1 import (
+from sureflow_rl.evaluation.published import PUBLISHED_TABLE1
+from sureflow_rl.evaluation.records import (
     EvaluationRecord,
-    PUBLISHED_TABLE1,
+    horizon_success,
+    pooled_success_within,
+)
+from sureflow_rl.evaluation.tables import (
     format_like_with_like,
     format_paired,
     format_table1,
-    horizon_success,
     like_with_like,
-    pooled_success_within,
     summarize_table1,
 )
 

@@ -1,6 +1,8 @@
 """AdaptiveThreadCount: picks the fastest thread count from measured step times (fake clock)."""
 from __future__ import annotations
 
+import re
+
 import pytest
 import torch
 
@@ -72,12 +74,8 @@ def test_candidates_and_validation():
 @pytest.mark.parametrize("bad, shown", [("-1", "-1"), ("two", "'two'"), ("1.5", "1.5")])
 def test_recipe_rejects_a_bad_num_threads(tmp_path, bad, shown):
     """recipes/train.py validates train.num_threads before anything else (the error names it)."""
-    import subprocess
-    import sys
-    from pathlib import Path
+    from conftest import run_recipe
 
-    train = Path(__file__).resolve().parents[1] / "recipes" / "train.py"
-    proc = subprocess.run([sys.executable, str(train), f"train.num_threads={bad}",
-                           f"out_dir={tmp_path}"], capture_output=True, text=True, timeout=120)
-    assert proc.returncode != 0
-    assert f"train.num_threads={shown}; valid: auto" in proc.stderr, proc.stderr[-2000:]
+    with pytest.raises(ValueError, match=re.escape(f"train.num_threads={shown}; valid: auto")):
+        run_recipe("train", [f"train.num_threads={bad}", f"out_dir={tmp_path / 'run'}"])
+    assert not (tmp_path / "run").exists()  # refused before the run directory was made

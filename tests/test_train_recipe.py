@@ -1,5 +1,6 @@
-"""recipes/train.py, run as a script: checkpoints, the saved policy, exact resume, corrupt
-checkpoints, config errors, the smoke run; and the demonstration cache it relies on."""
+"""recipes/train.py, run as a script (the ``slow`` tier): checkpoints, the saved policy, exact
+resume, corrupt checkpoints, the smoke run; its config errors (its ``main`` called in this
+process); and the demonstration cache it relies on."""
 from __future__ import annotations
 
 import json
@@ -20,19 +21,22 @@ ROOT = Path(__file__).resolve().parents[1]
 TRAIN = ROOT / "recipes" / "train.py"
 
 
-def _train(tmp: Path, out: Path, *overrides: str, check: bool = True):
-    """``python recipes/train.py`` on the synthetic dataset (tiny model, no final evaluation)."""
-    cmd = [
-        sys.executable, str(TRAIN),
+def _overrides(tmp: Path, out: Path) -> list[str]:
+    """The synthetic dataset in ``tmp / "demos"``, a tiny model, no final evaluation."""
+    return [
         f"out_dir={out}", "dataset.source=dir", f"dataset.dir={tmp / 'demos'}",
         "env.tasks=[reach-v3,push-v3]", "model.preset=tiny", "train.batch_size=4",
         "train.log_every=2", "train.num_threads=1", "optim.warmup_steps=2", "logger.backend=",
-        "eval.enabled=false", *overrides,
+        "eval.enabled=false",
     ]
+
+
+def _train(tmp: Path, out: Path, *overrides: str):
+    """``python recipes/train.py`` on the synthetic dataset (tiny model, no final evaluation)."""
+    cmd = [sys.executable, str(TRAIN), *_overrides(tmp, out), *overrides]
     proc = subprocess.run(cmd, cwd=ROOT, env=dict(os.environ, MUJOCO_GL="egl"),
                           capture_output=True, text=True, timeout=300)
-    if check:
-        assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.returncode == 0, proc.stderr[-3000:]
     return proc
 
 
@@ -62,6 +66,7 @@ def _resume_copy(run, name: str) -> Path:
     return copy
 
 
+@pytest.mark.slow
 def test_checkpoint_holds_the_training_state(run):
     _, run_dir = run
     payload = torch.load(_ckpt(run_dir, 6), weights_only=True)  # tensors and plain types only
@@ -73,6 +78,7 @@ def test_checkpoint_holds_the_training_state(run):
     assert not list((run_dir / "checkpoints").glob("*.tmp"))  # atomic: no leftovers
 
 
+@pytest.mark.slow
 def test_run_writes_the_ema_policy(run):
     tmp, run_dir = run
     policy = load_policy(run_dir / "policy")
@@ -83,6 +89,7 @@ def test_run_writes_the_ema_policy(run):
     assert meta["step"] == 6 and meta["use_ema"] is True and meta["config"]["train"]["steps"] == 6
 
 
+@pytest.mark.slow
 def test_resume_is_exact(run):
     tmp, run_dir = run
     resumed = _resume_copy(run, "resumed")
@@ -95,6 +102,7 @@ def test_resume_is_exact(run):
     assert [h["step"] for h in again["history"]] == [h["step"] for h in full["history"]]
 
 
+@pytest.mark.slow
 def test_corrupt_newest_checkpoint_falls_back(run):
     tmp, run_dir = run
     copy = tmp / "corrupt"
@@ -106,6 +114,11 @@ def test_corrupt_newest_checkpoint_falls_back(run):
     assert "at step 3" in log
 
 
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory) -> Path:
+    return write_synthetic_dataset(tmp_path_factory.mktemp("train_demos") / "demos", episodes=3)
+
+
 @pytest.mark.parametrize(
     "overrides, match",
     [
@@ -115,15 +128,16 @@ def test_corrupt_newest_checkpoint_falls_back(run):
         (["dataset.dir=/nonexistent/demos"], "does not exist"),
     ],
 )
-def test_bad_config_values(run, overrides, match):
-    import re
+def test_bad_config_values(demos, tmp_path, overrides, match):
+    """The recipe's ``main`` (in this process) refuses the config with an error naming it."""
+    from conftest import run_recipe
 
-    tmp, _ = run
-    proc = _train(tmp, tmp / "bad", "train.steps=1", *overrides, check=False)
-    assert proc.returncode != 0
-    assert re.search(match, proc.stderr), proc.stderr[-2000:]
+    with pytest.raises(ValueError, match=match):
+        run_recipe("train", [*_overrides(demos.parent, tmp_path / "bad"), "train.steps=1",
+                             *overrides])
 
 
+@pytest.mark.slow
 def test_train_py_smoke_writes_results(tmp_path):
     env = dict(os.environ, MUJOCO_GL="egl")
     cmd = [

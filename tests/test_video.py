@@ -9,8 +9,8 @@ from torchrl.envs import StepCounter, TransformedEnv
 from torchrl.envs.custom import ToyVLAEnv
 from torchrl.record import VideoRecorder
 
-from sureflow_rl.collectors.evaluation import episode_seed, evaluate
-from sureflow_rl.collectors.video import EpisodeVideos, Mp4Logger, write_mp4
+from sureflow_rl.evaluation.runner import episode_seed, evaluate
+from sureflow_rl.evaluation.video import EpisodeVideos, Mp4Logger, write_mp4
 
 imageio = pytest.importorskip("imageio")
 pytest.importorskip("imageio_ffmpeg")

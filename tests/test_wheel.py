@@ -19,6 +19,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.slow  # builds a wheel and a venv, and the kernels afresh
+
 _ROOT = Path(__file__).resolve().parents[1]
 _KERNEL_FILES = ("selective_scan_cpu.cpp", "causal_conv1d_cpu.cpp", "cpu_simd.h")
 

@@ -19,7 +19,7 @@ env:
 dataset:
   source: scripted
   demos_per_task: 10
-  dir: demos/metaworld_dp3_${env.group}_${env.image_size}px_${dataset.demos_per_task}demos_seed${seed}
+  dir: null                 # the user demonstration cache (keyed per task and request)
 eval:
   episodes_per_task: 20
   compare_refinement: true

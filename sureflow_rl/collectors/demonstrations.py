@@ -11,7 +11,7 @@ instead of 500 steps.
 
 **Seeding, independent of the task list and of** ``num_envs``: attempt (episode) ``i`` of a task
 runs on an env re-seeded at its reset with :func:`task_seed` ``(seed, task, i)``, a hash of the
-task *name* (:func:`sureflow_rl.collectors.seeding.name_seed`). Env copy ``k`` of ``n`` runs the
+task *name* (:func:`sureflow_rl.envs.seeding.name_seed`). Env copy ``k`` of ``n`` runs the
 attempts ``k, k + n, k + 2n, ...`` (the :class:`_AttemptSeeder` transform inside every copy
 counts its finished episodes); finished trajectories are buffered by attempt index and consumed
 in attempt order, and collection stops once the completed prefix of attempts holds
@@ -26,9 +26,13 @@ stopping rule, policy, env options) and the run a :class:`CollectionOptions` (ho
 backend, timeouts); :func:`collect_request` takes both, :func:`collect_demonstrations` their
 fields as arguments.
 
-**Cache**: ``out_dir`` is a cache root holding one dataset per task, keyed by everything that
-changes its content (:meth:`CollectionRequest.task_request`, the fields of
-:data:`_TASK_REQUEST_FIELDS`; not the task list, not the :class:`CollectionOptions`)::
+**Cache**: ``out_dir`` is a cache root (default
+:func:`~sureflow_rl.collectors.cache.default_cache_dir`, ``~/.cache/sureflow_rl/demos``, shared
+by every checkout and working directory) holding one dataset per task, keyed by everything that
+changes its content
+(:meth:`CollectionRequest.task_request`, the fields of :data:`_TASK_REQUEST_FIELDS`, among them
+the scripted expert's version, :data:`~sureflow_rl.collectors.policies.EXPERT_VERSIONS`; not the
+task list, not the :class:`CollectionOptions`)::
 
     <out_dir>/<simulator>/<task>/<px64|state>_<demos>demos_seed<seed>_<digest>/
 
@@ -45,16 +49,11 @@ Collection leaves torch's process state as it found it (thread count, global RNG
 from __future__ import annotations
 
 import contextlib
-import errno
 import functools
-import hashlib
-import json
 import logging
 import os
-import re
 import shutil
 import time
-import uuid
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -62,22 +61,39 @@ from typing import Any
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector
 from torchrl.data import Unbounded
 from torchrl.envs import EnvBase, ParallelEnv, SerialEnv, TransformedEnv
 from torchrl.envs.transforms import Transform
 from torchrl.envs.utils import ExplorationType
 
-from sureflow_rl.collectors.seeding import name_seed
+from sureflow_rl.collectors.cache import (
+    CACHE_VERSION,
+    combined_on_disk,
+    default_cache_dir,
+    entry_path,
+    legacy_request,
+    load_entry,
+    makedirs,
+    place_entry,
+    remove_if_empty,
+    tmp_sibling,
+    write_cache_marker,
+)
+from sureflow_rl.collectors.policies import (
+    ATTEMPT_KEY,
+    ATTEMPT_STEP_KEY,
+    expert_version,
+    make_collection_policy,
+)
 from sureflow_rl.data.storage import (
-    CACHE_FILENAME,
-    MARKER_FILENAME,
     DemonstrationDataset,
-    DemonstrationDatasetError,
     DemonstrationWriter,
     dataset_status,
 )
+from sureflow_rl.envs._common import keep_thread_count
+from sureflow_rl.envs.seeding import name_seed
+from sureflow_rl.envs.transforms import StopAfterSuccess
 
 logger = logging.getLogger(__name__)
 
@@ -85,17 +101,11 @@ __all__ = [
     "CollectionOptions",
     "CollectionRequest",
     "CollectionSummary",
-    "StopAfterSuccess",
     "TaskCollectionStats",
     "collect_demonstrations",
     "collect_request",
-    "make_collection_policy",
     "task_seed",
 ]
-
-# Bumped when the collection scheme (seeding, stopping rule) changes what a request produces, so
-# that entries of another scheme are never reused.
-_CACHE_VERSION = 1
 
 # Fields of the per-task request: everything that changes a task's demonstrations. The cache entry
 # is keyed by their digest; the task list and num_envs are deliberately absent.
@@ -110,16 +120,11 @@ _TASK_REQUEST_FIELDS = (
     "stop_after_success",
     "require_success",
     "policy",
+    "expert_version",
     "max_episode_steps",
     "env_kwargs",
     "max_attempts_factor",
 )
-
-# Entries written by _AttemptSeeder into every step (root-level: the storage does not keep them)
-ATTEMPT_KEY = "attempt"
-ATTEMPT_STEP_KEY = "attempt_step"
-
-_COMBINED_DIRNAME = "_combined"
 
 
 def task_seed(seed: int, task: str, attempt: int = 0) -> int:
@@ -196,59 +201,6 @@ class _AttemptSeeder(Transform):
         return observation_spec
 
 
-class StopAfterSuccess(Transform):
-    """Truncate an episode ``steps`` steps after its first success.
-
-    Sets ``("next", "truncated")`` (when the env has it) and ``("next", "done")`` once ``steps``
-    steps have elapsed since ``success`` first turned True (``steps=0``: at the success step).
-    TorchRL has no such transform (``StepCounter`` truncates on a fixed length only). Meant for a
-    single (unbatched) env; wrap each worker of a batched env.
-
-    Examples:
-        >>> from torchrl.envs import TransformedEnv
-        >>> from torchrl.envs.custom import ToyVLAEnv
-        >>> env = TransformedEnv(
-        ...     ToyVLAEnv(action_dim=2, state_dim=4, success_steps=1), StopAfterSuccess(0))
-        >>> policy = lambda td: td.set("action", td["observation", "state"][..., 2:4])
-        >>> bool(env.rollout(5, policy)["next", "success"][-1])
-        True
-    """
-
-    def __init__(self, steps: int, success_key: str = "success") -> None:
-        super().__init__()
-        if steps < 0:
-            raise ValueError(f"StopAfterSuccess: steps must be >= 0, got {steps}.")
-        self.steps = int(steps)
-        self.success_key = success_key
-        self._since: int = -1
-
-    def _reset(
-        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
-    ) -> TensorDictBase:
-        self._since = -1
-        return tensordict_reset
-
-    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        success = next_tensordict.get(self.success_key, None)
-        if success is None:
-            raise KeyError(
-                f"StopAfterSuccess: the env does not emit {self.success_key!r}; it needs a "
-                "success flag."
-            )
-        if self._since >= 0:
-            self._since += 1
-        elif bool(success.any()):
-            self._since = 0
-        if self._since >= self.steps:
-            done = next_tensordict.get("done")
-            next_tensordict.set("done", torch.ones_like(done))
-            if "truncated" in next_tensordict.keys():
-                trunc = next_tensordict.get("truncated")
-                terminated = next_tensordict.get("terminated", torch.zeros_like(trunc))
-                next_tensordict.set("truncated", ~terminated)
-        return next_tensordict
-
-
 @dataclass
 class TaskCollectionStats:
     """Per-task collection outcome (``reused``: read from the cache entry at ``path``)."""
@@ -260,6 +212,9 @@ class TaskCollectionStats:
     time_s: float = 0.0
     path: str | None = None  # the task's cache entry (None: no episode kept, nothing cached)
     reused: bool = False
+    # one record per kept episode, in storage order (see :func:`_episode_record`); empty for
+    # entries cached before the records existed
+    episodes: list[dict[str, Any]] = field(default_factory=list)
 
     @property
     def failures(self) -> int:
@@ -347,7 +302,7 @@ class CollectionSummary:
             return parts[0]
         if in_memory:
             return DemonstrationDataset.concatenate(parts, tasks, path=self.path, metadata=extra)
-        return _combined_on_disk(Path(self.path), parts, tasks, extra)
+        return combined_on_disk(Path(self.path), parts, tasks, extra)
 
     def export(self, path: str | os.PathLike, *, overwrite: bool = False) -> DemonstrationDataset:
         """Write the multi-task dataset of :meth:`dataset` as a standalone dataset directory.
@@ -369,12 +324,10 @@ class CollectionSummary:
             )
         parts, extra = self._parts()
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = _tmp_sibling(path)
+        tmp = tmp_sibling(path)
         try:
             DemonstrationDataset.concatenate(parts, self.tasks, prefix=tmp, metadata=extra)
-            if overwrite:
-                _replace_entry(tmp, path)
-            elif not _rename_into_place(tmp, path):
+            if not place_entry(tmp, path, overwrite):
                 raise FileExistsError(
                     f"CollectionSummary.export: another process wrote {path} meanwhile."
                 )
@@ -403,137 +356,6 @@ class CollectionSummary:
             },
         }
         return parts, extra
-
-
-def _combined_on_disk(
-    root: Path, parts: list[DemonstrationDataset], tasks: list[str], extra: dict[str, Any]
-) -> DemonstrationDataset:
-    """The memory-mapped concatenation under ``<root>/_combined/<digest>``, written once."""
-    # keyed by the task order and the entries' metadata checksums: an entry redone with
-    # overwrite=True gets a new checksum, hence a new assembly
-    identity = {
-        "tasks": tasks,
-        "parts": [
-            [
-                Path(os.path.relpath(ds.path, root)).as_posix(),
-                json.loads((ds.path / MARKER_FILENAME).read_text())["metadata_sha256"],
-            ]
-            for ds in parts
-        ],
-        "extra": extra,
-    }
-    digest = hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:16]
-    final = root / _COMBINED_DIRNAME / digest
-    if dataset_status(final) not in ("missing", "empty"):
-        return _load_combined(final, tasks)
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp_sibling(final)
-    try:
-        DemonstrationDataset.concatenate(parts, tasks, prefix=tmp, metadata=extra)
-        if not _rename_into_place(tmp, final):
-            logger.info("Another process assembled %s first: reusing it.", final)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp)
-    return _load_combined(final, tasks)
-
-
-def _load_combined(path: Path, tasks: list[str]) -> DemonstrationDataset:
-    try:
-        ds = DemonstrationDataset.load(path)
-    except DemonstrationDatasetError as err:
-        raise DemonstrationDatasetError(
-            f"CollectionSummary.dataset: the assembled dataset {path} is partial or corrupt "
-            f"({err}); it is derived from the per-task entries: delete it to rebuild it."
-        ) from err
-    if ds.tasks != tasks:
-        raise DemonstrationDatasetError(
-            f"CollectionSummary.dataset: {path} holds tasks {ds.tasks}, expected {tasks}; it is "
-            "derived from the per-task entries: delete it to rebuild it."
-        )
-    return ds
-
-
-class _RandomPolicy(TensorDictModuleBase):
-    """Seeded uniform random actions within the env's (bounded) action spec.
-
-    For simulators without a scripted expert (dm_control). Under :func:`collect_demonstrations`
-    (the env carries ``"attempt"`` / ``"attempt_step"``) the action of step ``t`` of attempt ``i``
-    is drawn from a generator seeded with ``name_seed(seed, task, "random_policy.<i>", t)``: it
-    depends on the task name and the attempt, not on which env copy runs it nor on how many copies
-    are batched. Without those entries, draws come in sequence from one generator seeded with
-    ``name_seed(seed, task, "random_policy", 0)``. (The spec's own ``rand`` draws from the global
-    RNG, hence the dedicated generator.)
-    """
-
-    def __init__(self, action_spec, seed: int = 0, task: str = "", batch_dims: int = 0) -> None:
-        super().__init__()
-        self.in_keys = []
-        self.out_keys = ["action"]
-        space = getattr(action_spec, "space", None)
-        if space is None or not hasattr(space, "low"):
-            raise ValueError(f"policy='random' needs a bounded action spec, got {action_spec}.")
-        # per-env bounds: a batched env's spec repeats the copy's bounds along the batch dims
-        index = (0,) * int(batch_dims)
-        low = torch.as_tensor(space.low, dtype=torch.float32)[index].clone()
-        high = torch.as_tensor(space.high, dtype=torch.float32)[index].clone()
-        self.register_buffer("low", low)
-        self.register_buffer("high", high)
-        self.seed = int(seed)
-        self.task = str(task)
-        self._generator = torch.Generator()
-        self._generator.manual_seed(name_seed(self.seed, self.task, "random_policy", 0))
-        self._step_generator = torch.Generator()
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        attempt = tensordict.get(ATTEMPT_KEY, None)
-        event = self.low.shape
-        if attempt is None:
-            u = torch.rand((*tensordict.batch_size, *event), generator=self._generator)
-        else:
-            steps = tensordict.get(ATTEMPT_STEP_KEY).reshape(-1).tolist()
-            draws = []
-            for a, t in zip(attempt.reshape(-1).tolist(), steps):
-                self._step_generator.manual_seed(
-                    name_seed(self.seed, self.task, f"random_policy.{int(a)}", int(t))
-                )
-                draws.append(torch.rand(event, generator=self._step_generator))
-            u = torch.stack(draws).reshape(*attempt.shape, *event)
-        tensordict.set("action", self.low + (self.high - self.low) * u)
-        return tensordict
-
-
-def make_collection_policy(
-    policy: str | Callable[[str, EnvBase], Any],
-    simulator: str,
-    task: str,
-    env: EnvBase,
-    seed: int = 0,
-):
-    """``"expert"`` -> ``sureflow_rl.collectors.experts.make_expert(simulator, task)`` (LIBERO:
-    ``make_expert("libero", task, env=env)``, one unbatched env); ``"random"``
-    -> uniform actions from ``env.action_spec`` (seeded from ``seed`` and the task name, see
-    :class:`_RandomPolicy`); a callable ``(task, env) -> policy`` is called."""
-    if callable(policy):
-        return policy(task, env)
-    if policy == "expert":
-        from sureflow_rl.collectors.experts import make_expert
-
-        if str(simulator).lower() == "libero":
-            # LIBERO's expert reads the simulator of the env it acts in: a worker of a
-            # ParallelEnv / SerialEnv is out of its reach
-            if len(env.batch_size):
-                raise ValueError(
-                    f"LIBERO task {task!r}: the scripted expert acts in one unbatched env (it "
-                    "reads its simulator): collect with num_envs=1."
-                )
-            return make_expert(simulator, task, env=env)
-        return make_expert(simulator, task)
-    if policy == "random":
-        return _RandomPolicy(
-            env.full_action_spec["action"], seed=seed, task=task, batch_dims=len(env.batch_size)
-        )
-    raise ValueError(f"policy must be 'expert', 'random' or a callable, got {policy!r}.")
 
 
 def _make_default_env(simulator: str, task: str, seed: int, **kwargs) -> EnvBase:
@@ -583,15 +405,6 @@ def _cameras(td: TensorDictBase) -> list[str]:
     return sorted(k for k in ("image", "wrist_image") if k in obs.keys())
 
 
-def _canonical(value: Any) -> Any:
-    return json.loads(json.dumps(value, sort_keys=True))
-
-
-def _slug(name: str) -> str:
-    slug = re.sub(r"[^A-Za-z0-9._-]+", "_", str(name)).strip(".")
-    return slug or "_"
-
-
 def _policy_name(policy: str | Callable) -> str:
     if isinstance(policy, str):
         return policy
@@ -600,119 +413,6 @@ def _policy_name(policy: str | Callable) -> str:
     if qualname is None:
         return repr(policy)
     return f"{getattr(policy, '__module__', '')}.{qualname}"
-
-
-def _entry_path(root: Path, request: Mapping[str, Any]) -> Path:
-    """``<root>/<simulator>/<task>/<px64|state>_<demos>demos_seed<seed>_<digest>``."""
-    try:
-        text = json.dumps(request, sort_keys=True)
-    except TypeError as err:
-        raise ValueError(
-            f"collect_demonstrations: the request of task {request['task']!r} is not "
-            f"JSON-serializable (env_kwargs={request['env_kwargs']!r}): {err}"
-        ) from err
-    digest = hashlib.sha256(text.encode()).hexdigest()[:16]
-    view = f"px{request['image_size']}" if request["pixels"] else "state"
-    name = f"{view}_{request['demos_per_task']}demos_seed{request['seed']}_{digest}"
-    return root / _slug(request["simulator"]) / _slug(request["task"]) / name
-
-
-def _tmp_sibling(path: Path) -> Path:
-    return path.parent / f".tmp-{path.name}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-
-
-def _rename_into_place(tmp: Path, final: Path) -> bool:
-    """``os.rename(tmp, final)``; False when ``final`` already exists (another process won).
-
-    The rename is atomic and refuses a non-empty target: readers see either no entry or a
-    complete one (an empty directory left at ``final`` is replaced).
-    """
-    try:
-        os.rename(tmp, final)
-    except OSError as err:
-        if err.errno not in (errno.EEXIST, errno.ENOTEMPTY):
-            raise
-        return False
-    return True
-
-
-def _replace_entry(tmp: Path, final: Path) -> None:
-    """``overwrite=True``: move the old ``final`` aside, rename ``tmp`` in place, delete the old."""
-    old = final.parent / f".old-{final.name}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-    if final.exists():
-        os.rename(final, old)
-    try:
-        if not _rename_into_place(tmp, final):
-            raise FileExistsError(
-                f"collect_demonstrations: another process wrote {final} while it was overwritten."
-            )
-    finally:
-        if old.exists():
-            shutil.rmtree(old)
-
-
-def _makedirs(path: Path) -> list[Path]:
-    """``mkdir -p path``; returns the directories it created, outermost first."""
-    created = []
-    for parent in [*reversed(path.parents), path]:
-        if not parent.exists():
-            created.append(parent)
-    path.mkdir(parents=True, exist_ok=True)
-    return created
-
-
-def _remove_if_empty(directories: Sequence[Path]) -> None:
-    for directory in reversed(directories):
-        try:
-            directory.rmdir()
-        except OSError:
-            # not empty: another run sharing the cache put an entry there meanwhile; keep it
-            return
-
-
-def _write_cache_marker(root: Path) -> None:
-    marker = root / CACHE_FILENAME
-    if marker.is_file():
-        return
-    tmp = _tmp_sibling(marker)
-    tmp.write_text(
-        json.dumps(
-            {
-                "format": "sureflow_rl.demonstration_cache",
-                "layout": "<simulator>/<task>/<px<size>|state>_<demos>demos_seed<seed>_<digest>",
-            },
-            indent=2,
-        )
-    )
-    os.replace(tmp, marker)
-
-
-def _load_entry(path: Path, request: Mapping[str, Any]) -> DemonstrationDataset:
-    """Load a complete cache entry and check it holds ``request``; raise naming ``path`` if not."""
-    if dataset_status(path) == "partial":
-        raise DemonstrationDatasetError(
-            f"collect_demonstrations: {path} holds a partial dataset (no completion marker). "
-            "Pass overwrite=True to redo it."
-        )
-    try:
-        ds = DemonstrationDataset.load(path)
-    except DemonstrationDatasetError as err:
-        raise DemonstrationDatasetError(
-            f"collect_demonstrations: {path} is corrupt ({err}). Pass overwrite=True to redo it."
-        ) from err
-    stored = _canonical(ds.metadata.get("request", {}))
-    wanted = _canonical(dict(request))
-    if stored != wanted:
-        diff = {
-            k: (stored.get(k), wanted.get(k))
-            for k in sorted(set(stored) | set(wanted))
-            if stored.get(k) != wanted.get(k)
-        }
-        raise DemonstrationDatasetError(
-            f"collect_demonstrations: {path} is corrupt: it holds another request than its name "
-            f"(field: (on disk, requested)) {diff}. Pass overwrite=True to redo it."
-        )
-    return ds
 
 
 def _stats_from_entry(ds: DemonstrationDataset, task: str) -> TaskCollectionStats:
@@ -726,6 +426,7 @@ def _stats_from_entry(ds: DemonstrationDataset, task: str) -> TaskCollectionStat
         time_s=c.get("time_s", 0.0),
         path=str(ds.path),
         reused=True,
+        episodes=list(c.get("episodes", [])),
     )
 
 
@@ -740,13 +441,11 @@ def _torch_process_state() -> Iterator[None]:
     restored for the same reason: whatever an env or policy draws from torch's global generator
     must not shift the draws of the training that follows.
     """
-    threads = torch.get_num_threads()
     rng = torch.get_rng_state()
     try:
-        yield
+        with keep_thread_count():
+            yield
     finally:
-        if torch.get_num_threads() != threads:
-            torch.set_num_threads(threads)
         torch.set_rng_state(rng)
 
 
@@ -823,13 +522,14 @@ class CollectionRequest:
         return max(self.demos_per_task, int(round(self.max_attempts_factor * self.demos_per_task)))
 
     def task_request(self, task: str) -> dict[str, Any]:
-        """The cache key of ``task``: the fields of :data:`_TASK_REQUEST_FIELDS`, in that order.
+        """The cache key of ``task``: the fields of :data:`_TASK_REQUEST_FIELDS`, in that order
+        (``expert_version`` only for the scripted expert).
 
         Its JSON digest names the task's cache entry, and it is stored in the entry's metadata
         (``"request"``).
         """
         values = {
-            "cache_version": _CACHE_VERSION,
+            "cache_version": CACHE_VERSION,
             "simulator": self.simulator,
             "task": str(task),
             "pixels": self.pixels,
@@ -839,11 +539,15 @@ class CollectionRequest:
             "stop_after_success": self.stop_after_success,
             "require_success": self.require_success,
             "policy": _policy_name(self.policy),
+            "expert_version": expert_version(self.policy, self.simulator),
             "max_episode_steps": self.max_episode_steps,
             "env_kwargs": dict(self.env_kwargs),
             "max_attempts_factor": self.max_attempts_factor,
         }
-        return {k: values[k] for k in _TASK_REQUEST_FIELDS}
+        # no expert, no version: the keys of "random" and callables are what they were before
+        # the field existed, so their cache entries keep their names
+        return {k: values[k] for k in _TASK_REQUEST_FIELDS
+                if not (k == "expert_version" and values[k] is None)}
 
     def env_maker(self, task: str) -> Callable[[int], EnvBase]:
         """``seed -> EnvBase``: one env copy of ``task`` (``make_env`` or ``env_factory``)."""
@@ -899,7 +603,7 @@ def collect_demonstrations(
     simulator: str,
     tasks: Sequence[str],
     demos_per_task: int,
-    out_dir: str | os.PathLike,
+    out_dir: str | os.PathLike | None = None,
     pixels: bool = True,
     image_size: int = 64,
     seed: int = 0,
@@ -934,7 +638,8 @@ def collect_demonstrations(
             :meth:`CollectionSummary.dataset`).
         demos_per_task: episodes kept per task.
         out_dir: the cache root: one dataset per task under
-            ``<out_dir>/<simulator>/<task>/<request>/`` (module docstring).
+            ``<out_dir>/<simulator>/<task>/<request>/`` (module docstring); None: the user
+            cache, :func:`~sureflow_rl.collectors.cache.default_cache_dir`.
         pixels / image_size / seed / max_attempts_factor: see :class:`CollectionRequest`.
         num_envs / progress: see :class:`CollectionOptions` (``num_envs`` does not change the
             demonstrations).
@@ -977,10 +682,12 @@ def collect_demonstrations(
 def collect_request(
     request: CollectionRequest,
     tasks: Sequence[str],
-    out_dir: str | os.PathLike,
+    out_dir: str | os.PathLike | None = None,
     options: CollectionOptions | None = None,
 ) -> CollectionSummary:
     """Collect (or reuse from the cache under ``out_dir``) ``request`` for every task.
+
+    ``out_dir=None`` is the user cache (:func:`~sureflow_rl.collectors.cache.default_cache_dir`).
 
     Same as :func:`collect_demonstrations`, with the request and the run options as
     :class:`CollectionRequest` / :class:`CollectionOptions` (default options: one env, a
@@ -995,7 +702,7 @@ def collect_request(
     """
     options = CollectionOptions() if options is None else options
     tasks = _task_list(tasks)
-    root = Path(out_dir)
+    root = default_cache_dir() if out_dir is None else Path(out_dir)
     summary = CollectionSummary(str(root))
     bar = _progress_bar(options, len(tasks) * request.demos_per_task, request.simulator)
     try:
@@ -1039,11 +746,16 @@ def _collect_or_reuse(
 ) -> TaskCollectionStats:
     """The stats of ``task``: read from its complete cache entry, or collected into it."""
     key = request.task_request(task)
-    entry = _entry_path(root, key)
-    if not options.overwrite and dataset_status(entry) not in ("missing", "empty"):
-        stats = _stats_from_entry(_load_entry(entry, key), task)
-        logger.info("Task %s: reusing the cached demonstrations at %s.", task, entry)
-        return stats
+    entry = entry_path(root, key)
+    if not options.overwrite:
+        for cached_key in (key, legacy_request(key)):
+            if cached_key is None:
+                continue
+            cached = entry_path(root, cached_key)
+            if dataset_status(cached) not in ("missing", "empty"):
+                stats = _stats_from_entry(load_entry(cached, cached_key), task)
+                logger.info("Task %s: reusing the cached demonstrations at %s.", task, cached)
+                return stats
     return _collect_task(request, task, entry, options, bar)
 
 
@@ -1123,8 +835,8 @@ def _collect_task(
 ) -> TaskCollectionStats:
     """Collect one task into a temporary sibling of ``entry``, then move it into place."""
     key = request.task_request(task)
-    created = _makedirs(entry.parent)
-    tmp = _tmp_sibling(entry)
+    created = makedirs(entry.parent)
+    tmp = tmp_sibling(entry)
     published = False
     try:
         writer = DemonstrationWriter(tmp, _entry_metadata(key, task))
@@ -1138,6 +850,7 @@ def _collect_task(
                 "env_steps": stats.env_steps,
                 "time_s": stats.time_s,
                 "seeds": [task_seed(request.seed, task, i) for i in range(stats.attempts)],
+                "episodes": stats.episodes,
             }
         }
         writer.metadata["cameras"] = cameras
@@ -1150,7 +863,7 @@ def _collect_task(
         if tmp.exists():
             shutil.rmtree(tmp)
         if not published:
-            _remove_if_empty(created)
+            remove_if_empty(created)
 
 
 def _entry_metadata(key: Mapping[str, Any], task: str) -> dict[str, Any]:
@@ -1232,6 +945,7 @@ def _write_attempts(
     for kept in episodes:
         stats.attempts += 1
         if kept is not None:
+            stats.episodes.append(_episode_record(kept, request, task))
             writer.add_episode(kept, task, instruction=_first_instruction(kept))
             stats.successes += 1
             stats.steps += kept.shape[0]
@@ -1245,6 +959,29 @@ def _write_attempts(
         if stats.successes >= request.demos_per_task or stats.attempts >= request.max_attempts:
             break
     return cameras
+
+
+#: Entries an env may write at its reset that say where an episode started: LIBERO's
+#: ``init_state_index`` (the suite init state it restored, -1 for a sampled placement) and
+#: ``placement`` (the flattened MuJoCo state it started from). Copied into the episode's record
+#: when present.
+_START_KEYS = ("init_state_index", "placement")
+
+
+def _episode_record(episode: TensorDictBase, request: CollectionRequest, task: str) -> dict:
+    """What makes one kept episode checkable from the data: its attempt index and seed
+    (:func:`task_seed`), its stored length, and the start entries of :data:`_START_KEYS`."""
+    attempt = int(episode.get(ATTEMPT_KEY).reshape(-1)[0])
+    record: dict[str, Any] = {
+        "attempt": attempt,
+        "seed": task_seed(request.seed, task, attempt),
+        "length": int(episode.shape[0]),
+    }
+    for key in _START_KEYS:
+        value = episode.get(key, None)
+        if value is not None:
+            record[key] = value[0].tolist()  # the episode's first step
+    return record
 
 
 def _log_task(task: str, stats: TaskCollectionStats, demos: int) -> None:
@@ -1268,14 +1005,12 @@ def _publish_entry(
     overwrite: bool,
 ) -> TaskCollectionStats:
     """Move the written ``tmp`` to ``entry`` (atomically); a lost race reuses the winner's."""
-    if overwrite:
-        _replace_entry(tmp, entry)
-    elif not _rename_into_place(tmp, entry):
+    if not place_entry(tmp, entry, overwrite):
         logger.info("Task %s: another process cached %s first: reusing it.", task, entry)
-        reused = _stats_from_entry(_load_entry(entry, key), task)
+        reused = _stats_from_entry(load_entry(entry, key), task)
         reused.reused = False  # collected here too (identical demonstrations), kept theirs
         reused.env_steps, reused.time_s = stats.env_steps, stats.time_s
         stats = reused
-    _write_cache_marker(entry.parents[2])
+    write_cache_marker(entry.parents[2])
     stats.path = str(entry)
     return stats

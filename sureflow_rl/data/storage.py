@@ -66,7 +66,7 @@ FORMAT_VERSION = 1
 DATA_DIRNAME = "data"
 METADATA_FILENAME = "metadata.json"
 MARKER_FILENAME = "COMPLETE"
-# written at the root of a per-task demonstration cache (sureflow_rl.collectors.demonstrations)
+# written at the root of a per-task demonstration cache (sureflow_rl.collectors.cache)
 CACHE_FILENAME = "DEMONSTRATION_CACHE"
 _EPISODES_TMP = ".episodes"
 

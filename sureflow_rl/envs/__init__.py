@@ -11,6 +11,7 @@ from torchrl.envs import EnvBase
 from sureflow_rl.envs._common import (
     ENV_OBS_KEY,
     IMAGE_KEY,
+    INIT_STATE_INDEX_KEY,
     LANGUAGE_KEY,
     OBJECT_STATE_KEY,
     STATE_KEY,
@@ -126,6 +127,7 @@ def list_tasks(simulator: str, group: str | None = None) -> list[str]:
 __all__ = [
     "ENV_OBS_KEY",
     "IMAGE_KEY",
+    "INIT_STATE_INDEX_KEY",
     "LANGUAGE_KEY",
     "OBJECT_STATE_KEY",
     "STATE_KEY",

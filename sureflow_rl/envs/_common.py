@@ -8,10 +8,11 @@ everything simulator-specific lives in :mod:`sureflow_rl.envs.metaworld`,
 from __future__ import annotations
 
 import atexit
+import contextlib
 import difflib
 import os
 import weakref
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import Literal
 
 # MuJoCo reads MUJOCO_GL when it is first imported: set a headless default before anything
@@ -32,6 +33,9 @@ OBJECT_STATE_KEY = (OBSERVATION_KEY, "object_state")
 ENV_OBS_KEY = (OBSERVATION_KEY, "env_obs")
 LANGUAGE_KEY = INSTRUCTION_KEY
 SUCCESS_KEY = "success"
+#: int64 scalar: the suite init state the episode started from (LIBERO), ``-1`` for none (a
+#: sampled placement); the evaluation harnesses record it per episode when an env emits it.
+INIT_STATE_INDEX_KEY = "init_state_index"
 
 #: How a raw rendered frame must be re-oriented to be upright.
 #: ``"none"``: already upright; ``"flipud"``: bottom-up row order (OpenGL buffers, robosuite's own
@@ -232,6 +236,31 @@ def _close_weak(ref) -> None:
         obj.close()
 
 
+@contextlib.contextmanager
+def keep_thread_count() -> Iterator[None]:
+    """Restores torch's intra-op thread count on exit.
+
+    TorchRL's ``SerialEnv`` / ``ParallelEnv`` change the parent's thread count: ``ParallelEnv``
+    sets it to ``max(1, n - workers)`` when it starts its workers, and both set it to
+    ``min(n at torchrl import, n + workers)`` when they close. Without this, a process that asked
+    for 1 thread evaluates with 2 after its first evaluation closed its envs, and its
+    floating-point reductions (hence its statistics and weights) change with it.
+
+    Examples:
+        >>> before = torch.get_num_threads()
+        >>> with keep_thread_count():
+        ...     torch.set_num_threads(before + 1)
+        >>> torch.get_num_threads() == before
+        True
+    """
+    threads = torch.get_num_threads()
+    try:
+        yield
+    finally:
+        if torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)
+
+
 def check_task_name(simulator: str, task: str, valid: Sequence[str]) -> str:
     """Raises a ``ValueError`` naming close matches when ``task`` is not one of ``valid``.
 
@@ -319,5 +348,6 @@ __all__ = [
     "camera_orientation",
     "check_task_name",
     "disable_shadows_and_reflections",
+    "keep_thread_count",
     "upright_image",
 ]

@@ -78,7 +78,7 @@ def _rebuild_accepted_keys(cameras: tuple[str, ...], values: dict):
 class SUREFlowActor(TensorDictModuleBase):
     """SUREFlow policy as a TorchRL actor.
 
-    Reads the observation (keys of :attr:`tensor_keys`, DESIGN.md §2 defaults from
+    Reads the observation (keys of :attr:`tensor_keys`, docs/design.md "Keys"; defaults from
     ``torchrl.data.vla``), encodes it once (:attr:`observation_encoder`, a
     ``TensorDictSequential`` of one ``TensorDictModule`` per encoder), integrates ``N`` Euler
     steps of the velocity field (:attr:`velocity_field`, a ``TensorDictSequential`` tokenizer
@@ -112,7 +112,7 @@ class SUREFlowActor(TensorDictModuleBase):
     batch -- nor on which rows a ``MultiStepActorWrapper`` passes on (it calls the actor on the
     rows that re-plan only). The optional integer entry at ``tensor_keys.noise_row`` (``[*B]``)
     tells which generator each row uses; it travels with the rows through the wrapper's
-    filtering. This is the protocol :func:`~sureflow_rl.collectors.evaluation.evaluate` uses.
+    filtering. This is the protocol :func:`~sureflow_rl.evaluation.runner.evaluate` uses.
 
     Works inside TorchRL as is: ``MultiStepActorWrapper(actor, n_steps=config.chunk)`` over a
     batched env with ``InitTracker``.
@@ -733,12 +733,12 @@ class SUREFlowActor(TensorDictModuleBase):
             )
         return [int(r) for r in rows.reshape(-1).tolist()]
 
-    def _refine_draws(self, refine_steps: int | None, tau: float | None) -> int:
+    def _refine_draws(self, refine_steps: int | None, refine_tau: float | None) -> int:
         """How many noise chunks the refinement draws per row (``K`` for ``"renoise"``)."""
         if not self.config.use_urflow or self.refine_method != "renoise":
             return 0
         k = self.refine_steps if refine_steps is None else refine_steps
-        tau = self.refine_tau if tau is None else tau
+        tau = self.refine_tau if refine_tau is None else refine_tau
         return int(k) if math.isfinite(tau) else 0
 
     def sample(
@@ -749,17 +749,20 @@ class SUREFlowActor(TensorDictModuleBase):
         generator: torch.Generator | None = None,
         flow_steps: int | None = None,
         refine_steps: int | None = None,
-        tau: float | None = None,
-        eta: float | None = None,
+        refine_tau: float | None = None,
+        refine_eta: float | None = None,
         refine_noise: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Samples a normalized chunk from encoded context (Euler integration + refinement).
 
-        The refinement is :attr:`refine_method`: ``"paper"`` (Alg. 1, ``eta`` applies) or
+        The refinement is :attr:`refine_method`: ``"paper"`` (Alg. 1, ``refine_eta`` applies) or
         ``"renoise"`` (:func:`~sureflow_rl.modules.sampling.renoise_refine`, which draws ``K``
         fresh noise chunks ``z'`` after ``noise``, from the same generator, unless
-        ``refine_noise`` ``[K, B, H, A]`` is given; ``eta`` is unused). Differentiable under
-        grad mode (as ``DiffusionActor``'s reverse chain); the statistics are detached.
+        ``refine_noise`` ``[K, B, H, A]`` is given; ``refine_eta`` is unused). ``None`` keeps
+        the actor's setting (:meth:`set_sampling`): ``refine_steps`` is Alg. 1's ``K``,
+        ``refine_tau`` its threshold ``tau`` on the log-variance, ``refine_eta`` its step
+        size ``eta``. Differentiable under grad mode (as ``DiffusionActor``'s reverse chain);
+        the statistics are detached.
 
         Returns:
             ``(chunk [B, H, A] in normalized action space, stats)`` with per-sample
@@ -770,7 +773,7 @@ class SUREFlowActor(TensorDictModuleBase):
         cfg = self.config
         if noise is None:
             noise = self.initial_noise(context.shape[0], context.device, generator)
-        draws = self._refine_draws(refine_steps, tau)
+        draws = self._refine_draws(refine_steps, refine_tau)
         if draws and refine_noise is None:
             # drawn right after the initial noise: a seeded generator gives the same z and z'
             refine_noise = torch.stack([
@@ -781,13 +784,14 @@ class SUREFlowActor(TensorDictModuleBase):
         chunk = euler_sample(self.velocity, noise, context, steps)
         if cfg.use_urflow:
             k = self.refine_steps if refine_steps is None else refine_steps
-            tau = self.refine_tau if tau is None else tau
+            tau = self.refine_tau if refine_tau is None else refine_tau
             if self.refine_method == "renoise":
                 chunk, stats = renoise_refine(
                     self.velocity, chunk, context, k, tau, refine_noise,
                     self.renoise_time, self.renoise_steps,
                 )
             else:
+                eta = refine_eta
                 if eta is None:
                     eta = self.refine_eta if self.refine_eta is not None else 0.5 / max(k, 1)
                 chunk, stats = urflow_refine(self.velocity, chunk, context, k, tau, eta)
@@ -806,18 +810,21 @@ class SUREFlowActor(TensorDictModuleBase):
         *,
         flow_steps: int | None = None,
         refine_steps: int | None = None,
-        tau: float | None = None,
-        eta: float | None = None,
+        refine_tau: float | None = None,
+        refine_eta: float | None = None,
         refine_method: str | None = None,
         renoise_time: float | None = None,
         renoise_steps: int | None = None,
     ) -> SUREFlowActor:
         """Changes the sampler settings (``None`` keeps a setting); returns ``self``.
 
-        ``eta=None`` with a new ``refine_steps`` keeps the ``0.5 / K`` default of the authors'
-        code unless an explicit ``eta`` was set before. ``refine_method`` is one of
-        ``"paper"`` (Alg. 1) and ``"renoise"`` (``renoise_time``, ``renoise_steps``); see
-        :class:`~sureflow_rl.modules.SUREFlowConfig`.
+        The names are those of :class:`~sureflow_rl.modules.SUREFlowConfig`: ``refine_steps``
+        is Alg. 1's ``K``, ``refine_tau`` its threshold ``tau`` on the predicted log-variance
+        (an entry is refined where ``s_0 > tau``; ``inf`` refines nothing), ``refine_eta`` its
+        step size ``eta``. ``refine_eta=None`` with a new ``refine_steps`` keeps the ``0.5 / K``
+        default of the authors' code unless an explicit ``refine_eta`` was set before.
+        ``refine_method`` is one of ``"paper"`` (Alg. 1) and ``"renoise"`` (``renoise_time``,
+        ``renoise_steps``); see :class:`~sureflow_rl.modules.SUREFlowConfig`.
 
         Examples:
             >>> cfg = SUREFlowConfig.preset("tiny", use_language=False)
@@ -845,11 +852,58 @@ class SUREFlowActor(TensorDictModuleBase):
             if refine_steps > 0 and not self.config.use_urflow:
                 raise ValueError("Refinement needs the log-variance head (config.use_urflow).")
             self.refine_steps = int(refine_steps)
-        if tau is not None:
-            self.refine_tau = float(tau)
-        if eta is not None:
-            self.refine_eta = float(eta)
+        if refine_tau is not None:
+            self.refine_tau = float(refine_tau)
+        if refine_eta is not None:
+            self.refine_eta = float(refine_eta)
         return self
+
+    # ------------------------------------------------------------------ saved policies
+    def save_pretrained(self, path, **kwargs):
+        """Writes this actor as a saved-policy directory; returns the directory.
+
+        The Hugging Face / LeRobot spelling of
+        :func:`~sureflow_rl.training.save_policy` (the same code: ``kwargs`` are its
+        ``spec`` and ``metadata``), read back by :meth:`from_pretrained` or
+        :func:`~sureflow_rl.training.load_policy`.
+
+        Examples:
+            >>> import tempfile
+            >>> actor = SUREFlowActor(SUREFlowConfig.preset("tiny", use_language=False))
+            >>> path = actor.save_pretrained(tempfile.mkdtemp())
+            >>> sorted(p.name for p in path.iterdir())
+            ['config.json', 'model.safetensors']
+        """
+        # imported here: sureflow_rl.training imports this module
+        from sureflow_rl.training.saved_policy import save_policy
+
+        return save_policy(self, path, **kwargs)
+
+    @classmethod
+    def from_pretrained(cls, path, **kwargs) -> SUREFlowActor:
+        """Loads a saved-policy directory (or a run directory holding one in ``policy/``), in
+        eval mode.
+
+        The Hugging Face / LeRobot spelling of :func:`~sureflow_rl.training.load_policy`
+        (the same code: ``kwargs`` are its ``device`` and ``task_encoder``).
+
+        Raises:
+            TypeError: the saved policy is not an instance of ``cls`` (a subclass's
+                ``from_pretrained`` on a plain actor's files).
+
+        Examples:
+            >>> import tempfile
+            >>> actor = SUREFlowActor(SUREFlowConfig.preset("tiny", use_language=False))
+            >>> loaded = SUREFlowActor.from_pretrained(actor.save_pretrained(tempfile.mkdtemp()))
+            >>> loaded.config == actor.config, loaded.training
+            (True, False)
+        """
+        from sureflow_rl.training.saved_policy import load_policy
+
+        actor = load_policy(path, **kwargs)
+        if not isinstance(actor, cls):
+            raise TypeError(f"{path} holds a {type(actor).__name__}, not a {cls.__name__}.")
+        return actor
 
     # ------------------------------------------------------------------ forward
     def forward(
@@ -865,7 +919,7 @@ class SUREFlowActor(TensorDictModuleBase):
             generator: draws the noise of this call (instead of :attr:`generator` / the
                 per-row generators).
             **sample_kwargs: passed to :meth:`sample` (``noise``, ``flow_steps``,
-                ``refine_steps``, ``tau``, ``eta``, ``refine_noise``).
+                ``refine_steps``, ``refine_tau``, ``refine_eta``, ``refine_noise``).
 
         Returns:
             ``tensordict``, with the entries of :attr:`out_keys` written.
@@ -883,7 +937,8 @@ class SUREFlowActor(TensorDictModuleBase):
         ):
             rows = self._noise_rows(flat)
             sample_kwargs["noise"] = self.initial_noise(flat.shape[0], context.device, rows=rows)
-            draws = self._refine_draws(sample_kwargs.get("refine_steps"), sample_kwargs.get("tau"))
+            draws = self._refine_draws(sample_kwargs.get("refine_steps"),
+                                       sample_kwargs.get("refine_tau"))
             if draws and sample_kwargs.get("refine_noise") is None:
                 # each row's z' come from its own generator, after its z
                 sample_kwargs["refine_noise"] = torch.stack([

@@ -1,4 +1,4 @@
-"""Configuration of the SUREFlow network (paper Sec. IV, DESIGN.md §1)."""
+"""Configuration of the SUREFlow network (paper Sec. IV; defaults: docs/design.md)."""
 from __future__ import annotations
 
 import dataclasses
@@ -38,8 +38,12 @@ class SUREFlowConfig:
         use_fcm, use_mgad, use_urflow, use_proprio, use_language: component switches.
         flow_steps: Euler integration steps at inference.
         refine_steps: URFlow refinement iterations ``K``.
-        refine_tau: log-variance threshold ``tau``.
-        refine_eta: refinement step size ``eta``; ``None`` means ``0.5 / K`` (authors' code).
+        refine_tau: log-variance threshold ``tau`` of Alg. 1 (an action entry is refined where
+            the predicted log-variance ``s_0`` exceeds it). The same name everywhere: the
+            sampler (``SUREFlowActor.set_sampling(refine_tau=...)``), the evaluation sweep
+            (``sweep.refine_tau``) and the saved policy's ``sampling`` entry.
+        refine_eta: refinement step size ``eta`` of Alg. 1; ``None`` means ``0.5 / K``
+            (authors' code). Named ``refine_eta`` in the sampler and the saved policy too.
         refine_method: which refinement runs: ``"paper"`` (Alg. 1 as written, the default) or
             ``"renoise"`` (re-noise the uncertain entries to ``renoise_time`` and integrate
             them back along the flow; docs/evaluation.md, "Refinement consistent with the
@@ -165,7 +169,7 @@ class SUREFlowConfig:
     def preset(cls, name: str, **overrides: Any) -> SUREFlowConfig:
         """Named configurations.
 
-        - ``"paper"``: the paper's sizes (DESIGN.md §1): d=256, 5 Mamba layers (d_state 64,
+        - ``"paper"``: the paper's sizes (docs/design.md): d=256, 5 Mamba layers (d_state 64,
           intermediate 256), full-width ResNet-18-GN per view at 128x128, MGAD 4x64 heads with
           FFN 512, action_dim 7, chunk 10, 70 Euler steps, K=3, tau=0.9, CLIP-width task
           embedding (512).

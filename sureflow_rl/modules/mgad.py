@@ -10,7 +10,8 @@ __all__ = ["MGAD"]
 class MGAD(nn.Module):
     """Learnable action queries that re-attend to the multimodal memory.
 
-    Following the authors' code (DESIGN.md §1): the queries are
+    Following the authors' code (docs/design.md, "Where the authors' public code differs from
+    the paper"): the queries are
     ``learned_queries + h_a + phi(t)``, where ``h_a`` are the backbone outputs at the action
     positions; the memory is the backbone output at the remaining (context) positions. One
     post-LN decoder layer (self-attention over the queries, cross-attention to the memory,

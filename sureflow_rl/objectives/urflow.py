@@ -22,7 +22,7 @@ class URFlowLoss(LossModule):
     Per sample: ``t ~ U(0, 1)``, ``z ~ N(0, I)``, ``x_t = (1 - t) a + t z``, ``v = z - a``,
     ``(v_hat, s_hat) = f(x_t, s, t)``, ``r = v_hat - v`` (:meth:`flow_residuals`);
     ``L_FM = mean(r^2)``, ``L_u = mean(r^2 / exp(s) + s)`` with ``s`` clamped to
-    ``[-c, c]`` (DESIGN.md §1), ``L = L_FM + lambda_u L_u``. Means run over the valid
+    ``[-c, c]`` (docs/design.md, "Loss"), ``L = L_FM + lambda_u L_u``. Means run over the valid
     (non-padded: ``pad_mask == False``) chunk entries of the whole batch. ``a`` is the expert
     chunk in the actor's normalized action space. The batch may have any shape ``[*B]``.
 

@@ -55,10 +55,12 @@ from sureflow_rl.training.checkpoint import CheckpointManager, load_checkpoint, 
 __all__ = [
     "FORMAT",
     "FORMAT_VERSION",
+    "READABLE_VERSIONS",
     "PolicyFormatError",
     "PolicySpec",
     "export_policy",
     "load_policy",
+    "load_trained_policy",
     "policy_from_checkpoint",
     "read_policy_config",
     "save_policy",
@@ -68,8 +70,14 @@ log = logging.getLogger(__name__)
 
 #: ``config.json["format"]`` of a saved policy.
 FORMAT = "sureflow_rl.policy"
-#: The saved-policy format version this module writes and reads.
-FORMAT_VERSION = 1
+#: The saved-policy format version this module writes. Version 2 names the sampler settings
+#: as :class:`~sureflow_rl.modules.SUREFlowConfig` does (``sampling.refine_tau`` /
+#: ``sampling.refine_eta``; version 1 wrote ``tau`` / ``eta``).
+FORMAT_VERSION = 2
+#: The versions :func:`load_policy` reads (a version-1 policy loads unchanged).
+READABLE_VERSIONS = (1, 2)
+#: ``config.json["sampling"]`` names of a version-1 policy -> the current names.
+_V1_SAMPLING_NAMES = {"tau": "refine_tau", "eta": "refine_eta"}
 CONFIG_FILE = "config.json"
 MODEL_FILE = "model.safetensors"
 INSTRUCTIONS_FILE = "instructions.safetensors"
@@ -478,8 +486,8 @@ def save_policy(
         "sampling": {
             "flow_steps": int(actor.flow_steps),
             "refine_steps": int(actor.refine_steps),
-            "tau": float(actor.refine_tau),
-            "eta": None if actor.refine_eta is None else float(actor.refine_eta),
+            "refine_tau": float(actor.refine_tau),  # JSON has no inf: written "inf" below
+            "refine_eta": None if actor.refine_eta is None else float(actor.refine_eta),
             "refine_method": str(actor.refine_method),
             "renoise_time": float(actor.renoise_time),
             "renoise_steps": int(actor.renoise_steps),
@@ -487,8 +495,8 @@ def save_policy(
         "tensor_keys": _jsonable(dataclasses.asdict(actor.tensor_keys)),
         "metadata": _jsonable(dict(metadata or {})),
     }
-    if config["sampling"]["tau"] == float("inf"):
-        config["sampling"]["tau"] = "inf"
+    if config["sampling"]["refine_tau"] == float("inf"):
+        config["sampling"]["refine_tau"] = "inf"
     tensors = _unique_tensors(state)
     write_atomic(directory / MODEL_FILE,
                   lambda p: save_file(tensors, str(p), metadata={"format": FORMAT}))
@@ -535,16 +543,19 @@ def _read_config(directory: Path) -> dict[str, Any]:
             f"{FORMAT!r})."
         )
     version = config.get("format_version")
-    if version != FORMAT_VERSION:
+    if version not in READABLE_VERSIONS or isinstance(version, bool):
         hint = (
             "it was written by a newer sureflow_rl: upgrade sureflow_rl to load it"
             if isinstance(version, int) and version > FORMAT_VERSION
             else "re-export it from its training checkpoint with export_policy(...)"
         )
         raise PolicyFormatError(
-            f"{path} has format_version={version!r}; this sureflow_rl reads format_version="
-            f"{FORMAT_VERSION} only: {hint}."
+            f"{path} has format_version={version!r}; this sureflow_rl reads format_version "
+            f"{', '.join(map(str, READABLE_VERSIONS))}: {hint}."
         )
+    if version == 1 and isinstance(config.get("sampling"), dict):
+        sampling = config["sampling"]
+        config["sampling"] = {_V1_SAMPLING_NAMES.get(k, k): v for k, v in sampling.items()}
     return config
 
 
@@ -666,13 +677,13 @@ def load_policy(
     _load_state(actor, _load_tensors(path / MODEL_FILE), path / MODEL_FILE, frozen)
     sampling = dict(config.get("sampling") or {})
     if sampling:
-        tau = sampling.get("tau")
+        tau = sampling.get("refine_tau")
         try:
             actor.set_sampling(
                 flow_steps=sampling.get("flow_steps"),
                 refine_steps=sampling.get("refine_steps"),
-                tau=float(tau) if tau is not None else None,
-                eta=sampling.get("eta"),
+                refine_tau=float(tau) if tau is not None else None,  # float("inf") from "inf"
+                refine_eta=sampling.get("refine_eta"),
                 # a config.json without the method was written by Alg. 1's sampler: "paper"
                 refine_method=sampling.get("refine_method", "paper"),
                 renoise_time=sampling.get("renoise_time"),
@@ -791,3 +802,63 @@ def export_policy(
     }
     return save_policy(actor, out_dir, spec=spec, metadata=metadata)
 
+
+
+def load_trained_policy(
+    path: str | os.PathLike, *, use_ema: bool = True, device: str | torch.device = "cpu",
+    task_encoder: str | TaskEncoder = "saved",
+) -> tuple[SUREFlowActor, dict[str, Any]]:
+    """The actor of a saved-policy directory, a run directory or a training checkpoint, with
+    the training config it was trained with.
+
+    A saved policy (a directory holding ``config.json``) loads with :func:`load_policy`
+    (``task_encoder`` as there: ``"saved"`` knows only the trained instructions,
+    ``"original"`` rebuilds the frozen text encoder, which LIBERO-PRO's reworded instructions
+    need); its metadata (written by the :class:`~sureflow_rl.training.Trainer` or
+    :func:`export_policy`) gives the training config and step. A run directory or a
+    ``ckpt_<step>.pt`` loads the (newest) training checkpoint with
+    :func:`policy_from_checkpoint` (``use_ema`` picks the weights).
+
+    Args:
+        path: a saved-policy directory, a run directory or a training checkpoint file.
+
+    Keyword Args:
+        use_ema: the EMA weights of a checkpoint (a saved policy holds only those).
+        device: where to put the actor.
+        task_encoder: as in :func:`load_policy` (saved policies only).
+
+    Returns:
+        ``(actor in eval mode, payload)``: ``payload`` has ``config`` (the training config),
+        ``step``, ``policy_spec`` and ``_path``.
+
+    Raises:
+        ValueError: ``use_ema=False`` for a saved policy.
+        PolicyFormatError: a saved policy without ``metadata.config``.
+
+    Examples:
+        >>> import tempfile
+        >>> actor = SUREFlowActor(SUREFlowConfig.preset("tiny", cameras=(), use_language=False))
+        >>> path = save_policy(actor, tempfile.mkdtemp(),
+        ...                    metadata={"step": 4, "config": {"seed": 0}})
+        >>> loaded, payload = load_trained_policy(path)
+        >>> payload["step"], payload["config"], loaded.training
+        (4, {'seed': 0}, False)
+    """
+    p = Path(path)
+    if (p / CONFIG_FILE).is_file():
+        if not use_ema:
+            raise ValueError(
+                f"use_ema=False: {p} is a saved policy (one set of weights); give the run's "
+                "checkpoints directory or a checkpoint file to load the raw weights."
+            )
+        actor = load_policy(p, device=device, task_encoder=task_encoder)
+        meta = read_policy_config(p).get("metadata") or {}
+        if not meta.get("config"):
+            raise PolicyFormatError(
+                f"{p / CONFIG_FILE} has no metadata.config (the training config the policy was "
+                "trained with): load the run's checkpoint instead."
+            )
+        payload = {"config": meta["config"], "step": int(meta.get("step", -1)),
+                   "policy_spec": PolicySpec.from_actor(actor).to_dict(), "_path": str(p)}
+        return actor, payload
+    return policy_from_checkpoint(p, use_ema=use_ema, device=device)

@@ -121,7 +121,7 @@ def paired_comparison(a: Sequence[bool], b: Sequence[bool], z: float = _Z95) -> 
 
 
 def compare_evaluations(a, b) -> dict[str, Any]:
-    """:func:`paired_comparison` of two :class:`~sureflow_rl.collectors.EvaluationResult` s run
+    """:func:`paired_comparison` of two :class:`~sureflow_rl.evaluation.EvaluationResult` s run
     on the same tasks and episode seeds (e.g. refinement on vs off), per task and pooled.
 
     Returns:

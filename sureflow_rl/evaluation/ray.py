@@ -1,20 +1,20 @@
 """Policy evaluation spread over a Ray cluster: per-task success rates, seeded episodes.
 
-:func:`evaluate_on_ray` runs the same episodes as :func:`sureflow_rl.collectors.evaluation.evaluate`
+:func:`evaluate_on_ray` runs the same episodes as :func:`sureflow_rl.evaluation.runner.evaluate`
 -- episode ``i`` of task ``t`` is seeded with ``episode_seed(seed, t, i)``, an episode
 succeeds when ``success`` is True at any step and ends at its first success -- but hands them to
 ``num_workers`` Ray actors (one CPU each by default, anywhere on the cluster). Every actor builds
 one env and one policy per task it is given and keeps them for its next episodes of that task;
 episodes are dispatched one at a time (``ray.util.ActorPool``), so slow episodes do not hold up a
 whole wave, and the result is returned in (task, episode) order as an
-:class:`~sureflow_rl.collectors.evaluation.EvaluationResult`.
+:class:`~sureflow_rl.evaluation.runner.EvaluationResult`.
 
 Why not TorchRL's Ray tooling directly: :class:`torchrl.collectors.Evaluator` (``backend="ray"``)
 runs *one* ``RayEvalWorker`` actor that rolls out one env factory and reports reward / length
 metrics -- no per-episode seeds, no per-task success, no fan-out over workers; and
 :class:`torchrl.collectors.distributed.RayCollector` yields fixed-size batches of frames for
 training (no episode boundaries per seed). The episode is ``evaluate``'s own
-(:mod:`sureflow_rl.collectors.episodes`: the same env copy, policy resolution, noise seeding and
+(:mod:`sureflow_rl.evaluation.episodes`: the same env copy, policy resolution, noise seeding and
 outcome), run as a wave of one row.
 
 The policy can be a saved-policy directory (a path): it travels as a path and every actor loads
@@ -26,7 +26,7 @@ the reset, so the outcomes do not depend on ``num_workers`` or on which actor ra
 ``noise=`` is ``evaluate``'s: with ``"random"`` (default) every module of the policy with
 ``seed_noise`` (a SUREFlow actor) draws the episode's noise from a generator seeded
 ``noise_seed(seed, task, episode)``, as in ``evaluate``. For the scripted expert and for a
-SUREFlow actor the outcomes therefore equal :func:`~sureflow_rl.collectors.evaluation.evaluate`'s;
+SUREFlow actor the outcomes therefore equal :func:`~sureflow_rl.evaluation.runner.evaluate`'s;
 a policy keeping its own random state across episodes (e.g. ``"random"``, which draws from its
 own generator) gives different -- still seeded -- samples than ``evaluate``'s wave order does.
 ``render_interval=`` is ``evaluate``'s too (by default the envs of a chunk-executing policy
@@ -53,10 +53,11 @@ from typing import Any
 import torch
 from torchrl.envs import EnvBase
 
-from sureflow_rl.collectors.episodes import (
+from sureflow_rl.evaluation.episodes import (
     EnvSpec,
     PolicySource,
     check_noise_mode,
+    episode_init_states,
     episode_outcome,
     is_policy_source,
     noise_modules,
@@ -65,7 +66,7 @@ from sureflow_rl.collectors.episodes import (
     run_wave,
     task_env,
 )
-from sureflow_rl.collectors.evaluation import (
+from sureflow_rl.evaluation.runner import (
     EvaluationResult,
     TaskEvaluation,
     episode_seed,
@@ -93,7 +94,7 @@ def _require_ray():
 class _EpisodeRunner:
     """Body of the Ray actor: caches an env and a policy per task, runs seeded episodes.
 
-    The env, the policy and the episode are :mod:`sureflow_rl.collectors.episodes`' (as in
+    The env, the policy and the episode are :mod:`sureflow_rl.evaluation.episodes`' (as in
     ``evaluate``), with one env copy: each episode is a wave of one row.
     """
 
@@ -120,9 +121,11 @@ class _EpisodeRunner:
 
     def run(
         self, task: str, episode_seed_: int, noise_seed_: int, episode: int | None = None
-    ) -> tuple[bool, int, float]:
-        """One episode: ``(success at any step, length, seconds)``; ``episode`` is its index
-        (envs with ``set_episode_index``, e.g. LIBERO's evaluation init states, start from it)."""
+    ) -> tuple[bool, int, float, int | None]:
+        """One episode: ``(success at any step, length, seconds, init state)``; ``episode`` is its
+        index (envs with ``set_episode_index``, e.g. LIBERO's evaluation init states, start from
+        it); the init state is the env's ``"init_state_index"`` at the reset (``None``: the env
+        emits none)."""
         t0 = time.perf_counter()
         env, policy = self._env_and_policy(task)
         seeded = noise_modules(policy) if self.noise == "random" else []
@@ -137,7 +140,9 @@ class _EpisodeRunner:
             for m in seeded:
                 m.seed_noise(None)
         ok, lengths = episode_outcome(rollout)
-        return bool(ok[0]), int(lengths[0]), time.perf_counter() - t0
+        init_states = episode_init_states(rollout)
+        return (bool(ok[0]), int(lengths[0]), time.perf_counter() - t0,
+                init_states[0] if init_states else None)
 
     def close(self) -> None:
         for env, _ in self._cache.values():
@@ -171,7 +176,7 @@ def evaluate_on_ray(
 
     Args:
         policy_factory: a saved-policy directory (a path, or any string but ``"expert"`` /
-            ``"random"``; or a :class:`~sureflow_rl.collectors.episodes.SavedPolicy` to set
+            ``"random"``; or a :class:`~sureflow_rl.evaluation.episodes.SavedPolicy` to set
             ``replan_interval`` / ``device``): each worker loads it with
             :func:`sureflow_rl.training.load_policy` once and runs it in a
             ``MultiStepActorWrapper`` (the path must exist on every worker's machine); a factory
@@ -197,15 +202,15 @@ def evaluate_on_ray(
         progress: tqdm bar over episodes.
         noise: ``"random"`` (default: ``z ~ N(0, I)``, seeded per episode with
             ``noise_seed(seed, task, episode)`` through ``seed_noise``) or ``"deterministic"``
-            (``z = 0``), as :func:`~sureflow_rl.collectors.evaluation.evaluate`.
+            (``z = 0``), as :func:`~sureflow_rl.evaluation.runner.evaluate`.
         render_interval: the envs render the cameras every this many steps from a reset
             (``"auto"``: the policy's planning interval, as
-            :func:`~sureflow_rl.collectors.evaluation.evaluate`; recorded in the result). With
+            :func:`~sureflow_rl.evaluation.runner.evaluate`; recorded in the result). With
             ``"auto"`` and a saved policy the driver loads it too, to read its chunk: pass an
             int where the directory is readable on the workers only.
 
     Returns:
-        an :class:`~sureflow_rl.collectors.evaluation.EvaluationResult` (``num_envs`` =
+        an :class:`~sureflow_rl.evaluation.runner.EvaluationResult` (``num_envs`` =
         ``num_workers``; ``time_s`` of a task = the sum of its episodes' times in the workers).
 
     Raises:
@@ -254,7 +259,7 @@ def evaluate_on_ray(
         from tqdm.auto import tqdm
 
         bar = tqdm(total=len(jobs), desc="evaluate (ray)", unit="ep")
-    outcomes: dict[tuple[int, int], tuple[bool, int, float]] = {}
+    outcomes: dict[tuple[int, int], tuple[bool, int, float, int | None]] = {}
     try:
         pool = ActorPool(actors)
         # map (ordered) keeps the results in job order; the pool still runs n_actors at a time
@@ -280,11 +285,13 @@ def evaluate_on_ray(
     for j, task in enumerate(tasks):
         r = TaskEvaluation(task)
         for i in range(episodes_per_task):
-            ok, length, dt = outcomes[(j, i)]
+            ok, length, dt, init_state = outcomes[(j, i)]
             r.seeds.append(episode_seed(seed, task, i))
             r.successes.append(ok)
             r.lengths.append(length)
             r.time_s += dt
+            if init_state is not None:
+                r.init_state_indices.append(init_state)
         result.per_task[task] = r
         logger.info("eval (ray) %s: success %.1f%% over %d episodes (mean length %.1f)",
                     task, 100 * r.success_rate, len(r.successes), r.mean_length)

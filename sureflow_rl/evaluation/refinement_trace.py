@@ -5,7 +5,7 @@ the activation *over the horizon* needs it per planning call and per episode. To
 ``MultiStepActorWrapper`` calls the actor on a filtered copy of the rows that re-plan and keeps
 only the action chunk of its output, so the statistics never reach the rollout: a forward hook on
 the actor records them instead, with the row index the evaluation harness writes at the actor's
-``noise_row_key`` (:func:`~sureflow_rl.collectors.evaluate` with ``noise="random"``).
+``noise_row_key`` (:func:`~sureflow_rl.evaluation.evaluate` with ``noise="random"``).
 
 Examples:
     >>> import torch
@@ -36,7 +36,7 @@ __all__ = ["RefinementTrace"]
 class RefinementTrace:
     """Records the refined fraction of every planning call of an evaluation, per env row.
 
-    Use as a context manager around :func:`~sureflow_rl.collectors.evaluate` of **one task**
+    Use as a context manager around :func:`~sureflow_rl.evaluation.evaluate` of **one task**
     (waves of ``num_envs`` rows, episode ``w * num_envs + k`` on row ``k`` of wave ``w``); a wave
     starts at a call where every row is at its first step (``is_init``).
 

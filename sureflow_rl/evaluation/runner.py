@@ -7,7 +7,9 @@ copies. Episodes run in *waves* of ``num_envs``: before each wave every worker r
 with the seed of the episode it is about to run, ``episode_seed(seed, task, episode)`` (derived
 from the task's *name*), so the result does not depend on ``num_envs``, on the backend or on the
 other tasks of the list, and two evaluations of the same policy give identical results. An
-episode succeeds when ``success`` is True at any step before it ends.
+episode succeeds when ``success`` is True at any step before it ends. An env that reports the
+init state an episode started from (an ``"init_state_index"`` entry, LIBERO) has it recorded per
+episode (:attr:`TaskEvaluation.init_state_indices`).
 
 Initial noise (``noise=``): ``"random"`` (the default, the paper's inference setting) runs the
 policy under ``ExplorationType.RANDOM`` -- a SUREFlow actor draws ``z ~ N(0, I)`` -- and seeds
@@ -25,7 +27,7 @@ Rendering (``render_interval=``): a policy executing action chunks reads the cam
 on the steps it plans at, so by default (``"auto"``) the Meta-World / robosuite envs of a
 ``MultiStepActorWrapper`` or saved-policy evaluation render every ``replan_interval`` (else
 ``n_steps`` / ``chunk``) steps from the reset and repeat the last frames in between
-(:func:`~sureflow_rl.collectors.episodes.observation_interval`,
+(:func:`~sureflow_rl.evaluation.episodes.observation_interval`,
 :class:`~sureflow_rl.envs.base.SimulatorEnv`): the actions and outcomes are those of rendering
 every step, the steps are cheaper. Recorded in the result (``render_interval``).
 
@@ -33,10 +35,10 @@ Why not :class:`torchrl.collectors.Evaluator`: it aggregates reward / length met
 trajectories on one env factory, without per-episode seeds, per-task success rates or a
 per-worker crash report; the loop here is a plain ``env.rollout`` per wave (TorchRL's partial
 steps keep finished workers idle until the whole wave is done). The env copies, the policy
-resolution, the wave and the outcome are :mod:`sureflow_rl.collectors.episodes`' (shared with
+resolution, the wave and the outcome are :mod:`sureflow_rl.evaluation.episodes`' (shared with
 the Ray harness); :func:`evaluate` groups its arguments in an :class:`EvaluationRun` and runs
 :func:`evaluate_task` per task. ``video_dir`` saves episodes as mp4 files
-(:mod:`sureflow_rl.collectors.video`).
+(:mod:`sureflow_rl.evaluation.video`).
 
 Failures: an exception raised by the policy propagates unchanged (same object, its traceback
 intact): the policy runs inside a thin recorder that tells its exceptions apart from the env's.
@@ -67,12 +69,14 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.envs import EnvBase
 
-from sureflow_rl.collectors.episodes import (
+from sureflow_rl.collectors.policies import COLLECTION_POLICIES
+from sureflow_rl.evaluation.episodes import (
     NOISE_MODES,
     EnvSpec,
     PolicySource,
     SavedPolicy,
     check_noise_mode,
+    episode_init_states,
     episode_outcome,
     noise_modules,
     observation_interval,
@@ -80,8 +84,9 @@ from sureflow_rl.collectors.episodes import (
     run_wave,
     task_env,
 )
-from sureflow_rl.collectors.seeding import name_seed
-from sureflow_rl.collectors.video import EpisodeVideos
+from sureflow_rl.envs._common import keep_thread_count
+from sureflow_rl.envs.seeding import name_seed
+from sureflow_rl.evaluation.video import EpisodeVideos
 from sureflow_rl.envs.base import check_render_interval
 
 logger = logging.getLogger(__name__)
@@ -142,13 +147,23 @@ def noise_seed(seed: int, task: str, episode: int) -> int:
 
 @dataclass
 class TaskEvaluation:
-    """Per-episode outcomes of one task."""
+    """Per-episode outcomes of one task.
+
+    Attributes:
+        task: the task.
+        seeds / successes / lengths: per episode, in episode order.
+        time_s: wall time of the task's episodes.
+        init_state_indices: per episode, the init state its env reported at the reset (the
+            ``"init_state_index"`` entry: LIBERO's evaluation init states, ``-1`` for a sampled
+            placement); empty when the env emits no such entry.
+    """
 
     task: str
     seeds: list[int] = field(default_factory=list)
     successes: list[bool] = field(default_factory=list)
     lengths: list[int] = field(default_factory=list)
     time_s: float = 0.0
+    init_state_indices: list[int] = field(default_factory=list)
 
     @property
     def success_rate(self) -> float:
@@ -231,6 +246,7 @@ class EvaluationResult:
                     "seeds": r.seeds,
                     "successes": r.successes,
                     "lengths": r.lengths,
+                    "init_state_indices": r.init_state_indices,
                 }
                 for t, r in self.per_task.items()
             },
@@ -249,7 +265,7 @@ class EvaluationRun:
 
     Built by :func:`evaluate` from its arguments (documented there); :func:`evaluate_task` runs
     it on one task. ``render_interval`` is ``env.render_interval``
-    (:class:`~sureflow_rl.collectors.episodes.EnvSpec`): set either, the other follows.
+    (:class:`~sureflow_rl.evaluation.episodes.EnvSpec`): set either, the other follows.
 
     Raises:
         ValueError: ``episodes`` or ``num_envs`` < 1, an unknown ``noise``, two different
@@ -357,7 +373,7 @@ def evaluate(
             writing ``"action"``, e.g. a ``MultiStepActorWrapper``; used for every task), a
             factory ``(task, env) -> policy`` (a non-Module callable), ``"expert"`` /
             ``"random"``, or a saved-policy directory (any other string or path, or a
-            :class:`~sureflow_rl.collectors.episodes.SavedPolicy`: the actor of
+            :class:`~sureflow_rl.evaluation.episodes.SavedPolicy`: the actor of
             :func:`sureflow_rl.training.load_policy`, executing whole chunks).
         simulator: passed to :func:`sureflow_rl.envs.make_env`.
         tasks: task names.
@@ -370,7 +386,7 @@ def evaluate(
             the rollout length; ``None``: the env's own limit, with a 10 000-step safety cap).
         video_dir: save the first ``video_episodes`` episodes of every task as mp4 files in
             ``<video_dir>/eval/videos/<task>_seed<episode seed>_<episode>.mp4`` (TorchRL's
-            ``VideoRecorder`` into :class:`~sureflow_rl.collectors.video.Mp4Logger`; needs
+            ``VideoRecorder`` into :class:`~sureflow_rl.evaluation.video.Mp4Logger`; needs
             ``imageio-ffmpeg``), frames from the policy's camera (see ``video_key``).
         env_kwargs: extra ``make_env`` options (``pixels``, ``image_size``...).
 
@@ -405,7 +421,7 @@ def evaluate(
             images at -- a ``MultiStepActorWrapper``'s ``replan_interval`` (else ``n_steps``), a
             saved policy's ``replan_interval`` (else its ``chunk``) -- and 1 (every step) for
             any other policy, with ``video_dir``, an ``env_factory`` or another simulator
-            (:func:`~sureflow_rl.collectors.episodes.observation_interval`). An int > 1 is for a
+            (:func:`~sureflow_rl.evaluation.episodes.observation_interval`). An int > 1 is for a
             policy reading the images exactly every that many steps from the reset only: other
             policies would read stale frames. Recorded in the result (``render_interval``).
 
@@ -430,8 +446,8 @@ def evaluate(
         ...                   env_kwargs={"pixels": False})  # doctest: +SKIP
         >>> print(result.table())  # doctest: +SKIP
     """
-    if isinstance(policy_or_factory, (str, os.PathLike)) and policy_or_factory not in (
-        "expert", "random"
+    if isinstance(policy_or_factory, (str, os.PathLike)) and (
+        policy_or_factory not in COLLECTION_POLICIES
     ):  # a saved-policy path: loaded once, for the render interval and for every task
         policy_or_factory = SavedPolicy(policy_or_factory)
     run = EvaluationRun(
@@ -495,6 +511,13 @@ def evaluate_task(run: EvaluationRun, task: str, bar=None) -> TaskEvaluation:
     Raises:
         EvaluationError: a worker crashed, hung or raised (names the task and seeds).
     """
+    # closing the batched env changes torch's thread count: the next task (or whatever the
+    # caller runs next) keeps the caller's
+    with keep_thread_count():
+        return _evaluate_task(run, task, bar)
+
+
+def _evaluate_task(run: EvaluationRun, task: str, bar) -> TaskEvaluation:
     out = TaskEvaluation(task)
     t0 = time.perf_counter()
     env: EnvBase | None = None
@@ -510,12 +533,15 @@ def evaluate_task(run: EvaluationRun, task: str, bar=None) -> TaskEvaluation:
             episode_ids = [w * run.num_envs + k for k in range(run.num_envs)]
             rollout, seeds = _run_wave(run, task, env, policy_call, episode_ids, seeded)
             ok, lengths = episode_outcome(rollout)
+            init_states = episode_init_states(rollout)
             for k, i in enumerate(episode_ids):
                 if i >= run.episodes:
                     continue
                 out.seeds.append(seeds[k])
                 out.successes.append(bool(ok[k]))
                 out.lengths.append(int(lengths[k]))
+                if init_states:
+                    out.init_state_indices.append(init_states[k])
                 if bar is not None:
                     bar.update(1)
             if run.videos is not None:
@@ -550,7 +576,7 @@ def _seeded_modules(run: EvaluationRun, policy: Any) -> list[nn.Module]:
     if run.noise != "random":
         return []
     seeded = noise_modules(policy)
-    if not seeded and not (isinstance(run.policy, str) and run.policy in ("expert", "random")):
+    if not seeded and not (isinstance(run.policy, str) and run.policy in COLLECTION_POLICIES):
         warnings.warn(
             "evaluate(noise='random'): no module of the policy offers per-episode noise "
             "seeding (seed_noise() and noise_row_key, as SUREFlowActor): noise it samples "

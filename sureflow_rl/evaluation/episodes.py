@@ -1,11 +1,13 @@
-"""The seeded evaluation episode, shared by :func:`~sureflow_rl.collectors.evaluation.evaluate`
-and :func:`~sureflow_rl.collectors.ray_evaluation.evaluate_on_ray`.
+"""The seeded evaluation episode, shared by :func:`~sureflow_rl.evaluation.runner.evaluate`
+and :func:`~sureflow_rl.evaluation.ray.evaluate_on_ray`.
 
 Both harnesses build a task's env copies with :func:`task_env` from one :class:`EnvSpec`, get the
 task's policy with :func:`resolve_policy`, run a *wave* of episodes (one per env row, each row
 re-seeded with its episode's seed, the policy's noise seeded per row) with :func:`run_wave` and
-read each row's outcome with :func:`episode_outcome`; the episode therefore ends, succeeds and
-draws its noise the same way on a local ``SerialEnv`` / ``ParallelEnv`` and on a Ray actor.
+read each row's outcome with :func:`episode_outcome` (and, from envs that report it, the init
+state each row started from with :func:`episode_init_states`); the episode therefore ends,
+succeeds and draws its noise the same way on a local ``SerialEnv`` / ``ParallelEnv`` and on a Ray
+actor.
 :class:`SavedPolicy` names a saved-policy directory as the policy, loaded where it runs.
 :func:`observation_interval` picks the envs' ``render_interval`` (render only the frames a
 chunk-executing policy reads).
@@ -27,6 +29,8 @@ from torchrl.envs import EnvBase, ParallelEnv, SerialEnv, TransformedEnv
 from torchrl.envs.transforms import InitTracker
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from sureflow_rl.collectors.policies import COLLECTION_POLICIES
+from sureflow_rl.envs._common import INIT_STATE_INDEX_KEY
 from sureflow_rl.envs.base import check_render_interval
 
 __all__ = [
@@ -35,6 +39,7 @@ __all__ = [
     "check_noise_mode",
     "PolicySource",
     "SavedPolicy",
+    "episode_init_states",
     "episode_outcome",
     "noise_modules",
     "observation_interval",
@@ -60,7 +65,6 @@ DEFAULT_ROLLOUT_STEPS = 10_000
 #: ``"expert"`` / ``"random"``, or a saved-policy directory (a path, or :class:`SavedPolicy`).
 PolicySource = nn.Module | Callable[[str, EnvBase], Any] | str | os.PathLike
 
-_COLLECTION_POLICIES = ("expert", "random")
 
 
 @dataclass(frozen=True)
@@ -75,7 +79,7 @@ class EnvSpec:
         env_factory: ``(task, seed) -> EnvBase`` replacing ``make_env``; called with seed 0 (the
             episodes are seeded through ``env.set_seed``).
         stop_on_success: end an episode at its first success
-            (:class:`~sureflow_rl.collectors.StopAfterSuccess` ``(0)``).
+            (:class:`~sureflow_rl.envs.transforms.StopAfterSuccess` ``(0)``).
         render_interval: ``make_env``'s ``render_interval`` (render the cameras every this many
             steps from the reset, see :class:`~sureflow_rl.envs.base.SimulatorEnv`; passed only
             when > 1); usually from :func:`observation_interval`.
@@ -132,7 +136,7 @@ class EnvSpec:
                 kwargs["render_interval"] = self.render_interval
             env = make_env(self.simulator, task, **kwargs)
         if self.stop_on_success:
-            from sureflow_rl.collectors.demonstrations import StopAfterSuccess
+            from sureflow_rl.envs.transforms import StopAfterSuccess
 
             if isinstance(env, TransformedEnv):
                 env.append_transform(StopAfterSuccess(0))
@@ -334,7 +338,7 @@ def _planning_interval(policy: PolicySource) -> int:
     """Every how many steps from the reset ``policy`` reads its observation (1: unknown)."""
     from torchrl.modules import MultiStepActorWrapper
 
-    if isinstance(policy, (str, os.PathLike)) and policy not in _COLLECTION_POLICIES:
+    if isinstance(policy, (str, os.PathLike)) and policy not in COLLECTION_POLICIES:
         policy = SavedPolicy(policy)
     if isinstance(policy, SavedPolicy):
         return policy.replan_interval or policy.actor().config.chunk
@@ -352,15 +356,15 @@ def is_policy_source(source: Any) -> bool:
 def resolve_policy(source: PolicySource, simulator: str, task: str, env: EnvBase):
     """The policy of ``task`` on ``env`` from what the caller passed.
 
-    ``"expert"`` / ``"random"``: :func:`~sureflow_rl.collectors.make_collection_policy`; another
-    string or a path: a saved-policy directory (:class:`SavedPolicy`); an ``nn.Module``: itself
-    (the same object for every task); any other callable: ``source(task, env)``.
+    ``"expert"`` / ``"random"``: :func:`~sureflow_rl.collectors.policies.make_collection_policy`;
+    another string or a path: a saved-policy directory (:class:`SavedPolicy`); an ``nn.Module``:
+    itself (the same object for every task); any other callable: ``source(task, env)``.
 
     Raises:
         TypeError: none of these.
     """
-    if isinstance(source, str) and source in _COLLECTION_POLICIES:
-        from sureflow_rl.collectors.demonstrations import make_collection_policy
+    if isinstance(source, str) and source in COLLECTION_POLICIES:
+        from sureflow_rl.collectors.policies import make_collection_policy
 
         return make_collection_policy(source, simulator, task, env)
     if isinstance(source, (str, os.PathLike)):
@@ -455,3 +459,19 @@ def episode_outcome(rollout: TensorDictBase) -> tuple[list[bool], list[int]]:
     success = success.reshape(*rollout.shape[:2], -1).any(-1)
     ok = (success & valid).any(-1)
     return ok.tolist(), (first_done + 1).tolist()
+
+
+def episode_init_states(rollout: TensorDictBase) -> list[int]:
+    """The init state each row of a [B, T] rollout started from, as its env reported it.
+
+    Read from the ``"init_state_index"`` entry
+    (:data:`~sureflow_rl.envs._common.INIT_STATE_INDEX_KEY`) of the first step of each row, the
+    reset of its episode (LIBERO: the suite's init state, ``-1`` for a sampled placement).
+
+    Returns:
+        one int per row; ``[]`` when the env emits no such entry.
+    """
+    index = rollout.get(INIT_STATE_INDEX_KEY, None)
+    if index is None:
+        return []
+    return [int(i) for i in index.reshape(*rollout.shape[:2], -1)[:, 0, 0].tolist()]

@@ -1,12 +1,16 @@
-"""What the resumable benchmark commands (``metaworld_table1.py``, ``libero_suite.py``) share:
-the evaluation-record store, the per-seed training / stage-time logs, the invocation log, and
-the commit and machine stamps every result carries."""
+"""Run records of the resumable benchmark commands (``recipes/metaworld_table1.py``,
+``recipes/libero_suite.py``): the evaluation-record store, the per-seed training / stage-time logs,
+the invocation log, the commit and machine stamps every result carries, and the evaluation
+settings a record names.
+
+A benchmark run is resumed across invocations: every record is written atomically as soon as it
+exists, so a run killed at any point loses at most the record in progress.
+"""
 from __future__ import annotations
 
 import json
 import os
 import platform
-import subprocess
 import sys
 import time
 from collections.abc import Iterator
@@ -14,19 +18,49 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from sureflow_rl.collectors.table1 import EvaluationRecord
+from sureflow_rl._provenance import git_state
+from sureflow_rl.evaluation.records import EvaluationRecord
 from sureflow_rl.training.checkpoint import write_atomic
+
+__all__ = [
+    "LOG_FILES",
+    "SETTINGS_HELP",
+    "ConfigError",
+    "Invocations",
+    "RecordStore",
+    "SeedLogs",
+    "check_setting",
+    "command_line",
+    "evaluation_setting",
+    "git_commit",
+    "machine",
+    "read_json",
+    "write_json",
+]
 
 #: Files under ``<results_dir>/seed<s>/`` that are not evaluation records.
 LOG_FILES = ("training.json", "stages.json")
 
 
+class ConfigError(ValueError):
+    """A bad value in a run's configuration (the message names the config field)."""
+
+
 def write_json(path: Path, obj: Any) -> None:
-    """``obj`` as indented JSON, written atomically (an interrupted write leaves the old file)."""
+    """``obj`` as indented JSON, written atomically (an interrupted write leaves the old file).
+
+    Examples:
+        >>> import tempfile
+        >>> path = Path(tempfile.mkdtemp()) / "seed0" / "stages.json"
+        >>> write_json(path, {"core": 1.5})
+        >>> read_json(path, {}), read_json(path.with_name("missing.json"), {})
+        ({'core': 1.5}, {})
+    """
     write_atomic(path, lambda tmp: tmp.write_text(json.dumps(obj, indent=1, default=float)))
 
 
 def read_json(path: Path, default: Any) -> Any:
+    """The JSON content of ``path``, or ``default`` when there is no such file."""
     return json.loads(path.read_text()) if path.is_file() else default
 
 
@@ -58,7 +92,17 @@ class RecordStore:
 
 class SeedLogs:
     """``training.json`` (per policy: steps, time, loss / log-variance history) and
-    ``stages.json`` (wall time per stage) of one training seed."""
+    ``stages.json`` (wall time per stage) of one training seed.
+
+    Examples:
+        >>> import tempfile
+        >>> seed_dir = Path(tempfile.mkdtemp())
+        >>> logs = SeedLogs(seed_dir)
+        >>> with logs.stage("core"):
+        ...     pass
+        >>> list(SeedLogs(seed_dir).stage_times)  # a later invocation reads the times back
+        ['core']
+    """
 
     def __init__(self, seed_dir: Path) -> None:
         self.training_path = seed_dir / "training.json"
@@ -136,20 +180,18 @@ class Invocations:
 
 
 def command_line() -> str:
+    """This process's command line as ``python <argv...>`` (the header of a run's records)."""
     return " ".join(["python", *sys.argv])
 
 
 def git_commit() -> str:
-    """``HEAD``'s hash, with ``+dirty`` when tracked files differ from it."""
-    def git(*args: str) -> str:
-        return subprocess.run(["git", *args], capture_output=True, text=True, check=True,
-                              cwd=Path(__file__).parent).stdout.strip()
-
-    try:
-        dirty = git("status", "--porcelain", "--untracked-files=no")
-        return git("rev-parse", "HEAD") + ("+dirty" if dirty else "")
-    except (OSError, subprocess.CalledProcessError) as err:
-        return f"unknown ({err})"
+    """``HEAD``'s hash of the package source, with ``+dirty`` when tracked files differ from it
+    (:func:`sureflow_rl._provenance.git_state`: computed once per process); ``"unknown"``
+    outside a git checkout or without the ``git`` command."""
+    state = git_state()
+    if not state.commit:
+        return "unknown"
+    return state.commit + ("+dirty" if state.dirty else "")
 
 
 def machine() -> dict[str, Any]:
@@ -166,37 +208,6 @@ def machine() -> dict[str, Any]:
             "python": platform.python_version(), "host": platform.node()}
 
 
-def check_stages(cfg, stages: tuple[str, ...]) -> None:
-    """``cfg.preset`` is one of ``cfg.presets`` and every ``cfg.stages`` entry one of ``stages``."""
-    import utils  # recipes/utils.py
-
-    if cfg.preset not in cfg.presets:
-        raise utils.ConfigError(f"preset={cfg.preset!r}; valid: {list(cfg.presets)}.")
-    for stage in cfg.stages:
-        if stage not in stages:
-            raise utils.ConfigError(f"stages: unknown stage {stage!r}; valid: {stages}.")
-
-
-def trained_actor(logs: SeedLogs, name: str, tcfg, steps: int, task_encoder: str = "saved"):
-    """The policy ``name`` trained to ``steps``: loaded when ``logs`` says it is done and its
-    saved policy exists (``task_encoder`` as in ``utils.load_trained_policy``: ``"original"``
-    embeds instructions it was not trained on), else trained (resuming from its newest
-    checkpoint) and logged."""
-    import train as train_recipe  # recipes/train.py
-    import utils
-
-    policy_dir = Path(tcfg.out_dir) / "policy"
-    entry = logs.training.get(name)
-    if entry and entry["steps"] == steps and (policy_dir / "config.json").is_file():
-        actor, _ = utils.load_trained_policy(policy_dir, task_encoder=task_encoder)
-        return actor
-    trainer = train_recipe.Trainer(tcfg)
-    t0 = time.perf_counter()
-    trainer.train()
-    logs.log_training(name, trainer, time.perf_counter() - t0)
-    return trainer.ema.module
-
-
 #: The evaluation settings a record can name: refinement as written (Alg. 1), none, the
 #: flow-consistent ``renoise`` method, or Alg. 1 at another threshold (``"tau<value>"``).
 SETTINGS_HELP = "refine, no_refine, renoise or tau<value>"
@@ -204,9 +215,17 @@ SETTINGS_HELP = "refine, no_refine, renoise or tau<value>"
 
 def check_setting(setting: str, field: str = "eval.settings") -> str:
     """Returns ``setting`` if it is one of :data:`SETTINGS_HELP`; else raises
-    ``utils.ConfigError`` naming ``field`` and the setting."""
-    import utils
+    :class:`ConfigError` naming ``field`` and the setting.
 
+    Examples:
+        >>> check_setting("tau0.6")
+        'tau0.6'
+        >>> try:
+        ...     check_setting("tau", "x")
+        ... except ConfigError as err:
+        ...     print(err)
+        x: unknown evaluation setting 'tau' (refine, no_refine, renoise or tau<value>, tau > 0).
+    """
     ok = setting in ("refine", "no_refine", "renoise")
     if setting.startswith("tau"):
         try:
@@ -214,44 +233,32 @@ def check_setting(setting: str, field: str = "eval.settings") -> str:
         except ValueError:
             ok = False
     if not ok:
-        raise utils.ConfigError(f"{field}: unknown evaluation setting {setting!r} "
-                                f"({SETTINGS_HELP}, tau > 0).")
+        raise ConfigError(f"{field}: unknown evaluation setting {setting!r} "
+                          f"({SETTINGS_HELP}, tau > 0).")
     return setting
 
 
 @contextmanager
 def evaluation_setting(actor, setting: str) -> Iterator[bool]:
     """Sets ``actor``'s sampler for ``setting`` (checked by :func:`check_setting`) and yields
-    whether it refines; the sampler is restored on exit, also when evaluation raises."""
+    whether it refines; the sampler is restored on exit, also when evaluation raises.
+
+    Examples:
+        >>> from sureflow_rl.modules import SUREFlowActor, SUREFlowConfig
+        >>> actor = SUREFlowActor(SUREFlowConfig.preset("tiny", use_language=False))
+        >>> with evaluation_setting(actor, "tau0.6") as refine:
+        ...     refine, actor.refine_tau
+        (True, 0.6)
+        >>> actor.refine_tau
+        0.9
+    """
     check_setting(setting)
     saved = (actor.refine_method, actor.refine_tau)
     if setting == "renoise":
         actor.set_sampling(refine_method="renoise")
     elif setting.startswith("tau"):
-        actor.set_sampling(tau=float(setting[3:]))
+        actor.set_sampling(refine_tau=float(setting[3:]))
     try:
         yield setting != "no_refine"
     finally:
-        actor.set_sampling(refine_method=saved[0], tau=saved[1])
-
-
-def evaluate_record(actor, tcfg, task: str, *, refine: bool, episodes: int | None = None,
-                    **fields) -> EvaluationRecord:
-    """Evaluates ``actor`` on ``task`` (``utils.evaluate_actor``) with the refinement trace
-    recorded; ``fields`` are the record's identity (model, kind, group, seed, setting, ...)."""
-    import utils
-
-    from sureflow_rl.collectors.refinement_trace import RefinementTrace
-
-    t0 = time.perf_counter()
-    with RefinementTrace(actor) as trace:
-        res = utils.evaluate_actor(actor, tcfg, [task], refine=refine, episodes=episodes)
-    r = res.per_task[task]
-    return EvaluationRecord(
-        task=task, episode_seeds=list(r.seeds), successes=list(r.successes),
-        lengths=list(r.lengths), refinement=dict(res.refinement),
-        refinement_trace=(trace.per_episode(int(tcfg.eval.num_envs), len(r.seeds), r.lengths,
-                                            int(actor.config.chunk)) if refine else []),
-        time_s=time.perf_counter() - t0, max_steps=int(tcfg.eval.max_steps),
-        render_interval=int(res.render_interval), **fields,
-    )
+        actor.set_sampling(refine_method=saved[0], refine_tau=saved[1])

@@ -11,14 +11,14 @@ planning call. :func:`summarize_table1` turns the records into the table:
 
 * ``final``: the final-checkpoint success rate (the stricter figure) per group: the mean over the
   group's tasks, with a percentile bootstrap over tasks (and training seeds) --
-  :func:`~sureflow_rl.collectors.statistics.bootstrap_group_mean`;
+  :func:`~sureflow_rl.evaluation.statistics.bootstrap_group_mean`;
 * ``top5``: DP3's figure (per task the mean of the 5 best periodic evaluations, then the mean over
   tasks) with the bootstrap of a selected maximum
-  (:func:`~sureflow_rl.collectors.statistics.bootstrap_top_k`), where periodic evaluations exist;
+  (:func:`~sureflow_rl.evaluation.statistics.bootstrap_top_k`), where periodic evaluations exist;
 * ``mean_of_groups`` (the paper's "average": the mean of the four group means, a stratified
   bootstrap) and ``all_tasks`` (the mean over all tasks) -- computed only over the groups
   present, and flagged ``complete`` when every task of every group is;
-* paired tests (:func:`~sureflow_rl.collectors.statistics.paired_comparison`: exact McNemar)
+* paired tests (:func:`~sureflow_rl.evaluation.statistics.paired_comparison`: exact McNemar)
   between settings, or models, evaluated on the same episode seeds.
 
 :data:`PUBLISHED_TABLE1` holds the paper's row and the published baselines (per group, in
@@ -39,10 +39,11 @@ from __future__ import annotations
 import math
 from collections import defaultdict
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from sureflow_rl.collectors.statistics import (
+from sureflow_rl.evaluation.published import GROUP_LABELS, PUBLISHED_TABLE1
+from sureflow_rl.evaluation.records import EvaluationRecord
+from sureflow_rl.evaluation.statistics import (
     bootstrap_group_mean,
     bootstrap_mean_of_groups,
     bootstrap_top_k,
@@ -51,76 +52,13 @@ from sureflow_rl.collectors.statistics import (
 )
 
 __all__ = [
-    "GROUP_LABELS",
-    "PUBLISHED_LIBERO_PRO",
-    "PUBLISHED_LIBERO_PRO_AVERAGE",
-    "PUBLISHED_LIBERO_TABLE1",
-    "PUBLISHED_TABLE1",
-    "EvaluationRecord",
+    "SETTING_PAIRS",
     "format_like_with_like",
     "format_paired",
     "format_table1",
-    "horizon_success",
     "like_with_like",
-    "pooled_success_within",
-    "record_key",
     "summarize_table1",
 ]
-
-#: Column labels of Table I, in its order.
-GROUP_LABELS: dict[str, str] = {
-    "easy": "Easy", "medium": "Medium", "hard": "Hard", "very_hard": "Very hard",
-}
-
-#: Published per-group success rates (percent) under the DP3 protocol (top-5 of periodic
-#: evaluations, 3 seeds); ``kind`` says how their policies were trained. The paper's "Average"
-#: is the mean of the four group means.
-PUBLISHED_TABLE1: dict[str, dict[str, Any]] = {
-    "SUREFlow (paper)": {
-        "easy": 97.8, "medium": 93.5, "hard": 86.1, "very_hard": 75.9, "average": 88.32,
-        "source": "SUREFlow paper, Table I", "kind": "not stated",
-    },
-    "Mamba Policy": {
-        "easy": 95.4, "medium": 92.2, "hard": 48.3, "very_hard": 71.2,
-        "source": "SUREFlow paper, Table I", "kind": "single_task",
-    },
-    "DP3": {
-        "easy": 90.9, "medium": 61.6, "hard": 31.7, "very_hard": 49.0,
-        "source": "SUREFlow paper, Table I (DP3 paper)", "kind": "single_task",
-    },
-    "Diffusion Policy": {
-        "easy": 83.6, "medium": 31.1, "hard": 9.0, "very_hard": 26.6,
-        "source": "DP3 paper, Table I", "kind": "single_task",
-    },
-    "FlowPolicy": {
-        "easy": 89.6, "medium": 66.5, "hard": 43.8, "very_hard": 75.8,
-        "source": "FreqPolicy paper, Table 2 (re-run)", "kind": "single_task",
-    },
-    "FreqPolicy": {
-        "easy": 90.6, "medium": 65.8, "hard": 46.8, "very_hard": 79.4,
-        "source": "FreqPolicy paper, Table 2 (re-run)", "kind": "single_task",
-    },
-}
-
-#: The paper's LIBERO columns of Table I (success rate, percent, 50 episodes per task).
-PUBLISHED_LIBERO_TABLE1: dict[str, float] = {
-    "libero_spatial": 94.8, "libero_object": 91.0, "libero_goal": 93.8, "libero_10": 90.2,
-    "average": 92.5,
-}
-
-#: The paper's Table II (LIBERO-PRO, SUREFlow's row): success rate (0-1) per suite and
-#: perturbation; its average (0.49) is over all 20 cells, ``environment`` included.
-PUBLISHED_LIBERO_PRO: dict[str, dict[str, float]] = {
-    "libero_goal": {"object": 0.93, "position": 0.00, "semantic": 0.89, "task": 0.00,
-                    "environment": 0.93},
-    "libero_spatial": {"object": 0.92, "position": 0.00, "semantic": 0.90, "task": 0.00,
-                       "environment": 0.93},
-    "libero_10": {"object": 0.21, "position": 0.00, "semantic": 0.78, "task": 0.00,
-                  "environment": 0.74},
-    "libero_object": {"object": 0.68, "position": 0.00, "semantic": 0.94, "task": 0.00,
-                      "environment": 0.91},
-}
-PUBLISHED_LIBERO_PRO_AVERAGE = 0.49
 
 #: Setting pairs compared with the paired test whenever both were evaluated (first minus second).
 SETTING_PAIRS: tuple[tuple[str, str], ...] = (
@@ -132,128 +70,6 @@ SETTING_PAIRS: tuple[tuple[str, str], ...] = (
     ("tau0.6", "no_refine"),
     ("tau0.8", "no_refine"),
 )
-
-
-def record_key(model: str, kind: str, task: str, seed: int, setting: str, train_step: int,
-               condition: str = "") -> tuple:
-    """The key of the :class:`EvaluationRecord` with these fields (what a resumed run looks up
-    before it evaluates); ``condition`` is appended only when non-empty.
-
-    Examples:
-        >>> record_key("sureflow", "multi_task", "reach-v3", 0, "refine", 5000)
-        ('sureflow', 'multi_task', 'reach-v3', 0, 'refine', 5000)
-    """
-    key = (model, kind, task, int(seed), setting, int(train_step))
-    return key + (condition,) if condition else key
-
-
-@dataclass
-class EvaluationRecord:
-    """One evaluation of one policy on one task in one setting, with per-episode outcomes.
-
-    Attributes:
-        model: the model variant (``"sureflow"``, ``"no_urflow"``, ``"no_mgad"``...).
-        kind: ``"multi_task"`` (one policy per difficulty group) or ``"single_task"``.
-        group: the task's difficulty group.
-        task: the evaluated task.
-        seed: the training seed.
-        setting: how it was sampled (``"refine"``, ``"no_refine"``, ``"renoise"``,
-            ``"tau<value>"``; ``"no_urflow"`` models have no refinement: ``"no_refine"``).
-        train_step: the training step of the evaluated weights.
-        final: whether ``train_step`` is the final checkpoint.
-        episode_seeds / successes / lengths: per episode (``lengths``: steps to the first
-            success, or the episode limit).
-        refinement: the actor's mean refinement statistics over the evaluation.
-        refinement_trace: per episode, the refined fraction of every planning call (its
-            chunk ``j`` covers steps ``[j * chunk, (j + 1) * chunk)``); empty if not recorded.
-        time_s: wall time of the evaluation.
-        max_steps: the episode limit.
-        render_interval: the cameras were rendered every this many steps (the policy's
-            planning interval: the outcomes equal rendering every step).
-        condition: the evaluation condition when it is not the benchmark's own (a LIBERO-PRO
-            perturbation: ``"object"``, ``"position"``...); ``""`` otherwise.
-    """
-
-    model: str
-    kind: str
-    group: str
-    task: str
-    seed: int
-    setting: str
-    train_step: int
-    final: bool
-    episode_seeds: list[int]
-    successes: list[bool]
-    lengths: list[int]
-    refinement: dict[str, float] = field(default_factory=dict)
-    refinement_trace: list[list[float]] = field(default_factory=list)
-    time_s: float = 0.0
-    max_steps: int = 0
-    render_interval: int = 1
-    condition: str = ""
-
-    def __post_init__(self) -> None:
-        if self.kind not in ("multi_task", "single_task"):
-            raise ValueError(
-                f"EvaluationRecord: kind={self.kind!r}; valid: multi_task, single_task."
-            )
-        n = len(self.episode_seeds)
-        if not n or len(self.successes) != n or len(self.lengths) != n:
-            raise ValueError(
-                f"EvaluationRecord {self.key}: episode_seeds, successes and lengths must be "
-                f"equally long and non-empty, got {n}, {len(self.successes)}, {len(self.lengths)}."
-            )
-
-    @property
-    def key(self) -> tuple:
-        """What identifies the record in a run (resuming skips a record whose key exists); the
-        ``condition`` is appended when there is one."""
-        return record_key(self.model, self.kind, self.task, self.seed, self.setting,
-                          self.train_step, self.condition)
-
-    @property
-    def success_rate(self) -> float:
-        return sum(map(bool, self.successes)) / len(self.successes)
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any], source: str = "") -> EvaluationRecord:
-        """Builds a record, raising a ``ValueError`` that names ``source`` and the missing keys."""
-        names = set(cls.__dataclass_fields__)
-        missing = {"model", "kind", "group", "task", "seed", "setting", "train_step", "final",
-                   "episode_seeds", "successes", "lengths"} - set(data)
-        if missing:
-            raise ValueError(f"evaluation record {source}: missing keys {sorted(missing)}.")
-        return cls(**{k: v for k, v in data.items() if k in names})
-
-
-def horizon_success(
-    successes: Sequence[bool], lengths: Sequence[int], horizons: Sequence[int]
-) -> list[float]:
-    """Success rate within each horizon ``H``: success with its first success at step ``<= H``.
-
-    Exact from one run at the longest horizon when episodes stop at their first success (the
-    policy does not see the limit, so an episode's first ``H`` steps do not depend on it).
-
-    Examples:
-        >>> horizon_success([True, True, False], [30, 120, 200], [50, 150])
-        [0.3333333333333333, 0.6666666666666666]
-    """
-    n = len(successes)
-    return [sum(1 for s, ln in zip(successes, lengths) if s and ln <= h) / n for h in horizons]
-
-
-def pooled_success_within(
-    records: Sequence[EvaluationRecord], horizons: Sequence[int]
-) -> dict[str, Any]:
-    """:func:`horizon_success` over every episode of ``records`` pooled (the success vs horizon
-    curve of a policy setting over a group of tasks), with how many records and episodes."""
-    successes = [s for r in records for s in r.successes]
-    lengths = [n for r in records for n in r.lengths]
-    return {"n_tasks": len(records), "episodes": len(successes),
-            "success_within": horizon_success(successes, lengths, horizons)}
 
 
 # ---------------------------------------------------------------------------------- summary
