@@ -82,26 +82,20 @@ def is_noisy(load_average: float, cores: int) -> bool:
 
 
 def machine_info() -> dict:
-    """Cores, torch version/threads, device name and load average (taken now)."""
+    """Cores, torch version/threads, device name, CPU (model name, family / model numbers, vector
+    extensions: :func:`sureflow_rl._provenance.cpu_description`) and load average (taken now)."""
     cores = os.cpu_count() or 1
     load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
-    if torch.cuda.is_available():
-        device = torch.cuda.get_device_name(0)
-    else:
-        device = platform.processor() or platform.machine() or "cpu"
-        try:  # the CPU model name is only in /proc/cpuinfo on Linux
-            with open("/proc/cpuinfo") as f:
-                for line in f:
-                    if line.startswith("model name"):
-                        device = line.split(":", 1)[1].strip()
-                        break
-        except OSError:
-            pass
+    from sureflow_rl._provenance import cpu_description
+
+    cpu = cpu_description()
+    device = torch.cuda.get_device_name(0) if torch.cuda.is_available() else cpu
     return {
         "cores": cores,
         "torch": torch.__version__,
         "torch_threads": torch.get_num_threads(),
         "device": device,
+        "cpu": cpu,
         "cuda": torch.cuda.is_available(),
         "python": platform.python_version(),
         "load_average": [float(x) for x in load],

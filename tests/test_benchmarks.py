@@ -18,6 +18,8 @@ from pathlib import Path
 import pytest
 import torch
 
+from sureflow_rl._provenance import cpu_description
+
 _BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
@@ -76,6 +78,7 @@ def test_machine_info():
     info = _timing.machine_info()
     assert info["cores"] >= 1 and info["torch"] == torch.__version__
     assert info["torch_threads"] == 1 and isinstance(info["device"], str)
+    assert info["cpu"] == cpu_description()  # the family / model numbers, not only the name
     assert len(info["load_average"]) == 3 and isinstance(info["noisy"], bool)
     assert _timing.is_noisy(3.0, 2) and not _timing.is_noisy(1.0, 2)
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from sureflow_rl._provenance import GitState, git_state
+from sureflow_rl._provenance import GitState, cpu_description, git_state
 from sureflow_rl.evaluation.records import EvaluationRecord
 from sureflow_rl.training.run_records import RecordStore, git_commit
 
@@ -130,3 +130,28 @@ def test_the_recipes_records_carry_the_commit_and_the_reported_init_states(monke
                                 train_step=1, final=True)
     assert (rec.commit, rec.dirty) == tuple(git_state())
     assert rec.init_state_indices == [0, 1] and rec.episode_seeds == [5, 6]
+
+
+_TWO_PROCESSORS = """processor : 0
+vendor_id : AuthenticAMD
+cpu family : 23
+model : 49
+model name : AMD EPYC
+flags : fpu sse2 avx avx2 fma
+
+processor : 1
+cpu family : 99
+model name : Other
+"""
+
+
+def test_cpu_description_tells_apart_cpus_that_share_a_model_name():
+    zen2 = cpu_description(_TWO_PROCESSORS)
+    zen3 = cpu_description(_TWO_PROCESSORS.replace("family : 23", "family : 25"))
+    assert zen2 == "AMD EPYC (family 23, model 49; avx2 fma)"  # the first processor's block only
+    assert zen3 != zen2
+
+
+def test_cpu_description_names_the_vector_extensions_of_an_arm_cpu():
+    text = "processor : 0\nFeatures : fp asimd sve\nCPU implementer : 0x41\n"
+    assert cpu_description(text).endswith("(asimd sve)")

@@ -195,14 +195,13 @@ def git_commit() -> str:
 
 
 def machine() -> dict[str, Any]:
-    """CPU model, cores, torch / CUDA device, Python and host of this machine."""
+    """CPU (model name, family / model numbers, vector extensions), cores, torch / CUDA device,
+    Python and host of this machine."""
     import torch
 
-    cpu = platform.processor() or platform.machine()
-    if Path("/proc/cpuinfo").is_file():
-        names = [ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text()
-                 .splitlines() if ln.startswith("model name")]
-        cpu = names[0] if names else cpu
+    from sureflow_rl._provenance import cpu_description
+
+    cpu = cpu_description()
     return {"cpu": cpu, "cores": os.cpu_count(), "torch": torch.__version__,
             "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
             "python": platform.python_version(), "host": platform.node()}
