@@ -320,6 +320,13 @@ inline void bwd_states(int64_t n0, int64_t L, int64_t N, int64_t D, const BlockD
   constexpr int W = lanes<T, V>();
   constexpr int S = kMaxLanes;  // per-t stride of the block buffers
   const int64_t d0 = blk.d0;
+  // The block's rows as locals: store() writes through memcpy, which may alias anything, so
+  // fields read through blk would be reloaded from memory after every store of the loops below.
+  const T* const dt_row = blk.dt;
+  const T* const dtu_row = blk.dtu;
+  const T* const dy_row = blk.dy;
+  T* const ddtu_row = blk.ddtu;
+  T* const ddta_row = blk.ddta;
   V Ak[NB], Ae[NB], hk[NB];
   for (int k = 0; k < NB; ++k) {
     Ak[k] = load<V>(A_t + (n0 + k) * D + d0);
@@ -327,7 +334,7 @@ inline void bwd_states(int64_t n0, int64_t L, int64_t N, int64_t D, const BlockD
     hk[k] = splat<V>(T(0));
   }
   for (int64_t t = 0; t < L; ++t) {
-    const V dtv = load<V>(blk.dt + t * S), dtut = load<V>(blk.dtu + t * S);
+    const V dtv = load<V>(dt_row + t * S), dtut = load<V>(dtu_row + t * S);
     const T* Bt = B_ + t * N + n0;
     V e[NB];
     for (int k = 0; k < NB; ++k) e[k] = dtv * Ae[k];
@@ -353,10 +360,10 @@ inline void bwd_states(int64_t n0, int64_t L, int64_t N, int64_t D, const BlockD
   V hc[NB];
   for (int k = 0; k < NB; ++k) hc[k] = hk[k];
   for (int64_t t = L - 1; t >= 0; --t) {
-    const V dyt = load<V>(blk.dy + t * S), dtut = load<V>(blk.dtu + t * S);
+    const V dyt = load<V>(dy_row + t * S), dtut = load<V>(dtu_row + t * S);
     const T* Bt = B_ + t * N + n0;
     const T* Ct = C_ + t * N + n0;
-    V gu = load<V>(blk.ddtu + t * S);
+    V gu = load<V>(ddtu_row + t * S);
     if (t == 0) {
       for (int k = 0; k < NB; ++k) {
         const V gg = gk[k] + dyt * Ct[k];
@@ -366,11 +373,11 @@ inline void bwd_states(int64_t n0, int64_t L, int64_t N, int64_t D, const BlockD
         store(pb, load<V>(pb) + gg * dtut);
         gu += gg * Bt[k];
       }
-      store(blk.ddtu, gu);
+      store(ddtu_row, gu);
       break;
     }
-    const V dtv = load<V>(blk.dt + t * S);
-    V ga = load<V>(blk.ddta + t * S);
+    const V dtv = load<V>(dt_row + t * S);
+    V ga = load<V>(ddta_row + t * S);
     for (int k = 0; k < NB; ++k) {
       const V hp = load<V>(hs + (k * L + t - 1) * W);  // h_{t-1}
       const V gg = gk[k] + dyt * Ct[k];                // dLoss/dh_t
@@ -385,8 +392,8 @@ inline void bwd_states(int64_t n0, int64_t L, int64_t N, int64_t D, const BlockD
       dAk[k] += X * dtv;
       hc[k] = hp;
     }
-    store(blk.ddtu + t * S, gu);
-    store(blk.ddta + t * S, ga);
+    store(ddtu_row + t * S, gu);
+    store(ddta_row + t * S, ga);
   }
   for (int k = 0; k < NB; ++k) {
     T* row = accA + (n0 + k) * D + d0;
@@ -488,6 +495,30 @@ void bwd_finish(const ScanArgs& a, int64_t b, const BlockData<T>& blk, T* accD, 
   }
 }
 
+// d_dt_wt[r, d] += sum_t ddrow[t, d] x[t, r] for the NR ranks r0 .. r0 + NR - 1 and the vector
+// channels of one item (x: its dt_low row). Ranks are the inner loop: the rows of ddrow are D
+// elements apart (2 KB at D = 512, a few L1 sets), so each vector of one read serves NR ranks.
+template <typename T, typename V, int NR>
+inline void rank_tile_grads(const ScanArgs& a, int64_t r0, const T* ddrow, const T* x, T* accW) {
+  constexpr int W = lanes<T, V>();
+  const int64_t L = a.seqlen, D = a.dim;
+  for (int64_t d = 0; d + W <= D; d += W) {
+    V s[NR];
+    for (int j = 0; j < NR; ++j) s[j] = splat<V>(T(0));
+    for (int64_t t = 0; t < L; ++t) {
+      const V dv = load<V>(ddrow + t * D + d);
+      const T* xt = x + t * a.sdll + r0;
+      for (int j = 0; j < NR; ++j) s[j] += dv * xt[j];
+    }
+    for (int j = 0; j < NR; ++j) {
+      T* row = accW + (r0 + j) * D + d;
+      store(row, load<V>(row) + s[j]);
+    }
+  }
+}
+
+constexpr int kRankTile = 8;
+
 // Gradients of the low-rank delta for one (batch b, group 0) item from its d(delta) row ddrow
 // [L][D]: d_dt_low[b, t, r] = sum_d ddrow[t, d] dt_wt[r, d] (written: the item owns row b), and
 // d_dt_wt[r, d] += sum_t ddrow[t, d] dt_low[b, t, r] into the thread's accumulator accW [R, D].
@@ -500,18 +531,15 @@ void lowrank_grads(const ScanArgs& a, int64_t b, const T* ddrow, T* accW) {
   const T* wt = static_cast<const T*>(a.dt_wt);
   T* dlow = static_cast<T*>(a.d_dt_low) + b * L * R;
   const int64_t Dv = D / W * W;
-  for (int64_t r = 0; r < R; ++r) {
-    T* row = accW + r * D;
-    int64_t d = 0;
-    for (; d < Dv; d += W) {
-      V s = splat<V>(T(0));
-      for (int64_t t = 0; t < L; ++t) s += load<V>(ddrow + t * D + d) * x[t * a.sdll + r];
-      store(row + d, load<V>(row + d) + s);
-    }
-    for (; d < D; ++d) {
+  int64_t r0 = 0;
+  for (; r0 + kRankTile <= R; r0 += kRankTile)
+    rank_tile_grads<T, V, kRankTile>(a, r0, ddrow, x, accW);
+  for (; r0 < R; ++r0) rank_tile_grads<T, V, 1>(a, r0, ddrow, x, accW);
+  for (int64_t d = Dv; d < D; ++d) {
+    for (int64_t r = 0; r < R; ++r) {
       T s = T(0);
       for (int64_t t = 0; t < L; ++t) s += ddrow[t * D + d] * x[t * a.sdll + r];
-      row[d] += s;
+      accW[r * D + d] += s;
     }
   }
   for (int64_t t = 0; t < L; ++t) {
