@@ -2,7 +2,7 @@
 
 Measures fwd+bwd time (median over interleaved rounds after warm-up, ratios as the median of
 per-round ratios: ``_timing.compare_ms``) of one Mamba mixer (d_model 256,
-d_state 64, expand 2, batch 64, L in {16, 64}) with three scan implementations, run side by side:
+d_state 64, expand 2, batch 64, L in {16, 64}) with these scan implementations, run side by side:
 
 * ``ours``: the mixer's own path,
   :func:`sureflow_rl.ops.selective_scan_dt_proj_fn`, i.e. the fused C++
@@ -12,6 +12,8 @@ d_state 64, expand 2, batch 64, L in {16, 64}) with three scan implementations, 
   fallback without a C++ compiler),
 * ``loop``: a plain eager per-step autograd loop (``exp(dt_t A)`` per step, no [B, L, D, N]),
 * ``mambapy``: ``mambapy.pscan`` (Blelloch parallel scan over materialized [B, L, D, N] tensors),
+* ``noscan``: the scan replaced by ``u * silu(z)`` (a lower bound: the projections, convolution
+  and gate alone; ``loop_ms / noscan_ms`` is the most any scan could make of ``loop/ours``),
 * ``ours_<variant>``: the fused kernel built as each other ISA variant this machine can build
   (``avx512``, ``avx2``, ``portable``: :func:`sureflow_rl.ops._cpu_build.buildable_variants`;
   ``kernel`` in the results says which one the default build is),
@@ -191,7 +193,7 @@ def run(quick: bool = False, tiny: bool = False, baseline: str | None = None) ->
     }
     mixer = Mamba(d_model, d_state=d_state, expand=2)
     impls = [("ours", None, "auto", None), ("ours_torch", selective_scan_fn, "torch", None),
-             ("loop", loop_scan, "auto", None)]
+             ("loop", loop_scan, "auto", None), ("noscan", noscan, "auto", None)]
     if _has_mambapy:
         impls.append(("mambapy", mambapy_scan, "auto", None))
     # the other kernel variants this machine builds (the default one is "ours")
@@ -224,6 +226,8 @@ def run(quick: bool = False, tiny: bool = False, baseline: str | None = None) ->
             row[f"{name}_ms"] = med[name]
         row["max_abs_err_vs_loop"] = (outs["ours"] - outs["loop"]).abs().max().item()
         row["loop_over_ours"] = ratio["loop"]
+        # the mixer step with a scan that costs nothing: what bounds every ratio to ours
+        row["noscan_over_ours"] = ratio["noscan"]
         row["torch_over_ours"] = ratio["ours_torch"]
         if "mambapy" in outs:
             row["mambapy_over_ours"] = ratio["mambapy"]
@@ -301,6 +305,11 @@ def _print_table(res: dict) -> None:
             f"{mp:>11.1f} {r['loop_over_ours']:>10.2f} {r['torch_over_ours']:>11.2f} {mr:>13.2f} "
             f"{r['max_abs_err_vs_loop']:>15.2e}"
         )
+        if "noscan_ms" in r:
+            print(f"{'':>4} without the scan: {r['noscan_ms']:.1f} ms "
+                  f"(x{r['noscan_over_ours']:.2f} ours; bounds loop/ours at "
+                  f"x{r['loop_ms'] / r['noscan_ms']:.2f}, torch/ours at "
+                  f"x{r['ours_torch_ms'] / r['noscan_ms']:.2f})")
         for v in (v for v in (*_cpu_build.KERNEL_VARIANTS, "baseline") if f"ours_{v}_ms" in r):
             print(f"{'':>4} variant {v}: {r[f'ours_{v}_ms']:.1f} ms (x{r[f'{v}_over_ours']:.2f} "
                   f"the default build's)")

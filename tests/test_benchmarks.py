@@ -171,7 +171,7 @@ def test_scan_and_kernel_sections_tiny(tmp_path):
     assert res["scan"] and "backbone" in res
     others = [v for v in _cpu_build.buildable_variants() if v != res["scan_kernel"]["isa"]]
     for row in res["scan"]:
-        _check(row, ["ours_ms", "loop_ms", "loop_over_ours"])
+        _check(row, ["ours_ms", "loop_ms", "loop_over_ours", "noscan_ms", "noscan_over_ours"])
         _check(row, [f"ours_{v}_ms" for v in others] + [f"{v}_over_ours" for v in others])
     _check(res["backbone"], ["mamba_ms", "transformer_ms", "mamba_over_transformer"])
     rows = res["kernels"]["rows"]
