@@ -2,9 +2,9 @@
 
 Every figure the benchmarks report is a median over ``repeats`` timed calls after ``warmup``
 untimed ones. Comparisons go through :func:`compare_ms`, which *interleaves* the candidates
-(A B C, A B C, ...) so that all of them see the same machine load; the ratio it reports is the
-median of the per-round ratios, which is much more stable on a shared machine than the ratio of
-two medians taken at different moments.
+(A B C, B C A, C A B, ...) so that all of them see the same machine load and none always follows
+the same neighbour; the ratio it reports is the median of the per-round ratios, which is much more
+stable on a shared machine than the ratio of two medians taken at different moments.
 """
 from __future__ import annotations
 
@@ -48,7 +48,8 @@ def compare_ms(
     Args:
         fns: name -> zero-argument callable; the first one is the reference.
         warmup: untimed rounds.
-        repeats: timed rounds (each round calls every candidate once, in order).
+        repeats: timed rounds (each round calls every candidate once; round ``r`` starts with
+            candidate ``r mod len(fns)`` and goes on in order, wrapping around).
 
     Returns:
         ``(medians_ms, ratios)``: per-candidate median milliseconds, and for every candidate
@@ -62,8 +63,13 @@ def compare_ms(
             fns[name]()
     _sync()
     times: dict[str, list[float]] = {name: [] for name in names}
-    for _ in range(repeats):
-        for name in names:
+    for r in range(repeats):
+        # Each round starts one candidate further on (A B C, B C A, C A B, ...). Why: a call pays
+        # for what the one before it left behind (freed memory the allocator hands back to the
+        # OS and faults in again, evicted caches); in a fixed order the same candidate always
+        # follows the same neighbour. Measured: the fused mixer step right after mambapy's
+        # 0.5 GB of [B, L, D, N] tensors took 71 ms (median) against 57 ms in its own rounds.
+        for name in names[r % len(names):] + names[:r % len(names)]:
             t0 = time.perf_counter()
             fns[name]()
             _sync()

@@ -74,6 +74,13 @@ def test_compare_ms_interleaves_and_ratios():
         _timing.time_ms(lambda: None, 0, 0)
 
 
+def test_compare_ms_rotates_which_candidate_opens_a_round():
+    calls = []
+    fns = {name: (lambda name=name: calls.append(name)) for name in "abc"}
+    _timing.compare_ms(fns, warmup=0, repeats=3)
+    assert calls == list("abc" "bca" "cab")
+
+
 def test_machine_info():
     info = _timing.machine_info()
     assert info["cores"] >= 1 and info["torch"] == torch.__version__
