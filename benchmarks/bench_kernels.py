@@ -70,7 +70,8 @@ def baseline_kernels(rev: str):
 
 
 def fma_peak(variant: str, threads: int, seconds: float = 0.5) -> float:
-    """Measured vector FMAs per second of ``threads`` threads, with a variant's flags."""
+    """Measured vector FMAs per second of ``threads`` threads, with a variant's flags: the
+    fastest of three runs of at least ``seconds`` each."""
     cxx = _cpu_build._compiler()
     version = subprocess.run([cxx, "--version"], capture_output=True, text=True).stdout
     with tempfile.TemporaryDirectory() as tmp:
@@ -89,8 +90,15 @@ def fma_peak(variant: str, threads: int, seconds: float = 0.5) -> float:
         lib.sureflow_fma_peak(iters, threads)
         dt = time.perf_counter() - t0
         if dt >= seconds:
-            return iters * chains * threads / dt
+            break
         iters *= 2
+    # The best of three: a peak is what the CPU can do, and on a shared host one measurement
+    # came out at half of the others (5.8 against 11.5 G/s for the same instructions).
+    for _ in range(2):
+        t0 = time.perf_counter()
+        lib.sureflow_fma_peak(iters, threads)
+        dt = min(dt, time.perf_counter() - t0)
+    return iters * chains * threads / dt
 
 
 def _scan_inputs(L: int, batch=64, dim=512, dstate=64, rank=16):
