@@ -517,7 +517,8 @@ inline void rank_tile_grads(const ScanArgs& a, int64_t r0, const T* ddrow, const
   }
 }
 
-constexpr int kRankTile = 8;
+// Ranks per tile. AVX-512 builds: 1, the loop order (one rank at a time) measured there.
+constexpr int kRankTile = SUREFLOW_ISA_AVX512 ? 1 : 8;
 
 // Gradients of the low-rank delta for one (batch b, group 0) item from its d(delta) row ddrow
 // [L][D]: d_dt_low[b, t, r] = sum_d ddrow[t, d] dt_wt[r, d] (written: the item owns row b), and
@@ -531,23 +532,10 @@ void lowrank_grads(const ScanArgs& a, int64_t b, const T* ddrow, T* accW) {
   const T* wt = static_cast<const T*>(a.dt_wt);
   T* dlow = static_cast<T*>(a.d_dt_low) + b * L * R;
   const int64_t Dv = D / W * W;
-#if SUREFLOW_ISA_AVX512
-  // the loop order measured on AVX-512 (one rank at a time), kept as it was
-  for (int64_t r = 0; r < R; ++r) {
-    T* row = accW + r * D;
-    int64_t d = 0;
-    for (; d < Dv; d += W) {
-      V s = splat<V>(T(0));
-      for (int64_t t = 0; t < L; ++t) s += load<V>(ddrow + t * D + d) * x[t * a.sdll + r];
-      store(row + d, load<V>(row + d) + s);
-    }
-  }
-#else
   int64_t r0 = 0;
   for (; r0 + kRankTile <= R; r0 += kRankTile)
     rank_tile_grads<T, V, kRankTile>(a, r0, ddrow, x, accW);
   for (; r0 < R; ++r0) rank_tile_grads<T, V, 1>(a, r0, ddrow, x, accW);
-#endif
   for (int64_t d = Dv; d < D; ++d) {
     for (int64_t r = 0; r < R; ++r) {
       T s = T(0);
