@@ -138,37 +138,7 @@ class LiberoRun:
 
     def train_config(self, suite: str) -> DictConfig:
         """The training config of the suite's policy: the base config, the preset, LIBERO."""
-        from hydra import compose
-
-        from sureflow_rl.envs.libero import LIBERO_MAX_EPISODE_STEPS
-
-        cfg = self.cfg
-        tcfg = compose(config_name=cfg.train_config_name, overrides=list(cfg.train_overrides))
-        budget = int(LIBERO_MAX_EPISODE_STEPS[suite])  # the demonstrations' episode limit
-        fields = {
-            **OmegaConf.to_container(self.preset.train, resolve=True),
-            "seed": self.seed, "out_dir": str(Path(cfg.work_dir) / f"seed{self.seed}" / suite),
-            "resume": True, "state_only": False,
-            "env.simulator": "libero", "env.group": None, "env.tasks": suite_tasks(cfg, suite),
-            "env.max_episode_steps": budget,
-            # evaluation episode i starts from the suite's init state i
-            "env.kwargs": {"suite": suite, "init_state_mode": "episode"},
-            "dataset.source": "scripted", "dataset.dir": cfg.demos_dir,
-            "dataset.demos_per_task": int(cfg.demos_per_task),
-            "dataset.env_kwargs": {"init_state_mode": "sampled"},
-            "dataset.num_envs": 1,  # the expert reads its env's simulator
-            "dataset.stop_after_success": None,  # LIBERO ends an episode at its success
-            "model.task_encoder": "minilm",  # offline weights; LIBERO-PRO rewords the tasks
-            "train.steps": int(self.preset.train_steps), "train.eval_every": 0,
-            "logger.backend": "csv",
-            "eval.episodes_per_task": int(cfg.eval.episodes),
-            "eval.num_envs": int(cfg.eval.num_envs),
-            "eval.max_steps": int(cfg.eval.max_steps or budget),
-            "eval.noise": "random", "eval.video": False, "eval.replan_interval": None,
-        }
-        for key, value in fields.items():
-            OmegaConf.update(tcfg, key, value, force_add=True, merge=False)
-        return tcfg
+        return utils.libero_train_config(self.cfg, self.seed, suite, suite_tasks(self.cfg, suite))
 
     # ------------------------------------------------------------------ stages
     def expert(self, suite: str) -> None:

@@ -88,28 +88,7 @@ class Table1Run:
     # ------------------------------------------------------------------ configs
     def train_config(self, name: str, tasks: Sequence[str], steps: int, model: str) -> DictConfig:
         """The training config of one policy: the base config, the preset, the protocol."""
-        from hydra import compose
-
-        cfg = self.cfg
-        tcfg = compose(config_name=cfg.train_config_name, overrides=list(cfg.train_overrides))
-        fields = {
-            **OmegaConf.to_container(self.preset.train, resolve=True),
-            "seed": self.seed, "out_dir": str(Path(cfg.work_dir) / f"seed{self.seed}" / name),
-            "resume": True, "state_only": False,
-            "env.simulator": "metaworld", "env.group": None, "env.tasks": list(tasks),
-            "env.max_episode_steps": int(cfg.demos_max_steps),
-            "dataset.source": "scripted", "dataset.dir": cfg.demos_dir,
-            "dataset.demos_per_task": int(cfg.demos_per_task),
-            "train.steps": int(steps), "train.eval_every": 0, "logger.backend": "csv",
-            "eval.episodes_per_task": int(cfg.eval.episodes),
-            "eval.max_steps": int(cfg.eval.max_steps), "eval.num_envs": int(cfg.eval.num_envs),
-            "eval.noise": "random", "eval.video": False, "eval.replan_interval": None,
-        }
-        for key, value in fields.items():
-            OmegaConf.update(tcfg, key, value, force_add=True)
-        for key, value in MODELS[model].items():
-            OmegaConf.update(tcfg, f"model.overrides.{key}", value, force_add=True)
-        return tcfg
+        return utils.table1_train_config(self.cfg, self.seed, name, tasks, steps, MODELS[model])
 
     # ------------------------------------------------------------------ evaluation
     def record_key(self, model, kind, task, setting, step) -> tuple:

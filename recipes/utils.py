@@ -261,17 +261,16 @@ def make_logger(cfg: DictConfig):
 
 # ---------------------------------------------------------------------------- evaluation
 def make_eval_policy(actor: SUREFlowActor, replan_interval: int | None = None):
-    """The actor executing whole chunks (or re-planning every ``replan_interval`` actions).
+    """The actor executing whole chunks (or re-planning every ``replan_interval`` actions, or
+    where its gate says: ``sureflow_rl.modules.chunk_executor``).
 
     The evaluation harness finds the actor inside the wrapper and seeds its noise per episode
     (``SUREFlowActor.seed_noise``); the wrapper passes the row index entry on with the rows it
     re-plans.
     """
-    from torchrl.modules import MultiStepActorWrapper
+    from sureflow_rl.modules import chunk_executor
 
-    return MultiStepActorWrapper(
-        actor, n_steps=actor.config.chunk, replan_interval=replan_interval
-    )
+    return chunk_executor(actor, replan_interval)
 
 
 def evaluate_actor(
@@ -456,12 +455,80 @@ def format_table(results: dict) -> str:
 
 # ---------------------------------------------------------------------------- benchmark runs
 def check_stages(cfg: DictConfig, stages: tuple[str, ...]) -> None:
-    """``cfg.preset`` is one of ``cfg.presets`` and every ``cfg.stages`` entry one of ``stages``."""
-    if cfg.preset not in cfg.presets:
+    """``cfg.preset`` (if the config has presets) is one of ``cfg.presets`` and every
+    ``cfg.stages`` entry one of ``stages``."""
+    if "presets" in cfg and cfg.preset not in cfg.presets:
         raise ConfigError(f"preset={cfg.preset!r}; valid: {list(cfg.presets)}.")
     for stage in cfg.stages:
         if stage not in stages:
             raise ConfigError(f"stages: unknown stage {stage!r}; valid: {stages}.")
+
+
+def table1_train_config(cfg: DictConfig, seed: int, name: str, tasks: Sequence[str], steps: int,
+                        model_overrides: dict[str, Any]) -> DictConfig:
+    """The training config of one policy of the Meta-World Table I protocol
+    (``recipes/metaworld_table1.yaml`` as ``cfg``): the base config, the preset, the protocol,
+    ``model.overrides`` (e.g. ``{"use_urflow": False}``); its ``out_dir`` is
+    ``<work_dir>/seed<seed>/<name>``."""
+    from hydra import compose
+
+    preset = cfg.presets[cfg.preset]
+    tcfg = compose(config_name=cfg.train_config_name, overrides=list(cfg.train_overrides))
+    fields = {
+        **OmegaConf.to_container(preset.train, resolve=True),
+        "seed": int(seed), "out_dir": str(Path(cfg.work_dir) / f"seed{int(seed)}" / name),
+        "resume": True, "state_only": False,
+        "env.simulator": "metaworld", "env.group": None, "env.tasks": list(tasks),
+        "env.max_episode_steps": int(cfg.demos_max_steps),
+        "dataset.source": "scripted", "dataset.dir": cfg.demos_dir,
+        "dataset.demos_per_task": int(cfg.demos_per_task),
+        "train.steps": int(steps), "train.eval_every": 0, "logger.backend": "csv",
+        "eval.episodes_per_task": int(cfg.eval.episodes),
+        "eval.max_steps": int(cfg.eval.max_steps), "eval.num_envs": int(cfg.eval.num_envs),
+        "eval.noise": "random", "eval.video": False, "eval.replan_interval": None,
+    }
+    for key, value in fields.items():
+        OmegaConf.update(tcfg, key, value, force_add=True)
+    for key, value in model_overrides.items():
+        OmegaConf.update(tcfg, f"model.overrides.{key}", value, force_add=True)
+    return tcfg
+
+
+def libero_train_config(cfg: DictConfig, seed: int, suite: str, tasks: Sequence[str]) -> DictConfig:
+    """The training config of a suite's policy in the LIBERO protocol
+    (``recipes/libero_suite.yaml`` as ``cfg``): the base config, the preset, LIBERO; its
+    ``out_dir`` is ``<work_dir>/seed<seed>/<suite>``."""
+    from hydra import compose
+
+    from sureflow_rl.envs.libero import LIBERO_MAX_EPISODE_STEPS
+
+    preset = cfg.presets[cfg.preset]
+    tcfg = compose(config_name=cfg.train_config_name, overrides=list(cfg.train_overrides))
+    budget = int(LIBERO_MAX_EPISODE_STEPS[suite])  # the demonstrations' episode limit
+    fields = {
+        **OmegaConf.to_container(preset.train, resolve=True),
+        "seed": int(seed), "out_dir": str(Path(cfg.work_dir) / f"seed{int(seed)}" / suite),
+        "resume": True, "state_only": False,
+        "env.simulator": "libero", "env.group": None, "env.tasks": list(tasks),
+        "env.max_episode_steps": budget,
+        # evaluation episode i starts from the suite's init state i
+        "env.kwargs": {"suite": suite, "init_state_mode": "episode"},
+        "dataset.source": "scripted", "dataset.dir": cfg.demos_dir,
+        "dataset.demos_per_task": int(cfg.demos_per_task),
+        "dataset.env_kwargs": {"init_state_mode": "sampled"},
+        "dataset.num_envs": 1,  # the expert reads its env's simulator
+        "dataset.stop_after_success": None,  # LIBERO ends an episode at its success
+        "model.task_encoder": "minilm",  # offline weights; LIBERO-PRO rewords the tasks
+        "train.steps": int(preset.train_steps), "train.eval_every": 0,
+        "logger.backend": "csv",
+        "eval.episodes_per_task": int(cfg.eval.episodes),
+        "eval.num_envs": int(cfg.eval.num_envs),
+        "eval.max_steps": int(cfg.eval.max_steps or budget),
+        "eval.noise": "random", "eval.video": False, "eval.replan_interval": None,
+    }
+    for key, value in fields.items():
+        OmegaConf.update(tcfg, key, value, force_add=True, merge=False)
+    return tcfg
 
 
 def trained_actor(logs: SeedLogs, name: str, tcfg: DictConfig, steps: int,
@@ -483,9 +550,14 @@ def trained_actor(logs: SeedLogs, name: str, tcfg: DictConfig, steps: int,
 
 
 def evaluate_record(actor: SUREFlowActor, tcfg: DictConfig, task: str, *, refine: bool,
-                    episodes: int | None = None, **fields):
+                    episodes: int | None = None, eval_seed: int | None = None,
+                    replan_interval: int | None = None, calls: bool = False, **fields):
     """Evaluates ``actor`` on ``task`` (:func:`evaluate_actor`) with the refinement trace
     recorded; ``fields`` are the record's identity (model, kind, group, seed, setting, ...).
+
+    ``eval_seed`` replaces the training seed as the base of the episode seeds (held-out episodes
+    for tuning), ``replan_interval`` the config's; ``calls`` also records every planning call's
+    statistics (``EvaluationRecord.calls``) and the actor's time (``policy_time_s``).
 
     The record also carries the git commit of the package source and whether it was dirty
     (:func:`sureflow_rl._provenance.git_state`, computed once per process) and the init state
@@ -496,14 +568,21 @@ def evaluate_record(actor: SUREFlowActor, tcfg: DictConfig, task: str, *, refine
 
     t0 = time.perf_counter()
     with RefinementTrace(actor) as trace:
-        res = evaluate_actor(actor, tcfg, [task], refine=refine, episodes=episodes)
+        res = evaluate_actor(actor, tcfg, [task], refine=refine, episodes=episodes,
+                             seed=eval_seed, replan_interval=replan_interval)
     r = res.per_task[task]
+    interval = replan_interval or tcfg.eval.get("replan_interval") or actor.config.chunk
+    args = (int(tcfg.eval.num_envs), len(r.seeds), r.lengths, int(interval))
+    extra = {}
+    if calls:
+        extra = {"calls": trace.calls(*args), "policy_time_s": trace.call_time_s,
+                 "policy_calls": trace.n_calls}
     return EvaluationRecord(
         task=task, episode_seeds=list(r.seeds), successes=list(r.successes),
         lengths=list(r.lengths), refinement=dict(res.refinement),
-        refinement_trace=(trace.per_episode(int(tcfg.eval.num_envs), len(r.seeds), r.lengths,
-                                            int(actor.config.chunk)) if refine else []),
+        refinement_trace=trace.per_episode(*args) if refine else [],
         time_s=time.perf_counter() - t0, max_steps=int(tcfg.eval.max_steps),
         render_interval=int(res.render_interval), commit=git_state().commit,
+        **extra,
         dirty=git_state().dirty, init_state_indices=list(r.init_state_indices), **fields,
     )

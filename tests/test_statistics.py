@@ -111,3 +111,18 @@ def test_bootstrap_top_k_is_a_selected_maximum():
     assert one["mean"] == pytest.approx(all_mean)
     with pytest.raises(ValueError, match="task 0"):
         bootstrap_top_k([[[True] * 20, [True] * 10]])
+
+
+def test_holm_correction_hand_example_monotone_and_capped():
+    from sureflow_rl.evaluation.statistics import holm_correction
+
+    # sorted 0.01, 0.03, 0.04 -> 3 * 0.01, 2 * 0.03, max(0.06, 1 * 0.04); back in input order
+    assert holm_correction([0.01, 0.04, 0.03]) == pytest.approx([0.03, 0.06, 0.06])
+    p = [0.2, 0.001, 0.5, 0.04, 0.03, 0.9]
+    adjusted = holm_correction(p)
+    order = sorted(range(len(p)), key=p.__getitem__)
+    assert all(adjusted[i] <= adjusted[j] for i, j in zip(order, order[1:]))  # monotone
+    assert all(q >= x for q, x in zip(adjusted, p)) and max(adjusted) == 1.0  # capped at 1
+    assert holm_correction([]) == []
+    with pytest.raises(ValueError, match=r"pvalues\[1\] = nan"):
+        holm_correction([0.1, math.nan])

@@ -227,7 +227,9 @@ class SavedPolicy:
     Called as a policy factory ``(task, env) -> policy``: the first call loads the actor with
     :func:`sureflow_rl.training.load_policy` (on ``device``) and keeps it; every call returns it
     inside a ``MultiStepActorWrapper`` executing ``actor.config.chunk`` actions per chunk
-    (re-planning every ``replan_interval`` actions when set). Pickling keeps the path only, so a
+    (re-planning every ``replan_interval`` actions when set), or a
+    :class:`~sureflow_rl.modules.GatedChunkWrapper` when its sampler has a ``gate``
+    (:func:`~sureflow_rl.modules.chunk_executor`). Pickling keeps the path only, so a
     Ray actor or a worker process loads the files itself (the path must exist there).
 
     Examples:
@@ -260,12 +262,9 @@ class SavedPolicy:
         return self._actor
 
     def __call__(self, task: str, env: EnvBase):
-        from torchrl.modules import MultiStepActorWrapper
+        from sureflow_rl.modules.gated_execution import chunk_executor
 
-        actor = self.actor()
-        return MultiStepActorWrapper(
-            actor, n_steps=actor.config.chunk, replan_interval=self.replan_interval
-        )
+        return chunk_executor(self.actor(), self.replan_interval)
 
 
 # Simulators whose envs take render_interval: Meta-World and robosuite (SimulatorEnv) and LIBERO
@@ -286,7 +285,9 @@ def observation_interval(
     ``"auto"`` is the policy's planning interval -- the steps it reads the images at, counted
     from the reset: a ``MultiStepActorWrapper`` module's ``replan_interval``, else its
     ``n_steps``; a :class:`SavedPolicy` (or a saved-policy path) its ``replan_interval``, else
-    the loaded actor's ``config.chunk`` -- and 1 (every step) for any other policy (a factory,
+    the loaded actor's ``config.chunk`` -- and 1 (every step) for a gated policy
+    (:class:`~sureflow_rl.modules.GatedChunkWrapper`, a saved policy with a ``gate``: it
+    re-plans where its uncertainty says), for any other policy (a factory,
     ``"expert"`` / ``"random"``, another module), when ``videos`` are recorded (they need every
     frame), with an ``env_factory`` or for a simulator whose envs do not take the option (only
     Meta-World, robosuite and LIBERO do). An int is checked and returned.
@@ -338,10 +339,16 @@ def _planning_interval(policy: PolicySource) -> int:
     """Every how many steps from the reset ``policy`` reads its observation (1: unknown)."""
     from torchrl.modules import MultiStepActorWrapper
 
+    from sureflow_rl.modules.gated_execution import GatedChunkWrapper
+
     if isinstance(policy, (str, os.PathLike)) and policy not in COLLECTION_POLICIES:
         policy = SavedPolicy(policy)
     if isinstance(policy, SavedPolicy):
+        if getattr(policy.actor(), "gate", "none") != "none":
+            return 1  # a gated policy re-plans at steps it chooses
         return policy.replan_interval or policy.actor().config.chunk
+    if isinstance(policy, GatedChunkWrapper):
+        return 1
     if isinstance(policy, MultiStepActorWrapper):
         # n_steps=None and no replan_interval: the wrapper replays its chunk, never re-plans
         return policy.replan_interval or policy.n_steps or 1

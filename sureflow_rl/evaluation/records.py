@@ -71,6 +71,12 @@ class EvaluationRecord:
         init_state_indices: per episode, the init state the env reported it started from (its
             ``"init_state_index"`` entry at the reset: LIBERO's evaluation init states, ``-1`` for
             a sampled placement); empty when the env reports none.
+        calls: per episode, the actor's statistics of every planning call made while it ran
+            (:meth:`~sureflow_rl.evaluation.RefinementTrace.calls`: ``logvar_mean``,
+            ``above_tau``, ``spread``, ``horizon``..., and ``steps``, the steps executed after
+            each call; NaN written as ``None``); empty if not recorded.
+        policy_time_s / policy_calls: the wall time of the actor's calls during the evaluation
+            and how many there were (``0`` if not recorded).
     """
 
     model: str
@@ -93,6 +99,9 @@ class EvaluationRecord:
     commit: str = ""
     dirty: bool = False
     init_state_indices: list[int] = field(default_factory=list)
+    calls: list[dict[str, list[float | None]]] = field(default_factory=list)
+    policy_time_s: float = 0.0
+    policy_calls: int = 0
 
     def __post_init__(self) -> None:
         if self.kind not in ("multi_task", "single_task"):
@@ -105,6 +114,14 @@ class EvaluationRecord:
                 f"EvaluationRecord {self.key}: episode_seeds, successes and lengths must be "
                 f"equally long and non-empty, got {n}, {len(self.successes)}, {len(self.lengths)}."
             )
+        if self.calls and len(self.calls) != n:
+            raise ValueError(
+                f"EvaluationRecord {self.key}: calls must be empty or have one entry per episode "
+                f"({n}), got {len(self.calls)}."
+            )
+        # JSON has no NaN (a statistic a setting does not compute, e.g. spread of one draw)
+        self.calls = [{name: [None if v is None or v != v else v for v in values]
+                       for name, values in episode.items()} for episode in self.calls]
         if self.init_state_indices and len(self.init_state_indices) != n:
             raise ValueError(
                 f"EvaluationRecord {self.key}: init_state_indices must be empty or have one entry "

@@ -19,6 +19,9 @@
   resampled, and the episodes of every evaluation resampled, with the top ``k`` re-selected in
   every draw. The figure is a selected maximum, so no closed-form interval applies; its point
   value is biased upwards compared with the final-checkpoint figure.
+- :func:`holm_correction`: Holm-Bonferroni step-down adjusted p-values of several tests read
+  together (e.g. one McNemar test per task): they control the family-wise error rate without
+  assumptions on the tests' dependence, and reject at least what Bonferroni rejects.
 
 Why by hand: SciPy has neither a paired-proportion interval nor McNemar's test (statsmodels
 does, but is a large dependency for a few lines of closed-form arithmetic).
@@ -44,6 +47,7 @@ __all__ = [
     "bootstrap_mean_of_groups",
     "bootstrap_top_k",
     "compare_evaluations",
+    "holm_correction",
     "paired_comparison",
     "wilson_interval",
 ]
@@ -376,3 +380,39 @@ def bootstrap_mean_of_groups(
         "method": (f"stratified percentile bootstrap of the mean of group means ({figure}; "
                    f"each group's tasks resampled, {n_boot} draws)"),
     }
+
+
+def holm_correction(pvalues: Sequence[float]) -> list[float]:
+    """Holm-Bonferroni step-down adjusted p-values, in the input order.
+
+    With the ``m`` p-values sorted ascending, ``p_(1) <= ... <= p_(m)``, the ``i``-th adjusted
+    value is ``max_{j <= i} min(1, (m - j + 1) p_(j))``: monotone in the p-values and capped at
+    1. Rejecting where the adjusted value is at most ``alpha`` controls the family-wise error
+    rate at ``alpha``.
+
+    Args:
+        pvalues: the p-values of the family of tests.
+
+    Returns:
+        The adjusted p-values, ``result[i]`` for ``pvalues[i]`` (empty for no p-values).
+
+    Raises:
+        ValueError: a p-value that is nan or outside ``[0, 1]`` (the message names its index).
+
+    Examples:
+        >>> [round(p, 6) for p in holm_correction([0.01, 0.04, 0.03])]
+        [0.03, 0.06, 0.06]
+    """
+    p = np.asarray(list(pvalues), dtype=float)
+    bad = np.flatnonzero(~((p >= 0) & (p <= 1)))  # nan fails both comparisons
+    if bad.size:
+        raise ValueError(
+            f"holm_correction: pvalues[{int(bad[0])}] = {p[bad[0]]} is not a p-value in [0, 1] "
+            f"({bad.size} such)."
+        )
+    m = p.size
+    order = np.argsort(p, kind="stable")
+    scaled = np.minimum(1.0, (m - np.arange(m)) * p[order])  # (m - j + 1) p_(j), j from 1
+    adjusted = np.empty(m)
+    adjusted[order] = np.maximum.accumulate(scaled)
+    return adjusted.tolist()

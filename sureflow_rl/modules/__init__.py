@@ -5,6 +5,7 @@ from .actor import SUREFlowActor
 from .config import SUREFlowConfig
 from .encoders import StateEncoder
 from .fcm import FCM
+from .gated_execution import GatedChunkWrapper, chunk_executor
 from .heads import URFlowHeads
 from .language import (
     CLIPTextEncoder,
@@ -21,6 +22,7 @@ from .normalization import Normalizer
 from .resnet_gn import ResNet18GN
 from .sampling import euler_sample, urflow_refine
 from .time_embedding import TimeEmbedding
+from .uncertainty import gate_horizon, sample_spread, select_candidates, step_logvar
 
 __all__ = [
     "ActionDecoder",
@@ -28,6 +30,7 @@ __all__ = [
     "ContextStack",
     "FCM",
     "FlowTokenizer",
+    "GatedChunkWrapper",
     "LearnedTaskEncoder",
     "MGAD",
     "Mamba",
@@ -43,7 +46,12 @@ __all__ = [
     "TaskEncoder",
     "TimeEmbedding",
     "URFlowHeads",
+    "chunk_executor",
     "euler_sample",
+    "gate_horizon",
     "make_task_encoder",
+    "sample_spread",
+    "select_candidates",
+    "step_logvar",
     "urflow_refine",
 ]

@@ -1,6 +1,7 @@
 """SUREFlowActor: the TensorDict policy that samples action chunks (Euler + URFlow refinement)."""
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 from collections.abc import Mapping, Sequence
@@ -26,6 +27,14 @@ from .config import SUREFlowConfig
 from .network import SUREFlowNetwork
 from .normalization import Normalizer
 from .sampling import check_refine_method, euler_sample, renoise_refine, urflow_refine
+from .uncertainty import (
+    check_gate,
+    check_selection,
+    gate_horizon,
+    sample_spread,
+    select_candidates,
+    step_logvar,
+)
 
 __all__ = ["SUREFlowActor"]
 
@@ -57,7 +66,19 @@ def _draws_noise(default: InteractionType = InteractionType.RANDOM) -> bool:
     return mode not in (InteractionType.DETERMINISTIC, InteractionType.MODE, InteractionType.MEAN)
 
 
-_STATS = ("fraction", "logvar_min", "logvar_mean", "logvar_max")
+_STATS = (
+    "fraction", "logvar_min", "logvar_mean", "logvar_max", "above_tau", "spread", "horizon",
+    "candidate",
+)
+
+# the statistics refinement_summary() averages over an evaluation (the others are per call:
+# the evaluation's trace records them, sureflow_rl.evaluation.refinement_trace)
+_SUMMARY_STATS = _STATS[:4]
+
+# the per-row generators of the extra candidates (sample(candidates > 1)) are seeded from the
+# row's seed through this odd multiplier (a Weyl step), so that candidate 0 keeps the row's own
+# stream: it draws exactly the noise a one-candidate sampler draws
+_CANDIDATE_SEED_STEP = 0x9E3779B97F4A7C15
 
 
 def _as_key(value) -> NestedKey:
@@ -278,6 +299,7 @@ class SUREFlowActor(TensorDictModuleBase):
         # device of that draw); None: no per-row generators
         self._row_seeds: list[int] | None = None
         self._row_generators: list[torch.Generator | None] | None = None
+        self._candidate_generators: list[torch.Generator | None] | None = None
         # Sampling settings (sweepable at evaluation without rebuilding the actor).
         self.flow_steps = config.flow_steps
         self.refine_steps = config.refine_steps if config.use_urflow else 0
@@ -286,6 +308,12 @@ class SUREFlowActor(TensorDictModuleBase):
         self.refine_method = config.refine_method
         self.renoise_time = config.renoise_time
         self.renoise_steps = config.renoise_steps
+        # uses of the uncertainty beyond Alg. 1 (sureflow_rl.modules.uncertainty), off by default
+        self.candidates = 1
+        self.candidate_selection = "first"
+        self.gate = "none"
+        self.gate_threshold = math.inf
+        self.gate_min_steps = 1
         self.observation_encoder = self._build_observation_encoder()
         self.velocity_field = self._build_velocity_field(backbone)
         # running sums of the refinement statistics, kept on the device of the chunks so
@@ -630,6 +658,7 @@ class SUREFlowActor(TensorDictModuleBase):
         generator: torch.Generator | None = None,
         *,
         rows: Sequence[int] | None = None,
+        candidate: bool = False,
     ) -> torch.Tensor:
         """``z`` at ``t = 1``: Gaussian in RANDOM mode, zeros in deterministic modes.
 
@@ -640,6 +669,8 @@ class SUREFlowActor(TensorDictModuleBase):
                 there too: torch's global RNG).
             rows: per-row generators instead (:meth:`seed_noise`): chunk ``b`` is drawn from
                 the generator of row ``rows[b]``, which advances by one chunk.
+            candidate: with ``rows``, draw from each row's second generator, the one of its
+                extra candidates (``candidates > 1``; :meth:`set_sampling`).
         """
         shape = (batch, self.config.chunk, self.config.action_dim)
         if not _draws_noise(self.default_interaction_type):
@@ -650,7 +681,8 @@ class SUREFlowActor(TensorDictModuleBase):
             noise = torch.empty(shape, device=device)
             for b, row in enumerate(rows):
                 noise[b] = torch.randn(
-                    shape[1:], device=device, generator=self._row_generator(row, device)
+                    shape[1:], device=device,
+                    generator=self._row_generator(row, device, candidate),
                 )
             return noise
         generator = generator if generator is not None else self.generator
@@ -690,16 +722,20 @@ class SUREFlowActor(TensorDictModuleBase):
             True
         """
         if seeds is None:
-            self._row_seeds = self._row_generators = None
+            self._row_seeds = self._row_generators = self._candidate_generators = None
             return self
         seeds = [int(s) for s in seeds]
         if not seeds:
             raise ValueError("seed_noise: an empty list of seeds (pass None to remove them).")
         self._row_seeds = seeds
         self._row_generators = [None] * len(seeds)
+        self._candidate_generators = [None] * len(seeds)
         return self
 
-    def _row_generator(self, row: int, device: torch.device) -> torch.Generator:
+    def _row_generator(
+        self, row: int, device: torch.device, candidate: bool = False
+    ) -> torch.Generator:
+        """Row ``row``'s generator (``candidate``: the one of its extra candidates)."""
         if self._row_generators is None:
             raise RuntimeError("per-row noise requested but seed_noise() was not called.")
         if not 0 <= row < len(self._row_generators):
@@ -708,10 +744,14 @@ class SUREFlowActor(TensorDictModuleBase):
                 "the "
                 f"{len(self._row_generators)} per-row generators set by seed_noise()."
             )
-        gen = self._row_generators[row]
+        pool = self._candidate_generators if candidate else self._row_generators
+        gen = pool[row]
         if gen is None:
-            gen = torch.Generator(device=device).manual_seed(self._row_seeds[row])
-            self._row_generators[row] = gen
+            seed = self._row_seeds[row]
+            if candidate:
+                seed = (seed * _CANDIDATE_SEED_STEP + 1) % 2**63
+            gen = torch.Generator(device=device).manual_seed(seed)
+            pool[row] = gen
         return gen
 
     def _noise_rows(self, flat: TensorDictBase) -> list[int]:
@@ -752,6 +792,8 @@ class SUREFlowActor(TensorDictModuleBase):
         refine_tau: float | None = None,
         refine_eta: float | None = None,
         refine_noise: torch.Tensor | None = None,
+        candidate_noise: torch.Tensor | None = None,
+        candidate_refine_noise: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Samples a normalized chunk from encoded context (Euler integration + refinement).
 
@@ -764,46 +806,109 @@ class SUREFlowActor(TensorDictModuleBase):
         size ``eta``. Differentiable under grad mode (as ``DiffusionActor``'s reverse chain);
         the statistics are detached.
 
+        With :attr:`candidates` ``N > 1`` the ``N`` chunks of every row are generated (and
+        refined) in one batched call of ``N * B`` rows: candidate 0 from ``noise`` (the chunk a
+        one-candidate sampler draws), the others from ``candidate_noise`` ``[N - 1, B, H, A]``
+        (and ``candidate_refine_noise`` ``[N - 1, K, B, H, A]`` for ``"renoise"``; drawn after
+        ``noise`` from the same generator when omitted); :attr:`candidate_selection` picks the
+        executed one (:func:`~sureflow_rl.modules.uncertainty.select_candidates`). With a
+        :attr:`gate`, ``horizon`` says how many steps of the chunk to execute
+        (:func:`~sureflow_rl.modules.uncertainty.gate_horizon`; a
+        :class:`~sureflow_rl.modules.gated_execution.GatedChunkWrapper` executes it).
+
         Returns:
-            ``(chunk [B, H, A] in normalized action space, stats)`` with per-sample
+            ``(chunk [B, H, A] in normalized action space, stats)`` with per-sample ``[B]``
             ``fraction`` (fraction of chunk entries refined -- moved by ``eta v_0`` or
             re-noised --, averaged over the K iterations), ``logvar_min``, ``logvar_mean``,
-            ``logvar_max`` (of ``s_0`` for the generated chunk, before refinement; ``[B]``).
+            ``logvar_max`` (of ``s_0`` for the generated chunk, before refinement),
+            ``above_tau`` (the fraction of its entries with ``s_0 > tau``, refined or not),
+            ``spread`` (the mean over steps of
+            :func:`~sureflow_rl.modules.uncertainty.sample_spread` of the candidates; NaN for
+            one candidate), ``horizon`` (steps to execute: ``H`` without a gate) and
+            ``candidate`` (the executed candidate's index), all of the executed candidate.
         """
-        cfg = self.config
-        if noise is None:
-            noise = self.initial_noise(context.shape[0], context.device, generator)
+        batch, n = context.shape[0], self.candidates
         draws = self._refine_draws(refine_steps, refine_tau)
+        if noise is None:
+            noise = self.initial_noise(batch, context.device, generator)
         if draws and refine_noise is None:
             # drawn right after the initial noise: a seeded generator gives the same z and z'
             refine_noise = torch.stack([
-                self.initial_noise(context.shape[0], context.device, generator)
-                for _ in range(draws)
+                self.initial_noise(batch, context.device, generator) for _ in range(draws)
             ])
+        if n > 1:
+            if candidate_noise is None:
+                candidate_noise = torch.stack([
+                    self.initial_noise(batch, context.device, generator) for _ in range(n - 1)
+                ])
+            if draws and candidate_refine_noise is None:
+                candidate_refine_noise = torch.stack([torch.stack([
+                    self.initial_noise(batch, context.device, generator) for _ in range(draws)
+                ]) for _ in range(n - 1)])
+            # candidate-major rows: [N, B, ...] -> [N * B, ...]
+            noise = torch.cat([noise[None], candidate_noise]).flatten(0, 1)
+            if draws:
+                refine_noise = torch.cat(
+                    [refine_noise[None], candidate_refine_noise]
+                ).transpose(0, 1).flatten(1, 2)  # [K, N * B, H, A]
+            context = context.repeat(n, *([1] * (context.ndim - 1)))
+        chunk, stats = self._generate(
+            context, noise, flow_steps, refine_steps, refine_tau, refine_eta, refine_noise
+        )
+        return self._choose(chunk, stats, n, batch, refine_tau)
+
+    def _generate(self, context, noise, flow_steps, refine_steps, refine_tau, refine_eta,
+                  refine_noise):
+        """Euler integration and refinement of every row; ``(chunk, stats)`` per row, with the
+        head's ``log_variance`` ``[rows, H, A]`` of the generated chunk (``None`` without it)."""
         steps = self.flow_steps if flow_steps is None else flow_steps
         chunk = euler_sample(self.velocity, noise, context, steps)
-        if cfg.use_urflow:
-            k = self.refine_steps if refine_steps is None else refine_steps
-            tau = self.refine_tau if refine_tau is None else refine_tau
-            if self.refine_method == "renoise":
-                chunk, stats = renoise_refine(
-                    self.velocity, chunk, context, k, tau, refine_noise,
-                    self.renoise_time, self.renoise_steps,
-                )
-            else:
-                eta = refine_eta
-                if eta is None:
-                    eta = self.refine_eta if self.refine_eta is not None else 0.5 / max(k, 1)
-                chunk, stats = urflow_refine(self.velocity, chunk, context, k, tau, eta)
-        else:
+        if not self.config.use_urflow:
             nan = torch.full((chunk.shape[0],), math.nan, device=chunk.device)
-            stats = {
-                "fraction": torch.zeros_like(nan),
-                "logvar_min": nan,
-                "logvar_mean": nan,
-                "logvar_max": nan,
-            }
-        return chunk, stats
+            return chunk, {"fraction": torch.zeros_like(nan), "logvar_min": nan,
+                           "logvar_mean": nan, "logvar_max": nan, "log_variance": None}
+        k = self.refine_steps if refine_steps is None else refine_steps
+        tau = self.refine_tau if refine_tau is None else refine_tau
+        if self.refine_method == "renoise":
+            return renoise_refine(self.velocity, chunk, context, k, tau, refine_noise,
+                                  self.renoise_time, self.renoise_steps)
+        eta = refine_eta
+        if eta is None:
+            eta = self.refine_eta if self.refine_eta is not None else 0.5 / max(k, 1)
+        return urflow_refine(self.velocity, chunk, context, k, tau, eta)
+
+    def _choose(self, chunk, stats, n, batch, refine_tau):
+        """The executed candidate of each row, its statistics and its gated horizon."""
+        logvar = stats.pop("log_variance")
+        tau = self.refine_tau if refine_tau is None else refine_tau
+        # [N * B, ...] -> [N, B, ...]
+        candidates = chunk.reshape(n, batch, *chunk.shape[1:])
+        logvars = None if logvar is None else logvar.reshape(candidates.shape)
+        index = select_candidates(candidates, self.candidate_selection, logvars)  # [B]
+        rows = torch.arange(batch, device=chunk.device)
+        chosen = candidates[index, rows]  # [B, H, A]
+        out = {name: value.reshape(n, batch)[index, rows] for name, value in stats.items()}
+        s0 = None if logvars is None else logvars[index, rows]  # [B, H, A]
+        nan = torch.full((batch,), math.nan, device=chunk.device)
+        out["above_tau"] = nan if s0 is None else (s0 > tau).flatten(1).float().mean(-1)
+        spread = sample_spread(candidates.detach()) if n > 1 else None  # [B, H]
+        out["spread"] = nan if spread is None else spread.mean(-1)
+        out["horizon"] = self._horizon(s0, spread, batch, chunk.device).float()
+        out["candidate"] = index.float()
+        return chosen, out
+
+    def _horizon(self, s0, spread, batch, device) -> torch.Tensor:
+        """``[B]`` steps to execute: the whole chunk, or up to the :attr:`gate`'s first
+        uncertain step."""
+        if self.gate == "none":
+            return torch.full((batch,), self.config.chunk, dtype=torch.long, device=device)
+        score = step_logvar(s0) if self.gate == "logvar" else spread
+        if score is None:
+            raise ValueError(
+                f"gate={self.gate!r} needs "
+                + ("the log-variance head" if self.gate == "logvar" else "candidates > 1")
+            )
+        return gate_horizon(score, self.gate_threshold, self.gate_min_steps)
 
     def set_sampling(
         self,
@@ -815,6 +920,11 @@ class SUREFlowActor(TensorDictModuleBase):
         refine_method: str | None = None,
         renoise_time: float | None = None,
         renoise_steps: int | None = None,
+        candidates: int | None = None,
+        candidate_selection: str | None = None,
+        gate: str | None = None,
+        gate_threshold: float | None = None,
+        gate_min_steps: int | None = None,
     ) -> SUREFlowActor:
         """Changes the sampler settings (``None`` keeps a setting); returns ``self``.
 
@@ -825,6 +935,19 @@ class SUREFlowActor(TensorDictModuleBase):
         default of the authors' code unless an explicit ``refine_eta`` was set before.
         ``refine_method`` is one of ``"paper"`` (Alg. 1) and ``"renoise"`` (``renoise_time``,
         ``renoise_steps``); see :class:`~sureflow_rl.modules.SUREFlowConfig`.
+
+        The uses of the uncertainty beyond Alg. 1 (:mod:`sureflow_rl.modules.uncertainty`; all
+        off by default): ``candidates`` ``N`` chunks drawn per row in one batched call, of
+        which ``candidate_selection`` (``"first"``, ``"lowest_logvar"``, ``"closest_to_mean"``)
+        is executed; ``gate`` (``"none"``, ``"logvar"``: the head's per-step log-variance,
+        ``"spread"``: the candidates' per-step spread, needs ``N > 1``) with ``gate_threshold``
+        and ``gate_min_steps`` sets the ``horizon`` statistic, the steps a
+        :class:`~sureflow_rl.modules.gated_execution.GatedChunkWrapper` executes.
+
+        Raises:
+            ValueError: a value out of range, or a setting that needs the log-variance head
+                (``gate="logvar"``, ``candidate_selection="lowest_logvar"``, refinement) on a
+                model without it, or ``gate="spread"`` with one candidate.
 
         Examples:
             >>> cfg = SUREFlowConfig.preset("tiny", use_language=False)
@@ -856,7 +979,81 @@ class SUREFlowActor(TensorDictModuleBase):
             self.refine_tau = float(refine_tau)
         if refine_eta is not None:
             self.refine_eta = float(refine_eta)
+        self._set_uncertainty_use(candidates, candidate_selection, gate, gate_threshold,
+                                  gate_min_steps)
         return self
+
+    def _set_uncertainty_use(self, candidates, selection, gate, threshold, min_steps) -> None:
+        """The part of :meth:`set_sampling` for candidates and gates; checked as a whole."""
+        new = {
+            "candidates": self.candidates if candidates is None else int(candidates),
+            "candidate_selection": (self.candidate_selection if selection is None
+                                    else check_selection(selection)),
+            "gate": self.gate if gate is None else check_gate(gate),
+            "gate_threshold": self.gate_threshold if threshold is None else float(threshold),
+            "gate_min_steps": self.gate_min_steps if min_steps is None else int(min_steps),
+        }
+        if new["candidates"] < 1:
+            raise ValueError(f"candidates must be >= 1, got {new['candidates']}.")
+        if not 1 <= new["gate_min_steps"] <= self.config.chunk:
+            raise ValueError(
+                f"gate_min_steps must be in [1, {self.config.chunk}], got {new['gate_min_steps']}."
+            )
+        if math.isnan(new["gate_threshold"]):
+            raise ValueError("gate_threshold is NaN.")
+        head = self.config.use_urflow
+        if not head and (new["gate"] == "logvar" or new["candidate_selection"] == "lowest_logvar"):
+            raise ValueError(
+                "gate='logvar' and candidate_selection='lowest_logvar' need the log-variance "
+                "head (config.use_urflow)."
+            )
+        if new["gate"] == "spread" and new["candidates"] < 2:
+            raise ValueError("gate='spread' needs candidates >= 2 (the spread of several draws).")
+        for name, value in new.items():
+            setattr(self, name, value)
+
+    def with_logvar_head(self, logvar_head: str, *, seed: int = 0) -> SUREFlowActor:
+        """A copy of this actor whose log-variance head is ``logvar_head`` (the ablation of
+        the authors' head on a trained policy).
+
+        The copy shares nothing with ``self`` (a deep copy) and has the same velocity field,
+        sampler settings and keys; only ``f_s`` differs: ``"authors"`` gives the authors'
+        frozen ``Linear(action_dim, action_dim)`` on the detached velocity, drawn from ``seed``
+        (:meth:`~sureflow_rl.modules.heads.URFlowHeads.reset_log_variance`); its config says
+        ``logvar_head="authors"``.
+
+        Raises:
+            ValueError: the model has no log-variance head (``use_urflow=False``), or
+                ``logvar_head`` is not ``"authors"`` (a trained head cannot be made up).
+
+        Examples:
+            >>> actor = SUREFlowActor(SUREFlowConfig.preset("tiny", use_language=False))
+            >>> ablation = actor.with_logvar_head("authors", seed=1)
+            >>> ablation.config.logvar_head, ablation.network.heads.log_variance.in_features
+            ('authors', 7)
+            >>> torch.equal(ablation.network.heads.velocity.weight,
+            ...             actor.network.heads.velocity.weight)
+            True
+        """
+        if not self.config.use_urflow:
+            raise ValueError("with_logvar_head: the model has no log-variance head "
+                             "(config.use_urflow=False).")
+        if logvar_head != "authors":
+            raise ValueError(
+                f"with_logvar_head({logvar_head!r}): only 'authors' (an untrained head) can be "
+                "put on a trained policy."
+            )
+        out = copy.deepcopy(self)
+        config = self.config.replace(logvar_head=logvar_head)
+        out.config = out.network.config = config
+        heads = out.network.heads
+        heads.logvar_head = logvar_head
+        dim = config.action_dim
+        heads.log_variance = nn.Linear(dim, dim, device=heads.velocity.weight.device)
+        heads.log_variance.requires_grad_(False)
+        heads.reset_log_variance(seed)
+        out.__dict__.pop("_compiled_velocity", None)  # compiled for the old head
+        return out
 
     # ------------------------------------------------------------------ saved policies
     def save_pretrained(self, path, **kwargs):
@@ -945,6 +1142,20 @@ class SUREFlowActor(TensorDictModuleBase):
                     self.initial_noise(flat.shape[0], context.device, rows=rows)
                     for _ in range(draws)
                 ])
+            if self.candidates > 1 and sample_kwargs.get("candidate_noise") is None:
+                # the extra candidates come from each row's second generator, so the row's own
+                # stream (candidate 0) is the one a one-candidate sampler draws
+                def extra():
+                    return self.initial_noise(flat.shape[0], context.device, rows=rows,
+                                              candidate=True)
+
+                per = [(extra(), [extra() for _ in range(draws)])
+                       for _ in range(self.candidates - 1)]
+                sample_kwargs["candidate_noise"] = torch.stack([z for z, _ in per])
+                if draws:
+                    sample_kwargs["candidate_refine_noise"] = torch.stack(
+                        [torch.stack(zs) for _, zs in per]
+                    )
         chunk, stats = self.sample(context, generator=generator, **sample_kwargs)
         chunk = self.action_normalizer.unnormalize(chunk)
         chunk = chunk.reshape(*batch_shape, *chunk.shape[1:])  # [*B, H, A]
@@ -962,14 +1173,16 @@ class SUREFlowActor(TensorDictModuleBase):
     def _accumulate(self, stats: Mapping[str, torch.Tensor]) -> None:
         # sums stay on the device (no .item()): the host waits only in refinement_summary()
         n = next(iter(stats.values())).numel()
-        for name, value in stats.items():
+        for name in _SUMMARY_STATS:
+            value = stats[name]
             total = value.detach().double().sum()
             prev = self._stats_sum.get(name)
             self._stats_sum[name] = total if prev is None else prev + total
         self._stats_count += n
 
     def refinement_summary(self) -> dict[str, float]:
-        """Mean refinement statistics over all chunks sampled since the last reset.
+        """Mean refinement statistics (``fraction``, ``logvar_min/mean/max``) over all chunks
+        sampled since the last reset.
 
         The one place the accumulated statistics are read back to the host.
         """

@@ -8,7 +8,11 @@ from typing import Any
 
 from .sampling import check_refine_method
 
-__all__ = ["SUREFlowConfig"]
+__all__ = ["LOGVAR_HEADS", "SUREFlowConfig"]
+
+#: What the log-variance head reads: the decoded features (the paper) or the detached velocity
+#: through a frozen linear map (the authors' public code; an ablation).
+LOGVAR_HEADS = ("features", "authors")
 
 
 @dataclass
@@ -51,6 +55,12 @@ class SUREFlowConfig:
         renoise_time: the flow time ``t0`` in ``(0, 1]`` the ``"renoise"`` method re-noises to.
         renoise_steps: Euler steps of the ``"renoise"`` method from ``t0`` back to ``0``.
         logvar_clamp: the predicted log-variance is clamped to ``[-c, c]`` in the loss.
+        logvar_head: what the log-variance head ``f_s`` reads (:data:`LOGVAR_HEADS`):
+            ``"features"`` (the paper: a linear head on the decoded action features, trained by
+            the uncertainty loss) or ``"authors"`` (the authors' public code, an ablation: a
+            ``Linear(action_dim, action_dim)`` on the detached velocity whose parameters are
+            frozen, so it keeps its random initialization; see
+            :class:`~sureflow_rl.modules.heads.URFlowHeads`).
     """
 
     action_dim: int = 7
@@ -86,6 +96,7 @@ class SUREFlowConfig:
     renoise_time: float = 0.2
     renoise_steps: int = 4
     logvar_clamp: float = 8.0
+    logvar_head: str = "features"
     extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -105,6 +116,10 @@ class SUREFlowConfig:
         if self.refine_steps < 0:
             raise ValueError(f"refine_steps must be >= 0, got {self.refine_steps}.")
         check_refine_method(self.refine_method)
+        if self.logvar_head not in LOGVAR_HEADS:
+            raise ValueError(
+                f"SUREFlowConfig.logvar_head={self.logvar_head!r}; valid: {list(LOGVAR_HEADS)}."
+            )
         if not 0.0 < self.renoise_time <= 1.0:
             raise ValueError(f"renoise_time must be in (0, 1], got {self.renoise_time}.")
         if not isinstance(self.renoise_steps, int) or self.renoise_steps <= 0:

@@ -201,7 +201,9 @@ class SUREFlowNetwork(nn.Module):
             )
         )
         self.action_decoder = ActionDecoder(config)
-        self.heads = URFlowHeads(d, config.action_dim, log_variance=config.use_urflow)
+        self.heads = URFlowHeads(
+            d, config.action_dim, log_variance=config.use_urflow, logvar_head=config.logvar_head
+        )
 
     @property
     def context_names(self) -> list[str]:

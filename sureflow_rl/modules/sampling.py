@@ -94,7 +94,8 @@ def urflow_refine(
     Returns:
         ``(refined actions, stats)``; ``stats`` holds per-sample ``[B]`` tensors: ``fraction``
         (mean over iterations of the fraction of entries refined), and ``logvar_min``,
-        ``logvar_mean``, ``logvar_max`` of ``s_0`` for the generated (unrefined) chunk.
+        ``logvar_mean``, ``logvar_max`` of ``s_0`` for the generated (unrefined) chunk; and
+        ``log_variance``, that ``s_0`` itself (``[B, H, A]``, detached).
     """
     def step(k, a, v0, mask):
         return torch.where(mask, a - eta * v0, a)
@@ -122,6 +123,7 @@ def _refine_loop(velocity, actions, context, steps, tau, update):
                 "logvar_min": flat.min(-1).values,
                 "logvar_mean": flat.mean(-1),
                 "logvar_max": flat.max(-1).values,
+                "log_variance": s0.detach(),
             }
         if n_iter == 0:
             break
@@ -168,8 +170,9 @@ def renoise_refine(
 
     Returns:
         ``(refined actions, stats)`` with the statistics of :func:`urflow_refine`:
-        ``fraction`` (mean over iterations of the fraction of entries re-noised) and
-        ``logvar_min``, ``logvar_mean``, ``logvar_max`` of ``s_0`` for the generated chunk.
+        ``fraction`` (mean over iterations of the fraction of entries re-noised),
+        ``logvar_min``, ``logvar_mean``, ``logvar_max`` of ``s_0`` for the generated chunk and
+        ``log_variance``, that ``s_0`` (``[B, H, A]``).
 
     Examples:
         >>> a_star = torch.tensor([[[0.5, -0.5]]])

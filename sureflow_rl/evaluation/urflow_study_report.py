@@ -1,0 +1,230 @@
+"""The report of the URFlow study: ``summary.json``, ``table.md`` and PNGs from its records.
+
+:func:`write_report` reads every benchmark directory under the study's results directory
+(``<results_dir>/<benchmark>/seed*/<group>.json``, written by ``recipes/urflow_study.py``) and
+recomputes everything from the per-episode records (nothing is stored twice):
+
+- per benchmark and setting (pooled over the groups, and per group): success with its Wilson
+  95% interval, the paired difference against ``off`` (Bonett-Price interval, exact McNemar p,
+  Holm-corrected over the benchmark's settings), the mean planning calls per episode and the
+  cost per planning call (``cost.json``: timed side by side);
+- the failure warning on the reference setting's episodes
+  (:func:`~sureflow_rl.evaluation.urflow_study.warning_analysis`);
+- ``recommended``: the settings that beat ``off`` on every benchmark of the study after the
+  correction (empty when none does).
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from sureflow_rl.evaluation.records import EvaluationRecord
+from sureflow_rl.evaluation.urflow_study import summarize_settings, warning_analysis
+
+__all__ = ["recommended_settings", "write_report"]
+
+
+def _records(bench_dir: Path) -> tuple[dict[str, Any], list[EvaluationRecord]]:
+    import json
+
+    header: dict[str, Any] = {}
+    records = []
+    for path in sorted(bench_dir.glob("seed*/*.json")):
+        if path.name in ("training.json", "stages.json"):
+            continue
+        data = json.loads(path.read_text())
+        header = {k: v for k, v in data.items() if k not in ("records", "group", "seed")}
+        records += [EvaluationRecord.from_dict(d, source=str(path)) for d in data["records"]]
+    return header, records
+
+
+def _read(path: Path) -> dict[str, Any]:
+    import json
+
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def benchmark_summary(bench_dir: Path, warning: Mapping[str, Any]) -> dict[str, Any] | None:
+    """The summary of one benchmark directory (``None`` without records)."""
+    header, records = _records(bench_dir)
+    if not records:
+        return None
+    order = [s for s in header.get("settings", {}) if any(r.setting == s for r in records)]
+    complete = _complete_settings(records, order)
+    cost = _read(bench_dir / "cost.json").get("ms_per_call")
+    groups = sorted({r.group for r in records})
+    out: dict[str, Any] = {
+        "header": header, "choices": _read(bench_dir / "choices.json"),
+        "cost": _read(bench_dir / "cost.json"), "stage_times_s": _read(bench_dir / "stages.json"),
+        "settings_complete": complete,
+        "settings_partial": [s for s in order if s not in complete],
+    }
+    if "off" in complete:
+        out["pooled"] = summarize_settings(records, complete, cost_ms=cost)
+        out["per_group"] = {
+            g: summarize_settings([r for r in records if r.group == g], complete, cost_ms=cost)
+            for g in groups
+        }
+    ref = str(warning.get("reference", "first_of_n"))
+    ref_recs = [r for r in records if r.setting == ref and r.calls]
+    if ref in complete and ref_recs:
+        out["warning"] = {
+            "reference": ref,
+            **warning_analysis(ref_recs, list(warning["scores"]), ks=list(warning["ks"]),
+                               calls_at=list(warning["calls_at"]),
+                               false_alarm=float(warning["false_alarm"]),
+                               n_boot=int(warning["n_boot"])),
+        }
+    out["episodes"] = [
+        {k: v for k, v in r.to_dict().items() if k not in ("refinement_trace", "calls")}
+        | {"planning_calls": [len(ep["steps"]) for ep in r.calls]}
+        for r in records
+    ]
+    return out
+
+
+def _complete_settings(records: Sequence[EvaluationRecord], order: Sequence[str]) -> list[str]:
+    """The settings evaluated on every (group, task) that ``off`` was."""
+    base = {(r.group, r.task) for r in records if r.setting == "off"}
+    return [s for s in order
+            if base and {(r.group, r.task) for r in records if r.setting == s} >= base]
+
+
+def recommended_settings(benchmarks: Mapping[str, Mapping[str, Any]],
+                         alpha: float = 0.05) -> list[str]:
+    """The settings better than ``off`` on every benchmark (a positive difference with a
+    Holm-corrected McNemar p below ``alpha``); only settings evaluated on all of them."""
+    pooled = [b.get("pooled") for b in benchmarks.values()]
+    if not pooled or any(p is None for p in pooled):
+        return []
+    names = set.intersection(*(set(p) for p in pooled)) - {"off"}
+    return sorted(n for n in names if all(
+        p[n]["vs_off"]["difference"] > 0 and p[n]["vs_off"]["mcnemar_p_holm"] < alpha
+        for p in pooled))
+
+
+def _pct(x: float) -> str:
+    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.1f}"
+
+
+def _fmt_p(p: float) -> str:
+    return f"{p:.2g}" if p < 0.01 else f"{p:.3f}"
+
+
+def format_settings(summary: Mapping[str, Any]) -> str:
+    """The settings table of one benchmark summary (Markdown)."""
+    lines = ["| setting | success % [95% CI] | vs off, points [95% CI] | only it / only off "
+             "| McNemar p | Holm p | planning calls / episode | ms / call | cost vs off |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for name, e in summary["pooled"].items():
+        lo, hi = e["success_ci"]
+        cmp = e.get("vs_off")
+        diff = (f"{100 * cmp['difference']:+.1f} [{100 * cmp['difference_ci'][0]:+.1f}, "
+                f"{100 * cmp['difference_ci'][1]:+.1f}]") if cmp else "-"
+        disc = f"{cmp['discordant'][0]} / {cmp['discordant'][1]}" if cmp else "-"
+        p = _fmt_p(cmp["mcnemar_p"]) if cmp else "-"
+        holm = _fmt_p(cmp["mcnemar_p_holm"]) if cmp else "-"
+        lines.append(f"| {name} | {_pct(e['success'])} [{_pct(lo)}, {_pct(hi)}] | {diff} | "
+                     f"{disc} | {p} | {holm} | {e['planning_calls_mean']:.1f} | "
+                     f"{e['ms_per_call']:.0f} | x{e['cost_vs_off']:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def format_warning(warning: Mapping[str, Any]) -> str:
+    """The failure-warning table (Markdown)."""
+    lines = ["| score | from | episodes (failures) | pooled AUROC [95% CI] | within-task AUROC "
+             "[95% CI] (tasks) | task identity alone | failures flagged at 10% false alarms "
+             "| warning step (median) |", "|---|---|---|---|---|---|---|---|"]
+    for score, entries in warning.items():
+        if score == "reference":
+            continue
+        for which, e in entries.items():
+            if "pooled_auroc" not in e:
+                lines.append(f"| {score} | {which} | {e['episodes']} ({e['failures']}) | "
+                             "- | - | - | - | - |")
+                continue
+            pc, wc = e["pooled_auroc_ci"], e["within_task_auroc_ci"]
+            flagged = (f"{e['flagged_failures']} / {e['failures']}"
+                       if "flagged_failures" in e else "-")
+            step = (f"{e['warning_step_median']:.0f}" if e.get("warning_step_median") is not None
+                    and not math.isnan(e.get("warning_step_median", math.nan)) else "-")
+            lines.append(
+                f"| {score} | {which} | {e['episodes']} ({e['failures']}) | "
+                f"{e['pooled_auroc']:.3f} [{pc[0]:.3f}, {pc[1]:.3f}] | "
+                f"{e['within_task_auroc']:.3f} [{wc[0]:.3f}, {wc[1]:.3f}] ({e['n_tasks']}) | "
+                f"{e['task_identity_auroc']:.3f} | {flagged} | {step} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_success(path: Path, summary: Mapping[str, Any], title: str) -> None:
+    """Success per setting (pooled) with 95% intervals, ``off`` as a line."""
+    from matplotlib.figure import Figure
+
+    pooled = summary["pooled"]
+    names = list(pooled)
+    fig = Figure(figsize=(max(5.0, 0.55 * len(names) + 2), 3.6))
+    ax = fig.subplots()
+    vals = [pooled[n]["success"] for n in names]
+    err = [[v - pooled[n]["success_ci"][0] for n, v in zip(names, vals)],
+           [pooled[n]["success_ci"][1] - v for n, v in zip(names, vals)]]
+    ax.bar(range(len(names)), vals, yerr=err, capsize=3, color="tab:blue", alpha=0.8)
+    ax.axhline(pooled["off"]["success"], color="0.3", linestyle="--", linewidth=1, label="off")
+    ax.set_xticks(range(len(names)))
+    ax.set_xticklabels(names, rotation=45, ha="right", fontsize=7)
+    ax.set_ylabel("success (Wilson 95%)")
+    ax.set_ylim(0, 1)
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def plot_warning(path: Path, warning: Mapping[str, Any], which: str, title: str) -> None:
+    """ROC curves of every score at ``which`` (e.g. ``"first3"``)."""
+    from sureflow_rl.evaluation.failure_warning import plot_roc
+
+    curves = {score: (e[which]["roc"]["false_alarm"], e[which]["roc"]["detection"])
+              for score, e in warning.items() if score != "reference" and "roc" in e.get(which, {})}
+    if curves:
+        plot_roc(curves, path, title=title)
+
+
+def write_report(results_dir: Path, cfg: Mapping[str, Any]) -> dict[str, Any]:
+    """Writes ``summary.json``, ``table.md`` and the PNGs of every benchmark under
+    ``results_dir``; returns the summary."""
+    from sureflow_rl.training.run_records import write_json
+
+    benchmarks = {}
+    for bench_dir in sorted(p for p in Path(results_dir).iterdir() if p.is_dir()):
+        summary = benchmark_summary(bench_dir, cfg["warning"])
+        if summary is not None:
+            benchmarks[bench_dir.name] = summary
+    out = {"study": "urflow", "benchmarks": benchmarks,
+           "recommended": recommended_settings(benchmarks)}
+    write_json(Path(results_dir) / "summary.json", out)
+    text = ["# The URFlow study: what the predicted uncertainty is good for\n"]
+    for name, b in benchmarks.items():
+        h = b["header"]
+        text.append(f"\n## {name}\n\npreset {h.get('preset')}, {h.get('image_size')} px, "
+                    f"{h.get('episodes_per_task')} episodes per task and setting, training seed "
+                    f"{h.get('training_seed')}; every setting on the episodes of `off` (paired).\n")
+        if "pooled" in b:
+            text.append("\n" + format_settings(b))
+            plot_success(Path(results_dir) / f"{name}_success.png", b,
+                         f"{name}: success per setting (all groups pooled)")
+        if b["settings_partial"]:
+            text.append(f"\nNot yet evaluated on every task: {', '.join(b['settings_partial'])}.\n")
+        if "warning" in b:
+            text.append(f"\n### Failure warning ({b['warning']['reference']} episodes)\n\n"
+                        + format_warning(b["warning"]))
+            for which in [k for k in next(iter(v for k, v in b["warning"].items()
+                                              if k != "reference")).keys()]:
+                if which.startswith("first"):
+                    plot_warning(Path(results_dir) / f"{name}_roc_{which}.png", b["warning"],
+                                 which, f"{name}: failure warning, {which}")
+    text.append("\nRecommended (beats off on every benchmark after the Holm correction): "
+                + (", ".join(out["recommended"]) or "none") + "\n")
+    (Path(results_dir) / "table.md").write_text("".join(text))
+    return out
