@@ -207,8 +207,15 @@ class Study:
 
     # ------------------------------------------------------------------ stages
     def train(self) -> None:
+        """Trains (or loads) every group's policy; copies their training record (steps, wall
+        time, machine of the run that trained them) into ``<benchmark>/training.json``."""
         for group in self.groups():
             self.policy(group)
+        names = {f"{MODEL}/{KIND}/{g}" if self.benchmark == "metaworld" else g: g
+                 for g in self.groups()}
+        write_json(self.out / "training.json", {
+            group: {k: v for k, v in self.logs.training.get(name, {}).items() if k != "history"}
+            for name, group in names.items()})
 
     def tune(self) -> None:
         reference = self.settings.get(str(self.cfg.tune.reference)) or StudySetting.from_dict(

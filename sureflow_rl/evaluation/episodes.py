@@ -344,8 +344,8 @@ def _planning_interval(policy: PolicySource) -> int:
     if isinstance(policy, (str, os.PathLike)) and policy not in COLLECTION_POLICIES:
         policy = SavedPolicy(policy)
     if isinstance(policy, SavedPolicy):
-        if getattr(policy.actor(), "gate", "none") != "none":
-            return 1  # a gated policy re-plans at steps it chooses
+        if policy._actor is not None and getattr(policy._actor, "gate", "none") != "none":
+            return 1  # its loaded actor was given a gate: it re-plans at steps it chooses
         return policy.replan_interval or policy.actor().config.chunk
     if isinstance(policy, GatedChunkWrapper):
         return 1

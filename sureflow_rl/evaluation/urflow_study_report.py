@@ -27,17 +27,18 @@ __all__ = ["recommended_settings", "write_report"]
 
 
 def _records(bench_dir: Path) -> tuple[dict[str, Any], list[EvaluationRecord]]:
+    """The records under ``bench_dir/seed*/`` and the run header they were written with."""
     import json
 
+    from sureflow_rl.training.run_records import RecordStore
+
+    store = RecordStore(bench_dir, {})
     header: dict[str, Any] = {}
-    records = []
     for path in sorted(bench_dir.glob("seed*/*.json")):
-        if path.name in ("training.json", "stages.json"):
-            continue
         data = json.loads(path.read_text())
-        header = {k: v for k, v in data.items() if k not in ("records", "group", "seed")}
-        records += [EvaluationRecord.from_dict(d, source=str(path)) for d in data["records"]]
-    return header, records
+        if "records" in data:
+            header = {k: v for k, v in data.items() if k not in ("records", "group", "seed")}
+    return header, list(store.records.values())
 
 
 def _read(path: Path) -> dict[str, Any]:
@@ -58,6 +59,7 @@ def benchmark_summary(bench_dir: Path, warning: Mapping[str, Any]) -> dict[str, 
     out: dict[str, Any] = {
         "header": header, "choices": _read(bench_dir / "choices.json"),
         "cost": _read(bench_dir / "cost.json"), "stage_times_s": _read(bench_dir / "stages.json"),
+        "training": _read(bench_dir / "training.json"),
         "settings_complete": complete,
         "settings_partial": [s for s in order if s not in complete],
     }
