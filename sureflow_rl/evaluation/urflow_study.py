@@ -245,7 +245,8 @@ def summarize_settings(
 ) -> dict[str, Any]:
     """Per setting: success (pooled episodes, Wilson 95% interval), the paired difference
     against ``off`` with raw and Holm-corrected McNemar p (Holm over the settings other than
-    ``off``), mean planning calls per episode and the cost per planning call.
+    ``off``), mean planning calls per episode, the refinement rate (the mean refined fraction of
+    a planning call) and the cost per planning call.
 
     Args:
         records: the evaluation records of every setting (``record.setting``), all recorded
@@ -267,10 +268,14 @@ def summarize_settings(
         ok = [bool(x) for r in recs for x in r.successes]
         calls = [c for r in recs for c in planning_calls(r)]
         measured = sum(r.policy_time_s for r in recs) / max(1, sum(r.policy_calls for r in recs))
+        refined = [v for r in recs for ep in r.calls for v in ep.get("fraction", [])
+                   if v is not None]
         out[name] = {
             "episodes": len(ok), "tasks": len(recs), "success": float(np.mean(ok)),
             "success_ci": list(wilson_interval(sum(ok), len(ok))),
             "planning_calls_mean": float(np.mean(calls)),
+            # the fraction of chunk entries refined, per planning call (0 without refinement)
+            "refinement_rate": float(np.mean(refined)) if refined else 0.0,
             "ms_per_call": (float(cost_ms[name]) if cost_ms and name in cost_ms
                             else 1000.0 * measured),
             "ms_per_call_in_run": 1000.0 * measured,

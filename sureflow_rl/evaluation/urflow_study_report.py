@@ -118,8 +118,9 @@ def _fmt_p(p: float) -> str:
 def format_settings(summary: Mapping[str, Any]) -> str:
     """The settings table of one benchmark summary (Markdown)."""
     lines = ["| setting | success % [95% CI] | vs off, points [95% CI] | only it / only off "
-             "| McNemar p | Holm p | planning calls / episode | ms / call | cost vs off |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| McNemar p | Holm p | planning calls / episode | entries refined | ms / call "
+             "| cost vs off |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for name, e in summary["pooled"].items():
         lo, hi = e["success_ci"]
         cmp = e.get("vs_off")
@@ -130,6 +131,7 @@ def format_settings(summary: Mapping[str, Any]) -> str:
         holm = _fmt_p(cmp["mcnemar_p_holm"]) if cmp else "-"
         lines.append(f"| {name} | {_pct(e['success'])} [{_pct(lo)}, {_pct(hi)}] | {diff} | "
                      f"{disc} | {p} | {holm} | {e['planning_calls_mean']:.1f} | "
+                     f"{100 * e['refinement_rate']:.1f}% | "
                      f"{e['ms_per_call']:.0f} | x{e['cost_vs_off']:.2f} |")
     return "\n".join(lines) + "\n"
 
