@@ -73,17 +73,17 @@ def test_first_of_n_draws_the_chunks_of_one_candidate():
     candidate reproduces the one-candidate policy call after call (up to the rounding of the
     batched computation), also when only some rows re-plan."""
     actor = tiny_actor()
-    calls = [(obs([0, 1]), None), (obs([1], init=False), None), (obs([0, 1], False), None)]
+    calls = [obs([0, 1]), obs([1], init=False), obs([0, 1], init=False)]
     chunks = {}
     for n in (1, 4):
         actor.set_sampling(candidates=n).seed_noise([5, 6])
         with torch.no_grad():
-            chunks[n] = [actor(td.clone())["vla_action", "chunk"] for td, _ in calls]
+            chunks[n] = [actor(td.clone())["vla_action", "chunk"] for td in calls]
     for one, first in zip(chunks[1], chunks[4]):
         assert torch.allclose(one, first, atol=1e-5)
     actor.set_sampling(candidates=4, candidate_selection="closest_to_mean").seed_noise([5, 6])
     with torch.no_grad():
-        other = actor(calls[0][0].clone())["vla_action", "chunk"]
+        other = actor(calls[0].clone())["vla_action", "chunk"]
     assert not torch.allclose(other, chunks[1][0])
 
 

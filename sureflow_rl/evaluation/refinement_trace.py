@@ -124,7 +124,7 @@ class RefinementTrace:
         ``"steps"``: the steps executed after each call (the last one cut at the episode's
         end)."""
         out = []
-        for i, calls in enumerate(self._episodes(num_envs, episodes, lengths, chunk)):
+        for calls in self._episodes(num_envs, episodes, lengths, chunk):
             names = calls[0].keys() if calls else self.stat_keys.keys()
             entry = {name: [c[name] for c in calls] for name in names if name != "_steps"}
             entry["steps"] = [c["_steps"] for c in calls]
