@@ -55,6 +55,9 @@ warning:
   false_alarm: 0.1          # the warning threshold flags at most this fraction of successes
   n_boot: 2000
 
+# the records of the Table I / LIBERO runs: the failure warning of their refinement rate
+earlier_records: [results/metaworld, results/libero]
+
 cost:
   repeats: 20               # timed planning calls per setting (rounds rotate the order)
   batch: 4                  # rows per call (the evaluation's env copies)

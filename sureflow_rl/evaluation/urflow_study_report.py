@@ -23,7 +23,7 @@ from typing import Any
 from sureflow_rl.evaluation.records import EvaluationRecord
 from sureflow_rl.evaluation.urflow_study import summarize_settings, warning_analysis
 
-__all__ = ["recommended_settings", "write_report"]
+__all__ = ["recommended_settings", "refinement_rate_warning", "write_report"]
 
 
 def _records(bench_dir: Path) -> tuple[dict[str, Any], list[EvaluationRecord]]:
@@ -94,6 +94,45 @@ def _complete_settings(records: Sequence[EvaluationRecord], order: Sequence[str]
             if base and {(r.group, r.task) for r in records if r.setting == s} >= base]
 
 
+def refinement_rate_warning(results_dir: Path, *, k: int = 3, n_boot: int = 2000,
+                            ) -> dict[str, Any]:
+    """The failure warning of the refinement rate on records written before the study: per
+    group of ``results_dir`` (a Table I or LIBERO run), over its multi-task policy's final
+    evaluations with Alg. 1 (``model="sureflow"``, ``setting="refine"``, no perturbation), the
+    mean refined fraction
+    of the first ``k`` planning calls (``refinement_trace``) of the episodes still running then:
+    pooled, within-task and task-identity AUROC with intervals."""
+    from sureflow_rl.evaluation.failure_warning import (
+        auroc,
+        auroc_interval,
+        score_first_calls,
+        task_identity_auroc,
+        within_task_auroc,
+    )
+    from sureflow_rl.evaluation.failure_warning import EpisodeCalls
+    from sureflow_rl.training.run_records import RecordStore
+
+    out: dict[str, Any] = {}
+    records = [r for r in RecordStore(Path(results_dir), {}).records.values()
+               if r.model == "sureflow" and r.kind == "multi_task" and r.setting == "refine"
+               and r.final
+               and not r.condition and r.refinement_trace]
+    for group in sorted({r.group for r in records}):
+        eps = [EpisodeCalls(r.task, bool(ok), {"fraction": list(tr)}, [1] * len(tr))
+               for r in records if r.group == group
+               for ok, tr in zip(r.successes, r.refinement_trace)]
+        s, f, t, _ = score_first_calls(eps, "fraction", k)
+        within = within_task_auroc(s, f, t)
+        out[group] = {
+            "episodes": len(s), "failures": int(sum(f)), "pooled_auroc": auroc(s, f),
+            "pooled_auroc_ci": auroc_interval(s, f, t, within=False, n_boot=n_boot),
+            "within_task_auroc": within["auroc"], "n_tasks": within["n_tasks"],
+            "within_task_auroc_ci": auroc_interval(s, f, t, within=True, n_boot=n_boot),
+            "task_identity_auroc": task_identity_auroc(s, f, t),
+        }
+    return out
+
+
 def recommended_settings(benchmarks: Mapping[str, Mapping[str, Any]],
                          alpha: float = 0.05) -> list[str]:
     """The settings better than ``off`` on every benchmark (a positive difference with a
@@ -162,6 +201,20 @@ def format_warning(warning: Mapping[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def format_earlier(earlier: Mapping[str, Mapping[str, Any]]) -> str:
+    """The table of :func:`refinement_rate_warning` per records directory and group."""
+    lines = ["| records | group | episodes (failures) | pooled AUROC [95% CI] | within-task AUROC "
+             "[95% CI] (tasks) | task identity alone |", "|---|---|---|---|---|---|"]
+    for source, groups in earlier.items():
+        for group, e in groups.items():
+            pc, wc = e["pooled_auroc_ci"], e["within_task_auroc_ci"]
+            lines.append(f"| {source} | {group} | {e['episodes']} ({e['failures']}) | "
+                         f"{e['pooled_auroc']:.3f} [{pc[0]:.3f}, {pc[1]:.3f}] | "
+                         f"{e['within_task_auroc']:.3f} [{wc[0]:.3f}, {wc[1]:.3f}] "
+                         f"({e['n_tasks']}) | {e['task_identity_auroc']:.3f} |")
+    return "\n".join(lines) + "\n"
+
+
 def plot_success(path: Path, summary: Mapping[str, Any], title: str) -> None:
     """Success per setting (pooled) with 95% intervals, ``off`` as a line."""
     from matplotlib.figure import Figure
@@ -207,6 +260,10 @@ def write_report(results_dir: Path, cfg: Mapping[str, Any]) -> dict[str, Any]:
             benchmarks[bench_dir.name] = summary
     out = {"study": "urflow", "benchmarks": benchmarks,
            "recommended": recommended_settings(benchmarks)}
+    earlier = {str(d): refinement_rate_warning(Path(d))
+               for d in cfg.get("earlier_records", []) if Path(d).is_dir()}
+    if earlier:
+        out["refinement_rate_warning_earlier_records"] = earlier
     write_json(Path(results_dir) / "summary.json", out)
     text = ["# The URFlow study: what the predicted uncertainty is good for\n"]
     for name, b in benchmarks.items():
@@ -228,6 +285,9 @@ def write_report(results_dir: Path, cfg: Mapping[str, Any]) -> dict[str, Any]:
                 if which.startswith("first"):
                     plot_warning(Path(results_dir) / f"{name}_roc_{which}.png", b["warning"],
                                  which, f"{name}: failure warning, {which}")
+    if earlier:
+        text.append("\n## The refinement rate of the first 3 planning calls, on the records of "
+                    "the Table I and LIBERO runs\n\n" + format_earlier(earlier))
     text.append("\nRecommended (beats off on every benchmark after the Holm correction): "
                 + (", ".join(out["recommended"]) or "none") + "\n")
     (Path(results_dir) / "table.md").write_text("".join(text))
