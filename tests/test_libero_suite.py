@@ -4,32 +4,27 @@ stage): its outputs, and that a second run recomputes nothing; its config errors
 from __future__ import annotations
 
 import json
-import os
 import re
 import shutil
-import subprocess
-import sys
 from pathlib import Path
+from subprocess import CompletedProcess
 
 import pytest
+from _recipes import ROOT, run_script
 
-ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "recipes" / "libero_suite.py"
 TASK = "pick_up_the_black_bowl_between_the_plate_and_the_ramekin_and_place_it_on_the_plate"
 
 
-def _run(tmp: Path, *extra: str, results: Path | None = None) -> subprocess.CompletedProcess:
-    cmd = [
-        sys.executable, str(SCRIPT), "preset=tiny", "limit_tasks=1", "expert.init_states=2",
+def _run(tmp: Path, *extra: str, results: Path | None = None) -> CompletedProcess:
+    args = [
+        "preset=tiny", "limit_tasks=1", "expert.init_states=2",
         "demos_per_task=1", "eval.episodes=2", "eval.max_steps=20",
         "eval.settings=[refine,no_refine,renoise]", "libero_pro.episodes=1",
         "libero_pro.perturbations=[object]", f"results_dir={results or tmp / 'results'}",
         f"work_dir={tmp / 'work'}", f"demos_dir={tmp / 'demos'}", *extra,
     ]
-    proc = subprocess.run(cmd, cwd=ROOT, env=dict(os.environ, MUJOCO_GL="egl"),
-                          capture_output=True, text=True, timeout=900)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    return proc
+    return run_script(SCRIPT, args, timeout=900)
 
 
 @pytest.fixture(scope="module")

@@ -4,29 +4,24 @@ this process."""
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
+from subprocess import CompletedProcess
 
 import pytest
+from _recipes import ROOT, run_script
 
-ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "recipes" / "metaworld_table1.py"
 
 
-def _run(tmp: Path, *overrides: str) -> subprocess.CompletedProcess:
-    cmd = [
-        sys.executable, str(SCRIPT), "preset=tiny", "groups=[hard]", "limit_tasks=1",
+def _run(tmp: Path, *overrides: str) -> CompletedProcess:
+    args = [
+        "preset=tiny", "groups=[hard]", "limit_tasks=1",
         f"work_dir={tmp / 'work'}", f"results_dir={tmp / 'results'}",
         f"demos_dir={tmp / 'demos'}", "demos_per_task=2", "demos_max_steps=200",
         "eval.episodes=3", "eval.max_steps=20", "eval.num_envs=2", "analysis.horizons=[10,20]",
         "analysis.taus=[0.6]", "stages=[collect,core,tau,single_task]", *overrides,
     ]
-    proc = subprocess.run(cmd, cwd=ROOT, env=dict(os.environ, MUJOCO_GL="egl"),
-                          capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    return proc
+    return run_script(SCRIPT, args, timeout=600)
 
 
 @pytest.fixture(scope="module")

@@ -4,28 +4,23 @@ episodes, the matched control gets its horizon, and a second run recomputes noth
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
+from subprocess import CompletedProcess
 
 import pytest
+from _recipes import ROOT, run_script
 
-ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "recipes" / "urflow_study.py"
 PROTOCOL = ('protocol_overrides=["preset=tiny","eval.num_envs=1","eval.max_steps=12",'
             '"demos_max_steps=200","demos_per_task=2","demos_dir={demos}"]')
 
 
-def _run(tmp: Path, *overrides: str) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, str(SCRIPT), "limit_tasks=1", "episodes=2", "tune.episodes=1",
-           f"results_dir={tmp / 'results'}", f"work_dir={tmp / 'work'}",
-           PROTOCOL.format(demos=tmp / "demos"), "cost.repeats=2", "candidates=3",
-           "benchmarks.metaworld.groups=[very_hard]", *overrides]
-    proc = subprocess.run(cmd, cwd=ROOT, env=dict(os.environ, MUJOCO_GL="egl"),
-                          capture_output=True, text=True, timeout=900)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    return proc
+def _run(tmp: Path, *overrides: str) -> CompletedProcess:
+    args = ["limit_tasks=1", "episodes=2", "tune.episodes=1",
+            f"results_dir={tmp / 'results'}", f"work_dir={tmp / 'work'}",
+            PROTOCOL.format(demos=tmp / "demos"), "cost.repeats=2", "candidates=3",
+            "benchmarks.metaworld.groups=[very_hard]", "earlier_records=[]", *overrides]
+    return run_script(SCRIPT, args, timeout=900)
 
 
 @pytest.fixture(scope="module")

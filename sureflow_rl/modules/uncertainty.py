@@ -59,9 +59,7 @@ def check_gate(name: str) -> str:
         >>> check_gate("spread")
         'spread'
     """
-    if name not in GATES:
-        raise ValueError(f"Unknown gate {name!r}; valid: {list(GATES)}.")
-    return name
+    return _check_name(name, GATES, "gate")
 
 
 def check_selection(name: str) -> str:
@@ -71,8 +69,12 @@ def check_selection(name: str) -> str:
         >>> check_selection("first")
         'first'
     """
-    if name not in SELECTIONS:
-        raise ValueError(f"Unknown candidate selection {name!r}; valid: {list(SELECTIONS)}.")
+    return _check_name(name, SELECTIONS, "candidate selection")
+
+
+def _check_name(name: str, valid: tuple[str, ...], what: str) -> str:
+    if name not in valid:
+        raise ValueError(f"Unknown {what} {name!r}; valid: {list(valid)}.")
     return name
 
 

@@ -1,0 +1,21 @@
+"""Running a recipe as a script, as a user does (the ``slow`` tier's recipe tests)."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_script(script: Path, args: Sequence[str],
+               timeout: float = 900) -> subprocess.CompletedProcess:
+    """``python <script> <args>`` from the repository root with this interpreter (MUJOCO_GL=egl);
+    asserts it exits 0, showing the end of its stderr otherwise."""
+    proc = subprocess.run([sys.executable, str(script), *args], cwd=ROOT,
+                          env=dict(os.environ, MUJOCO_GL="egl"), capture_output=True, text=True,
+                          timeout=timeout)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc
