@@ -288,7 +288,10 @@ def write_report(results_dir: Path, cfg: Mapping[str, Any]) -> dict[str, Any]:
     if earlier:
         text.append("\n## The refinement rate of the first 3 planning calls, on the records of "
                     "the Table I and LIBERO runs\n\n" + format_earlier(earlier))
-    text.append("\nRecommended (beats off on every benchmark after the Holm correction): "
-                + (", ".join(out["recommended"]) or "none") + "\n")
+    if any("pooled" in b for b in benchmarks.values()):
+        text.append("\nRecommended (beats off on every benchmark after the Holm correction): "
+                    + (", ".join(out["recommended"]) or "none") + "\n")
+    else:
+        text.append("\nNo setting has been evaluated on every task yet: no recommendation.\n")
     (Path(results_dir) / "table.md").write_text("".join(text))
     return out
