@@ -571,16 +571,18 @@ def evaluate_record(actor: SUREFlowActor, tcfg: DictConfig, task: str, *, refine
         res = evaluate_actor(actor, tcfg, [task], refine=refine, episodes=episodes,
                              seed=eval_seed, replan_interval=replan_interval)
     r = res.per_task[task]
-    interval = replan_interval or tcfg.eval.get("replan_interval") or actor.config.chunk
-    args = (int(tcfg.eval.num_envs), len(r.seeds), r.lengths, int(interval))
+    def trace_args():  # the steps between calls: the interval, else the whole chunk
+        interval = replan_interval or tcfg.eval.get("replan_interval") or actor.config.chunk
+        return int(tcfg.eval.num_envs), len(r.seeds), r.lengths, int(interval)
+
     extra = {}
     if calls:
-        extra = {"calls": trace.calls(*args), "policy_time_s": trace.call_time_s,
+        extra = {"calls": trace.calls(*trace_args()), "policy_time_s": trace.call_time_s,
                  "policy_calls": trace.n_calls}
     return EvaluationRecord(
         task=task, episode_seeds=list(r.seeds), successes=list(r.successes),
         lengths=list(r.lengths), refinement=dict(res.refinement),
-        refinement_trace=trace.per_episode(*args) if refine else [],
+        refinement_trace=trace.per_episode(*trace_args()) if refine else [],
         time_s=time.perf_counter() - t0, max_steps=int(tcfg.eval.max_steps),
         render_interval=int(res.render_interval), commit=git_state().commit,
         **extra,

@@ -116,7 +116,8 @@ def test_the_recipes_records_carry_the_commit_and_the_reported_init_states(monke
         def _stat_keys(self):
             return {"fraction": "refine_fraction"}
 
-    def fake_evaluate_actor(actor, tcfg, tasks, *, refine, episodes=None):
+    def fake_evaluate_actor(actor, tcfg, tasks, *, refine, episodes=None, seed=None,
+                            replan_interval=None):
         task = TaskEvaluation(tasks[0], seeds=[5, 6], successes=[True, False], lengths=[3, 20],
                               init_state_indices=[0, 1])
         result = EvaluationResult("toy", per_task={tasks[0]: task})
