@@ -32,6 +32,7 @@ failure-warning AUROCs), ``table.md`` and PNGs.
 """
 from __future__ import annotations
 
+import functools
 import logging
 import os
 import time
@@ -134,6 +135,7 @@ class Study:
             "settings": {n: vars(s) for n, s in self.settings.items()},
         }
 
+    @functools.cached_property
     def groups(self) -> dict[str, list[str]]:
         """The groups (Meta-World difficulty groups / LIBERO suites) and their tasks."""
         if self.benchmark == "metaworld":
@@ -153,19 +155,22 @@ class Study:
                    else preset.train_steps)
 
     def train_config(self, group: str) -> DictConfig:
-        tasks = self.groups()[group]
+        tasks = self.groups[group]
         if self.benchmark == "metaworld":
-            return utils.table1_train_config(self.protocol, self.seed,
-                                             f"{MODEL}/{KIND}/{group}", tasks,
-                                             self.train_steps(group), {})
+            return utils.table1_train_config(self.protocol, self.seed, self.policy_name(group),
+                                             tasks, self.train_steps(group), {})
         return utils.libero_train_config(self.protocol, self.seed, group, tasks)
+
+    def policy_name(self, group: str) -> str:
+        """The group's policy as the protocol's recipe names it (its training log entry)."""
+        return f"{MODEL}/{KIND}/{group}" if self.benchmark == "metaworld" else group
 
     def policy(self, group: str):
         """The group's trained policy and its config (trained here if it is not yet)."""
         if group not in self._policies:
             tcfg = self.train_config(group)
-            name = f"{MODEL}/{KIND}/{group}" if self.benchmark == "metaworld" else group
-            actor = utils.trained_actor(self.logs, name, tcfg, self.train_steps(group))
+            actor = utils.trained_actor(self.logs, self.policy_name(group), tcfg,
+                                        self.train_steps(group))
             self.logs.flush()
             self._policies[group] = (actor.eval(), tcfg)
         return self._policies[group]
@@ -209,19 +214,18 @@ class Study:
     def train(self) -> None:
         """Trains (or loads) every group's policy; copies their training record (steps, wall
         time, machine of the run that trained them) into ``<benchmark>/training.json``."""
-        for group in self.groups():
+        for group in self.groups:
             self.policy(group)
-        names = {f"{MODEL}/{KIND}/{g}" if self.benchmark == "metaworld" else g: g
-                 for g in self.groups()}
         write_json(self.out / "training.json", {
-            group: {k: v for k, v in self.logs.training.get(name, {}).items() if k != "history"}
-            for name, group in names.items()})
+            group: {k: v for k, v in self.logs.training.get(self.policy_name(group), {}).items()
+                    if k != "history"}
+            for group in self.groups})
 
     def tune(self) -> None:
         reference = self.settings.get(str(self.cfg.tune.reference)) or StudySetting.from_dict(
             str(self.cfg.tune.reference),
             OmegaConf.to_container(self.cfg.settings, resolve=True)[str(self.cfg.tune.reference)])
-        for group, tasks in self.groups().items():
+        for group, tasks in self.groups.items():
             chosen = self.choices.setdefault(group, {})
             gates = [s for s in self.settings.values() if s.needs_tuning and s.name not in chosen]
             if not gates:
@@ -250,7 +254,7 @@ class Study:
                          gate.name, best["threshold"], best["quantile"], best["success"])
 
     def evaluate_all(self) -> None:
-        for group, tasks in self.groups().items():
+        for group, tasks in self.groups.items():
             chosen = self.choices.setdefault(group, {})
             for setting in self.settings.values():
                 threshold = None
@@ -290,12 +294,12 @@ class Study:
     def cost(self) -> None:
         path = self.out / "cost.json"
         done = read_json(path, {})
-        group = next(iter(self.groups()))
+        group = next(iter(self.groups))
         if done.get("group") == group and set(done.get("ms_per_call", {})) >= set(self.settings):
             return
         actor, tcfg = self.policy(group)
         thresholds = {n: c.get("threshold") for n, c in self.choices.get(group, {}).items()}
-        task = self.groups()[group][0]
+        task = self.groups[group][0]
         ms = planning_cost(actor, list(self.settings.values()), task=task,
                            batch=int(self.cfg.cost.batch), repeats=int(self.cfg.cost.repeats),
                            thresholds=thresholds)

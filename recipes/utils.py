@@ -571,20 +571,24 @@ def evaluate_record(actor: SUREFlowActor, tcfg: DictConfig, task: str, *, refine
         res = evaluate_actor(actor, tcfg, [task], refine=refine, episodes=episodes,
                              seed=eval_seed, replan_interval=replan_interval)
     r = res.per_task[task]
+
     def trace_args():  # the steps between calls: the interval, else the whole chunk
         interval = replan_interval or tcfg.eval.get("replan_interval") or actor.config.chunk
         return int(tcfg.eval.num_envs), len(r.seeds), r.lengths, int(interval)
 
-    extra = {}
+    extra, refined = {}, []
     if calls:
-        extra = {"calls": trace.calls(*trace_args()), "policy_time_s": trace.call_time_s,
+        per_call = trace.calls(*trace_args())
+        extra = {"calls": per_call, "policy_time_s": trace.call_time_s,
                  "policy_calls": trace.n_calls}
+        refined = [ep["fraction"] for ep in per_call] if refine else []
+    elif refine:
+        refined = trace.per_episode(*trace_args())
     return EvaluationRecord(
         task=task, episode_seeds=list(r.seeds), successes=list(r.successes),
-        lengths=list(r.lengths), refinement=dict(res.refinement),
-        refinement_trace=trace.per_episode(*trace_args()) if refine else [],
+        lengths=list(r.lengths), refinement=dict(res.refinement), refinement_trace=refined,
         time_s=time.perf_counter() - t0, max_steps=int(tcfg.eval.max_steps),
         render_interval=int(res.render_interval), commit=git_state().commit,
-        **extra,
-        dirty=git_state().dirty, init_state_indices=list(r.init_state_indices), **fields,
+        dirty=git_state().dirty, init_state_indices=list(r.init_state_indices), **extra,
+        **fields,
     )

@@ -47,6 +47,7 @@ __all__ = [
     "EpisodeCalls",
     "auroc",
     "auroc_interval",
+    "auroc_summary",
     "plot_roc",
     "roc_curve",
     "score_at_call",
@@ -382,6 +383,35 @@ def auroc_interval(
     alpha = (1.0 - level) / 2.0
     lo, hi = np.quantile(stats, [alpha, 1.0 - alpha])
     return [float(lo), float(hi)]
+
+
+def auroc_summary(
+    scores: Sequence[float], failed: Sequence[bool], tasks: Sequence[str], *,
+    n_boot: int = 2000, seed: int = 0,
+) -> dict[str, Any]:
+    """Pooled and within-task AUROC with their stratified bootstrap intervals
+    (:func:`auroc_interval`), and the AUROC of task identity alone.
+
+    Returns:
+        ``{"pooled_auroc", "pooled_auroc_ci", "within_task_auroc", "n_tasks",
+        "within_task_auroc_ci", "task_identity_auroc"}``.
+
+    Examples:
+        >>> out = auroc_summary([0.1, 0.9, 0.2, 0.8], [False, True, False, True], ["a"] * 4,
+        ...                     n_boot=50)
+        >>> out["pooled_auroc"], out["within_task_auroc"], out["n_tasks"]
+        (1.0, 1.0, 1)
+    """
+    within = within_task_auroc(scores, failed, tasks)
+    return {
+        "pooled_auroc": auroc(scores, failed),
+        "pooled_auroc_ci": auroc_interval(scores, failed, tasks, within=False, n_boot=n_boot,
+                                          seed=seed),
+        "within_task_auroc": within["auroc"], "n_tasks": within["n_tasks"],
+        "within_task_auroc_ci": auroc_interval(scores, failed, tasks, within=True,
+                                               n_boot=n_boot, seed=seed),
+        "task_identity_auroc": task_identity_auroc(scores, failed, tasks),
+    }
 
 
 def _episode_scores(ep: EpisodeCalls, name: str) -> Sequence[float]:

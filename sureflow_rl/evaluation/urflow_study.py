@@ -36,9 +36,10 @@ import numpy as np
 
 from sureflow_rl.evaluation.failure_warning import (
     EpisodeCalls,
-    auroc_interval,
+    auroc_summary,
     roc_curve,
-    task_identity_auroc,
+    score_at_call,
+    score_first_calls,
     warning_report,
 )
 from sureflow_rl.evaluation.records import EvaluationRecord
@@ -215,12 +216,10 @@ def threshold_grid(call_scores: Sequence[float], quantiles: Sequence[float]) -> 
     return [float(np.quantile(values, q)) for q in quantiles]
 
 
-def _episodes(records: Sequence[EvaluationRecord]) -> dict[tuple[str, int], tuple[bool, Any]]:
-    out = {}
-    for r in records:
-        for i, (seed, ok) in enumerate(zip(r.episode_seeds, r.successes)):
-            out[(r.task, int(seed))] = (bool(ok), r, i)
-    return out
+def _outcomes(records: Sequence[EvaluationRecord]) -> dict[tuple[str, int], bool]:
+    """Every episode's success, by (task, episode seed)."""
+    return {(r.task, int(seed)): bool(ok)
+            for r in records for seed, ok in zip(r.episode_seeds, r.successes)}
 
 
 def paired_against(records: Sequence[EvaluationRecord],
@@ -231,12 +230,12 @@ def paired_against(records: Sequence[EvaluationRecord],
     Raises:
         ValueError: the two sets of episodes differ (not the same tasks and seeds).
     """
-    a, b = _episodes(records), _episodes(off)
+    a, b = _outcomes(records), _outcomes(off)
     if set(a) != set(b):
         missing = sorted(set(a) ^ set(b))[:3]
         raise ValueError(f"paired_against: the episodes differ (e.g. {missing}): not paired.")
     keys = sorted(a)
-    return paired_comparison([a[k][0] for k in keys], [b[k][0] for k in keys])
+    return paired_comparison([a[k] for k in keys], [b[k] for k in keys])
 
 
 def summarize_settings(
@@ -297,7 +296,7 @@ def episode_calls(records: Sequence[EvaluationRecord]) -> list[EpisodeCalls]:
     EpisodeCalls` (its planning calls' statistics; ``None`` values as NaN)."""
     out = []
     for r in records:
-        planning_calls(r)
+        planning_calls(r)  # raises for a record without its planning calls
         for ok, ep in zip(r.successes, r.calls):
             scores = {k: [math.nan if v is None else float(v) for v in vals]
                       for k, vals in ep.items() if k != "steps"}
@@ -331,8 +330,6 @@ def warning_analysis(
 
 
 def _warning_entry(eps, name, k, j, false_alarm, n_boot) -> dict[str, Any]:
-    from sureflow_rl.evaluation.failure_warning import score_at_call, score_first_calls
-
     if k is not None:
         s, f, t, idx = score_first_calls(eps, name, k)
     else:
@@ -347,15 +344,7 @@ def _warning_entry(eps, name, k, j, false_alarm, n_boot) -> dict[str, Any]:
         report = warning_report([eps[i] for i, kept in zip(idx, keep) if kept], name, k,
                                 false_alarm=false_alarm)
         entry.update(report)
-    else:
-        from sureflow_rl.evaluation.failure_warning import auroc, within_task_auroc
-
-        within = within_task_auroc(s, f, t)
-        entry.update(pooled_auroc=auroc(s, f), within_task_auroc=within["auroc"],
-                     n_tasks=within["n_tasks"])
-    entry["pooled_auroc_ci"] = auroc_interval(s, f, t, within=False, n_boot=n_boot)
-    entry["within_task_auroc_ci"] = auroc_interval(s, f, t, within=True, n_boot=n_boot)
-    entry["task_identity_auroc"] = task_identity_auroc(s, f, t)
+    entry.update(auroc_summary(s, f, t, n_boot=n_boot))
     fpr, tpr, _ = roc_curve(s, f)
     entry["roc"] = {"false_alarm": [float(x) for x in fpr], "detection": [float(x) for x in tpr]}
     return entry

@@ -22,29 +22,21 @@ from typing import Any
 
 from sureflow_rl.evaluation.records import EvaluationRecord
 from sureflow_rl.evaluation.urflow_study import summarize_settings, warning_analysis
+from sureflow_rl.training.run_records import read_json
 
 __all__ = ["recommended_settings", "refinement_rate_warning", "write_report"]
 
 
 def _records(bench_dir: Path) -> tuple[dict[str, Any], list[EvaluationRecord]]:
-    """The records under ``bench_dir/seed*/`` and the run header they were written with."""
-    import json
-
-    from sureflow_rl.training.run_records import RecordStore
+    """The records under ``bench_dir/seed*/`` and the run header they were written with (the
+    same in every file: read from the first)."""
+    from sureflow_rl.training.run_records import LOG_FILES, RecordStore
 
     store = RecordStore(bench_dir, {})
-    header: dict[str, Any] = {}
-    for path in sorted(bench_dir.glob("seed*/*.json")):
-        data = json.loads(path.read_text())
-        if "records" in data:
-            header = {k: v for k, v in data.items() if k not in ("records", "group", "seed")}
+    files = [p for p in sorted(bench_dir.glob("seed*/*.json")) if p.name not in LOG_FILES]
+    data = read_json(files[0], {}) if files else {}
+    header = {k: v for k, v in data.items() if k not in ("records", "group", "seed")}
     return header, list(store.records.values())
-
-
-def _read(path: Path) -> dict[str, Any]:
-    import json
-
-    return json.loads(path.read_text()) if path.is_file() else {}
 
 
 def benchmark_summary(bench_dir: Path, warning: Mapping[str, Any]) -> dict[str, Any] | None:
@@ -54,19 +46,20 @@ def benchmark_summary(bench_dir: Path, warning: Mapping[str, Any]) -> dict[str, 
         return None
     order = [s for s in header.get("settings", {}) if any(r.setting == s for r in records)]
     complete = _complete_settings(records, order)
-    cost = _read(bench_dir / "cost.json").get("ms_per_call")
+    cost = read_json(bench_dir / "cost.json", {})
     groups = sorted({r.group for r in records})
     out: dict[str, Any] = {
-        "header": header, "choices": _read(bench_dir / "choices.json"),
-        "cost": _read(bench_dir / "cost.json"), "stage_times_s": _read(bench_dir / "stages.json"),
-        "training": _read(bench_dir / "training.json"),
+        "header": header, "choices": read_json(bench_dir / "choices.json", {}),
+        "cost": cost, "stage_times_s": read_json(bench_dir / "stages.json", {}),
+        "training": read_json(bench_dir / "training.json", {}),
         "settings_complete": complete,
         "settings_partial": [s for s in order if s not in complete],
     }
     if "off" in complete:
-        out["pooled"] = summarize_settings(records, complete, cost_ms=cost)
+        ms = cost.get("ms_per_call")
+        out["pooled"] = summarize_settings(records, complete, cost_ms=ms)
         out["per_group"] = {
-            g: summarize_settings([r for r in records if r.group == g], complete, cost_ms=cost)
+            g: summarize_settings([r for r in records if r.group == g], complete, cost_ms=ms)
             for g in groups
         }
     ref = str(warning.get("reference", "first_of_n"))
@@ -103,33 +96,23 @@ def refinement_rate_warning(results_dir: Path, *, k: int = 3, n_boot: int = 2000
     of the first ``k`` planning calls (``refinement_trace``) of the episodes still running then:
     pooled, within-task and task-identity AUROC with intervals."""
     from sureflow_rl.evaluation.failure_warning import (
-        auroc,
-        auroc_interval,
+        EpisodeCalls,
+        auroc_summary,
         score_first_calls,
-        task_identity_auroc,
-        within_task_auroc,
     )
-    from sureflow_rl.evaluation.failure_warning import EpisodeCalls
     from sureflow_rl.training.run_records import RecordStore
 
     out: dict[str, Any] = {}
     records = [r for r in RecordStore(Path(results_dir), {}).records.values()
                if r.model == "sureflow" and r.kind == "multi_task" and r.setting == "refine"
-               and r.final
-               and not r.condition and r.refinement_trace]
+               and r.final and not r.condition and r.refinement_trace]
     for group in sorted({r.group for r in records}):
         eps = [EpisodeCalls(r.task, bool(ok), {"fraction": list(tr)}, [1] * len(tr))
                for r in records if r.group == group
                for ok, tr in zip(r.successes, r.refinement_trace)]
         s, f, t, _ = score_first_calls(eps, "fraction", k)
-        within = within_task_auroc(s, f, t)
-        out[group] = {
-            "episodes": len(s), "failures": int(sum(f)), "pooled_auroc": auroc(s, f),
-            "pooled_auroc_ci": auroc_interval(s, f, t, within=False, n_boot=n_boot),
-            "within_task_auroc": within["auroc"], "n_tasks": within["n_tasks"],
-            "within_task_auroc_ci": auroc_interval(s, f, t, within=True, n_boot=n_boot),
-            "task_identity_auroc": task_identity_auroc(s, f, t),
-        }
+        out[group] = {"episodes": len(s), "failures": int(sum(f)),
+                      **auroc_summary(s, f, t, n_boot=n_boot)}
     return out
 
 

@@ -1046,12 +1046,7 @@ class SUREFlowActor(TensorDictModuleBase):
         out = copy.deepcopy(self)
         config = self.config.replace(logvar_head=logvar_head)
         out.config = out.network.config = config
-        heads = out.network.heads
-        heads.logvar_head = logvar_head
-        dim = config.action_dim
-        heads.log_variance = nn.Linear(dim, dim, device=heads.velocity.weight.device)
-        heads.log_variance.requires_grad_(False)
-        heads.reset_log_variance(seed)
+        out.network.heads.use_authors_head(seed)
         out.__dict__.pop("_compiled_velocity", None)  # compiled for the old head
         return out
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from .config import LOGVAR_HEADS
+
 __all__ = ["URFlowHeads"]
 
 
@@ -40,17 +42,36 @@ class URFlowHeads(nn.Module):
     def __init__(self, d_model: int, action_dim: int, log_variance: bool = True,
                  logvar_head: str = "features") -> None:
         super().__init__()
-        if logvar_head not in ("features", "authors"):
-            raise ValueError(f"logvar_head={logvar_head!r}; valid: ['features', 'authors'].")
+        if logvar_head not in LOGVAR_HEADS:
+            raise ValueError(f"logvar_head={logvar_head!r}; valid: {list(LOGVAR_HEADS)}.")
         self.logvar_head = logvar_head
         self.velocity = nn.Linear(d_model, action_dim)
         self.log_variance: nn.Linear | None = None
         if log_variance and logvar_head == "authors":
-            self.log_variance = nn.Linear(action_dim, action_dim).requires_grad_(False)
+            self._set_authors_head()
         elif log_variance:
             self.log_variance = nn.Linear(d_model, action_dim)
             # s = 0 (unit variance) at initialization.
             nn.init.zeros_(self.log_variance.bias)
+
+    def _set_authors_head(self) -> None:
+        """``f_s`` becomes the authors' frozen ``Linear(action_dim, action_dim)``."""
+        dim = self.velocity.out_features
+        self.logvar_head = "authors"
+        self.log_variance = nn.Linear(dim, dim, device=self.velocity.weight.device,
+                                      dtype=self.velocity.weight.dtype).requires_grad_(False)
+
+    def use_authors_head(self, seed: int) -> URFlowHeads:
+        """Replaces ``f_s`` (whatever it is) by the authors' frozen head drawn from ``seed``
+        (:meth:`reset_log_variance`); ``f_v`` is kept. Returns ``self``.
+
+        Examples:
+            >>> heads = URFlowHeads(8, 3).use_authors_head(0)
+            >>> heads.logvar_head, heads.log_variance.in_features
+            ('authors', 3)
+        """
+        self._set_authors_head()
+        return self.reset_log_variance(seed)
 
     def reset_log_variance(self, seed: int) -> URFlowHeads:
         """Re-draws the authors' frozen ``f_s`` with PyTorch's default ``nn.Linear``
