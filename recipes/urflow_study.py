@@ -35,7 +35,6 @@ from __future__ import annotations
 import functools
 import logging
 import os
-import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -103,6 +102,8 @@ class Study:
         self.choices_path = self.out / "choices.json"
         self.choices: dict[str, Any] = read_json(self.choices_path, {})
         self._policies: dict[str, tuple[Any, DictConfig]] = {}
+        # the study's own stage times (<benchmark>/stages.json), flushed after every record
+        self.stage_log = SeedLogs(self.out)
 
     # ------------------------------------------------------------------ set-up
     def _settings(self) -> dict[str, StudySetting]:
@@ -203,6 +204,7 @@ class Study:
                 train_step=self.train_steps(group), final=True,
             )
         store.add(rec)
+        self.stage_log.flush()
         log.info("%s %s [%s]: %.2f, %.1f calls per episode (%.0f s)", group, task, label,
                  rec.success_rate, sum(planning_calls(rec)) / len(rec.successes), rec.time_s)
         return rec
@@ -254,9 +256,10 @@ class Study:
                          gate.name, best["threshold"], best["quantile"], best["success"])
 
     def evaluate_all(self) -> None:
-        for group, tasks in self.groups.items():
-            chosen = self.choices.setdefault(group, {})
-            for setting in self.settings.values():
+        # setting by setting over the groups: an interrupted run leaves whole settings
+        for setting in self.settings.values():
+            for group, tasks in self.groups.items():
+                chosen = self.choices.setdefault(group, {})
                 threshold = None
                 if setting.needs_tuning:
                     if setting.name not in chosen:
@@ -309,12 +312,9 @@ class Study:
 
     def run(self, stage: str) -> None:
         log.info("== stage %s (%s, seed %d)", stage, self.benchmark, self.seed)
-        t0 = time.perf_counter()
-        {"train": self.train, "tune": self.tune, "evaluate": self.evaluate_all,
-         "cost": self.cost}[stage]()
-        times = read_json(self.out / "stages.json", {})
-        times[stage] = times.get(stage, 0.0) + time.perf_counter() - t0
-        write_json(self.out / "stages.json", times)
+        with self.stage_log.stage(stage):
+            {"train": self.train, "tune": self.tune, "evaluate": self.evaluate_all,
+             "cost": self.cost}[stage]()
 
 
 @hydra.main(config_path=".", config_name="urflow_study", version_base="1.3")

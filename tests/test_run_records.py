@@ -51,6 +51,17 @@ def test_a_stage_inside_a_stage_is_an_error(tmp_path):
                 pass
 
 
+def test_json_keeps_scalar_lists_on_one_line_and_round_trips(tmp_path):
+    obj = {"records": [{"successes": [True, False], "calls": [{"logvar_mean": [0.5, -1.25]}]}],
+           "empty": {}, "none": None}
+    path = tmp_path / "r.json"
+    run_records.write_json(path, obj)
+    text = path.read_text()
+    assert json.loads(text) == obj
+    assert '"logvar_mean": [0.5, -1.25]' in text
+    assert '"successes": [true, false]' in text
+
+
 def _actor():
     from sureflow_rl.modules import SUREFlowActor, SUREFlowConfig
 

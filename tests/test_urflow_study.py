@@ -124,3 +124,8 @@ def test_warning_analysis_finds_an_informative_score_within_tasks():
 def test_records_write_nan_statistics_as_none():
     rec = record("x", "t", [True], calls=[{"spread": [math.nan], "steps": [10]}])
     assert rec.calls[0]["spread"] == [None]
+
+
+def test_records_store_call_statistics_to_six_digits_and_steps_as_ints():
+    rec = record("x", "t", [True], calls=[{"spread": [0.123456789], "steps": [10]}])
+    assert rec.calls[0] == {"spread": [0.123457], "steps": [10]}

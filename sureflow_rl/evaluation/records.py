@@ -74,7 +74,7 @@ class EvaluationRecord:
         calls: per episode, the actor's statistics of every planning call made while it ran
             (:meth:`~sureflow_rl.evaluation.RefinementTrace.calls`: ``logvar_mean``,
             ``above_tau``, ``spread``, ``horizon``..., and ``steps``, the steps executed after
-            each call; NaN written as ``None``); empty if not recorded.
+            each call; 6 significant digits, NaN written as ``None``); empty if not recorded.
         policy_time_s / policy_calls: the wall time of the actor's calls during the evaluation
             and how many there were (``0`` if not recorded).
     """
@@ -119,9 +119,8 @@ class EvaluationRecord:
                 f"EvaluationRecord {self.key}: calls must be empty or have one entry per episode "
                 f"({n}), got {len(self.calls)}."
             )
-        # JSON has no NaN (a statistic a setting does not compute, e.g. spread of one draw)
-        self.calls = [{name: [None if v is None or v != v else v for v in values]
-                       for name, values in episode.items()} for episode in self.calls]
+        self.calls = [{name: [_call_value(v) for v in values] for name, values in episode.items()}
+                      for episode in self.calls]
         if self.init_state_indices and len(self.init_state_indices) != n:
             raise ValueError(
                 f"EvaluationRecord {self.key}: init_state_indices must be empty or have one entry "
@@ -151,6 +150,15 @@ class EvaluationRecord:
         if missing:
             raise ValueError(f"evaluation record {source}: missing keys {sorted(missing)}.")
         return cls(**{k: v for k, v in data.items() if k in names})
+
+
+def _call_value(v: float | None) -> float | None:
+    """A per-call statistic as stored: 6 significant digits (the actor computes them in float32,
+    which carries 7; a gated record holds thousands), NaN as ``None`` (JSON has no NaN: a
+    statistic a setting does not compute, e.g. the spread of one draw)."""
+    if v is None or v != v:
+        return None
+    return v if isinstance(v, int) else float(f"{v:.6g}")
 
 
 def horizon_success(

@@ -56,7 +56,19 @@ def write_json(path: Path, obj: Any) -> None:
         >>> read_json(path, {}), read_json(path.with_name("missing.json"), {})
         ({'core': 1.5}, {})
     """
-    write_atomic(path, lambda tmp: tmp.write_text(json.dumps(obj, indent=1, default=float)))
+    write_atomic(path, lambda tmp: tmp.write_text(_dumps(obj)))
+
+
+def _dumps(obj: Any, depth: int = 0) -> str:
+    """Indented JSON with every list of scalars on one line: the per-episode and per-call
+    lists of a record (hundreds of numbers each) would take a line per number otherwise."""
+    pad, inner = " " * depth, " " * (depth + 1)
+    if isinstance(obj, dict) and obj:
+        items = [f"{inner}{json.dumps(str(k))}: {_dumps(v, depth + 1)}" for k, v in obj.items()]
+        return "{\n" + ",\n".join(items) + "\n" + pad + "}"
+    if isinstance(obj, (list, tuple)) and any(isinstance(v, (dict, list, tuple)) for v in obj):
+        return "[\n" + ",\n".join(inner + _dumps(v, depth + 1) for v in obj) + "\n" + pad + "]"
+    return json.dumps(obj, default=float)
 
 
 def read_json(path: Path, default: Any) -> Any:
