@@ -18,12 +18,19 @@ Sections (see ``docs/benchmarks.md`` for what each figure means):
 * ``machine``: cores, torch version and threads, device, load average (``noisy`` when the
   1-minute load average exceeds the core count).
 
+Opt-in sections, run only when named in ``--sections`` (not by default):
+
+* ``serve``: :mod:`bench_serve` (the policy server under 1 / 4 / 16 connections against the
+  policy in-process, its memory over a soak, clients killed mid-request; it starts a server
+  subprocess on a loopback port, and its full sizes take minutes).
+
 Every figure is a median over repeats after warm-up; comparisons are measured side by side in
 the same run and reported as ratios.
 
 Usage::
 
     python benchmarks/run.py [--quick] [--json PATH] [--sections inference train] [--threads N]
+    python benchmarks/run.py --sections serve [--quick]
 """
 from __future__ import annotations
 
@@ -47,6 +54,9 @@ from _timing import machine_info  # noqa: E402
 
 _has_metaworld = importlib.util.find_spec("metaworld") is not None
 SECTIONS = ("scan", "kernels", "inference", "train", "env", "eval", "shared")
+# run only when asked for by name: not part of the default run (nor of its --quick timing)
+EXTRA_SECTIONS = ("serve",)
+_has_serve = all(importlib.util.find_spec(m) is not None for m in ("websockets", "msgpack"))
 
 
 def run_all(
@@ -58,15 +68,17 @@ def run_all(
     Args:
         quick: the ``--quick`` sizes of every section.
         sections: any of ``"scan"`` (gives both ``scan`` and ``backbone``), ``"kernels"``,
-            ``"inference"``, ``"train"``, ``"env"``, ``"eval"``, ``"shared"``.
+            ``"inference"``, ``"train"``, ``"env"``, ``"eval"``, ``"shared"``, and the opt-in
+            ``"serve"``.
         tiny: tiny sizes for every section (for tests: the figures mean nothing).
         env_parallel: include ``ParallelEnv(2)`` in the ``env`` section.
         baseline: a git revision whose scan kernels the ``scan`` and ``kernels`` sections time
             too.
     """
-    unknown = sorted(set(sections) - set(SECTIONS))
+    unknown = sorted(set(sections) - set(SECTIONS) - set(EXTRA_SECTIONS))
     if unknown:
-        raise ValueError(f"Unknown benchmark sections {unknown}; valid: {list(SECTIONS)}.")
+        raise ValueError(f"Unknown benchmark sections {unknown}; valid: "
+                         f"{list(SECTIONS + EXTRA_SECTIONS)}.")
     from sureflow_rl._provenance import git_state
 
     state = git_state()
@@ -74,7 +86,7 @@ def run_all(
                      "command": " ".join(["python", *sys.argv]), "commit": state.commit,
                      "dirty": state.dirty}
     t_all = time.perf_counter()
-    for name in SECTIONS:
+    for name in SECTIONS + EXTRA_SECTIONS:
         if name not in sections:
             continue
         print(f"[benchmarks] {name} ...", file=sys.stderr, flush=True)  # progress (entry point)
@@ -124,6 +136,15 @@ def run_all(
                 import bench_eval
 
                 results["eval"] = bench_eval.run(quick, tiny=tiny)
+        elif name == "serve":
+            if not _has_serve:
+                results["serve"] = {
+                    "skipped": "websockets / msgpack not installed (pip install sureflow_rl[serve])"
+                }
+            else:
+                import bench_serve
+
+                results["serve"] = bench_serve.run(quick, tiny=tiny)
         results["seconds"][name] = time.perf_counter() - t0
     results["seconds"]["total"] = time.perf_counter() - t_all
     results["machine"]["load_average_end"] = [float(x) for x in os.getloadavg()]
@@ -180,6 +201,13 @@ def print_table(res: dict) -> None:
         import bench_shared
 
         bench_shared.print_table(res["shared"])
+    if "serve" in res:
+        if "skipped" in res["serve"]:
+            print(f"serve: skipped: {res['serve']['skipped']}")
+        else:
+            import bench_serve
+
+            bench_serve.print_table(res["serve"])
 
 
 def main(argv=None) -> dict:
@@ -189,7 +217,9 @@ def main(argv=None) -> dict:
     )
     parser.add_argument("--json", type=str, default="benchmark_results.json",
                         help="write the results here (default: ./benchmark_results.json)")
-    parser.add_argument("--sections", nargs="+", default=list(SECTIONS), choices=SECTIONS)
+    parser.add_argument("--sections", nargs="+", default=list(SECTIONS),
+                        choices=SECTIONS + EXTRA_SECTIONS,
+                        help="default: all but the opt-in ones (serve)")
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
     parser.add_argument("--tiny", action="store_true", help="tiny sizes (smoke test)")
     parser.add_argument("--baseline", default=None,

@@ -773,8 +773,11 @@ class SUREFlowActor(TensorDictModuleBase):
             )
         return [int(r) for r in rows.reshape(-1).tolist()]
 
-    def _refine_draws(self, refine_steps: int | None, refine_tau: float | None) -> int:
-        """How many noise chunks the refinement draws per row (``K`` for ``"renoise"``)."""
+    def refine_draws(self, refine_steps: int | None = None,
+                     refine_tau: float | None = None) -> int:
+        """How many noise chunks the refinement draws per row after the initial noise (``K``
+        for ``"renoise"``, ``0`` otherwise): a caller that supplies the noise (a policy server
+        replaying a row's stream) draws as many. ``None`` keeps the actor's setting."""
         if not self.config.use_urflow or self.refine_method != "renoise":
             return 0
         k = self.refine_steps if refine_steps is None else refine_steps
@@ -828,7 +831,7 @@ class SUREFlowActor(TensorDictModuleBase):
             ``candidate`` (the executed candidate's index), all of the executed candidate.
         """
         batch, n = context.shape[0], self.candidates
-        draws = self._refine_draws(refine_steps, refine_tau)
+        draws = self.refine_draws(refine_steps, refine_tau)
         if noise is None:
             noise = self.initial_noise(batch, context.device, generator)
         if draws and refine_noise is None:
@@ -1129,7 +1132,7 @@ class SUREFlowActor(TensorDictModuleBase):
         ):
             rows = self._noise_rows(flat)
             sample_kwargs["noise"] = self.initial_noise(flat.shape[0], context.device, rows=rows)
-            draws = self._refine_draws(sample_kwargs.get("refine_steps"),
+            draws = self.refine_draws(sample_kwargs.get("refine_steps"),
                                        sample_kwargs.get("refine_tau"))
             if draws and sample_kwargs.get("refine_noise") is None:
                 # each row's z' come from its own generator, after its z
