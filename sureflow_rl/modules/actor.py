@@ -91,6 +91,35 @@ def _as_key(value) -> NestedKey:
 _KEY_CLASSES: dict[tuple[str, ...], type] = {}
 
 
+def noise_rows(flat: TensorDictBase, key: NestedKey, streams: int, owner: str) -> list[int]:
+    """Which of the ``streams`` per-row noise streams set by ``seed_noise`` each row of a flat
+    input ``[B]`` draws from: its integer entry at ``key``, else row ``i`` the ``i``-th stream
+    (then ``B`` must equal ``streams``). ``owner`` names the caller in the errors; the range of
+    the entries is the caller's to check.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> noise_rows(TensorDict({"noise_row": torch.tensor([2, 0])}, [2]), "noise_row", 3, "x")
+        [2, 0]
+        >>> noise_rows(TensorDict({}, [3]), "noise_row", 3, "x")
+        [0, 1, 2]
+    """
+    rows = flat.get(key, None)
+    if rows is None:
+        if flat.shape[0] != streams:
+            raise ValueError(
+                f"{owner}: seed_noise() set {streams} per-row noise streams but the input has "
+                f"{flat.shape[0]} rows and no {key!r} entry naming the stream of each row."
+            )
+        return list(range(flat.shape[0]))
+    if rows.is_floating_point() or rows.numel() != flat.shape[0]:
+        raise ValueError(
+            f"{owner}: {key!r} must hold one integer per row ({flat.shape[0]}), got dtype "
+            f"{rows.dtype} and shape {tuple(rows.shape)}."
+        )
+    return [int(r) for r in rows.reshape(-1).tolist()]
+
+
 def _rebuild_accepted_keys(cameras: tuple[str, ...], values: dict):
     """Unpickles the ``_AcceptedKeys`` of an actor with extra cameras."""
     return SUREFlowActor._make_accepted_keys(cameras)(**values)
@@ -756,22 +785,8 @@ class SUREFlowActor(TensorDictModuleBase):
 
     def _noise_rows(self, flat: TensorDictBase) -> list[int]:
         """The per-row generator of each row of a flat input (see :meth:`seed_noise`)."""
-        key = self._tensor_keys.noise_row
-        rows = flat.get(key, None)
-        if rows is None:
-            if flat.shape[0] != len(self._row_generators):
-                raise ValueError(
-                    f"SUREFlowActor: seed_noise() set {len(self._row_generators)} per-row "
-                    f"generators but the input has {flat.shape[0]} rows and no "
-                    f"{key!r} entry naming the generator of each row."
-                )
-            return list(range(flat.shape[0]))
-        if rows.is_floating_point() or rows.numel() != flat.shape[0]:
-            raise ValueError(
-                f"SUREFlowActor: {key!r} must hold one integer per row "
-                f"({flat.shape[0]}), got dtype {rows.dtype} and shape {tuple(rows.shape)}."
-            )
-        return [int(r) for r in rows.reshape(-1).tolist()]
+        return noise_rows(flat, self._tensor_keys.noise_row, len(self._row_generators),
+                          "SUREFlowActor")
 
     def refine_draws(self, refine_steps: int | None = None,
                      refine_tau: float | None = None) -> int:

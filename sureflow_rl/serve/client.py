@@ -39,8 +39,18 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.nn.probabilistic import InteractionType, interaction_type
 from torchrl.data import Composite, Unbounded
 
+from sureflow_rl.modules.actor import noise_rows
+
 from .noise import NOISE_MODES
-from .wire import PROTOCOL, PROTOCOL_VERSION, ServeError, pack, require, unpack
+from .wire import (
+    PROTOCOL,
+    PROTOCOL_VERSION,
+    ServeError,
+    key_from_wire,
+    pack,
+    require,
+    unpack,
+)
 
 __all__ = ["PolicyClient", "RemotePolicy"]
 
@@ -49,11 +59,6 @@ log = logging.getLogger(__name__)
 # replies are small (a chunk per row); the announce message holds the instruction table
 _MAX_REPLY_BYTES = 64 * 2**20
 _DETERMINISTIC = (InteractionType.DETERMINISTIC, InteractionType.MODE, InteractionType.MEAN)
-
-
-def _wire_key(parts: Sequence[str]) -> Any:
-    """A tensordict key from the announce message's list form."""
-    return parts[0] if len(parts) == 1 else tuple(parts)
 
 
 def _to_wire(value: Any) -> Any:
@@ -285,13 +290,13 @@ class RemotePolicy(TensorDictModuleBase):
     # ------------------------------------------------------------------ what it reads / writes
     @property
     def in_keys(self) -> list:
-        return [_wire_key(spec["key"]) for spec in self.announce["inputs"]]
+        return [key_from_wire(spec["key"]) for spec in self.announce["inputs"]]
 
     @property
     def out_keys(self) -> list:
         out = self.announce["outputs"]
-        return [_wire_key(out["action_chunk"]), _wire_key(out["action"]),
-                *(_wire_key(k) for k in out["refinement"].values())]
+        return [key_from_wire(out["action_chunk"]), key_from_wire(out["action"]),
+                *(key_from_wire(k) for k in out["refinement"].values())]
 
     @property
     def config(self):
@@ -308,7 +313,7 @@ class RemotePolicy(TensorDictModuleBase):
     @property
     def noise_row_key(self):
         """The input entry naming each row's noise stream (as the actor's ``noise_row_key``)."""
-        return _wire_key(self.announce["policy"]["noise_row_key"])
+        return key_from_wire(self.announce["policy"]["noise_row_key"])
 
     @property
     def spec(self) -> Composite:
@@ -338,19 +343,8 @@ class RemotePolicy(TensorDictModuleBase):
 
     def _noise_rows(self, flat: TensorDictBase) -> list[int]:
         """Each row's stream, as the actor reads it (its ``noise_row`` entry, else positions)."""
-        key, n = self.noise_row_key, flat.shape[0]
-        rows = flat.get(key, None)
-        if rows is None:
-            if n != len(self._row_seeds):
-                raise ValueError(
-                    f"RemotePolicy: seed_noise() set {len(self._row_seeds)} per-row streams but "
-                    f"the input has {n} rows and no {key!r} entry naming the stream of each row."
-                )
-            return list(range(n))
-        if rows.is_floating_point() or rows.numel() != n:
-            raise ValueError(f"RemotePolicy: {key!r} must hold one integer per row ({n}), got "
-                             f"dtype {rows.dtype} and shape {tuple(rows.shape)}.")
-        rows = [int(r) for r in rows.reshape(-1).tolist()]
+        key = self.noise_row_key
+        rows = noise_rows(flat, key, len(self._row_seeds), "RemotePolicy")
         bad = [r for r in rows if not 0 <= r < len(self._row_seeds)]
         if bad:
             raise IndexError(f"RemotePolicy: {key!r} entry {bad[0]} is out of range for the "
@@ -390,7 +384,7 @@ class RemotePolicy(TensorDictModuleBase):
         """The outputs (in :attr:`out_keys` order, ``[n, ...]``) for the rows of ``part``."""
         observation: dict[Any, Any] = {}
         for spec in self.announce["inputs"]:
-            key = _wire_key(spec["key"])
+            key = key_from_wire(spec["key"])
             if key not in part.keys(include_nested=True):
                 present = sorted(map(str, part.keys(True, True)))
                 raise KeyError(f"RemotePolicy: missing input key {key!r}; present keys: "

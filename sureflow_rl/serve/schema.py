@@ -45,7 +45,7 @@ import torch
 from sureflow_rl.modules.language import LearnedTaskEncoder, PrecomputedTaskEncoder
 
 from .noise import MAX_NOISE_INDEX, NOISE_MODES, NoiseRow
-from .wire import PROTOCOL, PROTOCOL_VERSION, key_name
+from .wire import PROTOCOL, PROTOCOL_VERSION, key_name, key_to_wire
 
 __all__ = ["InputSpec", "PolicySchema", "Request", "RequestError", "weights_fingerprint"]
 
@@ -101,7 +101,7 @@ class InputSpec:
                 f"{batched} (B rows)")
 
     def to_dict(self) -> dict[str, Any]:
-        return {"key": list(self.key) if isinstance(self.key, tuple) else [self.key],
+        return {"key": key_to_wire(self.key),
                 "name": self.name, "kind": self.kind, "shape": list(self.shape),
                 "dtypes": list(self.dtypes)}
 
@@ -212,17 +212,15 @@ class PolicySchema:
 
     def hello(self, **server: Any) -> dict[str, Any]:
         """The announce message (``server``: the server's limits, e.g. ``max_message_bytes``)."""
-        def wire(key):
-            return list(key) if isinstance(key, tuple) else [key]
-
         return {
             "type": "hello", "protocol": PROTOCOL, "version": PROTOCOL_VERSION,
             **self._hello,
             "inputs": [spec.to_dict() for spec in self.inputs],
             "instructions": self.instructions,
-            "outputs": {"action_chunk": wire(self.outputs["action_chunk"]),
-                        "action": wire(self.outputs["action"]),
-                        "refinement": {n: wire(k) for n, k in self.outputs["refinement"].items()}},
+            "outputs": {"action_chunk": key_to_wire(self.outputs["action_chunk"]),
+                        "action": key_to_wire(self.outputs["action"]),
+                        "refinement": {n: key_to_wire(k)
+                                       for n, k in self.outputs["refinement"].items()}},
             "noise_modes": list(NOISE_MODES), "max_noise_index": MAX_NOISE_INDEX,
             "max_batch": self.max_batch, **server,
         }
@@ -365,13 +363,11 @@ def _policy_description(actor) -> dict[str, Any]:
     return {
         "policy": {"config": actor.config.to_dict(),
                    "weights_sha256": weights_fingerprint(actor),
-                   "noise_row_key": list(actor.noise_row_key) if isinstance(
-                       actor.noise_row_key, tuple) else [actor.noise_row_key]},
+                   "noise_row_key": key_to_wire(actor.noise_row_key)},
         "sampling": sampling,
         "normalization": {"action": normalizer(actor.action_normalizer),
                           "state": normalizer(actor.state_normalizer)},
     }
-
 
 
 def weights_fingerprint(actor) -> str:

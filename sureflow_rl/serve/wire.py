@@ -26,7 +26,7 @@ from __future__ import annotations
 import importlib
 import math
 import re
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from types import ModuleType
 from typing import Any
 
@@ -38,7 +38,9 @@ __all__ = [
     "PROTOCOL_VERSION",
     "ServeError",
     "WireError",
+    "key_from_wire",
     "key_name",
+    "key_to_wire",
     "pack",
     "require",
     "unpack",
@@ -102,6 +104,21 @@ def key_name(key: Any) -> str:
         ('observation.image', 'language_instruction')
     """
     return ".".join(key) if isinstance(key, tuple) else str(key)
+
+
+def key_to_wire(key: Any) -> list[str]:
+    """A tensordict key in the announce message's list form (one entry per part).
+
+    Examples:
+        >>> key_to_wire(("observation", "image")), key_from_wire(["noise_row"])
+        (['observation', 'image'], 'noise_row')
+    """
+    return list(key) if isinstance(key, tuple) else [key]
+
+
+def key_from_wire(parts: Sequence[str]) -> Any:
+    """The tensordict key of the list form :func:`key_to_wire` writes."""
+    return parts[0] if len(parts) == 1 else tuple(parts)
 
 
 def _encode(obj: Any) -> Any:
