@@ -22,7 +22,9 @@ Opt-in sections, run only when named in ``--sections`` (not by default):
 
 * ``serve``: :mod:`bench_serve` (the policy server under 1 / 4 / 16 connections against the
   policy in-process, its memory over a soak, clients killed mid-request; it starts a server
-  subprocess on a loopback port, and its full sizes take minutes).
+  subprocess on a loopback port, and its full sizes take minutes);
+* ``lerobot``: :mod:`bench_lerobot` (LeRobot frames decoded once at import against decoded from
+  the videos at every training sample).
 
 Every figure is a median over repeats after warm-up; comparisons are measured side by side in
 the same run and reported as ratios.
@@ -55,8 +57,9 @@ from _timing import machine_info  # noqa: E402
 _has_metaworld = importlib.util.find_spec("metaworld") is not None
 SECTIONS = ("scan", "kernels", "inference", "train", "env", "eval", "shared")
 # run only when asked for by name: not part of the default run (nor of its --quick timing)
-EXTRA_SECTIONS = ("serve",)
+EXTRA_SECTIONS = ("serve", "lerobot")
 _has_serve = all(importlib.util.find_spec(m) is not None for m in ("websockets", "msgpack"))
+_has_lerobot_io = all(importlib.util.find_spec(m) is not None for m in ("pyarrow", "av"))
 
 
 def run_all(
@@ -69,7 +72,7 @@ def run_all(
         quick: the ``--quick`` sizes of every section.
         sections: any of ``"scan"`` (gives both ``scan`` and ``backbone``), ``"kernels"``,
             ``"inference"``, ``"train"``, ``"env"``, ``"eval"``, ``"shared"``, and the opt-in
-            ``"serve"``.
+            ``"serve"`` and ``"lerobot"``.
         tiny: tiny sizes for every section (for tests: the figures mean nothing).
         env_parallel: include ``ParallelEnv(2)`` in the ``env`` section.
         baseline: a git revision whose scan kernels the ``scan`` and ``kernels`` sections time
@@ -145,6 +148,15 @@ def run_all(
                 import bench_serve
 
                 results["serve"] = bench_serve.run(quick, tiny=tiny)
+        elif name == "lerobot":
+            if not _has_lerobot_io:
+                results["lerobot"] = {
+                    "skipped": "pyarrow / av not installed (pip install sureflow_rl[lerobot])"
+                }
+            else:
+                import bench_lerobot
+
+                results["lerobot"] = bench_lerobot.run(quick, tiny=tiny)
         results["seconds"][name] = time.perf_counter() - t0
     results["seconds"]["total"] = time.perf_counter() - t_all
     results["machine"]["load_average_end"] = [float(x) for x in os.getloadavg()]
@@ -208,6 +220,13 @@ def print_table(res: dict) -> None:
             import bench_serve
 
             bench_serve.print_table(res["serve"])
+    if "lerobot" in res:
+        if "skipped" in res["lerobot"]:
+            print(f"lerobot: skipped: {res['lerobot']['skipped']}")
+        else:
+            import bench_lerobot
+
+            bench_lerobot.print_table(res["lerobot"])
 
 
 def main(argv=None) -> dict:
@@ -219,7 +238,7 @@ def main(argv=None) -> dict:
                         help="write the results here (default: ./benchmark_results.json)")
     parser.add_argument("--sections", nargs="+", default=list(SECTIONS),
                         choices=SECTIONS + EXTRA_SECTIONS,
-                        help="default: all but the opt-in ones (serve)")
+                        help="default: all but the opt-in ones (serve, lerobot)")
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
     parser.add_argument("--tiny", action="store_true", help="tiny sizes (smoke test)")
     parser.add_argument("--baseline", default=None,

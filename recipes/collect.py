@@ -3,12 +3,14 @@
 Each task is stored once under ``<out_dir>/<simulator>/<task>/<request>/``; tasks already cached
 with the same request are reused, so any task list collects only what is missing.
 ``export_dir=DIR`` also writes the multi-task dataset of ``env.tasks`` as one dataset directory
-(for ``dataset.source=dir`` of recipes/train.py or ``calibration.dataset_dir`` of recipes/eval.py).
+(for ``dataset.source=dir`` of recipes/train.py or ``calibration.dataset_dir`` of recipes/eval.py);
+``lerobot_dir=DIR`` writes it as a LeRobot v3.0 dataset (mp4 videos; ``dataset.source=lerobot``).
 
 Examples:
     python recipes/collect.py env.simulator=metaworld env.tasks=[reach-v3,push-v3] \\
         demos_per_task=10
     python recipes/collect.py env.simulator=robosuite env.tasks=[Lift] demos_per_task=5
+    python recipes/collect.py env.tasks=[reach-v3,push-v3] lerobot_dir=/tmp/mw_lerobot
     # dm_control has no scripted expert: random-policy episodes, no success filter
     python recipes/collect.py env.simulator=dm_control env.tasks=[cartpole-swingup] policy=random \\
         require_success=false stop_after_success=null env.max_episode_steps=200
@@ -64,6 +66,11 @@ def main(cfg: DictConfig) -> None:
     if cfg.export_dir:
         dataset = summary.export(cfg.export_dir, overwrite=bool(cfg.overwrite))
         print(f"multi-task dataset of {dataset.tasks}: {dataset.path}")
+    if cfg.lerobot_dir:
+        from sureflow_rl.data.lerobot import export_lerobot
+
+        path = export_lerobot(summary.dataset(), cfg.lerobot_dir, overwrite=bool(cfg.overwrite))
+        print(f"LeRobot v3.0 dataset of {list(cfg.env.tasks)}: {path}")
 
 
 if __name__ == "__main__":

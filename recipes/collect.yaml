@@ -27,6 +27,7 @@ stop_after_success: 10      # end an episode this many steps after its first suc
 max_attempts_factor: 3
 overwrite: false            # true: recollect the requested tasks even when they are cached
 export_dir: null            # a directory: also write the multi-task dataset of env.tasks there
+lerobot_dir: null           # a directory: also write it as a LeRobot v3.0 dataset (mp4 videos)
 progress: true
 
 hydra:

@@ -17,14 +17,17 @@ env:
   kwargs: {}
 
 dataset:
-  source: scripted      # scripted | hdf5 | dir
+  source: scripted      # scripted | hdf5 | dir | lerobot
   demos_per_task: 10
   # source=scripted: the per-task demonstration cache (<dir>/<simulator>/<task>/<request>/), shared
   # by every task list and request; null: the user cache, ~/.cache/sureflow_rl/demos
   # ($SUREFLOW_CACHE_DIR/demos), shared by every checkout. source=hdf5 / dir: a dataset
-  # directory of its own (required)
+  # directory of its own (required). source=lerobot: the LeRobot v3.0 dataset directory
   dir: null
   hdf5_dir: null        # for source=hdf5: a directory of LIBERO/robomimic *.hdf5 files
+  import_dir: null      # for source=lerobot: where it is imported once; null: the user cache
+  lerobot_key_map: null # for source=lerobot: {column: key}, e.g. {observation.images.top:
+                        # [observation, image]}; null: every column, by LeRobot's names
   num_envs: 2
   stop_after_success: 10
   env_kwargs: {}        # make_env options of the demonstration envs, over env.kwargs (cache key)

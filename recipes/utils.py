@@ -108,7 +108,7 @@ def make_dataset(cfg: DictConfig, tasks: Sequence[str]) -> DemonstrationDataset:
     if source == "scripted":
         summary = collect_scripted(cfg, tasks)
         return summary.dataset(in_memory=bool(cfg.dataset.in_memory))
-    if source in ("hdf5", "dir") and not cfg.dataset.dir:
+    if source in ("hdf5", "dir", "lerobot") and not cfg.dataset.dir:
         raise ConfigError(f"dataset.source={source} needs dataset.dir (a dataset directory).")
     if source == "hdf5":
         from sureflow_rl.data.hdf5 import import_hdf5
@@ -125,7 +125,30 @@ def make_dataset(cfg: DictConfig, tasks: Sequence[str]) -> DemonstrationDataset:
         if not path.is_dir():
             raise ConfigError(f"dataset.dir={str(path)!r} does not exist.")
         return DemonstrationDataset.load(path)
-    raise ConfigError(f"dataset.source={source!r}; valid: scripted, hdf5, dir.")
+    if source == "lerobot":
+        return lerobot_dataset(cfg, tasks)
+    raise ConfigError(f"dataset.source={source!r}; valid: scripted, hdf5, dir, lerobot.")
+
+
+def lerobot_dataset(cfg: DictConfig, tasks: Sequence[str]) -> DemonstrationDataset:
+    """``dataset.source=lerobot``: the LeRobot v3.0 dataset ``dataset.dir``, imported once (frames
+    at ``env.image_size``) into ``dataset.import_dir`` (null: the user cache); its tasks must be
+    the env's."""
+    from sureflow_rl.data.lerobot import load_or_import_lerobot
+
+    path = Path(cfg.dataset.dir)
+    if not (path / "meta" / "info.json").is_file():
+        raise ConfigError(f"dataset.dir={str(path)!r} is not a LeRobot dataset "
+                          "(no meta/info.json).")
+    key_map = {column: tuple(key) if isinstance(key, (list, tuple)) else key
+               for column, key in _container(cfg.dataset.get("lerobot_key_map")).items()} or None
+    size = None if cfg.state_only else int(cfg.env.image_size)
+    dataset = load_or_import_lerobot(path, cfg.dataset.get("import_dir"), key_map,
+                                     image_size=size)
+    if set(dataset.tasks) != set(tasks):
+        raise ConfigError(f"dataset.dir={str(path)!r} holds tasks {dataset.tasks}, the env "
+                          f"{list(tasks)}: set env.tasks to the dataset's.")
+    return dataset
 
 
 def collect_scripted(cfg: DictConfig, tasks: Sequence[str]):

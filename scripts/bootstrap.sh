@@ -16,7 +16,7 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
   # torch first, pinned: a CPU wheel of 2.13.0 is on local disk; an unpinned torch would pull a
   # multi-GB CUDA build.
   .venv/bin/python -m pip install -q -c constraints.txt torch==2.13.0
-  .venv/bin/python -m pip install -q -c constraints.txt -e ".[sim,language,bench,ray,serve,test]"
+  .venv/bin/python -m pip install -q -c constraints.txt -e ".[sim,language,bench,ray,serve,lerobot,test]"
   echo "$want" > "$stamp"
 fi
 # Build the fused CPU kernels now (about 3 s, cached per machine under ~/.cache/sureflow_rl) so

@@ -208,3 +208,13 @@ def test_shared_tiny(tmp_path):
     _check(res["fused"], ["fixed_loaded_over_idle", "adaptive_loaded_over_idle"])
     for name in ("split_idle", "split_loaded"):
         _check(res[name], ["step_s", "aten_s"])
+
+
+@pytest.mark.slow
+def test_lerobot_tiny(tmp_path):
+    pytest.importorskip("pyarrow")
+    pytest.importorskip("av")
+    res = _script("run.py", "--tiny", "--sections", "lerobot", tmp_path=tmp_path)["lerobot"]
+    _check(res["export"], ["seconds"])
+    _check(res["import"], ["seconds", "frames_per_second"])
+    _check(res["sample"], ["eager_ms", "lazy_ms", "lazy_over_eager"])

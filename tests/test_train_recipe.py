@@ -137,6 +137,52 @@ def test_bad_config_values(demos, tmp_path, overrides, match):
                              *overrides])
 
 
+@pytest.fixture(scope="module")
+def lerobot_demos(demos, tmp_path_factory) -> Path:
+    pytest.importorskip("pyarrow")
+    pytest.importorskip("av")
+    from sureflow_rl.data import DemonstrationDataset
+    from sureflow_rl.data.lerobot import export_lerobot
+
+    return export_lerobot(DemonstrationDataset.load(demos),
+                          tmp_path_factory.mktemp("lerobot") / "dataset")
+
+
+def test_trains_from_a_lerobot_dataset(demos, lerobot_demos, tmp_path):
+    """``dataset.source=lerobot``: imported once into ``dataset.import_dir``, then trained on."""
+    from conftest import run_recipe
+
+    source = ["dataset.source=lerobot", f"dataset.dir={lerobot_demos}",
+              f"dataset.import_dir={tmp_path / 'imports'}", "env.image_size=32",
+              "train.steps=1"]
+    run_recipe("train", [*_overrides(demos.parent, tmp_path / "run"), *source])
+    imports = list((tmp_path / "imports").iterdir())
+    assert len(imports) == 1 and (imports[0] / "COMPLETE").is_file()
+    assert load_policy(tmp_path / "run" / "policy").config is not None
+
+
+@pytest.mark.parametrize("overrides, match", [
+    (["env.tasks=[reach-v3]"], r"holds tasks \['reach-v3', 'push-v3'\].*set env.tasks"),
+])
+def test_lerobot_dataset_must_hold_the_env_tasks(demos, lerobot_demos, tmp_path, overrides,
+                                                 match):
+    from conftest import run_recipe
+
+    source = ["dataset.source=lerobot", f"dataset.dir={lerobot_demos}",
+              f"dataset.import_dir={tmp_path / 'imports'}", "env.image_size=32"]
+    with pytest.raises(ValueError, match=match):
+        run_recipe("train", [*_overrides(demos.parent, tmp_path / "bad"), "train.steps=1",
+                             *source, *overrides])
+
+
+def test_lerobot_source_refuses_another_directory(demos, tmp_path):
+    from conftest import run_recipe
+
+    with pytest.raises(ValueError, match="is not a LeRobot dataset"):
+        run_recipe("train", [*_overrides(demos.parent, tmp_path / "bad"), "train.steps=1",
+                             "dataset.source=lerobot"])
+
+
 @pytest.mark.slow
 def test_train_py_smoke_writes_results(tmp_path):
     env = dict(os.environ, MUJOCO_GL="egl")

@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# Build the lerobot virtual environment (.venv-lerobot) and run the test of our LeRobot export
+# against the real package (tests/test_lerobot_package.py: LeRobotDataset opens the export).
+#
+# lerobot 0.4.4 pins torch < 2.11 and torchvision < 0.26, which conflict with the main venv's
+# torch 2.13, so it lives in its own venv. PyPI's torch 2.10 wheel brings its CUDA libraries
+# (about 3 GB, a few minutes to install); only the CPU is used. Frames are decoded through
+# lerobot's `pyav` backend: its default, torchcodec, needs system FFmpeg libraries.
+#
+# Usage:   bash scripts/lerobot_env.sh              # build (if missing) + run the tests
+#          LEROBOT_SKIP_TESTS=1 bash scripts/lerobot_env.sh
+#          LEROBOT_VENV=/path/to/venv bash scripts/lerobot_env.sh
+set -euo pipefail
+
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+VENV="${LEROBOT_VENV:-$ROOT/.venv-lerobot}"
+PYTHON="${LEROBOT_PYTHON:-python3.11}"
+cd "$ROOT"
+t0=$(date +%s)
+CHECK="import lerobot.datasets.lerobot_dataset, sureflow_rl.data.lerobot, pyarrow, av, pytest"
+if [[ ! -x "$VENV/bin/python" ]] || ! "$VENV/bin/python" -c "$CHECK" 2>/dev/null; then
+    echo "[lerobot_env] building $VENV with $PYTHON"
+    "$PYTHON" -m venv "$VENV"
+    # One resolve: lerobot with its own pins (torch, torchvision, av 15, datasets 4), this repo
+    # without extras, TorchRL / tensordict at the main venv's versions, the format libraries at
+    # theirs (constraints.txt).
+    pins=$(grep -E '^(torchrl|tensordict|pyarrow|av)==' constraints.txt | tr '\n' ' ')
+    "$VENV/bin/python" -m pip install -q --progress-bar off "lerobot==0.4.4" $pins \
+        "pytest>=7" "pytest-timeout>=2" -e .
+    "$VENV/bin/python" -c "$CHECK"
+    echo "[lerobot_env] install took $(( $(date +%s) - t0 )) s"
+else
+    echo "[lerobot_env] $VENV already built"
+fi
+
+if [[ -z "${LEROBOT_SKIP_TESTS:-}" ]]; then
+    t1=$(date +%s)
+    "$VENV/bin/python" -m pytest tests/test_lerobot_package.py -m lerobot -q "$@"
+    echo "[lerobot_env] tests took $(( $(date +%s) - t1 )) s"
+fi
