@@ -41,6 +41,14 @@ settings:
   best_lowest_logvar: {candidates: "${candidates}", selection: lowest_logvar}
   best_closest_to_mean: {candidates: "${candidates}", selection: closest_to_mean}
 
+# Each setting against the control that separates its use of the uncertainty from re-planning
+# more often (a gate vs the fixed horizon with its planning calls) or from sampling more (best of
+# N vs the candidate closest to the candidates' mean), paired; Holm over these comparisons
+controls:
+  gate_logvar: fixed_logvar
+  gate_spread: fixed_spread
+  best_lowest_logvar: best_closest_to_mean
+
 tune:
   episodes: 10              # held-out episodes per task (Meta-World: episode seeds of another base)
   eval_seed: 1000           # their seed base (the evaluation's is the training seed)

@@ -10,6 +10,7 @@ import pytest
 from sureflow_rl.evaluation.records import EvaluationRecord
 from sureflow_rl.evaluation.urflow_study import (
     StudySetting,
+    against_controls,
     applied,
     matched_interval,
     paired_against,
@@ -129,3 +130,15 @@ def test_records_write_nan_statistics_as_none():
 def test_records_store_call_statistics_to_six_digits_and_steps_as_ints():
     rec = record("x", "t", [True], calls=[{"spread": [0.123456789], "steps": [10]}])
     assert rec.calls[0] == {"spread": [0.123457], "steps": [10]}
+
+
+def test_against_controls_pairs_each_setting_with_its_control_and_holm_corrects():
+    gate = record("gate", "t", [True] * 30)
+    fixed = record("fixed", "t", [False] * 30)
+    best = record("best", "t", [False] * 30)
+    mean = record("mean", "t", [False] * 30)
+    out = against_controls([gate, fixed, best, mean],
+                           {"gate": "fixed", "best": "mean", "absent": "fixed"})
+    assert list(out) == ["gate", "best"] and out["gate"]["control"] == "fixed"
+    assert out["gate"]["discordant"] == [30, 0] and out["best"]["discordant"] == [0, 0]
+    assert out["gate"]["mcnemar_p_holm"] == pytest.approx(2 * out["gate"]["mcnemar_p"])

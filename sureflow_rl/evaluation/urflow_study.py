@@ -56,6 +56,7 @@ __all__ = [
     "planning_cost",
     "setting_actor",
     "summarize_settings",
+    "against_controls",
     "threshold_grid",
     "warning_analysis",
 ]
@@ -288,6 +289,35 @@ def summarize_settings(
     base = out[off]["ms_per_call"]
     for name in settings:
         out[name]["cost_vs_off"] = out[name]["ms_per_call"] / base if base > 0 else math.nan
+    return out
+
+
+def against_controls(records: Sequence[EvaluationRecord],
+                     controls: Mapping[str, str]) -> dict[str, Any]:
+    """Each setting against its control (``{setting: control}``: a gate against the fixed
+    horizon with its planning calls, best of N against the candidate closest to the mean),
+    paired by episode, with raw and Holm-corrected McNemar p (Holm over these comparisons);
+    pairs with a side not evaluated are left out.
+
+    Examples:
+        >>> from sureflow_rl.evaluation.records import EvaluationRecord
+        >>> def rec(setting, ok):
+        ...     return EvaluationRecord(model="m", kind="multi_task", group="g", task="t", seed=0,
+        ...                             setting=setting, train_step=1, final=True,
+        ...                             episode_seeds=list(range(len(ok))), successes=ok,
+        ...                             lengths=[10] * len(ok))
+        >>> out = against_controls([rec("gate", [1, 1, 1, 0]), rec("fixed", [0, 0, 1, 0])],
+        ...                        {"gate": "fixed", "best": "mean"})
+        >>> list(out), out["gate"]["control"], out["gate"]["discordant"]
+        (['gate'], 'fixed', [2, 0])
+    """
+    settings = {r.setting for r in records}
+    pairs = {s: c for s, c in controls.items() if s in settings and c in settings}
+    out = {s: {"control": c, **paired_against([r for r in records if r.setting == s],
+                                              [r for r in records if r.setting == c])}
+           for s, c in pairs.items()}
+    for name, p in zip(out, holm_correction([e["mcnemar_p"] for e in out.values()])):
+        out[name]["mcnemar_p_holm"] = p
     return out
 
 

@@ -21,7 +21,11 @@ from pathlib import Path
 from typing import Any
 
 from sureflow_rl.evaluation.records import EvaluationRecord
-from sureflow_rl.evaluation.urflow_study import summarize_settings, warning_analysis
+from sureflow_rl.evaluation.urflow_study import (
+    against_controls,
+    summarize_settings,
+    warning_analysis,
+)
 from sureflow_rl.training.run_records import read_json
 
 __all__ = ["recommended_settings", "refinement_rate_warning", "write_report"]
@@ -39,8 +43,10 @@ def _records(bench_dir: Path) -> tuple[dict[str, Any], list[EvaluationRecord]]:
     return header, list(store.records.values())
 
 
-def benchmark_summary(bench_dir: Path, warning: Mapping[str, Any]) -> dict[str, Any] | None:
-    """The summary of one benchmark directory (``None`` without records)."""
+def benchmark_summary(bench_dir: Path, warning: Mapping[str, Any],
+                      controls: Mapping[str, str] | None = None) -> dict[str, Any] | None:
+    """The summary of one benchmark directory (``None`` without records); ``controls``:
+    ``{setting: its control}`` (:func:`~sureflow_rl.evaluation.urflow_study.against_controls`)."""
     header, records = _records(bench_dir)
     if not records:
         return None
@@ -62,6 +68,8 @@ def benchmark_summary(bench_dir: Path, warning: Mapping[str, Any]) -> dict[str, 
             g: summarize_settings([r for r in records if r.group == g], complete, cost_ms=ms)
             for g in groups
         }
+        done = [r for r in records if r.setting in complete]
+        out["vs_control"] = against_controls(done, dict(controls or {}))
     ref = str(warning.get("reference", "first_of_n"))
     ref_recs = [r for r in records if r.setting == ref and r.calls]
     if ref in complete and ref_recs:
@@ -158,6 +166,19 @@ def format_settings(summary: Mapping[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def format_controls(vs_control: Mapping[str, Any]) -> str:
+    """The table of each setting against its control (Markdown)."""
+    lines = ["| setting | its control | difference, points [95% CI] | only it / only the control "
+             "| McNemar p | Holm p |", "|---|---|---|---|---|---|"]
+    for name, e in vs_control.items():
+        lo, hi = e["difference_ci"]
+        lines.append(f"| {name} | {e['control']} | {100 * e['difference']:+.1f} "
+                     f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | {e['discordant'][0]} / "
+                     f"{e['discordant'][1]} | {_fmt_p(e['mcnemar_p'])} | "
+                     f"{_fmt_p(e['mcnemar_p_holm'])} |")
+    return "\n".join(lines) + "\n"
+
+
 def format_warning(warning: Mapping[str, Any]) -> str:
     """The failure-warning table (Markdown)."""
     lines = ["| score | from | episodes (failures) | pooled AUROC [95% CI] | within-task AUROC "
@@ -238,7 +259,7 @@ def write_report(results_dir: Path, cfg: Mapping[str, Any]) -> dict[str, Any]:
 
     benchmarks = {}
     for bench_dir in sorted(p for p in Path(results_dir).iterdir() if p.is_dir()):
-        summary = benchmark_summary(bench_dir, cfg["warning"])
+        summary = benchmark_summary(bench_dir, cfg["warning"], cfg.get("controls"))
         if summary is not None:
             benchmarks[bench_dir.name] = summary
     out = {"study": "urflow", "benchmarks": benchmarks,
@@ -258,6 +279,10 @@ def write_report(results_dir: Path, cfg: Mapping[str, Any]) -> dict[str, Any]:
             text.append("\n" + format_settings(b))
             plot_success(Path(results_dir) / f"{name}_success.png", b,
                          f"{name}: success per setting (all groups pooled)")
+        if b.get("vs_control"):
+            text.append("\n### Against its control (the same planning calls, or the same "
+                        "candidates chosen without the uncertainty)\n\n"
+                        + format_controls(b["vs_control"]))
         if b["settings_partial"]:
             text.append(f"\nNot yet evaluated on every task: {', '.join(b['settings_partial'])}.\n")
         if "warning" in b:
