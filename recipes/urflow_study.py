@@ -224,9 +224,9 @@ class Study:
             for group in self.groups})
 
     def tune(self) -> None:
-        reference = self.settings.get(str(self.cfg.tune.reference)) or StudySetting.from_dict(
-            str(self.cfg.tune.reference),
-            OmegaConf.to_container(self.cfg.settings, resolve=True)[str(self.cfg.tune.reference)])
+        name = str(self.bench.get("tune_reference") or self.cfg.tune.reference)
+        reference = self.settings.get(name) or StudySetting.from_dict(
+            name, OmegaConf.to_container(self.cfg.settings, resolve=True)[name])
         for group, tasks in self.groups.items():
             chosen = self.choices.setdefault(group, {})
             gates = [s for s in self.settings.values() if s.needs_tuning and s.name not in chosen]

@@ -75,12 +75,18 @@ benchmarks:
     protocol: metaworld_table1          # the recipe whose protocol and preset train the policies
     groups: [hard, very_hard]
     settings: null                      # null: every setting above
+    tune_reference: null                # null: tune.reference
+    warning_reference: null             # null: warning.reference
   libero:
     protocol: libero_suite
     groups: [libero_spatial]
-    # off, paper and at most the three settings that did best on Meta-World (fixed after the
-    # Meta-World runs, before these); first_of_n scores the failure warning
-    settings: ["off", first_of_n, paper]
+    # off, paper and at most the three settings that did best on Meta-World, fixed after the
+    # Meta-World runs and before these: of the uses of the uncertainty, the head gate (+3.2
+    # points there) with its matched fixed horizon, and best of N by the head (+1.4); its other
+    # control, the first candidate, is off
+    settings: ["off", paper, gate_logvar, fixed_logvar, best_lowest_logvar]
+    tune_reference: "off"       # the gate's held-out scores from off (it records the head's)
+    warning_reference: "off"    # the warning on off's episodes (head and refinement rate)
 
 hydra:
   run:

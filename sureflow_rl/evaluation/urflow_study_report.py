@@ -259,7 +259,11 @@ def write_report(results_dir: Path, cfg: Mapping[str, Any]) -> dict[str, Any]:
 
     benchmarks = {}
     for bench_dir in sorted(p for p in Path(results_dir).iterdir() if p.is_dir()):
-        summary = benchmark_summary(bench_dir, cfg["warning"], cfg.get("controls"))
+        # a benchmark may score the warning on another setting's episodes (warning_reference)
+        bench = (cfg.get("benchmarks") or {}).get(bench_dir.name) or {}
+        warning = {**cfg["warning"], "reference": bench.get("warning_reference")
+                   or cfg["warning"]["reference"]}
+        summary = benchmark_summary(bench_dir, warning, cfg.get("controls"))
         if summary is not None:
             benchmarks[bench_dir.name] = summary
     out = {"study": "urflow", "benchmarks": benchmarks,
