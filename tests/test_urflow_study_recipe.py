@@ -11,8 +11,11 @@ import pytest
 from _recipes import ROOT, run_script
 
 SCRIPT = ROOT / "recipes" / "urflow_study.py"
+# the demonstrations from one env in this process (dataset.num_envs=1): no ParallelEnv workers
+# to start beside the other slow test files' (a ParallelEnv reset once timed out under that load)
 PROTOCOL = ('protocol_overrides=["preset=tiny","eval.num_envs=1","eval.max_steps=12",'
-            '"demos_max_steps=200","demos_per_task=2","demos_dir={demos}"]')
+            '"demos_max_steps=200","demos_per_task=2","demos_dir={demos}",'
+            '"train_overrides=[\'dataset.num_envs=1\']"]')
 
 
 def _run(tmp: Path, *overrides: str) -> CompletedProcess:
