@@ -19,7 +19,10 @@ def _run(tmp: Path, *overrides: str) -> CompletedProcess:
         f"work_dir={tmp / 'work'}", f"results_dir={tmp / 'results'}",
         f"demos_dir={tmp / 'demos'}", "demos_per_task=2", "demos_max_steps=200",
         "eval.episodes=3", "eval.max_steps=20", "eval.num_envs=2", "analysis.horizons=[10,20]",
-        "analysis.taus=[0.6]", "stages=[collect,core,tau,single_task]", *overrides,
+        "analysis.taus=[0.6]", "stages=[collect,core,tau,single_task]",
+        # demonstrations and evaluations in this process: no ParallelEnv workers to start beside
+        # the other slow test files' (a ParallelEnv reset timed out under the full tier's load)
+        "train_overrides=['dataset.num_envs=1','eval.parallel=false']", *overrides,
     ]
     return run_script(SCRIPT, args, timeout=600)
 
