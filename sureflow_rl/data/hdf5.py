@@ -372,12 +372,16 @@ def _read_image(data: np.ndarray, flip: bool, size: tuple[int, int] | None) -> t
         # TorchRL's LiberoEnv(flip_image=True)
         data = data[:, ::-1, ::-1]
     img = torch.from_numpy(np.ascontiguousarray(data)).permute(0, 3, 1, 2)  # [T, 3, H, W]
-    if size is not None and tuple(img.shape[-2:]) != size:
-        img = F.interpolate(
-            img.float(), size=size, mode="bilinear", antialias=True, align_corners=False
-        )
-        img = img.round_().clamp_(0, 255).to(torch.uint8)
-    return img.contiguous()
+    return _resize_images(img, size).contiguous()
+
+
+def _resize_images(img: torch.Tensor, size: tuple[int, int] | None) -> torch.Tensor:
+    """uint8 ``[T, 3, H, W]`` resized to ``size`` (antialiased bilinear; ``None``: as is)."""
+    if size is None or tuple(img.shape[-2:]) == size:
+        return img
+    out = F.interpolate(img.float(), size=size, mode="bilinear", antialias=True,
+                        align_corners=False)
+    return out.round_().clamp_(0, 255).to(torch.uint8)
 
 
 def _read_episode(

@@ -53,10 +53,11 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from tensordict import NestedKey, TensorDictBase
 from torchrl.data.datasets.lerobot import lerobot_columns_to_tensordict
 from torchrl.data.vla import ACTION_KEY
+
+from sureflow_rl.data.hdf5 import _image_size, _resize_images
 
 logger = logging.getLogger(__name__)
 
@@ -786,8 +787,8 @@ class _VideoReader:
             self.container = self.frames = None
 
 
-def _vector(table, column: str, rows: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
-    """Column ``column`` at ``rows`` as ``[len(rows), D]`` (fixed-size or plain lists)."""
+def _vector(table, column: str, shape: tuple[int, ...]) -> np.ndarray:
+    """Column ``column`` of a data file as ``[rows, D]`` (fixed-size or plain lists, scalars)."""
     array = table.column(column).combine_chunks()
     if hasattr(array, "flatten") and array.type.num_fields == 1:
         flat = array.flatten().to_numpy(zero_copy_only=False)
@@ -795,11 +796,11 @@ def _vector(table, column: str, rows: np.ndarray, shape: tuple[int, ...]) -> np.
         if width * len(array) != len(flat) or width != shape[0]:
             raise LeRobotFormatError(f"column {column!r}: rows of {width} values, features say "
                                      f"{shape}.")
-        return flat.reshape(len(array), width)[rows]
+        return flat.reshape(len(array), width)
     values = array.to_numpy(zero_copy_only=False)
     if shape != (1,):
         raise LeRobotFormatError(f"column {column!r}: scalars, features say {shape}.")
-    return values[rows].reshape(-1, 1)
+    return values.reshape(-1, 1)
 
 
 def read_lerobot_episodes(
@@ -827,41 +828,33 @@ def read_lerobot_episodes(
     if episodes is None:
         episodes = validate_lerobot(root, key_map, task_names=task_names)
     fps = float(info["fps"])
-    size = None if image_size is None else (
-        (image_size, image_size) if isinstance(image_size, int) else tuple(image_size))
+    size = _image_size(image_size)
     vector_cols = [c for c in columns if info["features"][c]["dtype"] != "video"]
     readers = {c: _VideoReader(fps) for c in columns if info["features"][c]["dtype"] == "video"}
-    table_path, table, order = None, None, None
+    table_path, columns_np, order, frame = None, {}, None, None
     try:
         for ep in episodes:
             if ep.data_file != table_path:
+                # the data file's columns as arrays, once per file (it holds many episodes)
                 table_path = ep.data_file
                 table = pq.read_table(table_path,
                                       columns=[*vector_cols, "episode_index", "frame_index"])
                 order = table.column("episode_index").to_numpy()
+                frame = table.column("frame_index").to_numpy()
+                columns_np = {col: _vector(table, col, tuple(info["features"][col]["shape"]))
+                              for col in vector_cols}
             rows = np.flatnonzero(order == ep.index)
-            rows = rows[np.argsort(table.column("frame_index").to_numpy()[rows], kind="stable")]
-            data: dict[str, Any] = {}
-            for col in vector_cols:
-                shape = tuple(info["features"][col]["shape"])
-                data[col] = torch.from_numpy(np.ascontiguousarray(
-                    _vector(table, col, rows, shape)))
+            rows = rows[np.argsort(frame[rows], kind="stable")]
+            data: dict[str, Any] = {col: torch.from_numpy(np.ascontiguousarray(values[rows]))
+                                    for col, values in columns_np.items()}
             for col, reader in readers.items():
                 path, start = ep.videos[col]
                 frames = torch.from_numpy(reader.read(path, start, ep.length))
-                data[col] = _resized(frames.permute(0, 3, 1, 2).contiguous(), size)
+                data[col] = _resize_images(frames.permute(0, 3, 1, 2).contiguous(), size)
             yield ep, lerobot_columns_to_tensordict(data, key_map=columns)
     finally:
         for reader in readers.values():
             reader.close()
-
-
-def _resized(images: torch.Tensor, size: tuple[int, int] | None) -> torch.Tensor:
-    if size is None or tuple(images.shape[-2:]) == size:
-        return images
-    out = F.interpolate(images.float(), size=size, mode="bilinear", antialias=True,
-                        align_corners=False)
-    return out.round_().clamp_(0, 255).to(torch.uint8)
 
 
 def import_lerobot(
