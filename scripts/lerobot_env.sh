@@ -4,8 +4,11 @@
 #
 # lerobot 0.4.4 pins torch < 2.11 and torchvision < 0.26, which conflict with the main venv's
 # torch 2.13, so it lives in its own venv. PyPI's torch 2.10 wheel brings its CUDA libraries
-# (about 3 GB, a few minutes to install); only the CPU is used. Frames are decoded through
-# lerobot's `pyav` backend: its default, torchcodec, needs system FFmpeg libraries.
+# (about 3.5 GB to download, 8.5 GB once installed, a few minutes); only the CPU is used. The
+# build stops before it starts when the disk has less than LEROBOT_MIN_FREE_GB (12) free, rather
+# than half-way through pip with "No space left on device"; the downloads are not cached.
+# Frames are decoded through lerobot's `pyav` backend: its default, torchcodec, needs system
+# FFmpeg libraries.
 #
 # Usage:   bash scripts/lerobot_env.sh              # build (if missing) + run the tests
 #          LEROBOT_SKIP_TESTS=1 bash scripts/lerobot_env.sh
@@ -19,13 +22,22 @@ cd "$ROOT"
 t0=$(date +%s)
 CHECK="import lerobot.datasets.lerobot_dataset, sureflow_rl.data.lerobot, pyarrow, av, pytest"
 if [[ ! -x "$VENV/bin/python" ]] || ! "$VENV/bin/python" -c "$CHECK" 2>/dev/null; then
-    echo "[lerobot_env] building $VENV with $PYTHON"
+    need_gb="${LEROBOT_MIN_FREE_GB:-12}"
+    parent="$(dirname "$VENV")"
+    mkdir -p "$parent"
+    free_gb=$(( $(df --output=avail -k "$parent" | tail -1) / 1048576 ))
+    if (( free_gb < need_gb )); then
+        echo "[lerobot_env] $parent has ${free_gb} GB free; building $VENV needs about" \
+             "${need_gb} GB (lerobot's torch 2.10 is PyPI's CUDA build)" >&2
+        exit 1
+    fi
+    echo "[lerobot_env] building $VENV with $PYTHON (${free_gb} GB free)"
     "$PYTHON" -m venv "$VENV"
     # One resolve: lerobot with its own pins (torch, torchvision, av 15, datasets 4), this repo
     # without extras, TorchRL / tensordict at the main venv's versions, the format libraries at
     # theirs (constraints.txt).
     pins=$(grep -E '^(torchrl|tensordict|pyarrow|av)==' constraints.txt | tr '\n' ' ')
-    "$VENV/bin/python" -m pip install -q --progress-bar off "lerobot==0.4.4" $pins \
+    "$VENV/bin/python" -m pip install -q --progress-bar off --no-cache-dir "lerobot==0.4.4" $pins \
         "pytest>=7" "pytest-timeout>=2" -e .
     "$VENV/bin/python" -c "$CHECK"
     echo "[lerobot_env] install took $(( $(date +%s) - t0 )) s"
