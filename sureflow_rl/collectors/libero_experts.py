@@ -204,6 +204,11 @@ def _rotvec(rot: np.ndarray) -> np.ndarray:
     return angle * axis / (2.0 * sin)
 
 
+def _hold() -> np.ndarray:
+    """The action that keeps the hand where it is, open."""
+    return np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0])
+
+
 def _rot_z(yaw: float) -> np.ndarray:
     c, s = np.cos(yaw), np.sin(yaw)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -270,6 +275,7 @@ class _Scene:
         self.obstacle_geoms = [
             self._collision_geoms(b) for n, b in rs.obj_body_id.items() if n != goal.obj
         ]
+        self.movable_bodies = np.array([rs.obj_body_id[n] for n in rs.objects_dict], dtype=int)
         robot = rs.robots[0]
         self.base = np.array(
             self.sim.data.body_xpos[model.body_name2id(robot.robot_model.root_body)]
@@ -346,6 +352,16 @@ class _Scene:
         pos = np.array(data.body_xpos[self.target_body])
         pos[2] = self.box(self.target_geoms)[1][2]
         return pos
+
+    def max_object_speed(self) -> float:
+        """The fastest movable object's speed (m/s; its angular speed counted as that of a point
+        5 cm from its center)."""
+        bodies = self.movable_bodies
+        if not len(bodies):
+            return 0.0
+        cvel = np.asarray(self.sim.data.cvel[bodies])  # [B, 6]: angular, linear
+        return float(max(np.linalg.norm(cvel[:, 3:], axis=1).max(),
+                         0.05 * np.linalg.norm(cvel[:, :3], axis=1).max()))
 
     def gripper_width(self) -> float:
         left, right = (self.sim.data.body_xpos[f] for f in self.fingers)
@@ -428,6 +444,9 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
     replan_shift = 0.01  # the object moved this far (m) or turned 10 degrees before the grasp
     max_replans = 5  # per episode
     wrist_margin = 0.4  # rad from the last wrist joint's limit, predicted: grasp turned by 180
+    min_clearance = 0.015  # a centred grasp with the open hand closer to another object: search
+    settle_speed = 0.02  # plan once every movable object is slower than this (m/s)
+    max_settle_steps = 40  # or once this many steps were spent waiting
 
     def __init__(
         self,
@@ -475,6 +494,7 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
         self._hold_z = None
         self._prev_z = None
         self._stalled = 0
+        self._waited = 0  # steps spent waiting for the scene to settle before planning
 
     @property
     def phase(self) -> str:
@@ -498,7 +518,12 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
         if extent.min() <= self.max_opening:
             # across the narrowest extent, preferring small turns among near-minimal extents
             best = int(np.argmin(extent + 0.02 * np.abs(yaws)))
-            grasps.append((np.array([center[0], center[1], z]), yaws[best]))
+            centred = (np.array([center[0], center[1], z]), yaws[best])
+            if self._hand_clearance(scene, *centred) >= self.min_clearance:
+                return self._oriented(scene, [centred])
+            grasps = self._off_centre_grasps(scene, corners, z, yaws, extent, best)
+            return self._oriented(scene, sorted(grasps, key=lambda g: self._score(scene, *g),
+                                                reverse=True))
         else:
             # wider than the opening in every direction (a bowl): one finger inside the rim,
             # one outside, on any of four sides
@@ -514,16 +539,44 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
                     z_rim = max(top - self.grasp_depth, lo[2])
                     grasps.append((np.array([point[0], point[1], z_rim]), yaws[i]))
 
-        def score(grasp) -> float:
-            point, yaw = grasp
-            # a hand clear of the other objects first, then the side nearer the robot (the arm
-            # is close to full extension at the far end of LIBERO's tables)
-            clear = min(self._hand_clearance(scene, point, yaw), 0.03) / 0.03
-            reach = float(np.linalg.norm(point[:2] - scene.base[:2]))
-            return 2.0 * clear - 5.0 * reach
+        grasps.sort(key=lambda g: self._score(scene, g[0], g[1]), reverse=True)
+        return self._oriented(scene, grasps)
 
-        grasps.sort(key=score, reverse=True)
-        return [(p, _rot_z(self._wrist_yaw(scene, p, yaw)) @ _R_DOWN) for p, yaw in grasps]
+    def _score(self, scene: _Scene, point: np.ndarray, yaw: float, cost: float = 0.0) -> float:
+        """Ranks a grasp: a hand clear of the other objects first, then the side nearer the
+        robot (the arm is close to full extension at the far end of LIBERO's tables), less
+        ``cost`` (how far an off-centre grasp is from the centred one)."""
+        clear = min(self._hand_clearance(scene, point, yaw), 0.03) / 0.03
+        reach = float(np.linalg.norm(point[:2] - scene.base[:2]))
+        return 2.0 * clear - 5.0 * reach - cost
+
+    def _off_centre_grasps(self, scene, corners, z, yaws, extent, best) -> list[tuple]:
+        """Grasps of a narrow object whose centred grasp leaves the hand on another object:
+        shifted along the object's long side and turned by small angles (that still fit in the
+        opening), each ``(point, yaw, cost)``; the centred grasp is among them."""
+        center = scene.obj_pos
+        grasps = []
+        for turn in (0, -3, 3, -7, 7):  # yaw cells of 3 degrees: 0, +-9, +-21 degrees
+            i = best + turn
+            if not 0 <= i < len(yaws) or extent[i] > self.max_opening - 0.005:
+                continue
+            long_axis = np.array([np.cos(yaws[i]), np.sin(yaws[i])])  # across the closing axis
+            along = (corners[:, :2] - center[:2]) @ long_axis
+            # the finger pads (~2 cm wide) stay on the object
+            reach = max(0.0, min(along.max(), -along.min()) - 0.012)
+            for frac in (0.0, -0.5, 0.5, -1.0, 1.0):
+                shift = frac * reach
+                if frac and abs(shift) < 0.008:
+                    continue
+                point = np.array([*(center[:2] + shift * long_axis), z])
+                cost = 3.0 * abs(shift) + 0.3 * abs(yaws[i] - yaws[best])
+                grasps.append((point, yaws[i], cost))
+        return grasps
+
+    def _oriented(self, scene: _Scene, grasps) -> list[tuple[np.ndarray, np.ndarray]]:
+        """``(point, gripper rotation)`` of ``(point, yaw, ...)`` grasps, the wrist kept off
+        its limit."""
+        return [(g[0], _rot_z(self._wrist_yaw(scene, g[0], g[1])) @ _R_DOWN) for g in grasps]
 
     def _wrist_yaw(self, scene: _Scene, point: np.ndarray, yaw: float) -> float:
         """``yaw``, or the same grasp turned by 180 degrees (a parallel gripper is symmetric)
@@ -596,13 +649,15 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
         self._retries += 1
         self._candidates = None  # the object may have moved: plan again from its pose
         self._grasp = None
-        self._phase, self._count = 0, 0
+        self._phase, self._count, self._waited = 0, 0, 0
         return True
 
     # ----------------------------------------------------------------- control
     def _act(self, scene: _Scene) -> np.ndarray:
         eef = scene.eef
         if self._grasp is None:
+            if not self._settled(scene):
+                return _hold()
             self._plan(scene)
         point, rot = self._grasp
         grip = -1.0
@@ -686,6 +741,15 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
         delta = np.clip(self.gain * (goal - eef), -1.0, 1.0)
         rot_delta = np.clip(_rotvec(rot @ scene.eef_rot.T) / _ROT_SCALE, -1.0, 1.0)
         return np.concatenate([delta, rot_delta, [grip]])
+
+    def _settled(self, scene: _Scene) -> bool:
+        """Whether the objects have come to rest (the grasps and their clearances are measured
+        against where the objects lie, not against objects still falling into place after the
+        reset or knocked by a failed grasp); waits at most ``max_settle_steps``."""
+        if scene.max_object_speed() < self.settle_speed or self._waited >= self.max_settle_steps:
+            return True
+        self._waited += 1
+        return False
 
     def _stall(self, eef: np.ndarray) -> bool:
         """Whether the gripper stopped moving down (resting on something)."""
