@@ -70,6 +70,11 @@ class LiberoPickPlaceGoal:
     obj: str
     target: str
 
+    @property
+    def predicate(self) -> list[str]:
+        """The predicate as the env evaluates it (``_eval_predicate``)."""
+        return [self.relation, self.obj, self.target]
+
 
 def parse_pick_place_goal(problem: Mapping, task: str | None = None) -> LiberoPickPlaceGoal:
     """Reads the pick-and-place goal of a parsed BDDL problem.
@@ -143,6 +148,73 @@ def parse_pick_place_goals(problem: Mapping, task: str | None = None) -> list[Li
                 interest,
             )
         goals.append(LiberoPickPlaceGoal(task=task, relation=relation, obj=obj, target=target))
+    return goals
+
+
+#: BDDL goal predicates on a fixture part's joint this expert scripts (a drawer, a door, a knob).
+JOINT_RELATIONS = ("open", "close", "turnon", "turnoff")
+
+#: Every BDDL goal predicate the LIBERO experts script.
+SUPPORTED_RELATIONS = PICK_PLACE_RELATIONS + JOINT_RELATIONS
+
+
+@dataclass(frozen=True)
+class LiberoJointGoal:
+    """A LIBERO goal on a fixture part's joint: ``(Open target)``, ``(Close target)``,
+    ``(TurnOn target)`` or ``(TurnOff target)``.
+
+    Attributes:
+        task: the task (problem) the goal was read from, for error messages.
+        relation: ``"open"``, ``"close"``, ``"turnon"`` or ``"turnoff"`` (the BDDL predicate).
+        target: a fixture with a joint (``"microwave_1"``, ``"flat_stove_1"``) or the region of
+            one of its parts (``"wooden_cabinet_1_middle_region"``: the middle drawer).
+    """
+
+    task: str
+    relation: str
+    target: str
+
+    @property
+    def predicate(self) -> list[str]:
+        """The predicate as the env evaluates it (``_eval_predicate``)."""
+        return [self.relation, self.target]
+
+
+LiberoGoal = LiberoPickPlaceGoal | LiberoJointGoal
+
+
+def parse_libero_goals(problem: Mapping, task: str | None = None) -> list[LiberoGoal]:
+    """Reads every predicate of a parsed BDDL goal, in the BDDL's order.
+
+    ``On`` / ``In`` of two arguments give :class:`LiberoPickPlaceGoal`, ``Open`` / ``Close`` /
+    ``TurnOn`` / ``TurnOff`` of one give :class:`LiberoJointGoal`.
+
+    Raises:
+        ValueError: no predicate, or one of another name or arity (names the task and it).
+
+    Examples:
+        >>> goals = parse_libero_goals({"goal_state": [["Turnon", "flat_stove_1"],
+        ...                                            ["On", "moka_pot_1", "stove_1_region"]]})
+        >>> [(g.relation, type(g).__name__) for g in goals]
+        [('turnon', 'LiberoJointGoal'), ('on', 'LiberoPickPlaceGoal')]
+    """
+    task = _problem_task(problem, task)
+    goal_state = [list(g) for g in problem.get("goal_state", [])]
+    if not goal_state:
+        raise ValueError(f"LIBERO task {task!r}: its BDDL has no goal predicate.")
+    goals: list[LiberoGoal] = []
+    for raw in goal_state:
+        predicate = [str(p).lower() for p in raw]
+        if predicate[0] in PICK_PLACE_RELATIONS and len(predicate) == 3:
+            goals.extend(parse_pick_place_goals({**problem, "goal_state": [raw]}, task))
+        elif predicate[0] in JOINT_RELATIONS and len(predicate) == 2:
+            goals.append(LiberoJointGoal(task=task, relation=predicate[0], target=predicate[1]))
+        else:
+            raise ValueError(
+                f"the LIBERO experts cannot script LIBERO task {task!r}: its goal {goal_state} "
+                f"holds {raw}; they script {_SUPPORTED} and (Open|Close|TurnOn|TurnOff <fixture>) "
+                "predicates only."
+            )
     return goals
 
 
@@ -247,7 +319,6 @@ class _Scene:
     def __init__(self, rs, goal: LiberoPickPlaceGoal):
         self.rs = rs
         self.sim = rs.sim
-        model = self.sim.model
         self.goal = goal
         if goal.obj not in rs.objects_dict:
             raise ValueError(
@@ -275,6 +346,11 @@ class _Scene:
         self.obstacle_geoms = [
             self._collision_geoms(b) for n, b in rs.obj_body_id.items() if n != goal.obj
         ]
+        self._init_robot(rs)
+
+    def _init_robot(self, rs) -> None:
+        """The robot's base, wrist joint, fingers and end-effector site; the movable objects."""
+        model = self.sim.model
         self.movable_bodies = np.array([rs.obj_body_id[n] for n in rs.objects_dict], dtype=int)
         robot = rs.robots[0]
         self.base = np.array(
@@ -500,6 +576,13 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
     def phase(self) -> str:
         """The current phase's name (one of :data:`PHASES`)."""
         return PHASES[self._phase]
+
+    def released(self) -> bool:
+        """Whether the hand has let go and risen (the next goal of a sequence may start)."""
+        if self._scene is None:
+            return True
+        risen = self._hold_z is not None and self._scene.eef[2] >= self._hold_z + 0.5 * self.hover
+        return self.phase == "retreat" and risen
 
     # ----------------------------------------------------------------- planning
     def _grasp_candidates(self, scene: _Scene) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -780,21 +863,587 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
         return tensordict
 
 
-class LiberoSequentialExpert(TensorDictModuleBase):
-    """Scripts a LIBERO goal of several ``On`` / ``In`` predicates, one pick-and-place at a time.
+#: Phases of :class:`LiberoJointExpert` and :class:`LiberoPushExpert`, in order.
+JOINT_PHASES = ("approach", "descend", "grasp", "move", "release", "retreat")
 
-    LIBERO-10's "put both the alphabet soup and the tomato sauce in the basket": one
-    :class:`LiberoPickPlaceExpert` per predicate, in the BDDL's order; the next one takes over
-    once the current predicate holds (the env's own check, ``_eval_predicate``) and the hand has
-    risen after the release -- at once for a predicate that holds before it was scripted. The
-    episode succeeds when all hold (LIBERO's conjunction). A new episode starts from the first.
+# the articulation ranges LIBERO's fixtures declare for each predicate (``object_properties``)
+_RANGE_KEYS = {
+    "open": ("default_open_ranges", "default_close_ranges"),
+    "close": ("default_close_ranges", "default_open_ranges"),
+    "turnon": ("default_turnon_ranges", "default_turnoff_ranges"),
+    "turnoff": ("default_turnoff_ranges", "default_turnon_ranges"),
+}
+
+
+def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
+    """The rotation matrix of ``angle`` about the unit ``axis`` (Rodrigues)."""
+    k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * k @ k
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = float(np.linalg.norm(v))
+    return v / n if n > 1e-9 else v
+
+
+class _JointScene(_Scene):
+    """The fixture part a :class:`LiberoJointGoal` moves (a drawer, a door, a knob): its joint,
+    read from the MuJoCo model, and the robot."""
+
+    def __init__(self, rs, goal: LiberoJointGoal):
+        self.rs = rs
+        self.sim = rs.sim
+        self.goal = goal
+        model = self.sim.model
+        names, owner = self._joint_names(rs, goal)
+        ids = []
+        for name in names:
+            try:
+                jid = model.joint_name2id(name)
+            except ValueError:
+                continue
+            if model.jnt_type[jid] in (2, 3):  # slide, hinge
+                ids.append(jid)
+        if not ids:
+            raise ValueError(
+                f"LIBERO task {goal.task!r}: ({goal.relation} {goal.target}) names a part without "
+                f"a slide or hinge joint (joints {names})."
+            )
+        self.joint = ids[0]
+        self.slide = bool(model.jnt_type[self.joint] == 2)
+        self.body = int(model.jnt_bodyid[self.joint])
+        self._qadr = int(model.jnt_qposadr[self.joint])
+        self.limits = tuple(float(v) for v in model.jnt_range[self.joint])
+        self.q_goal, self.up = self._joint_goal(rs.get_object(owner), goal)
+        self.geoms = self._collision_geoms(self.body)
+        self._init_robot(rs)
+
+    @staticmethod
+    def _joint_names(rs, goal: LiberoJointGoal) -> tuple[list[str], str]:
+        if goal.target in rs.object_sites_dict:
+            site = rs.object_sites_dict[goal.target]
+            return list(getattr(site, "joints", None) or []), site.parent_name
+        if goal.target in rs.objects_dict or goal.target in rs.fixtures_dict:
+            return list(getattr(rs.get_object(goal.target), "joints", None) or []), goal.target
+        raise ValueError(
+            f"LIBERO task {goal.task!r}: ({goal.relation} {goal.target}) names neither an object, "
+            "a fixture nor a region of the scene."
+        )
+
+    def _joint_goal(self, fixture, goal: LiberoJointGoal) -> tuple[float, bool]:
+        """The joint position to drive to and whether it lies up the joint's range."""
+        props = getattr(fixture, "object_properties", {}).get("articulation", {})
+        key, other = _RANGE_KEYS[goal.relation]
+        want, away = props.get(key) or [], props.get(other) or []
+        if not want or not away:
+            raise ValueError(
+                f"LIBERO task {goal.task!r}: the fixture of ({goal.relation} {goal.target}) "
+                f"declares no {key} / {other} to script it from."
+            )
+        lo, hi = min(want), max(want)
+        up = float(np.mean(want)) > float(np.mean(away))
+        if goal.relation == "close":
+            # pushed to the joint's limit: the closed range ends at it (or within millimetres)
+            return (self.limits[1] if up else self.limits[0]), up
+        if goal.relation == "open":
+            return 0.5 * (lo + hi), up
+        # a knob: a third into the range, well past the predicate's threshold
+        return (lo + 0.3 * (hi - lo) if up else hi - 0.3 * (hi - lo)), up
+
+    @property
+    def q(self) -> float:
+        return float(self.sim.data.qpos[self._qadr])
+
+    @property
+    def axis(self) -> np.ndarray:
+        """The joint's axis in the world."""
+        model, data = self.sim.model, self.sim.data
+        rot = np.asarray(data.xmat[self.body]).reshape(3, 3)
+        return rot @ np.asarray(model.jnt_axis[self.joint])
+
+    @property
+    def anchor(self) -> np.ndarray:
+        return np.array(self.sim.data.xanchor[self.joint])
+
+    def motion(self, point: np.ndarray, sign: float) -> np.ndarray:
+        """The unit direction ``point`` (on the part) moves in as the joint moves by ``sign``."""
+        if self.slide:
+            return sign * _unit(self.axis)
+        return _unit(sign * np.cross(self.axis, point - self.anchor))
+
+    def remaining(self) -> float:
+        """``q_goal - q``."""
+        return self.q_goal - self.q
+
+    def is_knob(self) -> bool:
+        """A small part turning about a vertical axis (a stove knob): twisted in place."""
+        lo, hi = self.box(self.geoms)
+        return (not self.slide) and abs(_unit(self.axis)[2]) > 0.9 and float(
+            np.max(hi[:2] - lo[:2])) < 0.15
+
+    def geom_boxes(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """World bounding box of each collision geom of the part."""
+        corners = self.corners(self.geoms).reshape(-1, 8, 3)
+        return [(c.min(0), c.max(0)) for c in corners]
+
+
+class _ScriptedExpert(TensorDictModuleBase):
+    """What the LIBERO experts other than :class:`LiberoPickPlaceExpert` share: the env, the
+    episode starts and the phase bookkeeping."""
+
+    phases = JOINT_PHASES
+    hover = 0.10  # above the first waypoint before descending (m)
+    xy_tol = 0.01
+    z_tol = 0.008
+    rot_tol = 0.08  # rad
+    close_steps = 10
+    release_steps = 6
+    stall_steps = 6
+    phase_timeout = 80  # steps in one moving phase before moving on
+
+    def __init__(self, env, goal, *, out_key: NestedKey = ACTION_KEY,
+                 is_init_key: NestedKey = "is_init", gain: float = 10.0):
+        super().__init__()
+        # a TorchRL env is an nn.Module: keep it out of the expert's submodules
+        object.__setattr__(self, "env", env)
+        self.goal = goal
+        self.in_keys = [is_init_key]
+        self.out_keys = [out_key]
+        self.gain = float(gain)
+        self._starts = _EpisodeStarts()
+        self.reset()
+
+    def reset(self) -> None:
+        """Starts the next call from the first phase (a new episode)."""
+        self._starts.forget()
+        self._restart()
+
+    def _restart(self) -> None:
+        self._scene = None
+        self._phase, self._count = 0, 0
+        self._hold_z = None
+        self._prev, self._stalled = None, 0
+
+    @property
+    def phase(self) -> str:
+        """The current phase's name (one of :attr:`phases`)."""
+        return self.phases[self._phase]
+
+    def released(self) -> bool:
+        """Whether the hand has let go and risen (the next goal of a sequence may start)."""
+        if self._scene is None:
+            return True
+        return self.phase == "retreat" and self._hold_z is not None and (
+            self._scene.eef[2] >= self._hold_z + 0.5 * self.hover)
+
+    def _goto(self, scene: _Scene, goal: np.ndarray, rot: np.ndarray, grip: float) -> np.ndarray:
+        delta = np.clip(self.gain * (goal - scene.eef), -1.0, 1.0)
+        rot_delta = np.clip(_rotvec(rot @ scene.eef_rot.T) / _ROT_SCALE, -1.0, 1.0)
+        return np.concatenate([delta, rot_delta, [grip]])
+
+    def _stall(self, value: np.ndarray, tol: float = 1e-3) -> bool:
+        """Whether ``value`` (a position, a joint) stopped changing for ``stall_steps`` steps."""
+        value = np.atleast_1d(np.asarray(value, dtype=float))
+        if self._prev is not None and float(np.abs(value - self._prev).max()) < tol:
+            self._stalled += 1
+        else:
+            self._stalled = 0
+        self._prev = value
+        return self._stalled >= self.stall_steps
+
+    def _next(self, phase: int) -> None:
+        self._phase, self._count = phase, 0
+        self._prev, self._stalled = None, 0
+
+    def _travel(self, scene: _Scene, point: np.ndarray, rot: np.ndarray, grip: float):
+        """Approach: above ``point`` at no lower height than the hand's, turned to ``rot``;
+        the action and whether it has arrived."""
+        eef = scene.eef
+        goal = point + np.array([0.0, 0.0, self.hover])
+        if np.linalg.norm((eef - goal)[:2]) > 0.03:
+            goal[2] = max(goal[2], eef[2])  # never sweep down through the scene
+        rot_err = np.linalg.norm(_rotvec(rot @ scene.eef_rot.T))
+        arrived = (np.linalg.norm((eef - goal)[:2]) < self.xy_tol
+                   and abs(eef[2] - goal[2]) < 0.02 and rot_err < self.rot_tol)
+        return self._goto(scene, goal, rot, grip), arrived or self._count > 2 * self.phase_timeout
+
+    def _make_scene(self, rs) -> _Scene:
+        raise NotImplementedError
+
+    def _act(self, scene: _Scene) -> np.ndarray:
+        raise NotImplementedError
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if tensordict.batch_size.numel() != 1:
+            raise ValueError(
+                f"{type(self).__name__} acts in one env: got a tensordict of batch size "
+                f"{tuple(tensordict.batch_size)} (use one expert per unbatched env)."
+            )
+        rs = _robosuite_env(self.env)
+        is_init = tensordict.get(self.in_keys[0], None)
+        if self._starts(rs, bool(is_init is not None and is_init.any())):
+            self._restart()
+        if self._scene is None:
+            self._scene = self._make_scene(rs)
+        self._count += 1
+        action = torch.as_tensor(self._act(self._scene), dtype=torch.float32)
+        device = tensordict.device if tensordict.device is not None else torch.device("cpu")
+        tensordict.set(
+            self.out_keys[0], action.to(device).reshape(*tensordict.batch_size, action.shape[-1])
+        )
+        return tensordict
+
+
+class LiberoJointExpert(_ScriptedExpert):
+    """Scripted OSC_POSE expert for a LIBERO ``Open`` / ``Close`` / ``TurnOn`` / ``TurnOff`` goal.
+
+    The part the goal names (a drawer, a door, a knob) and its joint come from the MuJoCo model:
+    the joint's type, axis and anchor (``jnt_axis`` / ``xanchor``, in the world at every step),
+    its position, and the range LIBERO's fixture declares for the predicate
+    (``object_properties["articulation"]``). The joint is driven to the middle of the open range
+    (``Open``), a third into the on range (``TurnOn``) or the joint's limit on the closed side
+    (``Close``). The env's own predicate says when the goal holds.
+
+    - ``Open`` (a drawer, a door): the handle is the part's collision geometry that sticks out
+      most along the opening motion. The gripper comes down on it from above, the fingers closing
+      along the motion, the inner finger aimed at the gap between the handle and the front; then
+      the hand moves along the joint (the axis of a drawer, the arc about a door's hinge).
+    - ``TurnOn`` / ``TurnOff`` (a knob: a small part turning about a vertical axis): the gripper
+      grasps the knob's top across its narrowest extent, centred on the axis, and turns about it.
+    - ``Close``: the closed gripper pushes the part's face along the closing motion (a drawer's
+      handle; a door's panel at three quarters of its width), tilted by ``push_tilt`` so that
+      the fingertips lead and the hand stays clear of the fixture's front.
+
+    Phases (:data:`JOINT_PHASES`): approach (above the first waypoint), descend, grasp (close the
+    gripper; skipped when pushing), move (along the joint until the goal holds and the joint is
+    near its goal, or it stops), release, retreat (up).
+
+    Args:
+        env: the LIBERO env (as for :class:`LiberoPickPlaceExpert`).
+        goal: the joint goal.
+        out_key / is_init_key / gain: as for :class:`LiberoPickPlaceExpert`.
+
+    Raises:
+        ValueError: the goal's part has no slide / hinge joint or its fixture declares no range
+            for the predicate (names the task).
+    """
+
+    grasp_depth = 0.012  # below the top of a handle / knob (m)
+    finger_reach = 0.04  # from the gripper's center to an open finger (m)
+    push_standoff = 0.02  # between the fingertips and the pushed face before pushing (m)
+    push_tilt = 0.6  # rad: the tool axis leans into the push
+    push_through = 0.02  # the hand's goal beyond the face (m, or rad / m for a door)
+    max_turn = 0.3  # rad a hinge's goal leads its position by at most
+    hold_steps = 3
+
+    def __init__(self, env, goal: LiberoJointGoal, **kwargs):
+        super().__init__(env, goal, **kwargs)
+        rs = _robosuite_env(env)
+        if getattr(rs, "sim", None) is not None:
+            _JointScene(rs, goal)  # the part and its ranges exist
+
+    def _restart(self) -> None:
+        super()._restart()
+        self._plan = None  # (first waypoint, gripper rotation, push direction or None, radius)
+        self._held = 0
+
+    def _make_scene(self, rs) -> _JointScene:
+        return _JointScene(rs, self.goal)
+
+    @property
+    def pushes(self) -> bool:
+        return self.goal.relation == "close"
+
+    # ----------------------------------------------------------------- planning
+    def _sign(self, scene: _JointScene) -> float:
+        return 1.0 if scene.remaining() > 0 else -1.0
+
+    def _plan_grasp(self, scene: _JointScene):
+        """A top-down grasp of the handle / knob: ``(point, rotation)``."""
+        boxes = scene.geom_boxes()
+        if scene.is_knob():
+            top = max(hi[2] for _, hi in boxes)
+            # the knob's grip: the geoms reaching within 2 cm of its top
+            upper = np.concatenate([scene.corners(scene.geoms[[i]]) for i, (_, hi) in
+                                    enumerate(boxes) if hi[2] > top - 0.02])
+            yaw = self._narrow_yaw(upper[:, :2] - scene.anchor[:2])
+            point = np.array([*scene.anchor[:2], top - self.grasp_depth])
+            return point, _rot_z(yaw) @ _R_DOWN
+        sign = self._sign(scene)
+        handle, face = self._handle(scene, boxes, sign)
+        lo, hi = handle
+        center = 0.5 * (lo + hi)
+        m = scene.motion(center, sign)
+        m_xy = _unit(np.array([m[0], m[1], 0.0]))
+        # the inner finger into the gap between the handle and the face behind it
+        gap = 0.5 * (face + self._extent(handle, m_xy)[0])
+        point = center + m_xy * (gap + self.finger_reach)
+        point[2] = hi[2] - self.grasp_depth
+        yaw = np.arctan2(-m_xy[0], m_xy[1])  # the closing axis (world y at yaw 0) along m
+        return point, _rot_z(yaw) @ _R_DOWN
+
+    @staticmethod
+    def _extent(box, direction: np.ndarray) -> tuple[float, float]:
+        """(min, max) of a box's corners along ``direction``, relative to the box's center."""
+        lo, hi = box
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                            for z in (lo[2], hi[2])]) - 0.5 * (lo + hi)
+        proj = corners @ direction
+        return float(proj.min()), float(proj.max())
+
+    def _handle(self, scene: _JointScene, boxes, sign: float):
+        """The handle (the box sticking out most along the motion) and where the part's face
+        behind it lies (along the motion, relative to the handle's center)."""
+        def out(box) -> float:
+            c = 0.5 * (box[0] + box[1])
+            return float((c - scene.anchor) @ scene.motion(c, sign))
+
+        ranked = sorted(boxes, key=out, reverse=True)
+        handle = ranked[0]
+        center = 0.5 * (handle[0] + handle[1])
+        m = scene.motion(center, sign)
+        m_xy = _unit(np.array([m[0], m[1], 0.0]))
+        side = np.array([-m_xy[1], m_xy[0], 0.0])
+
+        def across(box) -> bool:  # behind the handle's middle, at its height
+            lo, hi = self._extent(box, side)
+            c = (0.5 * (box[0] + box[1]) - center) @ side
+            return c + lo <= 0.0 <= c + hi and box[0][2] <= center[2] <= box[1][2]
+
+        behind = [float(((0.5 * (b[0] + b[1]) - center) @ m_xy) + self._extent(b, m_xy)[1])
+                  for b in ranked[1:] if out(b) < out(handle) - 0.005 and across(b)]
+        back = self._extent(handle, m_xy)[0]
+        face = max([f for f in behind if f < back], default=back - 0.02)
+        return handle, face
+
+    @staticmethod
+    def _narrow_yaw(xy: np.ndarray) -> float:
+        """The yaw whose closing axis spans the least of the points ``xy``."""
+        yaws = np.deg2rad(np.arange(-90, 90, 3))
+        axes = np.stack([-np.sin(yaws), np.cos(yaws)], 1)
+        proj = xy @ axes.T
+        extent = proj.max(0) - proj.min(0)
+        return float(yaws[int(np.argmin(extent + 0.02 * np.abs(yaws)))])
+
+    def _plan_push(self, scene: _JointScene):
+        """Where the closed gripper starts pushing from, tilted into the push."""
+        sign = self._sign(scene)
+        boxes = scene.geom_boxes()
+        if scene.slide:
+            m = scene.motion(scene.anchor, sign)
+            m_xy = _unit(np.array([m[0], m[1], 0.0]))
+            # the face that meets the hand first: the box reaching furthest against the motion
+            lows = [(0.5 * (b[0] + b[1])) @ m_xy + self._extent(b, m_xy)[0] for b in boxes]
+            k = int(np.argmin(lows))
+            contact = 0.5 * (boxes[k][0] + boxes[k][1])
+            contact = contact + m_xy * (lows[k] - contact @ m_xy)
+        else:
+            lo = np.min([b[0] for b in boxes], 0)
+            hi = np.max([b[1] for b in boxes], 0)
+            radial = 0.5 * (lo + hi) - scene.anchor
+            radial[2] = 0.0
+            corners = scene.corners(scene.geoms)
+            reach = float(np.max(np.linalg.norm((corners - scene.anchor)[:, :2], axis=1)))
+            point = scene.anchor + _unit(radial) * 0.75 * reach
+            point[2] = 0.5 * (lo[2] + hi[2])
+            m = scene.motion(point, sign)
+            m_xy = _unit(np.array([m[0], m[1], 0.0]))
+            near = corners[np.linalg.norm(corners[:, :2] - point[:2], axis=1) < 0.05]
+            face = float(((near - point) @ m_xy).min()) if len(near) else -0.02
+            contact = point + m_xy * face
+        start = contact - m_xy * (self.push_standoff + 0.01)
+        yaw = np.arctan2(m_xy[1], m_xy[0])  # the closing axis across the push: the thin side leads
+        rot = _rot_z(yaw) @ _R_DOWN
+        lean = _axis_angle(_unit(np.cross(np.array([0.0, 0.0, -1.0]), m_xy)), self.push_tilt)
+        return start, lean @ rot, m_xy
+
+    # ----------------------------------------------------------------- control
+    def _act(self, scene: _JointScene) -> np.ndarray:
+        if self._plan is None:
+            if self.pushes:
+                self._plan = self._plan_push(scene)
+            else:
+                self._plan = (*self._plan_grasp(scene), None)
+        start, rot = self._plan[0], self._plan[1]
+        grip = 1.0 if self.pushes else -1.0
+        phase = self._phase
+        if phase == 0:
+            action, arrived = self._travel(scene, start, rot, grip)
+            if not arrived:
+                return action
+            self._next(phase := 1)
+        if phase == 1:  # descend onto the handle / beside the face
+            if abs(scene.eef[2] - start[2]) < self.z_tol or self._stall(scene.eef) or (
+                    self._count > self.phase_timeout):
+                self._next(phase := 3 if self.pushes else 2)
+            else:
+                return self._goto(scene, start, rot, grip)
+        if phase == 2:  # close on the handle / knob
+            if self._count < self.close_steps:
+                return self._goto(scene, start, rot, 1.0)
+            self._next(phase := 3)
+        if phase == 3:
+            return self._move(scene)
+        if phase == 4:  # release
+            if self._count < self.release_steps:
+                return self._goto(scene, np.array([*scene.eef[:2], self._hold_z]), scene.eef_rot,
+                                  -1.0)
+            self._next(5)
+        back = np.zeros(3) if self._plan[2] is None else -0.03 * self._plan[2]
+        goal = np.array([*(scene.eef[:2] + back[:2] * (scene.eef[2] < self._hold_z + 0.03)),
+                         self._hold_z + self.hover])
+        return self._goto(scene, goal, scene.eef_rot, -1.0)
+
+    def _move(self, scene: _JointScene) -> np.ndarray:
+        """Drives the joint towards its goal: along a drawer's axis, about a hinge."""
+        grip = 1.0
+        rs = scene.rs
+        holds = bool(rs._eval_predicate(self.goal.predicate))
+        self._held = self._held + 1 if holds else 0
+        near = abs(scene.remaining()) < 0.1 * (scene.limits[1] - scene.limits[0])
+        stalled = self._stall(scene.q, tol=2e-4)
+        if (self._held >= self.hold_steps and (near or self.pushes)) or (
+                holds and stalled) or self._count > 3 * self.phase_timeout:
+            self._hold_z = scene.eef[2]
+            self._next(4)
+            return self._goto(scene, scene.eef, scene.eef_rot, -1.0)
+        eef, rot = scene.eef, scene.eef_rot
+        rest = scene.remaining()
+        if scene.slide:
+            through = self.push_through if self.pushes else 0.0
+            step = scene.axis * (rest + np.sign(rest) * through)
+            return self._goto(scene, eef + step, self._plan[1], grip)
+        turn = float(np.clip(rest + np.sign(rest) * (0.1 if self.pushes else 0.0),
+                             -self.max_turn, self.max_turn))
+        spin = _axis_angle(_unit(scene.axis), turn)
+        goal = scene.anchor + spin @ (eef - scene.anchor)
+        if scene.is_knob():
+            goal = np.array([*scene.anchor[:2], eef[2]])
+        return self._goto(scene, goal, spin @ rot, grip)
+
+
+class LiberoPushExpert(_ScriptedExpert):
+    """Scripted OSC_POSE expert that pushes an object over the table into a region.
+
+    For an ``On <object> <region>`` goal whose object is too wide to grasp and flat (wider than
+    ``max_opening`` in every direction and less tall than ``flat_ratio`` times its width: a
+    plate): the closed gripper comes down behind the object (on the side away from the region's
+    center), low over the table, and pushes it towards the center; the push direction follows
+    the object as it moves. Done when the env's predicate holds for ``hold_steps`` steps (or the
+    object stops moving), then back and up.
+
+    Args:
+        env / goal / out_key / is_init_key / gain: as for :class:`LiberoPickPlaceExpert`.
+    """
+
+    max_opening = LiberoPickPlaceExpert.max_opening
+    flat_ratio = 0.3
+    push_height = 0.012  # the gripper's center above the object's bottom while pushing (m)
+    push_standoff = 0.02  # between the fingertips and the object before pushing (m)
+    finger_half = 0.012  # from the gripper's center to its closed fingers' face (m)
+    lead = 0.03  # the hand's goal ahead of its contact point (m)
+    hold_steps = 3
+
+    def __init__(self, env, goal: LiberoPickPlaceGoal, **kwargs):
+        super().__init__(env, goal, **kwargs)
+        rs = _robosuite_env(env)
+        if getattr(rs, "sim", None) is not None:
+            _Scene(rs, goal)  # the object and the region exist
+
+    def _restart(self) -> None:
+        super()._restart()
+        self._rot = None
+        self._held = 0
+
+    def _make_scene(self, rs) -> _Scene:
+        return _Scene(rs, self.goal)
+
+    @classmethod
+    def suits(cls, scene: _Scene) -> bool:
+        """Whether the goal's object is to be pushed rather than picked (a plate)."""
+        corners = scene.corners(scene.obj_geoms)
+        xy = corners[:, :2] - scene.obj_pos[:2]
+        yaws = np.deg2rad(np.arange(0, 180, 5))
+        proj = xy @ np.stack([np.cos(yaws), np.sin(yaws)], 0)
+        width = float((proj.max(0) - proj.min(0)).min())
+        height = float(corners[:, 2].max() - corners[:, 2].min())
+        return width > cls.max_opening and height < cls.flat_ratio * width
+
+    def _behind(self, scene: _Scene) -> tuple[np.ndarray, np.ndarray, float]:
+        """The push direction, the point behind the object it is pushed from (gripper center)
+        and the distance left."""
+        target = scene.target_point()
+        d = target[:2] - scene.obj_pos[:2]
+        dist = float(np.linalg.norm(d))
+        d = d / max(dist, 1e-6)
+        corners = scene.corners(scene.obj_geoms)
+        back = float(((corners[:, :2] - scene.obj_pos[:2]) @ d).min())
+        bottom = float(corners[:, 2].min())
+        point = np.array([*(scene.obj_pos[:2] + d * (back - self.finger_half)),
+                          bottom + self.push_height])
+        return np.array([d[0], d[1], 0.0]), point, dist
+
+    def _act(self, scene: _Scene) -> np.ndarray:
+        d, point, dist = self._behind(scene)
+        if self._rot is None:
+            # the closing axis across the push: the closed fingers' thin side leads
+            self._rot = _rot_z(float(np.arctan2(d[1], d[0]))) @ _R_DOWN
+        phase = self._phase
+        if phase == 0:
+            start = point - d * self.push_standoff
+            action, arrived = self._travel(scene, start, self._rot, 1.0)
+            if not arrived:
+                return action
+            self._start = start
+            self._next(phase := 1)
+        if phase == 1:
+            start = self._start
+            if abs(scene.eef[2] - start[2]) < self.z_tol or self._stall(scene.eef) or (
+                    self._count > self.phase_timeout):
+                self._next(phase := 3)
+            else:
+                return self._goto(scene, start, self._rot, 1.0)
+        if phase == 3:
+            holds = bool(scene.rs._eval_predicate(self.goal.predicate))
+            self._held = self._held + 1 if holds else 0
+            stalled = self._stall(scene.obj_pos, tol=2e-4)
+            if self._held >= self.hold_steps or (holds and stalled) or (
+                    self._count > 3 * self.phase_timeout):
+                self._hold_z = scene.eef[2]
+                self._next(phase := 5)
+            else:
+                goal = point + d * min(dist, self.lead)
+                goal[2] = point[2]
+                return self._goto(scene, goal, self._rot, 1.0)
+        low = scene.eef[2] < self._hold_z + 0.03
+        goal = np.array([*(scene.eef[:2] - 0.03 * d[:2] * low), self._hold_z + self.hover])
+        return self._goto(scene, goal, self._rot, -1.0)
+
+
+class LiberoSequentialExpert(TensorDictModuleBase):
+    """Scripts a LIBERO goal of one or more predicates, one sub-expert at a time.
+
+    The sub-experts (each planned at the start of an episode, from the simulator's state):
+
+    - :class:`LiberoPickPlaceExpert` for an ``On`` / ``In`` predicate,
+    - :class:`LiberoPushExpert` for an ``On <object> <region>`` whose object is too wide to grasp
+      and flat (a plate),
+    - :class:`LiberoJointExpert` for ``Open`` / ``Close`` / ``TurnOn`` / ``TurnOff``.
+
+    Order: the BDDL's, except that ``Open`` / ``TurnOn`` / ``TurnOff`` come first and ``Close``
+    last (a drawer or a door is closed once what goes inside is in), and that an ``In`` / ``On``
+    whose region belongs to a closed part (a drawer) is preceded by an ``Open`` of it when the
+    goal has none. The next sub-expert takes over once the current predicate holds (the env's own
+    ``_eval_predicate``) and the hand has let go and risen -- at once for a predicate that holds
+    before it was scripted. The episode succeeds when all hold (LIBERO's conjunction).
 
     Args:
         env: as for :class:`LiberoPickPlaceExpert`.
-        **kwargs: forwarded to every :class:`LiberoPickPlaceExpert`.
+        **kwargs: forwarded to every sub-expert (``out_key``, ``is_init_key``, ``gain``;
+            ``max_retries`` to the pick-and-place ones).
 
     Raises:
-        ValueError: a predicate of the goal is not ``On`` / ``In`` (names the task).
+        ValueError: a predicate the experts do not script (names the task and it).
 
     Examples:
         >>> from sureflow_rl.envs.libero import make_libero_env  # doctest: +SKIP
@@ -808,11 +1457,14 @@ class LiberoSequentialExpert(TensorDictModuleBase):
         object.__setattr__(self, "env", env)
         rs = _robosuite_env(env)
         task = getattr(getattr(env, "task_files", None), "name", None)
-        self.goals = parse_pick_place_goals(rs.parsed_problem, task=task)
-        self.experts = [LiberoPickPlaceExpert(env, goal=g, **kwargs) for g in self.goals]
-        self.in_keys = list(self.experts[0].in_keys)
-        self.out_keys = list(self.experts[0].out_keys)
+        self.goals = parse_libero_goals(rs.parsed_problem, task=task)
+        self._kwargs = dict(kwargs)
+        self.in_keys = [kwargs.get("is_init_key", "is_init")]
+        self.out_keys = [kwargs.get("out_key", ACTION_KEY)]
+        self.experts: list = []
         self._starts = _EpisodeStarts()
+        if getattr(rs, "sim", None) is not None:
+            self._make_plan(rs)  # the goals' objects, parts and ranges exist in the scene
         self.reset()
 
     def reset(self) -> None:
@@ -822,31 +1474,63 @@ class LiberoSequentialExpert(TensorDictModuleBase):
 
     def _restart(self) -> None:
         self._current = 0
-        for e in self.experts:
-            e.reset()
+        self.experts = []
 
     @property
     def current(self) -> int:
-        """The index of the predicate being scripted."""
+        """The index (in :attr:`plan`) of the goal being scripted."""
         return self._current
 
+    @property
+    def plan(self) -> list[LiberoGoal]:
+        """This episode's goals in the order they are scripted (empty before its first step)."""
+        return [e.goal for e in self.experts]
+
+    def _make_plan(self, rs) -> list:
+        order = {"open": 0, "turnon": 0, "turnoff": 0, "on": 1, "in": 1, "close": 2}
+        goals: list[LiberoGoal] = []
+        for goal in sorted(self.goals, key=lambda g: order[g.relation]):
+            opener = _opener(rs, goal)
+            if opener is not None and opener not in goals and opener not in self.goals:
+                goals.append(opener)
+            goals.append(goal)
+        return [self._expert(rs, g) for g in goals]
+
+    def _expert(self, rs, goal: LiberoGoal):
+        if isinstance(goal, LiberoJointGoal):
+            kwargs = {k: v for k, v in self._kwargs.items() if k != "max_retries"}
+            return LiberoJointExpert(self.env, goal, **kwargs)
+        if goal.target in rs.object_sites_dict and LiberoPushExpert.suits(_Scene(rs, goal)):
+            kwargs = {k: v for k, v in self._kwargs.items() if k != "max_retries"}
+            return LiberoPushExpert(self.env, goal, **kwargs)
+        return LiberoPickPlaceExpert(self.env, goal=goal, **self._kwargs)
+
     def _done(self, rs, k: int) -> bool:
-        g, e = self.goals[k], self.experts[k]
-        if not rs._eval_predicate([g.relation, g.obj, g.target]):
-            return False
-        if e._scene is None:  # held before it was scripted
-            return True
-        risen = e._hold_z is not None and e._scene.eef[2] >= e._hold_z + 0.5 * e.hover
-        return e.phase == "retreat" and risen
+        expert = self.experts[k]
+        return bool(rs._eval_predicate(expert.goal.predicate)) and expert.released()
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         rs = _robosuite_env(self.env)
         is_init = tensordict.get(self.in_keys[0], None)
         if self._starts(rs, bool(is_init is not None and is_init.any())):
             self._restart()
+        if not self.experts:
+            self.experts = self._make_plan(rs)
         while self._current < len(self.experts) - 1 and self._done(rs, self._current):
             self._current += 1
         return self.experts[self._current](tensordict)
+
+
+def _opener(rs, goal: LiberoGoal) -> LiberoJointGoal | None:
+    """``Open <region>`` for an ``On`` / ``In`` into the region of a part that is not open (a
+    closed drawer), else ``None``."""
+    if not isinstance(goal, LiberoPickPlaceGoal) or goal.target not in rs.object_sites_dict:
+        return None
+    if not getattr(rs.object_sites_dict[goal.target], "joints", None):
+        return None
+    if rs._eval_predicate(["open", goal.target]):
+        return None
+    return LiberoJointGoal(task=goal.task, relation="open", target=goal.target)
 
 
 def make_libero_expert(
@@ -890,10 +1574,24 @@ def make_libero_expert(
                 f"make_libero_expert: task {task!r} is not the env's task {files.name!r} "
                 f"(index {files.task_id} of {files.suite!r})."
             )
-    goal_state = _robosuite_env(env).parsed_problem.get("goal_state", [])
-    if len(goal_state) > 1:
-        return LiberoSequentialExpert(env, **kwargs)
-    return LiberoPickPlaceExpert(env, **kwargs)
+    rs = _robosuite_env(env)
+    goals = parse_libero_goals(rs.parsed_problem, task=getattr(files, "name", None))
+    if len(goals) == 1 and _plain_pick_place(rs, goals[0]):
+        return LiberoPickPlaceExpert(env, **kwargs)
+    return LiberoSequentialExpert(env, **kwargs)
+
+
+def _plain_pick_place(rs, goal: LiberoGoal) -> bool:
+    """Whether one :class:`LiberoPickPlaceExpert` scripts ``goal`` alone: an ``On`` / ``In``
+    whose region belongs to no part that may need opening and whose object is not pushed."""
+    if not isinstance(goal, LiberoPickPlaceGoal):
+        return False
+    site = rs.object_sites_dict.get(goal.target)
+    if site is None:
+        return True
+    if getattr(site, "joints", None):
+        return False
+    return getattr(rs, "sim", None) is None or not LiberoPushExpert.suits(_Scene(rs, goal))
 
 
 @dataclass
