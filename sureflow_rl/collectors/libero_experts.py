@@ -444,6 +444,29 @@ class _Scene:
         return float(np.linalg.norm(np.asarray(right) - np.asarray(left)))
 
 
+def _hand_clearance(scene: _Scene, point: np.ndarray, yaw: float, hover: float) -> float:
+    """Distance between the scene's obstacles and the hand at ``point`` turned by ``yaw`` (0: they
+    touch): two boxes, the open fingers and the hand above them up to ``hover`` and 10 cm more."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    # hand frame: u = the closing axis, v = across it, z up; (low, high) of two boxes:
+    # the open fingers, and the hand above them up to the hover height
+    frame = np.array([[-s, c, 0.0], [c, s, 0.0], [0.0, 0.0, 1.0]])
+    boxes = (
+        (np.array([-0.05, -0.012, -0.015]), np.array([0.05, 0.012, 0.06])),
+        (np.array([-0.11, -0.035, 0.06]), np.array([0.11, 0.035, hover + 0.1])),
+    )
+    best = np.inf
+    for geoms in scene.obstacle_geoms:
+        if not len(geoms):
+            continue
+        local = (scene.corners(geoms) - point).reshape(-1, 8, 3) @ frame.T  # [G, 8, 3]
+        g_lo, g_hi = local.min(1), local.max(1)
+        for b_lo, b_hi in boxes:
+            gap = np.maximum(np.maximum(b_lo - g_hi, g_lo - b_hi), 0.0)
+            best = min(best, float(np.linalg.norm(gap, axis=1).min()))
+    return best
+
+
 class LiberoPickPlaceExpert(TensorDictModuleBase):
     """Scripted OSC_POSE pick-and-place expert for a LIBERO ``On`` / ``In`` task.
 
@@ -684,24 +707,7 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
 
     def _hand_clearance(self, scene: _Scene, point: np.ndarray, yaw: float) -> float:
         """Distance between the other objects and the open hand at ``point`` (0: they touch)."""
-        c, s = np.cos(yaw), np.sin(yaw)
-        # hand frame: u = the closing axis, v = across it, z up; (low, high) of two boxes:
-        # the open fingers, and the hand above them up to the hover height
-        frame = np.array([[-s, c, 0.0], [c, s, 0.0], [0.0, 0.0, 1.0]])
-        boxes = (
-            (np.array([-0.05, -0.012, -0.015]), np.array([0.05, 0.012, 0.06])),
-            (np.array([-0.11, -0.035, 0.06]), np.array([0.11, 0.035, self.hover + 0.1])),
-        )
-        best = np.inf
-        for geoms in scene.obstacle_geoms:
-            if not len(geoms):
-                continue
-            local = (scene.corners(geoms) - point).reshape(-1, 8, 3) @ frame.T  # [G, 8, 3]
-            g_lo, g_hi = local.min(1), local.max(1)
-            for b_lo, b_hi in boxes:
-                gap = np.maximum(np.maximum(b_lo - g_hi, g_lo - b_hi), 0.0)
-                best = min(best, float(np.linalg.norm(gap, axis=1).min()))
-        return best
+        return _hand_clearance(scene, point, yaw, self.hover)
 
     def _plan(self, scene: _Scene) -> None:
         """Picks the next grasp (the best one for the object's current pose, then the others
@@ -1323,25 +1329,28 @@ class LiberoJointExpert(_ScriptedExpert):
 
 
 class LiberoPushExpert(_ScriptedExpert):
-    """Scripted OSC_POSE expert that pushes an object over the table into a region.
+    """Scripted OSC_POSE expert that pushes a flat object over the table into a region.
 
     For an ``On <object> <region>`` goal whose object is too wide to grasp and flat (wider than
     ``max_opening`` in every direction and less tall than ``flat_ratio`` times its width: a
-    plate): the closed gripper comes down behind the object (on the side away from the region's
-    center), low over the table, and pushes it towards the center; the push direction follows
-    the object as it moves. Done when the env's predicate holds for ``hold_steps`` steps (or the
-    object stops moving), then back and up.
+    plate): the closed gripper comes down inside the object, between its center and its edge on
+    the side towards the region's center (``inset`` of the way), until it rests on it, rises a few millimetres and moves
+    towards the center, pushing the object's raised rim from inside (the hand never goes behind
+    the object, where it may stand against a fixture). The push direction
+    follows the object as it moves. Done when the env's predicate holds for ``hold_steps``
+    steps (or the object stops moving while it holds), then up.
 
     Args:
         env / goal / out_key / is_init_key / gain: as for :class:`LiberoPickPlaceExpert`.
     """
 
-    max_opening = LiberoPickPlaceExpert.max_opening
+    max_opening = 0.07  # as LiberoPickPlaceExpert's: wider than this in every direction (m)
     flat_ratio = 0.3
-    push_height = 0.012  # the gripper's center above the object's bottom while pushing (m)
-    push_standoff = 0.02  # between the fingertips and the object before pushing (m)
-    finger_half = 0.012  # from the gripper's center to its closed fingers' face (m)
-    lead = 0.03  # the hand's goal ahead of its contact point (m)
+    # the gripper's center from the object's center towards its front edge, as a fraction of
+    # the distance (the bounding box of a round plate's rim reaches beyond the rim)
+    inset = 0.4
+    push_height = -0.012  # from where the closed fingers came to rest on the object (m)
+    lead = 0.06  # the hand's goal ahead of it while pushing (m)
     hold_steps = 3
 
     def __init__(self, env, goal: LiberoPickPlaceGoal, **kwargs):
@@ -1353,6 +1362,7 @@ class LiberoPushExpert(_ScriptedExpert):
     def _restart(self) -> None:
         super()._restart()
         self._rot = None
+        self._push_z = None
         self._held = 0
 
     def _make_scene(self, rs) -> _Scene:
@@ -1370,39 +1380,43 @@ class LiberoPushExpert(_ScriptedExpert):
         return width > cls.max_opening and height < cls.flat_ratio * width
 
     def _behind(self, scene: _Scene) -> tuple[np.ndarray, np.ndarray, float]:
-        """The push direction, the point behind the object it is pushed from (gripper center)
-        and the distance left."""
+        """The push direction, the point inside the object's front rim it is pushed from (the
+        gripper's center, at the object's bottom) and the distance left."""
         target = scene.target_point()
         d = target[:2] - scene.obj_pos[:2]
         dist = float(np.linalg.norm(d))
         d = d / max(dist, 1e-6)
         corners = scene.corners(scene.obj_geoms)
-        back = float(((corners[:, :2] - scene.obj_pos[:2]) @ d).min())
-        bottom = float(corners[:, 2].min())
-        point = np.array([*(scene.obj_pos[:2] + d * (back - self.finger_half)),
-                          bottom + self.push_height])
+        front = float(((corners[:, :2] - scene.obj_pos[:2]) @ d).max())
+        point = np.array([*(scene.obj_pos[:2] + d * self.inset * front), corners[:, 2].min()])
         return np.array([d[0], d[1], 0.0]), point, dist
+
+    def _push_yaw(self, scene: _Scene, start: np.ndarray, d: np.ndarray) -> float:
+        """The hand's yaw over the start: clear of the other objects and fixtures (only the
+        closed fingertips touch the object, so any yaw pushes), the closing axis across the push
+        when that is clear too."""
+        across = float(np.arctan2(d[1], d[0]))
+        yaws = across + np.deg2rad(np.arange(0, 180, 15))
+        clear = [min(_hand_clearance(scene, start, y, self.hover), 0.02) for y in yaws]
+        yaw = float(yaws[int(np.argmax(np.array(clear) - 1e-3 * np.arange(len(yaws))))])
+        return (yaw + np.pi / 2) % np.pi - np.pi / 2  # the same grasp, the nearest wrist turn
 
     def _act(self, scene: _Scene) -> np.ndarray:
         d, point, dist = self._behind(scene)
         if self._rot is None:
-            # the closing axis across the push: the closed fingers' thin side leads
-            self._rot = _rot_z(float(np.arctan2(d[1], d[0]))) @ _R_DOWN
+            self._rot = _rot_z(self._push_yaw(scene, point, d)) @ _R_DOWN
         phase = self._phase
         if phase == 0:
-            start = point - d * self.push_standoff
-            action, arrived = self._travel(scene, start, self._rot, 1.0)
+            action, arrived = self._travel(scene, point, self._rot, 1.0)
             if not arrived:
                 return action
-            self._start = start
             self._next(phase := 1)
-        if phase == 1:
-            start = self._start
-            if abs(scene.eef[2] - start[2]) < self.z_tol or self._stall(scene.eef) or (
-                    self._count > self.phase_timeout):
+        if phase == 1:  # down onto the object
+            if self._stall(scene.eef) or self._count > self.phase_timeout:
+                self._push_z = scene.eef[2] + self.push_height
                 self._next(phase := 3)
             else:
-                return self._goto(scene, start, self._rot, 1.0)
+                return self._goto(scene, point, self._rot, 1.0)
         if phase == 3:
             holds = bool(scene.rs._eval_predicate(self.goal.predicate))
             self._held = self._held + 1 if holds else 0
@@ -1412,12 +1426,12 @@ class LiberoPushExpert(_ScriptedExpert):
                 self._hold_z = scene.eef[2]
                 self._next(phase := 5)
             else:
-                goal = point + d * min(dist, self.lead)
-                goal[2] = point[2]
+                # ahead of the hand: the rim is met wherever it lies inside the bounding box
+                goal = scene.eef + d * min(dist + 0.01, self.lead)
+                goal[2] = self._push_z
                 return self._goto(scene, goal, self._rot, 1.0)
-        low = scene.eef[2] < self._hold_z + 0.03
-        goal = np.array([*(scene.eef[:2] - 0.03 * d[:2] * low), self._hold_z + self.hover])
-        return self._goto(scene, goal, self._rot, -1.0)
+        return self._goto(scene, np.array([*scene.eef[:2], self._hold_z + self.hover]),
+                          self._rot, -1.0)
 
 
 class LiberoSequentialExpert(TensorDictModuleBase):
