@@ -1329,15 +1329,17 @@ class LiberoJointExpert(_ScriptedExpert):
 
 
 class LiberoPushExpert(_ScriptedExpert):
-    """Scripted OSC_POSE expert that pushes a flat object over the table into a region.
+    """Scripted OSC_POSE expert that drags a flat object over the table into a region.
 
     For an ``On <object> <region>`` goal whose object is too wide to grasp and flat (wider than
     ``max_opening`` in every direction and less tall than ``flat_ratio`` times its width: a
-    plate): the closed gripper comes down inside the object, between its center and its edge on
-    the side towards the region's center (``inset`` of the way), until it rests on it, rises a few millimetres and moves
-    towards the center, pushing the object's raised rim from inside (the hand never goes behind
-    the object, where it may stand against a fixture). The push direction
-    follows the object as it moves. Done when the env's predicate holds for ``hold_steps``
+    plate): the closed gripper comes down on the object between its center and its edge on the
+    side towards the region's center (``inset`` of the way), presses on it (``push_height``
+    below where it came to rest) and moves towards the center; friction carries the object
+    along (a plate's low, sloped rim lets fingers that push it from inside or behind ride over
+    it, and the hand never has to go behind the object, where it may stand against a fixture).
+    The direction follows the object as it moves. A hand that slid ``max_slip`` ahead of where
+    it presses rises and presses again. Done when the env's predicate holds for ``hold_steps``
     steps (or the object stops moving while it holds), then up.
 
     Args:
@@ -1349,8 +1351,10 @@ class LiberoPushExpert(_ScriptedExpert):
     # the gripper's center from the object's center towards its front edge, as a fraction of
     # the distance (the bounding box of a round plate's rim reaches beyond the rim)
     inset = 0.4
-    push_height = -0.012  # from where the closed fingers came to rest on the object (m)
-    lead = 0.06  # the hand's goal ahead of it while pushing (m)
+    push_height = -0.02  # from where the closed fingers came to rest on the object (m)
+    lead = 0.05  # the hand's goal ahead of it while pushing (m)
+    max_slip = 0.015  # the hand this far ahead of where it presses: it slid, press again (m)
+    max_represses = 3
     hold_steps = 3
 
     def __init__(self, env, goal: LiberoPickPlaceGoal, **kwargs):
@@ -1364,6 +1368,7 @@ class LiberoPushExpert(_ScriptedExpert):
         self._rot = None
         self._push_z = None
         self._held = 0
+        self._repress = 0
 
     def _make_scene(self, rs) -> _Scene:
         return _Scene(rs, self.goal)
@@ -1426,7 +1431,13 @@ class LiberoPushExpert(_ScriptedExpert):
                 self._hold_z = scene.eef[2]
                 self._next(phase := 5)
             else:
-                # ahead of the hand: the rim is met wherever it lies inside the bounding box
+                ahead = float((scene.eef - point)[:2] @ d[:2])
+                if ahead > self.max_slip and self._repress < self.max_represses:
+                    # the hand slid over the object: press on it again where it now lies
+                    self._repress += 1
+                    self._next(0)
+                    return self._goto(scene, scene.eef + np.array([0.0, 0.0, 0.02]), self._rot,
+                                      1.0)
                 goal = scene.eef + d * min(dist + 0.01, self.lead)
                 goal[2] = self._push_z
                 return self._goto(scene, goal, self._rot, 1.0)
