@@ -685,8 +685,9 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
         return [(g[0], _rot_z(self._wrist_yaw(scene, g[0], g[1])) @ _R_DOWN) for g in grasps]
 
     def _wrist_yaw(self, scene: _Scene, point: np.ndarray, yaw: float) -> float:
-        """``yaw``, or the same grasp turned by 180 degrees (a parallel gripper is symmetric)
-        when ``yaw`` would bring the last wrist joint within ``wrist_margin`` of its limit."""
+        """``yaw`` or the same grasp turned by 180 degrees (a parallel gripper is symmetric):
+        of those that keep the last wrist joint ``wrist_margin`` from its limit, the nearer to
+        the hand's yaw now; else the one furthest from the limit."""
         # top-down, the hand's yaw is about (base joint) - (last joint) + const: predict the
         # last joint after turning the base towards the grasp point and the hand to ``yaw``
         now = scene.eef_rot @ _R_DOWN.T
@@ -700,10 +701,12 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
             low, high = scene.wrist_range
             return min(q - low, high - q)
 
-        if margin(yaw) >= self.wrist_margin:
-            return yaw
         options = [y for y in (yaw - np.pi, yaw, yaw + np.pi) if -np.pi <= y <= np.pi]
-        return max(options, key=margin)
+        clear = [y for y in options if margin(y) >= self.wrist_margin]
+        if not clear:
+            return max(options, key=margin)
+        # the least turn from the hand's yaw now (a hand left turned by an earlier goal)
+        return min(clear, key=lambda y: abs(np.angle(np.exp(1j * (y - yaw_now)))))
 
     def _hand_clearance(self, scene: _Scene, point: np.ndarray, yaw: float) -> float:
         """Distance between the other objects and the open hand at ``point`` (0: they touch)."""
@@ -1141,6 +1144,10 @@ class LiberoJointExpert(_ScriptedExpert):
     push_through = 0.02  # the hand's goal beyond the face (m, or rad / m for a door)
     max_turn = 0.3  # rad a hinge's goal leads its position by at most
     hold_steps = 3
+    press_depth = -0.02  # pressing on a drawer's handle: below where the hand came to rest (m)
+    lead = 0.05  # pressing: the hand's goal ahead of it along the motion (m)
+    max_slip = 0.015  # pressing: the hand this far ahead of the handle has slid (m)
+    max_represses = 3
 
     def __init__(self, env, goal: LiberoJointGoal, **kwargs):
         super().__init__(env, goal, **kwargs)
@@ -1150,15 +1157,14 @@ class LiberoJointExpert(_ScriptedExpert):
 
     def _restart(self) -> None:
         super()._restart()
-        self._plan = None  # (first waypoint, gripper rotation, push direction or None, radius)
+        self._plan = None  # (first waypoint, gripper rotation, motion direction or None)
+        self._mode = None  # "push", "press" or "grasp"
+        self._press_z = None
         self._held = 0
+        self._represses = 0
 
     def _make_scene(self, rs) -> _JointScene:
         return _JointScene(rs, self.goal)
-
-    @property
-    def pushes(self) -> bool:
-        return self.goal.relation == "close"
 
     # ----------------------------------------------------------------- planning
     def _sign(self, scene: _JointScene) -> float:
@@ -1266,12 +1272,10 @@ class LiberoJointExpert(_ScriptedExpert):
     # ----------------------------------------------------------------- control
     def _act(self, scene: _JointScene) -> np.ndarray:
         if self._plan is None:
-            if self.pushes:
-                self._plan = self._plan_push(scene)
-            else:
-                self._plan = (*self._plan_grasp(scene), None)
+            self._plan = self._make_plan(scene)
         start, rot = self._plan[0], self._plan[1]
-        grip = 1.0 if self.pushes else -1.0
+        mode = self._mode
+        grip = -1.0 if mode == "grasp" else 1.0
         phase = self._phase
         if phase == 0:
             action, arrived = self._travel(scene, start, rot, grip)
@@ -1279,11 +1283,14 @@ class LiberoJointExpert(_ScriptedExpert):
                 return action
             self._next(phase := 1)
         if phase == 1:  # descend onto the handle / beside the face
-            if abs(scene.eef[2] - start[2]) < self.z_tol or self._stall(scene.eef) or (
-                    self._count > self.phase_timeout):
-                self._next(phase := 3 if self.pushes else 2)
+            # pressing: aim below the handle's top, it stops the hand
+            goal = start - np.array([0.0, 0.0, 0.03 if mode == "press" else 0.0])
+            if (mode != "press" and abs(scene.eef[2] - start[2]) < self.z_tol) or self._stall(
+                    scene.eef) or self._count > self.phase_timeout:
+                self._press_z = scene.eef[2] + self.press_depth
+                self._next(phase := 2 if mode == "grasp" else 3)
             else:
-                return self._goto(scene, start, rot, grip)
+                return self._goto(scene, goal, rot, grip)
         if phase == 2:  # close on the handle / knob
             if self._count < self.close_steps:
                 return self._goto(scene, start, rot, 1.0)
@@ -1300,6 +1307,36 @@ class LiberoJointExpert(_ScriptedExpert):
                          self._hold_z + self.hover])
         return self._goto(scene, goal, scene.eef_rot, -1.0)
 
+    def _make_plan(self, scene: _JointScene):
+        """``(first waypoint, gripper rotation, motion direction or None)`` for this episode's
+        mode: push (``Close``), press (``Open`` of a drawer) or grasp (a knob, a door)."""
+        if self.goal.relation == "close":
+            self._mode = "push"
+            return self._plan_push(scene)
+        if scene.slide and not scene.is_knob():
+            self._mode = "press"
+            return self._plan_press(scene)
+        self._mode = "grasp"
+        return (*self._plan_grasp(scene), None)
+
+    def _plan_press(self, scene: _JointScene):
+        """Above the handle's top, the closing axis across the motion (both fingers on it)."""
+        sign = self._sign(scene)
+        handle, _ = self._handle(scene, scene.geom_boxes(), sign)
+        center = 0.5 * (handle[0] + handle[1])
+        m = scene.motion(center, sign)
+        m_xy = _unit(np.array([m[0], m[1], 0.0]))
+        start = np.array([center[0], center[1], handle[1][2]])
+        return start, _rot_z(float(np.arctan2(m_xy[1], m_xy[0]))) @ _R_DOWN, m_xy
+
+    def _slipped(self, scene: _JointScene) -> bool:
+        """A pressing hand ``max_slip`` ahead of the handle it presses on."""
+        if self._mode != "press":
+            return False
+        handle, _ = self._handle(scene, scene.geom_boxes(), self._sign(scene))
+        center = 0.5 * (handle[0] + handle[1])
+        return float((scene.eef - center)[:2] @ self._plan[2][:2]) > self.max_slip
+
     def _move(self, scene: _JointScene) -> np.ndarray:
         """Drives the joint towards its goal: along a drawer's axis, about a hinge."""
         grip = 1.0
@@ -1308,18 +1345,28 @@ class LiberoJointExpert(_ScriptedExpert):
         self._held = self._held + 1 if holds else 0
         near = abs(scene.remaining()) < 0.1 * (scene.limits[1] - scene.limits[0])
         stalled = self._stall(scene.q, tol=2e-4)
-        if (self._held >= self.hold_steps and (near or self.pushes)) or (
+        if (self._held >= self.hold_steps and (near or self._mode == "push")) or (
                 holds and stalled) or self._count > 3 * self.phase_timeout:
             self._hold_z = scene.eef[2]
             self._next(4)
             return self._goto(scene, scene.eef, scene.eef_rot, -1.0)
+        if not holds and self._slipped(scene) and self._represses < self.max_represses:
+            # the hand slid along the handle: press on it again where it now is
+            self._represses += 1
+            self._plan = None
+            self._next(0)
+            return self._goto(scene, scene.eef + np.array([0.0, 0.0, 0.02]), scene.eef_rot, grip)
         eef, rot = scene.eef, scene.eef_rot
         rest = scene.remaining()
         if scene.slide:
-            through = self.push_through if self.pushes else 0.0
+            if self._mode == "press":
+                goal = eef + self._plan[2] * min(abs(rest) + 0.005, self.lead)
+                goal[2] = self._press_z
+                return self._goto(scene, goal, self._plan[1], grip)
+            through = self.push_through if self._mode == "push" else 0.0
             step = scene.axis * (rest + np.sign(rest) * through)
             return self._goto(scene, eef + step, self._plan[1], grip)
-        turn = float(np.clip(rest + np.sign(rest) * (0.1 if self.pushes else 0.0),
+        turn = float(np.clip(rest + np.sign(rest) * (0.1 if self._mode == "push" else 0.0),
                              -self.max_turn, self.max_turn))
         spin = _axis_angle(_unit(scene.axis), turn)
         goal = scene.anchor + spin @ (eef - scene.anchor)
