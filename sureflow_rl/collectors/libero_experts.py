@@ -621,16 +621,32 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
         extent = proj.max(0) - proj.min(0)
         z = max(hi[2] - self.grasp_depth, lo[2] + 0.5 * (hi[2] - lo[2]))
         grasps = []
+        if extent.min() > self.max_opening:
+            # wide overall but perhaps not where the fingers close (a moka pot's lid above its
+            # body and handle): the geometry at the grasp height only
+            band = self._band(scene, z)
+            if band is not None:
+                corners, xy = band, band[:, :2] - center[:2]
+                proj = xy @ axes.T
+                extent = proj.max(0) - proj.min(0)
+                if extent.min() <= self.max_opening:
+                    best = int(np.argmin(extent + 0.02 * np.abs(yaws)))
+                    mid = 0.5 * (proj[:, best].max() + proj[:, best].min())
+                    center = center.copy()
+                    center[:2] = center[:2] + mid * axes[best]
         if extent.min() <= self.max_opening:
             # across the narrowest extent, preferring small turns among near-minimal extents
             best = int(np.argmin(extent + 0.02 * np.abs(yaws)))
             centred = (np.array([center[0], center[1], z]), yaws[best])
             if self._hand_clearance(scene, *centred) >= self.min_clearance:
                 return self._oriented(scene, [centred])
-            grasps = self._off_centre_grasps(scene, corners, z, yaws, extent, best)
+            grasps = self._off_centre_grasps(center, corners, z, yaws, extent, best)
             return self._oriented(scene, sorted(grasps, key=lambda g: self._score(scene, *g),
                                                 reverse=True))
-        else:
+        elif not self._open_top(scene):
+            # wide and closed on top (a moka pot): by a part sticking out of it, a handle
+            grasps = self._handle_grasps(scene)
+        if not grasps:
             # wider than the opening in every direction (a bowl): one finger inside the rim,
             # one outside, on any of four sides
             for yaw in (0.0, -np.pi / 2):
@@ -648,6 +664,59 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
         grasps.sort(key=lambda g: self._score(scene, g[0], g[1]), reverse=True)
         return self._oriented(scene, grasps)
 
+    @staticmethod
+    def _open_top(scene: _Scene) -> bool:
+        """Whether nothing of the object covers its center in its upper half (a bowl, a mug:
+        a finger fits inside the rim)."""
+        per_geom = scene.corners(scene.obj_geoms).reshape(-1, 8, 3)
+        lo, hi = per_geom.min(1), per_geom.max(1)
+        mid = 0.5 * (lo[:, 2].min() + hi[:, 2].max())
+        c = scene.obj_pos[:2]
+        covers = np.all((lo[:, :2] <= c) & (c <= hi[:, :2]), axis=1) & (hi[:, 2] > mid)
+        return not bool(covers.any())
+
+    def _handle_grasps(self, scene: _Scene) -> list[tuple[np.ndarray, float]]:
+        """Grasps across a narrow part of a wide object (a handle): points along rays from the
+        object's center where the object's geometry under the point is narrower than the
+        opening across the ray and the open finger pads on either side are free of it."""
+        per_geom = scene.corners(scene.obj_geoms).reshape(-1, 8, 3)
+        lo, hi = per_geom.min(1), per_geom.max(1)
+        c = scene.obj_pos[:2]
+        grasps = []
+        for angle in np.deg2rad(np.arange(0, 360, 15)):
+            ray = np.array([np.cos(angle), np.sin(angle)])
+            across = np.array([-ray[1], ray[0]])
+            for r in np.arange(0.03, 0.13, 0.01):
+                point = c + r * ray
+                under = np.all((lo[:, :2] - 0.002 <= point) & (point <= hi[:, :2] + 0.002), 1)
+                if not under.any():
+                    continue
+                z = float(hi[under, 2].max()) - 0.015
+                # the geoms at the pads' height (up to the fingers' length above them)
+                band = (hi[:, 2] >= z - 0.012) & (lo[:, 2] <= z + 0.05)
+                rel = per_geom[band][:, :, :2] - point  # [G, 8, 2]
+                along, side = rel @ ray, rel @ across
+                strip = (along.min(1) <= 0.008) & (along.max(1) >= -0.008)
+                if not strip.any():
+                    continue
+                width = float(side[strip].max() - side[strip].min())
+                pads_free = bool(np.all((side[strip].max(1) < 0.034)
+                                        & (side[strip].min(1) > -0.034)))
+                if width <= self.max_opening - 0.02 and pads_free:
+                    yaw = float(np.arctan2(-across[0], across[1]))  # closing axis along across
+                    yaw = (yaw + np.pi / 2) % np.pi - np.pi / 2
+                    grasps.append((np.array([point[0], point[1], z]), yaw))
+        return grasps
+
+    @staticmethod
+    def _band(scene: _Scene, z: float) -> np.ndarray | None:
+        """Corners of the object's geoms that reach the finger pads' height at grasp height
+        ``z`` (``None`` if none do)."""
+        per_geom = scene.corners(scene.obj_geoms).reshape(-1, 8, 3)
+        z_lo, z_hi = per_geom[:, :, 2].min(1), per_geom[:, :, 2].max(1)
+        keep = (z_hi >= z - 0.012) & (z_lo <= z + 0.004)
+        return per_geom[keep].reshape(-1, 3) if keep.any() else None
+
     def _score(self, scene: _Scene, point: np.ndarray, yaw: float, cost: float = 0.0) -> float:
         """Ranks a grasp: a hand clear of the other objects first, then the side nearer the
         robot (the arm is close to full extension at the far end of LIBERO's tables), less
@@ -656,11 +725,11 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
         reach = float(np.linalg.norm(point[:2] - scene.base[:2]))
         return 2.0 * clear - 5.0 * reach - cost
 
-    def _off_centre_grasps(self, scene, corners, z, yaws, extent, best) -> list[tuple]:
-        """Grasps of a narrow object whose centred grasp leaves the hand on another object:
-        shifted along the object's long side and turned by small angles (that still fit in the
-        opening), each ``(point, yaw, cost)``; the centred grasp is among them."""
-        center = scene.obj_pos
+    def _off_centre_grasps(self, center, corners, z, yaws, extent, best) -> list[tuple]:
+        """Grasps of a narrow object whose centred grasp (at ``center``) leaves the hand on
+        another object: shifted along the object's long side and turned by small angles (that
+        still fit in the opening), each ``(point, yaw, cost)``; the centred grasp is among
+        them."""
         grasps = []
         for turn in (0, -3, 3, -7, 7):  # yaw cells of 3 degrees: 0, +-9, +-21 degrees
             i = best + turn
