@@ -316,10 +316,11 @@ class _EpisodeStarts:
 class _Scene:
     """Privileged poses of one episode's objects (body ids and geoms are per MjSim)."""
 
-    def __init__(self, rs, goal: LiberoPickPlaceGoal):
+    def __init__(self, rs, goal: LiberoPickPlaceGoal, slot: Sequence[float] | None = None):
         self.rs = rs
         self.sim = rs.sim
         self.goal = goal
+        self.slot = slot  # (u, v): where in an ``On`` region, in halves of its size
         if goal.obj not in rs.objects_dict:
             raise ValueError(
                 f"LIBERO task {goal.task!r}: goal object {goal.obj!r} is not a movable object of "
@@ -424,10 +425,42 @@ class _Scene:
             if self.goal.relation == "in":
                 # the object's origin must end inside the region box: aim at its lower part
                 pos[2] = pos[2] - size[2]
+            elif isinstance(self.goal, LiberoPickPlaceGoal):
+                pos[:2] = pos[:2] + self._free_offset(pos, size)
             return pos
         pos = np.array(data.body_xpos[self.target_body])
         pos[2] = self.box(self.target_geoms)[1][2]
         return pos
+
+    def _free_offset(self, center: np.ndarray, size: np.ndarray) -> np.ndarray:
+        """Where in an ``On`` region the object goes, from the region's center: the center
+        unless another object stands there (a second moka pot on the same burner), else the
+        point of the region furthest from the others. Chosen once per episode, kept after."""
+        if getattr(self, "_offset", None) is not None:
+            return self._offset
+        if self.slot is not None:
+            # one of several objects the goal puts on this region: its own part of it
+            self._offset = np.asarray(self.slot, dtype=float) * size[:2]
+            return self._offset
+        own = self.box(self.obj_geoms)
+        radius = 0.5 * float(np.max(own[1][:2] - own[0][:2]))
+        others = [self.box(self._collision_geoms(b)) for n, b in self.rs.obj_body_id.items()
+                  if n != self.goal.obj and n in self.rs.objects_dict]
+
+        def clearance(xy: np.ndarray) -> float:
+            gaps = [np.linalg.norm(np.maximum(np.maximum(lo[:2] - xy, xy - hi[:2]), 0.0))
+                    for lo, hi in others]
+            return min(gaps, default=np.inf) - radius
+
+        steps = np.linspace(-0.7, 0.7, 8)
+        grid = [center[:2] + size[:2] * np.array([u, v]) for u in steps for v in steps]
+        if clearance(center[:2]) > 0.005:
+            self._offset = np.zeros(2)
+        else:
+            best = max(grid, key=lambda xy: min(clearance(xy), 0.02)
+                       - 0.1 * float(np.linalg.norm(xy - center[:2])))
+            self._offset = best - center[:2]
+        return self._offset
 
     def max_object_speed(self) -> float:
         """The fastest movable object's speed (m/s; its angular speed counted as that of a point
@@ -513,6 +546,10 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
         max_retries: grasp attempts after the first one.
         goal: the goal to script (default: the task's single ``On`` / ``In`` goal; one of
             several, for :class:`LiberoSequentialExpert`).
+        slot: ``(u, v)``, where in an ``On`` region the object goes, in halves of the region's
+            size from its center (:class:`LiberoSequentialExpert` spreads several objects put
+            on one region); default: the center, or the point furthest from the other objects
+            when one stands there.
 
     Raises:
         ValueError: the task's goal is not a single ``On`` / ``In`` (the message names the task).
@@ -556,6 +593,7 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
         gain: float = 10.0,
         max_retries: int = 2,
         goal: LiberoPickPlaceGoal | None = None,
+        slot: Sequence[float] | None = None,
     ):
         super().__init__()
         # a TorchRL env is an nn.Module: keep it out of the expert's submodules (state_dict,
@@ -570,6 +608,7 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
         self.out_keys = [out_key]
         self.gain = float(gain)
         self.max_retries = int(max_retries)
+        self.slot = None if slot is None else tuple(float(v) for v in slot)
         self._starts = _EpisodeStarts()
         self.reset()
 
@@ -932,7 +971,7 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
         if self._starts(rs, bool(is_init is not None and is_init.any())):
             self._restart()
         if self._scene is None:
-            self._scene = _Scene(rs, self.goal)
+            self._scene = _Scene(rs, self.goal, self.slot)
         action = torch.as_tensor(self._act(self._scene), dtype=torch.float32)
         device = tensordict.device if tensordict.device is not None else torch.device("cpu")
         tensordict.set(
@@ -1593,6 +1632,8 @@ class LiberoSequentialExpert(TensorDictModuleBase):
         ['alphabet_soup_1', 'tomato_sauce_1']
     """
 
+    spread = 0.55  # objects sharing an ``On`` region: up to this far along its diagonal
+
     def __init__(self, env, **kwargs):
         super().__init__()
         object.__setattr__(self, "env", env)
@@ -1635,16 +1676,28 @@ class LiberoSequentialExpert(TensorDictModuleBase):
             if opener is not None and opener not in goals and opener not in self.goals:
                 goals.append(opener)
             goals.append(goal)
-        return [self._expert(rs, g) for g in goals]
+        return [self._expert(rs, g, self._slot(g)) for g in goals]
 
-    def _expert(self, rs, goal: LiberoGoal):
+    def _slot(self, goal: LiberoGoal) -> tuple[float, float] | None:
+        """Where an ``On`` goal's object goes in a region several objects are put on: spread
+        along the region's diagonal, in the BDDL's order."""
+        if not isinstance(goal, LiberoPickPlaceGoal) or goal.relation != "on":
+            return None
+        sharing = [g for g in self.goals if isinstance(g, LiberoPickPlaceGoal)
+                   and g.relation == "on" and g.target == goal.target]
+        if len(sharing) < 2:
+            return None
+        u = float(np.linspace(-self.spread, self.spread, len(sharing))[sharing.index(goal)])
+        return (u, u)
+
+    def _expert(self, rs, goal: LiberoGoal, slot=None):
         if isinstance(goal, LiberoJointGoal):
             kwargs = {k: v for k, v in self._kwargs.items() if k != "max_retries"}
             return LiberoJointExpert(self.env, goal, **kwargs)
         if goal.target in rs.object_sites_dict and LiberoPushExpert.suits(_Scene(rs, goal)):
             kwargs = {k: v for k, v in self._kwargs.items() if k != "max_retries"}
             return LiberoPushExpert(self.env, goal, **kwargs)
-        return LiberoPickPlaceExpert(self.env, goal=goal, **self._kwargs)
+        return LiberoPickPlaceExpert(self.env, goal=goal, slot=slot, **self._kwargs)
 
     def _done(self, rs, k: int) -> bool:
         expert = self.experts[k]
