@@ -772,7 +772,7 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
         grasps = []
         for turn in (0, -3, 3, -7, 7):  # yaw cells of 3 degrees: 0, +-9, +-21 degrees
             i = best + turn
-            if not 0 <= i < len(yaws) or extent[i] > self.max_opening - 0.005:
+            if not 0 <= i < len(yaws) or (turn and extent[i] > self.max_opening - 0.005):
                 continue
             long_axis = np.array([np.cos(yaws[i]), np.sin(yaws[i])])  # across the closing axis
             along = (corners[:, :2] - center[:2]) @ long_axis
