@@ -1694,7 +1694,8 @@ class LiberoSequentialExpert(TensorDictModuleBase):
         if isinstance(goal, LiberoJointGoal):
             kwargs = {k: v for k, v in self._kwargs.items() if k != "max_retries"}
             return LiberoJointExpert(self.env, goal, **kwargs)
-        if goal.target in rs.object_sites_dict and LiberoPushExpert.suits(_Scene(rs, goal)):
+        if (goal.target in rs.object_sites_dict and getattr(rs, "sim", None) is not None
+                and LiberoPushExpert.suits(_Scene(rs, goal))):
             kwargs = {k: v for k, v in self._kwargs.items() if k != "max_retries"}
             return LiberoPushExpert(self.env, goal, **kwargs)
         return LiberoPickPlaceExpert(self.env, goal=goal, slot=slot, **self._kwargs)

@@ -1,0 +1,179 @@
+"""The scripted LIBERO experts beyond pick-and-place (sureflow_rl.collectors.libero_experts):
+joint goals (Open / Close / TurnOn / TurnOff), pushing, and their order in a sequence.
+
+The goal-parsing and planning tests need no simulator and run in the main environment too; the
+``libero``-marked ones need the LIBERO virtual environment (``bash scripts/libero_env.sh``).
+"""
+
+from __future__ import annotations
+
+import os
+from types import SimpleNamespace
+
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from sureflow_rl.collectors import libero_experts  # noqa: E402  (importable without LIBERO)
+
+# ------------------------------------------------------------------ without a simulator
+
+
+def test_parse_libero_goals_reads_joint_and_pick_place_predicates_in_order():
+    goals = libero_experts.parse_libero_goals(
+        {"goal_state": [["Close", "white_cabinet_1_bottom_region"],
+                        ["In", "akita_black_bowl_1", "white_cabinet_1_bottom_region"],
+                        ["Turnon", "flat_stove_1"], ["open", "microwave_1"],
+                        ["TurnOff", "flat_stove_1"]]},
+        task="t",
+    )
+    assert [g.relation for g in goals] == ["close", "in", "turnon", "open", "turnoff"]
+    assert isinstance(goals[0], libero_experts.LiberoJointGoal)
+    assert goals[0].predicate == ["close", "white_cabinet_1_bottom_region"]
+    assert isinstance(goals[1], libero_experts.LiberoPickPlaceGoal)
+    assert goals[1].predicate == ["in", "akita_black_bowl_1", "white_cabinet_1_bottom_region"]
+    assert all(g.task == "t" for g in goals)
+
+
+@pytest.mark.parametrize(
+    "predicate",
+    [["stack", "a_1", "b_1"], ["open", "a_1", "b_1"], ["on", "a_1"], ["up", "a_1"]],
+)
+def test_parse_libero_goals_names_the_task_and_an_unsupported_predicate(predicate):
+    with pytest.raises(ValueError, match=rf"'my_task'.*{predicate[0]!r}"):
+        libero_experts.parse_libero_goals(
+            {"goal_state": [["turnon", "flat_stove_1"], predicate]}, task="my_task")
+    with pytest.raises(ValueError, match="no goal predicate"):
+        libero_experts.parse_libero_goals({"goal_state": []}, task="my_task")
+
+
+def _fake_env(goal_state, sites=None, holds=()):
+    """An env whose robosuite env has a parsed problem, regions and predicates, but no
+    simulator (the experts read the simulator only once they act)."""
+    rs = SimpleNamespace(
+        parsed_problem={"goal_state": goal_state},
+        object_sites_dict=sites or {},
+        sim=None,
+        _eval_predicate=lambda predicate: list(predicate) in [list(h) for h in holds],
+    )
+    return SimpleNamespace(robosuite_env=rs, task_files=SimpleNamespace(name="t")), rs
+
+
+def test_sequence_opens_and_turns_first_and_closes_last():
+    env, rs = _fake_env([["close", "cab_1_bottom_region"], ["in", "bowl_1", "cab_1_bottom_region"],
+                         ["on", "pot_1", "stove_1_cook_region"], ["turnon", "stove_1"]],
+                        sites={"cab_1_bottom_region": SimpleNamespace(joints=["cab_1_bottom"])},
+                        holds=[["open", "cab_1_bottom_region"]])  # the drawer starts open
+    expert = libero_experts.LiberoSequentialExpert(env)
+    experts = expert._make_plan(rs)
+    assert [e.goal.relation for e in experts] == ["turnon", "in", "on", "close"]
+    assert [type(e).__name__ for e in experts] == [
+        "LiberoJointExpert", "LiberoPickPlaceExpert", "LiberoPickPlaceExpert", "LiberoJointExpert"]
+
+
+def test_sequence_opens_a_closed_drawer_before_placing_into_it():
+    env, rs = _fake_env([["in", "bowl_1", "cab_1_top_region"]],
+                        sites={"cab_1_top_region": SimpleNamespace(joints=["cab_1_top"])})
+    experts = libero_experts.LiberoSequentialExpert(env)._make_plan(rs)
+    assert [(e.goal.relation, e.goal.task) for e in experts] == [("open", "t"), ("in", "t")]
+    assert experts[0].goal.target == "cab_1_top_region"
+    # already open: nothing is added
+    rs._eval_predicate = lambda predicate: list(predicate) == ["open", "cab_1_top_region"]
+    assert len(libero_experts.LiberoSequentialExpert(env)._make_plan(rs)) == 1
+
+
+def test_objects_put_on_one_region_get_their_own_parts_of_it():
+    env, rs = _fake_env([["on", "pot_1", "stove_1_cook_region"],
+                         ["on", "pot_2", "stove_1_cook_region"], ["on", "mug_1", "plate_1"]])
+    experts = libero_experts.LiberoSequentialExpert(env)._make_plan(rs)
+    slots = [e.slot for e in experts]
+    assert slots[2] is None and slots[0] == tuple(-v for v in slots[1]) and slots[0] != (0.0, 0.0)
+
+
+def test_joint_goal_positions_come_from_the_fixture_ranges():
+    props = {"articulation": {"default_open_ranges": [-0.16, -0.14],
+                              "default_close_ranges": [0.0, 0.005]}}
+    drawer = SimpleNamespace(object_properties=props)
+    joint = SimpleNamespace(limits=(-0.16, 0.01))
+
+    def goal_q(relation, fixture=drawer):
+        goal = libero_experts.LiberoJointGoal("t", relation, "cab_1_top_region")
+        return libero_experts._JointScene._joint_goal(joint, fixture, goal)
+
+    assert goal_q("open") == pytest.approx((-0.15, False))
+    assert goal_q("close") == (0.01, True)  # pushed to the joint's limit on the closed side
+    knob = SimpleNamespace(object_properties={"articulation": {
+        "default_turnon_ranges": [0.5, 2.1], "default_turnoff_ranges": [-0.005, 0.0]}})
+    assert goal_q("turnon", knob)[0] == pytest.approx(0.98)
+    with pytest.raises(ValueError, match=r"'t'.*default_turnon_ranges"):
+        goal_q("turnon")  # a drawer declares no on / off ranges
+
+
+def test_make_libero_expert_gives_a_sequence_for_a_joint_goal():
+    env, _ = _fake_env([["turnon", "flat_stove_1"]])
+    expert = libero_experts.make_libero_expert("t", env=env)
+    assert isinstance(expert, libero_experts.LiberoSequentialExpert)
+    assert [g.relation for g in expert.goals] == ["turnon"]
+
+
+# ------------------------------------------------------------------ in the LIBERO venv
+
+
+@pytest.fixture(scope="module")
+def libero():
+    pytest.importorskip("libero")
+    import sureflow_rl.envs.libero as libero_mod
+
+    return libero_mod
+
+
+@pytest.mark.libero
+@pytest.mark.parametrize("suite", ["libero_goal", "libero_10"])
+def test_every_goal_and_libero_10_task_parses(libero, suite):
+    from libero.libero.envs.bddl_utils import robosuite_parse_problem
+
+    tasks = libero.list_libero_tasks(suite)
+    assert len(tasks) == 10
+    for task in tasks:
+        files = libero.resolve_libero_task(task, suite)
+        goals = libero_experts.parse_libero_goals(
+            robosuite_parse_problem(str(files.bddl_file)), task=files.name)
+        assert goals and all(g.relation in libero_experts.SUPPORTED_RELATIONS for g in goals)
+
+
+def _rollout(libero, task, suite, init_state):
+    from sureflow_rl.collectors.experts import make_expert
+
+    env = libero.make_libero_env(task, suite, image_size=8, wrist_camera=None,
+                                 render_images=False, seed=0, init_state_mode="episode")
+    try:
+        env.set_episode_index(init_state)
+        expert = make_expert("libero", env.task_files.name, env=env)
+        td = env.rollout(env.max_episode_steps, expert, break_when_any_done=True)
+        actions = td["action"]
+        assert actions.shape[-1] == 7 and actions.abs().max() <= 1.0
+        return expert, td
+    finally:
+        env.close()
+
+
+@pytest.mark.libero
+def test_turns_the_stove_on(libero):
+    expert, td = _rollout(libero, "turn_on_the_stove", "libero_goal", 0)
+    assert isinstance(expert.experts[0], libero_experts.LiberoJointExpert)
+    assert td["next", "success"].any(), "the stove's knob was not turned on"
+
+
+@pytest.mark.libero
+def test_pushes_the_plate_to_the_front_of_the_stove(libero):
+    expert, td = _rollout(libero, "push_the_plate_to_the_front_of_the_stove", "libero_goal", 1)
+    assert isinstance(expert.experts[0], libero_experts.LiberoPushExpert)
+    assert td["next", "success"].any(), "the plate did not reach the front of the stove"
+
+
+@pytest.mark.libero
+def test_turns_the_stove_on_and_puts_the_moka_pot_on_it(libero):
+    expert, td = _rollout(
+        libero, "KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it", "libero_10", 0)
+    assert [g.relation for g in expert.plan] == ["turnon", "on"]
+    assert td["next", "success"].any() and expert.current == 1
