@@ -432,6 +432,59 @@ class _Scene:
         pos[2] = self.box(self.target_geoms)[1][2]
         return pos
 
+    def entry(self) -> np.ndarray:
+        """Where (x, y, from the target point) the object is lowered before it slides into an
+        ``In`` region of a drawer: out of the fixture's case, so that nothing of it comes down
+        on the case's front (zero when it is clear, or the region is no drawer's)."""
+        if getattr(self, "_entry", None) is not None:
+            return self._entry
+        self._entry = np.zeros(2)
+        drawer = self._drawer()
+        if drawer is None:
+            return self._entry
+        case_geoms, out = drawer
+        front = float((self.corners(case_geoms)[:, :2] @ out).max())
+        target = self.target_point()[:2]
+        inner = float(((self.corners(self.obj_geoms)[:, :2] - self.obj_pos[:2]) @ -out).max())
+        short = front + 0.005 - (float(target @ out) - inner)
+        if short > 0:
+            self._entry = out * short
+        return self._entry
+
+    def _drawer(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """For an ``In`` region on a drawer (a body on a slide joint): the collision geoms of the
+        fixture's case (its root body) and the horizontal direction the drawer comes out in."""
+        if self.goal.relation != "in" or self.target_site is None:
+            return None
+        model = self.sim.model
+        try:
+            body = int(model.site_bodyid[model.site_name2id(self.target_site)])
+        except ValueError:
+            return None
+        jnt = model.body_jntadr[body]
+        if jnt < 0 or model.jnt_type[jnt] != 2 or self.target_body is None:
+            return None
+        case = np.array([g for g in self._collision_geoms(self.target_body)
+                         if not self._moves(int(model.geom_bodyid[g]))], dtype=int)
+        if not len(case):
+            return None
+        site = model.site_name2id(self.target_site)
+        out = np.array(self.sim.data.site_xpos[site])[:2] - np.array(
+            self.sim.data.body_xpos[self.target_body])[:2]
+        axis = (np.asarray(self.sim.data.xmat[body]).reshape(3, 3) @ model.jnt_axis[jnt])[:2]
+        axis = axis / max(float(np.linalg.norm(axis)), 1e-9)
+        return case, axis * (1.0 if float(out @ axis) >= 0 else -1.0)
+
+    def _moves(self, body: int) -> bool:
+        """Whether ``body`` is on a hinge or slide joint below the target fixture's root."""
+        model = self.sim.model
+        while body not in (0, self.target_body):
+            jnt = model.body_jntadr[body]
+            if jnt >= 0 and model.jnt_type[jnt] in (2, 3):
+                return True
+            body = int(model.body_parentid[body])
+        return False
+
     def _free_offset(self, center: np.ndarray, size: np.ndarray) -> np.ndarray:
         """Where in an ``On`` region the object goes, from the region's center: the center
         unless another object stands there (a second moka pot on the same burner), else the
@@ -475,6 +528,31 @@ class _Scene:
     def gripper_width(self) -> float:
         left, right = (self.sim.data.body_xpos[f] for f in self.fingers)
         return float(np.linalg.norm(np.asarray(right) - np.asarray(left)))
+
+
+def _wrist_yaw(scene: _Scene, point: np.ndarray, yaw: float, wrist_margin: float) -> float:
+    """``yaw`` or the same grasp turned by 180 degrees (a parallel gripper is symmetric):
+    of those that keep the last wrist joint ``wrist_margin`` from its limit, the nearer to
+    the hand's yaw now; else the one furthest from the limit."""
+    # top-down, the hand's yaw is about (base joint) - (last joint) + const: predict the
+    # last joint after turning the base towards the grasp point and the hand to ``yaw``
+    now = scene.eef_rot @ _R_DOWN.T
+    yaw_now = np.arctan2(now[1, 0], now[0, 0])
+    base_turn = np.arctan2(*(point - scene.base)[1::-1]) - np.arctan2(
+        *(scene.eef - scene.base)[1::-1]
+    )
+
+    def margin(y: float) -> float:
+        q = scene.wrist_joint + base_turn - (y - yaw_now)
+        low, high = scene.wrist_range
+        return min(q - low, high - q)
+
+    options = [y for y in (yaw - np.pi, yaw, yaw + np.pi) if -np.pi <= y <= np.pi]
+    clear = [y for y in options if margin(y) >= wrist_margin]
+    if not clear:
+        return max(options, key=margin)
+    # the least turn from the hand's yaw now (a hand left turned by an earlier goal)
+    return min(clear, key=lambda y: abs(np.angle(np.exp(1j * (y - yaw_now)))))
 
 
 def _hand_clearance(scene: _Scene, point: np.ndarray, yaw: float, hover: float) -> float:
@@ -633,6 +711,8 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
         self._prev_z = None
         self._stalled = 0
         self._waited = 0  # steps spent waiting for the scene to settle before planning
+        self._slid = False  # lowered outside a drawer's case, sliding in (or no need to)
+        self._slide_z = None
 
     @property
     def phase(self) -> str:
@@ -793,28 +873,8 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
         return [(g[0], _rot_z(self._wrist_yaw(scene, g[0], g[1])) @ _R_DOWN) for g in grasps]
 
     def _wrist_yaw(self, scene: _Scene, point: np.ndarray, yaw: float) -> float:
-        """``yaw`` or the same grasp turned by 180 degrees (a parallel gripper is symmetric):
-        of those that keep the last wrist joint ``wrist_margin`` from its limit, the nearer to
-        the hand's yaw now; else the one furthest from the limit."""
-        # top-down, the hand's yaw is about (base joint) - (last joint) + const: predict the
-        # last joint after turning the base towards the grasp point and the hand to ``yaw``
-        now = scene.eef_rot @ _R_DOWN.T
-        yaw_now = np.arctan2(now[1, 0], now[0, 0])
-        base_turn = np.arctan2(*(point - scene.base)[1::-1]) - np.arctan2(
-            *(scene.eef - scene.base)[1::-1]
-        )
-
-        def margin(y: float) -> float:
-            q = scene.wrist_joint + base_turn - (y - yaw_now)
-            low, high = scene.wrist_range
-            return min(q - low, high - q)
-
-        options = [y for y in (yaw - np.pi, yaw, yaw + np.pi) if -np.pi <= y <= np.pi]
-        clear = [y for y in options if margin(y) >= self.wrist_margin]
-        if not clear:
-            return max(options, key=margin)
-        # the least turn from the hand's yaw now (a hand left turned by an earlier goal)
-        return min(clear, key=lambda y: abs(np.angle(np.exp(1j * (y - yaw_now)))))
+        """``yaw`` or the same grasp turned by 180 degrees: :func:`_wrist_yaw`."""
+        return _wrist_yaw(scene, point, yaw, self.wrist_margin)
 
     def _hand_clearance(self, scene: _Scene, point: np.ndarray, yaw: float) -> float:
         """Distance between the other objects and the open hand at ``point`` (0: they touch)."""
@@ -913,6 +973,8 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
                 phase, self._count = 4, 0
         if phase in (4, 5):
             target = scene.target_point()
+            if not self._slid:
+                target[:2] = target[:2] + scene.entry()  # lowered outside a drawer's case
             offset = scene.obj_pos[:2] - eef[:2]  # the object's origin relative to the gripper
         if phase == 4:  # carry above the target
             grip = 1.0
@@ -928,9 +990,20 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
             bottom = scene.box(scene.obj_geoms)[0][2]
             drop = bottom - (target[2] + self.place_clearance)
             goal = np.array([*(target[:2] - offset), eef[2] - drop])
-            if drop < self.z_tol or self._stall(eef) or self._count > self.phase_timeout:
-                phase, self._count = 6, 0
-                self._hold_z = eef[2]
+            if self._slid and not np.allclose(scene.entry(), 0.0):
+                # lowered beside the opening: slide in at this height
+                goal[2] = self._slide_z
+                if np.linalg.norm(scene.obj_pos[:2] - target[:2]) < self.xy_tol or self._stall(
+                        eef) or self._count > self.phase_timeout:
+                    phase, self._count = 6, 0
+                    self._hold_z = eef[2]
+            elif drop < self.z_tol or self._stall(eef) or self._count > self.phase_timeout:
+                if not self._slid and not np.allclose(scene.entry(), 0.0):
+                    self._slid, self._slide_z = True, eef[2] - drop
+                    self._count, self._prev_z, self._stalled = 0, None, 0
+                else:
+                    phase, self._count = 6, 0
+                    self._hold_z = eef[2]
         if phase == 6:  # release
             goal = np.array([eef[0], eef[1], self._hold_z])
             if self._count >= self.release_steps:
@@ -1117,6 +1190,7 @@ class _ScriptedExpert(TensorDictModuleBase):
     release_steps = 6
     stall_steps = 6
     phase_timeout = 80  # steps in one moving phase before moving on
+    wrist_margin = 0.4  # rad from the last wrist joint's limit: the hand turned by 180 degrees
 
     def __init__(self, env, goal, *, out_key: NestedKey = ACTION_KEY,
                  is_init_key: NestedKey = "is_init", gain: float = 10.0):
@@ -1373,7 +1447,7 @@ class LiberoJointExpert(_ScriptedExpert):
             contact = point + m_xy * face
         start = contact - m_xy * (self.push_standoff + 0.01)
         yaw = np.arctan2(m_xy[1], m_xy[0])  # the closing axis across the push: the thin side leads
-        rot = _rot_z(yaw) @ _R_DOWN
+        rot = _rot_z(_wrist_yaw(scene, start, yaw, self.wrist_margin)) @ _R_DOWN
         lean = _axis_angle(_unit(np.cross(np.array([0.0, 0.0, -1.0]), m_xy)), self.push_tilt)
         return start, lean @ rot, m_xy
 
@@ -1435,7 +1509,8 @@ class LiberoJointExpert(_ScriptedExpert):
         m = scene.motion(center, sign)
         m_xy = _unit(np.array([m[0], m[1], 0.0]))
         start = np.array([center[0], center[1], handle[1][2]])
-        return start, _rot_z(float(np.arctan2(m_xy[1], m_xy[0]))) @ _R_DOWN, m_xy
+        yaw = _wrist_yaw(scene, start, float(np.arctan2(m_xy[1], m_xy[0])), self.wrist_margin)
+        return start, _rot_z(yaw) @ _R_DOWN, m_xy
 
     def _slipped(self, scene: _JointScene) -> bool:
         """A pressing hand ``max_slip`` ahead of the handle it presses on."""
@@ -1564,7 +1639,8 @@ class LiberoPushExpert(_ScriptedExpert):
     def _act(self, scene: _Scene) -> np.ndarray:
         d, point, dist = self._behind(scene)
         if self._rot is None:
-            self._rot = _rot_z(self._push_yaw(scene, point, d)) @ _R_DOWN
+            yaw = _wrist_yaw(scene, point, self._push_yaw(scene, point, d), self.wrist_margin)
+            self._rot = _rot_z(yaw) @ _R_DOWN
         phase = self._phase
         if phase == 0:
             action, arrived = self._travel(scene, point, self._rot, 1.0)
