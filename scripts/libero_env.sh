@@ -72,7 +72,7 @@ if [[ -z "${LIBERO_SKIP_TESTS:-}" ]]; then
     # module-scoped recipe run is shared by that file's tests); the suite recipe's run and the
     # env tests overlap instead of queueing
     "$VENV/bin/python" -m pytest tests/test_libero.py tests/test_libero_experts.py tests/test_libero_suite.py \
-        tests/test_behaviour_hashes.py \
+        tests/test_libero_experts_goal.py tests/test_behaviour_hashes.py \
         -m libero -q -n auto --dist loadfile "$@"
     echo "[libero_env] tests took $(( $(date +%s) - t2 )) s"
 fi

@@ -1,18 +1,23 @@
-"""A scripted pick-and-place expert for LIBERO from privileged simulator state.
+"""Scripted experts for LIBERO from privileged simulator state.
 
-LIBERO ships human demonstrations, not scripted policies; this expert plays the role Meta-World's
-scripted policies play for :class:`~sureflow_rl.collectors.experts.MetaWorldExpert`: it reads the
-task's BDDL goal (which object goes on / in what) and the object, fixture and target poses from
-the simulator (``env.sim.data``), and drives LIBERO's OSC_POSE controller (7-d action: delta
-position, delta rotation (axis-angle), gripper -1 open / +1 close, all in ``[-1, 1]``).
+LIBERO ships human demonstrations, not scripted policies; these experts play the role Meta-World's
+scripted policies play for :class:`~sureflow_rl.collectors.experts.MetaWorldExpert`: they read the
+task's BDDL goal, the object, fixture and target poses and the fixtures' joints from the simulator
+(``env.sim``), and drive LIBERO's OSC_POSE controller (7-d action: delta position, delta rotation
+(axis-angle), gripper -1 open / +1 close, all in ``[-1, 1]``).
 
-It scripts the tasks whose goal is a single ``(On <object> <target>)`` or
-``(In <object> <target_region>)``: all of LIBERO-Spatial (pick the black bowl named in the task,
-place it on the plate) and LIBERO-Object (pick the named object, place it in the basket), the
-suites it was measured on (``docs/libero.md``). The single ``On`` / ``In`` goals of the other
-suites are accepted too (LIBERO-Goal's six pick-and-place tasks succeed; pushing a plate or
-putting a bowl in a closed drawer do not). Any other goal (open a drawer, turn on the stove, two
-objects at once) raises ``ValueError`` naming the task.
+- :class:`LiberoPickPlaceExpert`: ``(On <object> <target>)`` / ``(In <object> <region>)``, a
+  top-down grasp planned from the object's collision geometry once the scene has settled.
+- :class:`LiberoJointExpert`: ``(Open|Close|TurnOn|TurnOff <part>)`` of a drawer, a door or a
+  knob, moved along the joint's axis read from the MuJoCo model.
+- :class:`LiberoPushExpert`: an ``On <object> <region>`` whose object is too wide to grasp and flat
+  (a plate), dragged over the table.
+- :class:`LiberoSequentialExpert`: any goal of those predicates, one sub-expert at a time (joint
+  goals that open or turn first, ``Close`` last, an ``Open`` before placing into a closed part).
+
+:func:`make_libero_expert` (``make_expert("libero", ...)``) picks the expert for a task's goal;
+a predicate none scripts raises ``ValueError`` naming the task and the predicate
+(``docs/libero.md`` lists what is measured).
 
 The expert needs the env itself (not only the tensordict) because the poses it reads are not part
 of the observation: build it with the env it acts in, an unbatched env from
@@ -100,7 +105,7 @@ def parse_pick_place_goal(problem: Mapping, task: str | None = None) -> LiberoPi
         raise ValueError(
             f"LiberoPickPlaceExpert cannot script LIBERO task {task!r}: its goal has "
             f"{len(goal_state)} predicates {goal_state}; it scripts a single {_SUPPORTED} "
-            "(LiberoSequentialExpert scripts several in a row)."
+            "(make_libero_expert / LiberoSequentialExpert script the others)."
         )
     return parse_pick_place_goals(problem, task)[0]
 
@@ -1937,14 +1942,22 @@ def check_libero_expert(
 
 __all__ = [
     "ExpertCheck",
+    "JOINT_PHASES",
+    "JOINT_RELATIONS",
     "PHASES",
     "PICK_PLACE_RELATIONS",
+    "SUPPORTED_RELATIONS",
+    "LiberoGoal",
+    "LiberoJointExpert",
+    "LiberoJointGoal",
     "LiberoPickPlaceExpert",
     "LiberoPickPlaceGoal",
+    "LiberoPushExpert",
     "LiberoSequentialExpert",
     "libero_pick_place_goal",
     "check_libero_expert",
     "make_libero_expert",
+    "parse_libero_goals",
     "parse_pick_place_goal",
     "parse_pick_place_goals",
 ]
