@@ -1300,10 +1300,13 @@ class LiberoJointExpert(_ScriptedExpert):
     (``Open``), a third into the on range (``TurnOn``) or the joint's limit on the closed side
     (``Close``). The env's own predicate says when the goal holds.
 
-    - ``Open`` (a drawer, a door): the handle is the part's collision geometry that sticks out
-      most along the opening motion. The gripper comes down on it from above, the fingers closing
-      along the motion, the inner finger aimed at the gap between the handle and the front; then
-      the hand moves along the joint (the axis of a drawer, the arc about a door's hinge).
+    - ``Open`` of a drawer (a slide): the handle is the part's collision box that sticks out
+      most along the opening motion. The closed gripper comes down on its top, presses on it
+      (``press_depth`` below where it came to rest) and drags it along the joint's axis; a hand
+      that slid ``max_slip`` ahead of the handle presses again (at most ``max_represses``).
+    - ``Open`` of a door (a hinge that is no knob): a top-down grasp of the handle, the inner
+      finger aimed at the gap between the handle and the panel, then a turn about the hinge
+      (scripted, not measured: no suite task opens a door).
     - ``TurnOn`` / ``TurnOff`` (a knob: a small part turning about a vertical axis): the gripper
       grasps the knob's top across its narrowest extent, centred on the axis, and turns about it.
     - ``Close``: the closed gripper pushes the part's face along the closing motion (a drawer's
@@ -1311,8 +1314,8 @@ class LiberoJointExpert(_ScriptedExpert):
       the fingertips lead and the hand stays clear of the fixture's front.
 
     Phases (:data:`JOINT_PHASES`): approach (above the first waypoint), descend, grasp (close the
-    gripper; skipped when pushing), move (along the joint until the goal holds and the joint is
-    near its goal, or it stops), release, retreat (up).
+    gripper; skipped when pushing or pressing), move (along the joint until the goal holds and
+    the joint is near its goal, or it stops while it holds), release, retreat (up).
 
     Args:
         env: the LIBERO env (as for :class:`LiberoPickPlaceExpert`).
@@ -1573,7 +1576,9 @@ class LiberoPushExpert(_ScriptedExpert):
     below where it came to rest) and moves towards the center; friction carries the object
     along (a plate's low, sloped rim lets fingers that push it from inside or behind ride over
     it, and the hand never has to go behind the object, where it may stand against a fixture).
-    The direction follows the object as it moves. A hand that slid ``max_slip`` ahead of where
+    The object goes to the region's point nearest to it (``margin`` inside the region's edge:
+    LIBERO checks the object's origin against the region's box); the direction follows the
+    object as it moves. A hand that slid ``max_slip`` ahead of where
     it presses rises and presses again. Done when the env's predicate holds for ``hold_steps``
     steps (or the object stops moving while it holds), then up.
 
@@ -1584,12 +1589,13 @@ class LiberoPushExpert(_ScriptedExpert):
     max_opening = 0.07  # as LiberoPickPlaceExpert's: wider than this in every direction (m)
     flat_ratio = 0.3
     # the gripper's center from the object's center towards its front edge, as a fraction of
-    # the distance (the bounding box of a round plate's rim reaches beyond the rim)
-    inset = 0.4
+    # the distance (near the rim the pressed plate tilts and its far rim digs into the table)
+    inset = 0.2
     push_height = -0.02  # from where the closed fingers came to rest on the object (m)
     lead = 0.05  # the hand's goal ahead of it while pushing (m)
     max_slip = 0.015  # the hand this far ahead of where it presses: it slid, press again (m)
     max_represses = 3
+    margin = 0.02  # the object's origin is dragged this far inside the region's edge (m)
     hold_steps = 3
 
     def __init__(self, env, goal: LiberoPickPlaceGoal, **kwargs):
@@ -1623,6 +1629,14 @@ class LiberoPushExpert(_ScriptedExpert):
         """The push direction, the point inside the object's front rim it is pushed from (the
         gripper's center, at the object's bottom) and the distance left."""
         target = scene.target_point()
+        if scene.target_site is not None:
+            # the region's nearest point (``margin`` inside it): a shorter drag, and none across
+            # the region's middle when something stands there
+            data = scene.sim.data
+            size = np.abs(np.array(data.get_site_xmat(scene.target_site)).reshape(3, 3)
+                          @ scene.rs.object_sites_dict[scene.target_site].size)[:2]
+            half = np.maximum(size - self.margin, 0.0)
+            target[:2] = np.clip(scene.obj_pos[:2], target[:2] - half, target[:2] + half)
         d = target[:2] - scene.obj_pos[:2]
         dist = float(np.linalg.norm(d))
         d = d / max(dist, 1e-6)
