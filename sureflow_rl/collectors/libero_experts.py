@@ -537,8 +537,10 @@ class _Scene:
 
 def _wrist_yaw(scene: _Scene, point: np.ndarray, yaw: float, wrist_margin: float) -> float:
     """``yaw`` or the same grasp turned by 180 degrees (a parallel gripper is symmetric):
-    of those that keep the last wrist joint ``wrist_margin`` from its limit, the nearer to
-    the hand's yaw now; else the one furthest from the limit."""
+    ``yaw`` when it keeps the last wrist joint ``wrist_margin`` from its limit and is at most a
+    quarter turn (and a bit) from the hand's yaw now; else, of those that keep the margin, the
+    nearer to the hand's yaw (a hand left turned by an earlier goal); else the one furthest
+    from the limit."""
     # top-down, the hand's yaw is about (base joint) - (last joint) + const: predict the
     # last joint after turning the base towards the grasp point and the hand to ``yaw``
     now = scene.eef_rot @ _R_DOWN.T
@@ -552,12 +554,17 @@ def _wrist_yaw(scene: _Scene, point: np.ndarray, yaw: float, wrist_margin: float
         low, high = scene.wrist_range
         return min(q - low, high - q)
 
+    def turn(y: float) -> float:
+        return abs(float(np.angle(np.exp(1j * (y - yaw_now)))))
+
+    if margin(yaw) >= wrist_margin and turn(yaw) <= np.pi / 2 + 0.1:
+        return yaw
     options = [y for y in (yaw - np.pi, yaw, yaw + np.pi) if -np.pi <= y <= np.pi]
     clear = [y for y in options if margin(y) >= wrist_margin]
     if not clear:
         return max(options, key=margin)
     # the least turn from the hand's yaw now (a hand left turned by an earlier goal)
-    return min(clear, key=lambda y: abs(np.angle(np.exp(1j * (y - yaw_now)))))
+    return min(clear, key=turn)
 
 
 def _hand_clearance(scene: _Scene, point: np.ndarray, yaw: float, hover: float) -> float:
