@@ -1,0 +1,508 @@
+"""The top-down pick-and-place expert of an ``On`` / ``In`` goal
+(:class:`LiberoPickPlaceExpert`) and its phases."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+
+from sureflow_rl.collectors.libero_experts.goals import (
+    LiberoPickPlaceGoal,
+    parse_pick_place_goal,
+)
+from sureflow_rl.collectors.libero_experts.scene import (
+    _R_DOWN,
+    _ROT_SCALE,
+    _EpisodeStarts,
+    _hand_clearance,
+    _hold,
+    _robosuite_env,
+    _rot_z,
+    _rotvec,
+    _Scene,
+    _wrist_yaw,
+)
+from sureflow_rl.envs._common import ACTION_KEY
+
+#: Phase names, in order (``LiberoPickPlaceExpert.phase`` returns one of them).
+PHASES = ("approach", "descend", "close", "lift", "carry", "lower", "release", "retreat")
+
+
+class LiberoPickPlaceExpert(TensorDictModuleBase):
+    """Scripted OSC_POSE pick-and-place expert for a LIBERO ``On`` / ``In`` task.
+
+    Reads the goal ``(On obj target)`` / ``(In obj target_region)`` from the task's BDDL
+    (``env.robosuite_env.parsed_problem``) and, at every step, the poses of the object, the
+    target and the gripper from ``env.sim.data``; writes ``"action"`` (7-d, ``[-1, 1]``).
+
+    Phases (one episode at a time; back to ``approach`` at a reset, see below):
+
+    0. ``approach``: move above the grasp point (at no lower height than the gripper's), turning
+       the gripper about the vertical.
+    1. ``descend``: down to the grasp height (``grasp_depth`` below the object's top, at most
+       half its height), gripper open.
+    2. ``close``: close the gripper for ``close_steps`` steps.
+    3. ``lift``: up to the carry height; if the object did not come along, open and start over
+       with the next grasp (at most ``max_retries`` times; also when ``approach`` does not
+       arrive within ``phase_timeout`` steps).
+    4. ``carry``: move the object (its origin, with the offset measured in hand) above the target.
+    5. ``lower``: lower it until its bottom is ``place_clearance`` above the target surface (or
+       until it stops moving down).
+    6. ``release``: open the gripper for ``release_steps`` steps.
+    7. ``retreat``: move up.
+
+    Grasps come from the object's collision geometry (the bounding boxes of its geoms, in the
+    world): an object narrower than ``max_opening`` is grasped at its center, the fingers closing
+    across its narrowest horizontal extent; a wider one (a bowl) at its rim, one finger inside
+    and one outside, on one of four sides. The candidates are ordered by the clearance between
+    the open hand and every other object or fixture, then by the distance to the robot's base
+    (the arm is near full extension at the far end of LIBERO's tables); the wrist turns by
+    ``yaw``, or by ``yaw + 180`` degrees where ``yaw`` would bring its last joint within
+    ``wrist_margin`` of the joint's limit. If the object moves before it is grasped (a bowl
+    tipping off the ramekin), the grasp is planned again.
+
+    A new episode is detected from ``"is_init"`` (:class:`~torchrl.envs.InitTracker`) when the
+    tensordict has it, and otherwise from the simulator (a new ``MjSim`` or the step counter going
+    back) — so ``env.rollout(n, expert)`` works as is; :meth:`reset` forces it.
+
+    Args:
+        env: the LIBERO env the expert acts in (:func:`~sureflow_rl.envs.libero.make_libero_env`,
+            unbatched, possibly inside a ``TransformedEnv``).
+        out_key: the action key.
+        is_init_key: the episode-start flag read when present.
+        gain: proportional gain from position error (m) to the unit action.
+        max_retries: grasp attempts after the first one.
+        goal: the goal to script (default: the task's single ``On`` / ``In`` goal; one of
+            several, for :class:`LiberoSequentialExpert`).
+        slot: ``(u, v)``, where in an ``On`` region the object goes, in halves of the region's
+            size from its center (:class:`LiberoSequentialExpert` spreads several objects put
+            on one region); default: the center, or the point furthest from the other objects
+            when one stands there.
+
+    Raises:
+        ValueError: the task's goal is not a single ``On`` / ``In`` (the message names the task).
+        TypeError: ``env`` is not a LIBERO env whose simulator is reachable.
+
+    Examples:
+        >>> from sureflow_rl.envs.libero import make_libero_env  # doctest: +SKIP
+        >>> env = make_libero_env(0, "libero_spatial", render_images=False)  # doctest: +SKIP
+        >>> td = env.rollout(220, LiberoPickPlaceExpert(env))  # doctest: +SKIP
+        >>> bool(td["next", "success"].any())  # doctest: +SKIP
+        True
+    """
+
+    hover = 0.10  # above the grasp point before descending (m)
+    grasp_depth = 0.03  # grasp height below the object's top (m)
+    rim_inset = 0.012  # rim grasps: the grasp point inside the object's outer edge (m)
+    max_opening = 0.07  # wider than this (narrowest horizontal extent, m): grasp at the rim
+    carry_clearance = 0.06  # object bottom above the target's top while carrying (m)
+    lift_height = 0.12  # minimum lift of the object above where it rested (m)
+    place_clearance = 0.01  # object bottom above the target surface at release (m)
+    close_steps = 10
+    release_steps = 6
+    xy_tol = 0.008
+    z_tol = 0.008
+    rot_tol = 0.06  # rad
+    stall_steps = 4  # lowering: this many steps with < 1 mm of motion ends it
+    phase_timeout = 60  # steps in one moving phase before moving on
+    replan_shift = 0.01  # the object moved this far (m) or turned 10 degrees before the grasp
+    max_replans = 5  # per episode
+    wrist_margin = 0.4  # rad from the last wrist joint's limit, predicted: grasp turned by 180
+    min_clearance = 0.015  # a centred grasp with the open hand closer to another object: search
+    settle_speed = 0.02  # plan once every movable object is slower than this (m/s)
+    max_settle_steps = 40  # or once this many steps were spent waiting
+
+    def __init__(
+        self,
+        env,
+        *,
+        out_key: NestedKey = ACTION_KEY,
+        is_init_key: NestedKey = "is_init",
+        gain: float = 10.0,
+        max_retries: int = 2,
+        goal: LiberoPickPlaceGoal | None = None,
+        slot: Sequence[float] | None = None,
+    ):
+        super().__init__()
+        # a TorchRL env is an nn.Module: keep it out of the expert's submodules (state_dict,
+        # .to(), ...), the expert only reads its simulator
+        object.__setattr__(self, "env", env)
+        rs = _robosuite_env(env)
+        task = getattr(getattr(env, "task_files", None), "name", None)
+        self.goal = parse_pick_place_goal(rs.parsed_problem, task=task) if goal is None else goal
+        if getattr(rs, "sim", None) is not None:
+            _Scene(rs, self.goal)  # the goal's object and target exist in the scene
+        self.in_keys = [is_init_key]
+        self.out_keys = [out_key]
+        self.gain = float(gain)
+        self.max_retries = int(max_retries)
+        self.slot = None if slot is None else tuple(float(v) for v in slot)
+        self._starts = _EpisodeStarts()
+        self.reset()
+
+    # ----------------------------------------------------------------- episode state
+    def reset(self) -> None:
+        """Starts the next call from the first phase (a new episode)."""
+        self._starts.forget()
+        self._restart()
+
+    def _restart(self) -> None:
+        self._scene: _Scene | None = None
+        self._phase = 0
+        self._count = 0
+        self._retries = 0
+        self._replans = 0
+        self._candidates = None  # grasps for the object's pose, best first
+        self._planned_pose = None  # (position, rotation) of the object the grasps are for
+        self._grasp = None  # (grasp point [3], gripper rotation [3, 3])
+        self._grasped_at = None  # (gripper z, object z) when the gripper closed
+        self._carry_z = None
+        self._hold_z = None
+        self._prev_z = None
+        self._stalled = 0
+        self._waited = 0  # steps spent waiting for the scene to settle before planning
+        self._slid = False  # lowered outside a drawer's case, sliding in (or no need to)
+        self._slide_z = None
+
+    @property
+    def phase(self) -> str:
+        """The current phase's name (one of :data:`PHASES`)."""
+        return PHASES[self._phase]
+
+    def released(self) -> bool:
+        """Whether the hand has let go and risen (the next goal of a sequence may start)."""
+        if self._scene is None:
+            return True
+        risen = self._hold_z is not None and self._scene.eef[2] >= self._hold_z + 0.5 * self.hover
+        return self.phase == "retreat" and risen
+
+    # ----------------------------------------------------------------- planning
+    def _grasp_candidates(self, scene: _Scene) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Grasps ``(point [3], gripper rotation [3, 3])`` for the object's current pose, best
+        first."""
+        corners = scene.corners(scene.obj_geoms)
+        lo, hi = corners.min(0), corners.max(0)
+        center = scene.obj_pos
+        xy = corners[:, :2] - center[:2]
+        yaws = np.deg2rad(np.arange(-90, 90, 3))
+        axes = np.stack([-np.sin(yaws), np.cos(yaws)], 1)  # the closing axis: world y at yaw 0
+        proj = xy @ axes.T  # [C, Y]
+        extent = proj.max(0) - proj.min(0)
+        z = max(hi[2] - self.grasp_depth, lo[2] + 0.5 * (hi[2] - lo[2]))
+        grasps = []
+        if extent.min() > self.max_opening:
+            # wide overall but perhaps not where the fingers close (a moka pot's lid above its
+            # body and handle): the geometry at the grasp height only
+            band = self._band(scene, z)
+            if band is not None:
+                corners, xy = band, band[:, :2] - center[:2]
+                proj = xy @ axes.T
+                extent = proj.max(0) - proj.min(0)
+                if extent.min() <= self.max_opening:
+                    best = int(np.argmin(extent + 0.02 * np.abs(yaws)))
+                    mid = 0.5 * (proj[:, best].max() + proj[:, best].min())
+                    center = center.copy()
+                    center[:2] = center[:2] + mid * axes[best]
+        if extent.min() <= self.max_opening:
+            # across the narrowest extent, preferring small turns among near-minimal extents
+            best = int(np.argmin(extent + 0.02 * np.abs(yaws)))
+            centred = (np.array([center[0], center[1], z]), yaws[best])
+            if self._hand_clearance(scene, *centred) >= self.min_clearance:
+                return self._oriented(scene, [centred])
+            grasps = self._off_centre_grasps(center, corners, z, yaws, extent, best)
+            return self._oriented(scene, sorted(grasps, key=lambda g: self._score(scene, *g),
+                                                reverse=True))
+        elif not self._open_top(scene):
+            # wide and closed on top (a moka pot): by a part sticking out of it, a handle
+            grasps = self._handle_grasps(scene)
+        if not grasps:
+            # wider than the opening in every direction (a bowl): one finger inside the rim,
+            # one outside, on any of four sides
+            for yaw in (0.0, -np.pi / 2):
+                i = int(np.argmin(np.abs(yaws - yaw)))
+                axis = np.array([*axes[i], 0.0])
+                radius = 0.5 * (proj[:, i].max() - proj[:, i].min()) - self.rim_inset
+                for sign in (1.0, -1.0):
+                    point = center + sign * radius * axis
+                    # the rim's height there (a tilted bowl's rim is not level)
+                    near = np.linalg.norm(corners[:, :2] - point[:2], axis=1) < 0.025
+                    top = corners[near, 2].max() if near.any() else hi[2]
+                    z_rim = max(top - self.grasp_depth, lo[2])
+                    grasps.append((np.array([point[0], point[1], z_rim]), yaws[i]))
+
+        grasps.sort(key=lambda g: self._score(scene, g[0], g[1]), reverse=True)
+        return self._oriented(scene, grasps)
+
+    @staticmethod
+    def _open_top(scene: _Scene) -> bool:
+        """Whether nothing of the object covers its center in its upper half (a bowl, a mug:
+        a finger fits inside the rim)."""
+        per_geom = scene.corners(scene.obj_geoms).reshape(-1, 8, 3)
+        lo, hi = per_geom.min(1), per_geom.max(1)
+        mid = 0.5 * (lo[:, 2].min() + hi[:, 2].max())
+        c = scene.obj_pos[:2]
+        covers = np.all((lo[:, :2] <= c) & (c <= hi[:, :2]), axis=1) & (hi[:, 2] > mid)
+        return not bool(covers.any())
+
+    def _handle_grasps(self, scene: _Scene) -> list[tuple[np.ndarray, float]]:
+        """Grasps across a narrow part of a wide object (a handle): points along rays from the
+        object's center where the object's geometry under the point is narrower than the
+        opening across the ray and the open finger pads on either side are free of it."""
+        per_geom = scene.corners(scene.obj_geoms).reshape(-1, 8, 3)
+        lo, hi = per_geom.min(1), per_geom.max(1)
+        c = scene.obj_pos[:2]
+        grasps = []
+        for angle in np.deg2rad(np.arange(0, 360, 15)):
+            ray = np.array([np.cos(angle), np.sin(angle)])
+            across = np.array([-ray[1], ray[0]])
+            for r in np.arange(0.03, 0.13, 0.01):
+                point = c + r * ray
+                under = np.all((lo[:, :2] - 0.002 <= point) & (point <= hi[:, :2] + 0.002), 1)
+                if not under.any():
+                    continue
+                z = float(hi[under, 2].max()) - 0.015
+                # the geoms at the pads' height (up to the fingers' length above them)
+                band = (hi[:, 2] >= z - 0.012) & (lo[:, 2] <= z + 0.05)
+                rel = per_geom[band][:, :, :2] - point  # [G, 8, 2]
+                along, side = rel @ ray, rel @ across
+                strip = (along.min(1) <= 0.008) & (along.max(1) >= -0.008)
+                if not strip.any():
+                    continue
+                width = float(side[strip].max() - side[strip].min())
+                pads_free = bool(np.all((side[strip].max(1) < 0.034)
+                                        & (side[strip].min(1) > -0.034)))
+                if width <= self.max_opening - 0.02 and pads_free:
+                    yaw = float(np.arctan2(-across[0], across[1]))  # closing axis along across
+                    yaw = (yaw + np.pi / 2) % np.pi - np.pi / 2
+                    grasps.append((np.array([point[0], point[1], z]), yaw))
+        return grasps
+
+    @staticmethod
+    def _band(scene: _Scene, z: float) -> np.ndarray | None:
+        """Corners of the object's geoms that reach the finger pads' height at grasp height
+        ``z`` (``None`` if none do)."""
+        per_geom = scene.corners(scene.obj_geoms).reshape(-1, 8, 3)
+        z_lo, z_hi = per_geom[:, :, 2].min(1), per_geom[:, :, 2].max(1)
+        keep = (z_hi >= z - 0.012) & (z_lo <= z + 0.004)
+        return per_geom[keep].reshape(-1, 3) if keep.any() else None
+
+    def _score(self, scene: _Scene, point: np.ndarray, yaw: float, cost: float = 0.0) -> float:
+        """Ranks a grasp: a hand clear of the other objects first, then the side nearer the
+        robot (the arm is close to full extension at the far end of LIBERO's tables), less
+        ``cost`` (how far an off-centre grasp is from the centred one)."""
+        clear = min(self._hand_clearance(scene, point, yaw), 0.03) / 0.03
+        reach = float(np.linalg.norm(point[:2] - scene.base[:2]))
+        return 2.0 * clear - 5.0 * reach - cost
+
+    def _off_centre_grasps(self, center, corners, z, yaws, extent, best) -> list[tuple]:
+        """Grasps of a narrow object whose centred grasp (at ``center``) leaves the hand on
+        another object: shifted along the object's long side and turned by small angles (that
+        still fit in the opening), each ``(point, yaw, cost)``; the centred grasp is among
+        them."""
+        grasps = []
+        for turn in (0, -3, 3, -7, 7):  # yaw cells of 3 degrees: 0, +-9, +-21 degrees
+            i = best + turn
+            if not 0 <= i < len(yaws) or (turn and extent[i] > self.max_opening - 0.005):
+                continue
+            long_axis = np.array([np.cos(yaws[i]), np.sin(yaws[i])])  # across the closing axis
+            along = (corners[:, :2] - center[:2]) @ long_axis
+            # the finger pads (~2 cm wide) stay on the object
+            reach = max(0.0, min(along.max(), -along.min()) - 0.012)
+            for frac in (0.0, -0.5, 0.5, -1.0, 1.0):
+                shift = frac * reach
+                if frac and abs(shift) < 0.008:
+                    continue
+                point = np.array([*(center[:2] + shift * long_axis), z])
+                cost = 3.0 * abs(shift) + 0.3 * abs(yaws[i] - yaws[best])
+                grasps.append((point, yaws[i], cost))
+        return grasps
+
+    def _oriented(self, scene: _Scene, grasps) -> list[tuple[np.ndarray, np.ndarray]]:
+        """``(point, gripper rotation)`` of ``(point, yaw, ...)`` grasps, the wrist kept off
+        its limit."""
+        return [(g[0], _rot_z(self._wrist_yaw(scene, g[0], g[1])) @ _R_DOWN) for g in grasps]
+
+    def _wrist_yaw(self, scene: _Scene, point: np.ndarray, yaw: float) -> float:
+        """``yaw`` or the same grasp turned by 180 degrees: :func:`_wrist_yaw`."""
+        return _wrist_yaw(scene, point, yaw, self.wrist_margin)
+
+    def _hand_clearance(self, scene: _Scene, point: np.ndarray, yaw: float) -> float:
+        """Distance between the other objects and the open hand at ``point`` (0: they touch)."""
+        return _hand_clearance(scene, point, yaw, self.hover)
+
+    def _plan(self, scene: _Scene) -> None:
+        """Picks the next grasp (the best one for the object's current pose, then the others
+        at each retry) and the carry height."""
+        if self._candidates is None:
+            self._candidates = self._grasp_candidates(scene)
+        self._planned_pose = (scene.obj_pos, scene.obj_rot)
+        self._grasp = self._candidates[self._retries % len(self._candidates)]
+        lo, _ = scene.box(scene.obj_geoms)
+        grasp_above_bottom = self._grasp[0][2] - lo[2]
+        target_top = scene.target_point()[2]
+        if scene.target_geoms is not None:
+            target_top = max(target_top, scene.box(scene.target_geoms)[1][2])
+        self._carry_z = max(
+            self._grasp[0][2] + self.lift_height,
+            target_top + self.carry_clearance + grasp_above_bottom,
+        )
+
+    def _moved(self, scene: _Scene) -> bool:
+        pos, rot = self._planned_pose
+        turn = np.linalg.norm(_rotvec(scene.obj_rot @ rot.T))
+        return bool(np.linalg.norm(scene.obj_pos - pos) > self.replan_shift or turn > 0.17)
+
+    def _retry(self) -> bool:
+        """Starts over with the next grasp; ``False`` once ``max_retries`` are spent."""
+        if self._retries >= self.max_retries:
+            return False
+        self._retries += 1
+        self._candidates = None  # the object may have moved: plan again from its pose
+        self._grasp = None
+        self._phase, self._count, self._waited = 0, 0, 0
+        return True
+
+    # ----------------------------------------------------------------- control
+    def _act(self, scene: _Scene) -> np.ndarray:
+        eef = scene.eef
+        if self._grasp is None:
+            if not self._settled(scene):
+                return _hold()
+            self._plan(scene)
+        point, rot = self._grasp
+        grip = -1.0
+        goal = eef.copy()
+        self._count += 1
+        phase = self._phase
+        if phase in (0, 1) and self._replans < self.max_replans and self._moved(scene):
+            # the object moved before the gripper reached it (it tipped over, was pushed):
+            # plan again from its new pose (a bounded number of times: a gripper that keeps
+            # pushing it would loop)
+            self._replans += 1
+            self._candidates = None
+            self._plan(scene)
+            point, rot = self._grasp
+            phase, self._count = 0, 0
+        if phase == 0:  # approach: above the grasp point, turned
+            goal = point + np.array([0.0, 0.0, self.hover])
+            if np.linalg.norm((eef - goal)[:2]) > 0.03:
+                # travel at (at least) the current height: never sweep down through the scene
+                goal[2] = max(goal[2], eef[2])
+            rot_err = np.linalg.norm(_rotvec(rot @ scene.eef_rot.T))
+            if (
+                np.linalg.norm((eef - goal)[:2]) < self.xy_tol
+                and abs(eef[2] - goal[2]) < 0.02
+                and rot_err < self.rot_tol
+            ):
+                phase, self._count = 1, 0
+                self._prev_z, self._stalled = None, 0
+            elif self._count > self.phase_timeout and self._retry():
+                # out of reach or blocked (the hand on a fixture): another grasp
+                return np.concatenate([np.zeros(6), [-1.0]])
+        if phase == 1:  # descend
+            goal = point.copy()
+            if abs(eef[2] - goal[2]) < self.z_tol or self._stall(eef) or (
+                self._count > self.phase_timeout
+            ):
+                phase, self._count = 2, 0
+        if phase == 2:  # close in place
+            goal = point.copy()
+            grip = 1.0
+            if self._count >= self.close_steps:
+                phase, self._count = 3, 0
+                self._grasped_at = (eef[2], scene.obj_pos[2])
+        if phase == 3:  # lift
+            grip = 1.0
+            goal = np.array([eef[0], eef[1], self._carry_z])
+            if eef[2] > self._carry_z - 0.03 or self._count > self.phase_timeout:
+                eef_rise = eef[2] - self._grasped_at[0]
+                obj_rise = scene.obj_pos[2] - self._grasped_at[1]
+                if obj_rise < 0.5 * eef_rise and self._retry():
+                    # the object stayed behind: open and try another grasp from its new pose
+                    return np.concatenate([np.zeros(6), [-1.0]])
+                phase, self._count = 4, 0
+        if phase in (4, 5):
+            target = scene.target_point()
+            if not self._slid:
+                target[:2] = target[:2] + scene.entry()  # lowered outside a drawer's case
+            offset = scene.obj_pos[:2] - eef[:2]  # the object's origin relative to the gripper
+        if phase == 4:  # carry above the target
+            grip = 1.0
+            goal = np.array([*(target[:2] - offset), self._carry_z])
+            if (
+                np.linalg.norm(scene.obj_pos[:2] - target[:2]) < self.xy_tol
+                and abs(eef[2] - goal[2]) < 0.03
+            ) or self._count > self.phase_timeout:
+                phase, self._count = 5, 0
+                self._prev_z, self._stalled = None, 0
+        if phase == 5:  # lower onto / into the target
+            grip = 1.0
+            bottom = scene.box(scene.obj_geoms)[0][2]
+            drop = bottom - (target[2] + self.place_clearance)
+            goal = np.array([*(target[:2] - offset), eef[2] - drop])
+            if self._slid and not np.allclose(scene.entry(), 0.0):
+                # lowered beside the opening: slide in at this height
+                goal[2] = self._slide_z
+                if np.linalg.norm(scene.obj_pos[:2] - target[:2]) < self.xy_tol or self._stall(
+                        eef) or self._count > self.phase_timeout:
+                    phase, self._count = 6, 0
+                    self._hold_z = eef[2]
+            elif drop < self.z_tol or self._stall(eef) or self._count > self.phase_timeout:
+                if not self._slid and not np.allclose(scene.entry(), 0.0):
+                    self._slid, self._slide_z = True, eef[2] - drop
+                    self._count, self._prev_z, self._stalled = 0, None, 0
+                else:
+                    phase, self._count = 6, 0
+                    self._hold_z = eef[2]
+        if phase == 6:  # release
+            goal = np.array([eef[0], eef[1], self._hold_z])
+            if self._count >= self.release_steps:
+                phase, self._count = 7, 0
+        if phase == 7:  # retreat upwards
+            goal = np.array([eef[0], eef[1], self._hold_z + self.hover])
+        self._phase = phase
+        delta = np.clip(self.gain * (goal - eef), -1.0, 1.0)
+        rot_delta = np.clip(_rotvec(rot @ scene.eef_rot.T) / _ROT_SCALE, -1.0, 1.0)
+        return np.concatenate([delta, rot_delta, [grip]])
+
+    def _settled(self, scene: _Scene) -> bool:
+        """Whether the objects have come to rest (the grasps and their clearances are measured
+        against where the objects lie, not against objects still falling into place after the
+        reset or knocked by a failed grasp); waits at most ``max_settle_steps``."""
+        if scene.max_object_speed() < self.settle_speed or self._waited >= self.max_settle_steps:
+            return True
+        self._waited += 1
+        return False
+
+    def _stall(self, eef: np.ndarray) -> bool:
+        """Whether the gripper stopped moving down (resting on something)."""
+        if self._prev_z is not None and self._prev_z - eef[2] < 1e-3:
+            self._stalled += 1
+        else:
+            self._stalled = 0
+        self._prev_z = eef[2]
+        return self._stalled >= self.stall_steps
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if tensordict.batch_size.numel() != 1:
+            raise ValueError(
+                f"LiberoPickPlaceExpert acts in one env: got a tensordict of batch size "
+                f"{tuple(tensordict.batch_size)} (use one expert per unbatched env)."
+            )
+        rs = _robosuite_env(self.env)
+        is_init = tensordict.get(self.in_keys[0], None)
+        if self._starts(rs, bool(is_init is not None and is_init.any())):
+            self._restart()
+        if self._scene is None:
+            self._scene = _Scene(rs, self.goal, self.slot)
+        action = torch.as_tensor(self._act(self._scene), dtype=torch.float32)
+        device = tensordict.device if tensordict.device is not None else torch.device("cpu")
+        tensordict.set(
+            self.out_keys[0], action.to(device).reshape(*tensordict.batch_size, action.shape[-1])
+        )
+        return tensordict

@@ -1,0 +1,130 @@
+"""What the joint and the push experts share (:class:`_ScriptedExpert`: the env, the episode
+starts, the phase bookkeeping) and their phases (:data:`JOINT_PHASES`)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+
+from sureflow_rl.collectors.libero_experts.scene import (
+    _ROT_SCALE,
+    _EpisodeStarts,
+    _robosuite_env,
+    _rotvec,
+    _Scene,
+)
+from sureflow_rl.envs._common import ACTION_KEY
+
+#: Phases of :class:`LiberoJointExpert` and :class:`LiberoPushExpert`, in order.
+JOINT_PHASES = ("approach", "descend", "grasp", "move", "release", "retreat")
+
+
+class _ScriptedExpert(TensorDictModuleBase):
+    """What the LIBERO experts other than :class:`LiberoPickPlaceExpert` share: the env, the
+    episode starts and the phase bookkeeping."""
+
+    phases = JOINT_PHASES
+    hover = 0.10  # above the first waypoint before descending (m)
+    xy_tol = 0.01
+    z_tol = 0.008
+    rot_tol = 0.08  # rad
+    close_steps = 10
+    release_steps = 6
+    stall_steps = 6
+    phase_timeout = 80  # steps in one moving phase before moving on
+    wrist_margin = 0.4  # rad from the last wrist joint's limit: the hand turned by 180 degrees
+
+    def __init__(self, env, goal, *, out_key: NestedKey = ACTION_KEY,
+                 is_init_key: NestedKey = "is_init", gain: float = 10.0):
+        super().__init__()
+        # a TorchRL env is an nn.Module: keep it out of the expert's submodules
+        object.__setattr__(self, "env", env)
+        self.goal = goal
+        self.in_keys = [is_init_key]
+        self.out_keys = [out_key]
+        self.gain = float(gain)
+        self._starts = _EpisodeStarts()
+        self.reset()
+
+    def reset(self) -> None:
+        """Starts the next call from the first phase (a new episode)."""
+        self._starts.forget()
+        self._restart()
+
+    def _restart(self) -> None:
+        self._scene = None
+        self._phase, self._count = 0, 0
+        self._hold_z = None
+        self._prev, self._stalled = None, 0
+
+    @property
+    def phase(self) -> str:
+        """The current phase's name (one of :attr:`phases`)."""
+        return self.phases[self._phase]
+
+    def released(self) -> bool:
+        """Whether the hand has let go and risen (the next goal of a sequence may start)."""
+        if self._scene is None:
+            return True
+        return self.phase == "retreat" and self._hold_z is not None and (
+            self._scene.eef[2] >= self._hold_z + 0.5 * self.hover)
+
+    def _goto(self, scene: _Scene, goal: np.ndarray, rot: np.ndarray, grip: float) -> np.ndarray:
+        delta = np.clip(self.gain * (goal - scene.eef), -1.0, 1.0)
+        rot_delta = np.clip(_rotvec(rot @ scene.eef_rot.T) / _ROT_SCALE, -1.0, 1.0)
+        return np.concatenate([delta, rot_delta, [grip]])
+
+    def _stall(self, value: np.ndarray, tol: float = 1e-3) -> bool:
+        """Whether ``value`` (a position, a joint) stopped changing for ``stall_steps`` steps."""
+        value = np.atleast_1d(np.asarray(value, dtype=float))
+        if self._prev is not None and float(np.abs(value - self._prev).max()) < tol:
+            self._stalled += 1
+        else:
+            self._stalled = 0
+        self._prev = value
+        return self._stalled >= self.stall_steps
+
+    def _next(self, phase: int) -> None:
+        self._phase, self._count = phase, 0
+        self._prev, self._stalled = None, 0
+
+    def _travel(self, scene: _Scene, point: np.ndarray, rot: np.ndarray, grip: float):
+        """Approach: above ``point`` at no lower height than the hand's, turned to ``rot``;
+        the action and whether it has arrived."""
+        eef = scene.eef
+        goal = point + np.array([0.0, 0.0, self.hover])
+        if np.linalg.norm((eef - goal)[:2]) > 0.03:
+            goal[2] = max(goal[2], eef[2])  # never sweep down through the scene
+        rot_err = np.linalg.norm(_rotvec(rot @ scene.eef_rot.T))
+        arrived = (np.linalg.norm((eef - goal)[:2]) < self.xy_tol
+                   and abs(eef[2] - goal[2]) < 0.02 and rot_err < self.rot_tol)
+        return self._goto(scene, goal, rot, grip), arrived or self._count > 2 * self.phase_timeout
+
+    def _make_scene(self, rs) -> _Scene:
+        raise NotImplementedError
+
+    def _act(self, scene: _Scene) -> np.ndarray:
+        raise NotImplementedError
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if tensordict.batch_size.numel() != 1:
+            raise ValueError(
+                f"{type(self).__name__} acts in one env: got a tensordict of batch size "
+                f"{tuple(tensordict.batch_size)} (use one expert per unbatched env)."
+            )
+        rs = _robosuite_env(self.env)
+        is_init = tensordict.get(self.in_keys[0], None)
+        if self._starts(rs, bool(is_init is not None and is_init.any())):
+            self._restart()
+        if self._scene is None:
+            self._scene = self._make_scene(rs)
+        self._count += 1
+        action = torch.as_tensor(self._act(self._scene), dtype=torch.float32)
+        device = tensordict.device if tensordict.device is not None else torch.device("cpu")
+        tensordict.set(
+            self.out_keys[0], action.to(device).reshape(*tensordict.batch_size, action.shape[-1])
+        )
+        return tensordict

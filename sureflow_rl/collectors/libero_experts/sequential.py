@@ -1,0 +1,209 @@
+"""A goal of several predicates, one sub-expert at a time (:class:`LiberoSequentialExpert`),
+and the choice of the expert for a task's goal (:func:`make_libero_expert`)."""
+
+from __future__ import annotations
+
+import numpy as np
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from sureflow_rl.collectors.libero_experts.goals import (
+    LiberoGoal,
+    LiberoJointGoal,
+    LiberoPickPlaceGoal,
+    parse_libero_goals,
+)
+from sureflow_rl.collectors.libero_experts.joint import LiberoJointExpert
+from sureflow_rl.collectors.libero_experts.pick_place import LiberoPickPlaceExpert
+from sureflow_rl.collectors.libero_experts.push import LiberoPushExpert
+from sureflow_rl.collectors.libero_experts.scene import _EpisodeStarts, _robosuite_env, _Scene
+from sureflow_rl.envs._common import ACTION_KEY
+
+
+class LiberoSequentialExpert(TensorDictModuleBase):
+    """Scripts a LIBERO goal of one or more predicates, one sub-expert at a time.
+
+    The sub-experts (each planned at the start of an episode, from the simulator's state):
+
+    - :class:`LiberoPickPlaceExpert` for an ``On`` / ``In`` predicate,
+    - :class:`LiberoPushExpert` for an ``On <object> <region>`` whose object is too wide to grasp
+      and flat (a plate),
+    - :class:`LiberoJointExpert` for ``Open`` / ``Close`` / ``TurnOn`` / ``TurnOff``.
+
+    Order: the BDDL's, except that ``Open`` / ``TurnOn`` / ``TurnOff`` come first and ``Close``
+    last (a drawer or a door is closed once what goes inside is in), and that an ``In`` / ``On``
+    whose region belongs to a closed part (a drawer) is preceded by an ``Open`` of it when the
+    goal has none. The next sub-expert takes over once the current predicate holds (the env's own
+    ``_eval_predicate``) and the hand has let go and risen -- at once for a predicate that holds
+    before it was scripted. The episode succeeds when all hold (LIBERO's conjunction).
+
+    Args:
+        env: as for :class:`LiberoPickPlaceExpert`.
+        **kwargs: forwarded to every sub-expert (``out_key``, ``is_init_key``, ``gain``;
+            ``max_retries`` to the pick-and-place ones).
+
+    Raises:
+        ValueError: a predicate the experts do not script (names the task and it).
+
+    Examples:
+        >>> from sureflow_rl.envs.libero import make_libero_env  # doctest: +SKIP
+        >>> env = make_libero_env(0, "libero_10", render_images=False)  # doctest: +SKIP
+        >>> [g.obj for g in LiberoSequentialExpert(env).goals]  # doctest: +SKIP
+        ['alphabet_soup_1', 'tomato_sauce_1']
+    """
+
+    spread = 0.55  # objects sharing an ``On`` region: up to this far along its diagonal
+
+    def __init__(self, env, **kwargs):
+        super().__init__()
+        object.__setattr__(self, "env", env)
+        rs = _robosuite_env(env)
+        task = getattr(getattr(env, "task_files", None), "name", None)
+        self.goals = parse_libero_goals(rs.parsed_problem, task=task)
+        self._kwargs = dict(kwargs)
+        self.in_keys = [kwargs.get("is_init_key", "is_init")]
+        self.out_keys = [kwargs.get("out_key", ACTION_KEY)]
+        self.experts: list = []
+        self._starts = _EpisodeStarts()
+        if getattr(rs, "sim", None) is not None:
+            self._make_plan(rs)  # the goals' objects, parts and ranges exist in the scene
+        self.reset()
+
+    def reset(self) -> None:
+        """Starts the next call from the first predicate (a new episode)."""
+        self._starts.forget()
+        self._restart()
+
+    def _restart(self) -> None:
+        self._current = 0
+        self.experts = []
+
+    @property
+    def current(self) -> int:
+        """The index (in :attr:`plan`) of the goal being scripted."""
+        return self._current
+
+    @property
+    def plan(self) -> list[LiberoGoal]:
+        """This episode's goals in the order they are scripted (empty before its first step)."""
+        return [e.goal for e in self.experts]
+
+    def _make_plan(self, rs) -> list:
+        order = {"open": 0, "turnon": 0, "turnoff": 0, "on": 1, "in": 1, "close": 2}
+        goals: list[LiberoGoal] = []
+        for goal in sorted(self.goals, key=lambda g: order[g.relation]):
+            opener = _opener(rs, goal)
+            if opener is not None and opener not in goals and opener not in self.goals:
+                goals.append(opener)
+            goals.append(goal)
+        return [self._expert(rs, g, self._slot(g)) for g in goals]
+
+    def _slot(self, goal: LiberoGoal) -> tuple[float, float] | None:
+        """Where an ``On`` goal's object goes in a region several objects are put on: spread
+        along the region's diagonal, in the BDDL's order."""
+        if not isinstance(goal, LiberoPickPlaceGoal) or goal.relation != "on":
+            return None
+        sharing = [g for g in self.goals if isinstance(g, LiberoPickPlaceGoal)
+                   and g.relation == "on" and g.target == goal.target]
+        if len(sharing) < 2:
+            return None
+        u = float(np.linspace(-self.spread, self.spread, len(sharing))[sharing.index(goal)])
+        return (u, u)
+
+    def _expert(self, rs, goal: LiberoGoal, slot=None):
+        if isinstance(goal, LiberoJointGoal):
+            kwargs = {k: v for k, v in self._kwargs.items() if k != "max_retries"}
+            return LiberoJointExpert(self.env, goal, **kwargs)
+        if (goal.target in rs.object_sites_dict and getattr(rs, "sim", None) is not None
+                and LiberoPushExpert.suits(_Scene(rs, goal))):
+            kwargs = {k: v for k, v in self._kwargs.items() if k != "max_retries"}
+            return LiberoPushExpert(self.env, goal, **kwargs)
+        return LiberoPickPlaceExpert(self.env, goal=goal, slot=slot, **self._kwargs)
+
+    def _done(self, rs, k: int) -> bool:
+        expert = self.experts[k]
+        return bool(rs._eval_predicate(expert.goal.predicate)) and expert.released()
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        rs = _robosuite_env(self.env)
+        is_init = tensordict.get(self.in_keys[0], None)
+        if self._starts(rs, bool(is_init is not None and is_init.any())):
+            self._restart()
+        if not self.experts:
+            self.experts = self._make_plan(rs)
+        while self._current < len(self.experts) - 1 and self._done(rs, self._current):
+            self._current += 1
+        return self.experts[self._current](tensordict)
+
+
+def _opener(rs, goal: LiberoGoal) -> LiberoJointGoal | None:
+    """``Open <region>`` for an ``On`` / ``In`` into the region of a part that is not open (a
+    closed drawer), else ``None``."""
+    if not isinstance(goal, LiberoPickPlaceGoal) or goal.target not in rs.object_sites_dict:
+        return None
+    if not getattr(rs.object_sites_dict[goal.target], "joints", None):
+        return None
+    if rs._eval_predicate(["open", goal.target]):
+        return None
+    return LiberoJointGoal(task=goal.task, relation="open", target=goal.target)
+
+
+def make_libero_expert(
+    task: int | str, env=None, **kwargs
+) -> LiberoPickPlaceExpert | LiberoSequentialExpert:
+    """The scripted expert of LIBERO task ``task`` acting in ``env`` (``make_expert("libero",
+    ...)``).
+
+    Args:
+        task: the env's task: its name (or the same with spaces) or its index in the suite.
+        env: the LIBERO env (:func:`~sureflow_rl.envs.libero.make_libero_env`) of that task.
+        **kwargs: forwarded to :class:`LiberoPickPlaceExpert`.
+
+    Returns:
+        a :class:`LiberoPickPlaceExpert` for a single ``On`` / ``In`` goal, a
+        :class:`LiberoSequentialExpert` for several.
+
+    Raises:
+        ValueError: no ``env``, an env of another task, or a goal it cannot script.
+
+    Examples:
+        >>> from sureflow_rl.envs.libero import make_libero_env  # doctest: +SKIP
+        >>> env = make_libero_env(0, "libero_object", render_images=False)  # doctest: +SKIP
+        >>> make_libero_expert(0, env=env).goal.obj  # doctest: +SKIP
+        'alphabet_soup_1'
+    """
+    if env is None:
+        raise ValueError(
+            f"the LIBERO expert of task {task!r} reads the simulator of the env it acts in: pass "
+            "env=make_libero_env(task, ...) (make_expert('libero', task, env=env))."
+        )
+    files = getattr(getattr(env, "base_env", env), "task_files", None)
+    if files is not None:
+        same = (
+            int(task) == files.task_id
+            if isinstance(task, (int, np.integer)) or str(task).isdigit()
+            else str(task).strip().replace(" ", "_") == files.name
+        )
+        if not same:
+            raise ValueError(
+                f"make_libero_expert: task {task!r} is not the env's task {files.name!r} "
+                f"(index {files.task_id} of {files.suite!r})."
+            )
+    rs = _robosuite_env(env)
+    goals = parse_libero_goals(rs.parsed_problem, task=getattr(files, "name", None))
+    if len(goals) == 1 and _plain_pick_place(rs, goals[0]):
+        return LiberoPickPlaceExpert(env, **kwargs)
+    return LiberoSequentialExpert(env, **kwargs)
+
+
+def _plain_pick_place(rs, goal: LiberoGoal) -> bool:
+    """Whether one :class:`LiberoPickPlaceExpert` scripts ``goal`` alone: an ``On`` / ``In``
+    whose region belongs to no part that may need opening and whose object is not pushed."""
+    if not isinstance(goal, LiberoPickPlaceGoal):
+        return False
+    site = rs.object_sites_dict.get(goal.target)
+    if site is None:
+        return True
+    if getattr(site, "joints", None):
+        return False
+    return getattr(rs, "sim", None) is None or not LiberoPushExpert.suits(_Scene(rs, goal))
