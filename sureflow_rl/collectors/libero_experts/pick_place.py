@@ -6,7 +6,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
@@ -18,6 +17,7 @@ from sureflow_rl.collectors.libero_experts.goals import (
 from sureflow_rl.collectors.libero_experts.scene import (
     _R_DOWN,
     _ROT_SCALE,
+    _episode_env,
     _EpisodeStarts,
     _hand_clearance,
     _hold,
@@ -26,6 +26,7 @@ from sureflow_rl.collectors.libero_experts.scene import (
     _rotvec,
     _Scene,
     _wrist_yaw,
+    _write_action,
 )
 from sureflow_rl.envs._common import ACTION_KEY
 
@@ -489,20 +490,7 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
         return self._stalled >= self.stall_steps
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if tensordict.batch_size.numel() != 1:
-            raise ValueError(
-                f"LiberoPickPlaceExpert acts in one env: got a tensordict of batch size "
-                f"{tuple(tensordict.batch_size)} (use one expert per unbatched env)."
-            )
-        rs = _robosuite_env(self.env)
-        is_init = tensordict.get(self.in_keys[0], None)
-        if self._starts(rs, bool(is_init is not None and is_init.any())):
-            self._restart()
+        rs = _episode_env(self, tensordict)
         if self._scene is None:
             self._scene = _Scene(rs, self.goal, self.slot)
-        action = torch.as_tensor(self._act(self._scene), dtype=torch.float32)
-        device = tensordict.device if tensordict.device is not None else torch.device("cpu")
-        tensordict.set(
-            self.out_keys[0], action.to(device).reshape(*tensordict.batch_size, action.shape[-1])
-        )
-        return tensordict
+        return _write_action(tensordict, self.out_keys[0], self._act(self._scene))

@@ -7,6 +7,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+import torch
+from tensordict import TensorDictBase
 
 from sureflow_rl.collectors.libero_experts.goals import LiberoPickPlaceGoal
 
@@ -34,6 +36,35 @@ def _robosuite_env(env):
             "workers are not reachable)."
         )
     return rs
+
+
+def _episode_env(expert, tensordict: TensorDictBase):
+    """The robosuite env an expert acts in (its ``env``), after restarting the expert when a new
+    episode has begun (the tensordict's ``is_init`` entry, ``expert.in_keys[0]``, or the
+    simulator's own restart: ``expert._starts``).
+
+    Raises:
+        ValueError: a batched tensordict (an expert acts in one unbatched env).
+    """
+    if tensordict.batch_size.numel() != 1:
+        raise ValueError(
+            f"{type(expert).__name__} acts in one env: got a tensordict of batch size "
+            f"{tuple(tensordict.batch_size)} (use one expert per unbatched env)."
+        )
+    rs = _robosuite_env(expert.env)
+    is_init = tensordict.get(expert.in_keys[0], None)
+    if expert._starts(rs, bool(is_init is not None and is_init.any())):
+        expert._restart()
+    return rs
+
+
+def _write_action(tensordict: TensorDictBase, key, action: np.ndarray) -> TensorDictBase:
+    """``action`` (``[7]``) written at ``key`` as float32 ``[*batch, 7]`` on the tensordict's
+    device."""
+    action = torch.as_tensor(action, dtype=torch.float32)
+    device = tensordict.device if tensordict.device is not None else torch.device("cpu")
+    tensordict.set(key, action.to(device).reshape(*tensordict.batch_size, action.shape[-1]))
+    return tensordict
 
 
 def _rotvec(rot: np.ndarray) -> np.ndarray:

@@ -4,17 +4,17 @@ starts, the phase bookkeeping) and their phases (:data:`JOINT_PHASES`)."""
 from __future__ import annotations
 
 import numpy as np
-import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
 from sureflow_rl.collectors.libero_experts.scene import (
     _ROT_SCALE,
+    _episode_env,
     _EpisodeStarts,
-    _robosuite_env,
     _rotvec,
     _Scene,
+    _write_action,
 )
 from sureflow_rl.envs._common import ACTION_KEY
 
@@ -110,21 +110,8 @@ class _ScriptedExpert(TensorDictModuleBase):
         raise NotImplementedError
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if tensordict.batch_size.numel() != 1:
-            raise ValueError(
-                f"{type(self).__name__} acts in one env: got a tensordict of batch size "
-                f"{tuple(tensordict.batch_size)} (use one expert per unbatched env)."
-            )
-        rs = _robosuite_env(self.env)
-        is_init = tensordict.get(self.in_keys[0], None)
-        if self._starts(rs, bool(is_init is not None and is_init.any())):
-            self._restart()
+        rs = _episode_env(self, tensordict)
         if self._scene is None:
             self._scene = self._make_scene(rs)
         self._count += 1
-        action = torch.as_tensor(self._act(self._scene), dtype=torch.float32)
-        device = tensordict.device if tensordict.device is not None else torch.device("cpu")
-        tensordict.set(
-            self.out_keys[0], action.to(device).reshape(*tensordict.batch_size, action.shape[-1])
-        )
-        return tensordict
+        return _write_action(tensordict, self.out_keys[0], self._act(self._scene))

@@ -16,7 +16,12 @@ from sureflow_rl.collectors.libero_experts.goals import (
 from sureflow_rl.collectors.libero_experts.joint import LiberoJointExpert
 from sureflow_rl.collectors.libero_experts.pick_place import LiberoPickPlaceExpert
 from sureflow_rl.collectors.libero_experts.push import LiberoPushExpert
-from sureflow_rl.collectors.libero_experts.scene import _EpisodeStarts, _robosuite_env, _Scene
+from sureflow_rl.collectors.libero_experts.scene import (
+    _episode_env,
+    _EpisodeStarts,
+    _robosuite_env,
+    _Scene,
+)
 from sureflow_rl.envs._common import ACTION_KEY
 
 
@@ -125,10 +130,7 @@ class LiberoSequentialExpert(TensorDictModuleBase):
         return bool(rs._eval_predicate(expert.goal.predicate)) and expert.released()
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        rs = _robosuite_env(self.env)
-        is_init = tensordict.get(self.in_keys[0], None)
-        if self._starts(rs, bool(is_init is not None and is_init.any())):
-            self._restart()
+        rs = _episode_env(self, tensordict)
         if not self.experts:
             self.experts = self._make_plan(rs)
         while self._current < len(self.experts) - 1 and self._done(rs, self._current):
