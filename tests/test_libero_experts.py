@@ -70,6 +70,18 @@ def test_expert_refuses_an_env_without_simulator():
         libero_experts.LiberoPickPlaceExpert(SimpleNamespace())
 
 
+def test_an_expert_refuses_a_batched_tensordict_naming_itself():
+    from tensordict import TensorDict
+
+    from sureflow_rl.collectors.libero_experts.scene import _episode_env
+
+    class SomeExpert:  # what _episode_env reads of an expert: its class name, env, in_keys
+        env, in_keys = SimpleNamespace(), ["is_init"]
+
+    with pytest.raises(ValueError, match=r"SomeExpert acts in one env: .* batch size \(2,\)"):
+        _episode_env(SomeExpert(), TensorDict({}, batch_size=[2]))
+
+
 def test_expert_refuses_an_unscriptable_env_goal():
     problem = {"goal_state": [["open", "wooden_cabinet_1_middle_region"]]}
     env = SimpleNamespace(
