@@ -4,7 +4,8 @@
 #
 # lerobot 0.4.4 pins torch < 2.11 and torchvision < 0.26, which conflict with the main venv's
 # torch 2.13, so it lives in its own venv. PyPI's torch 2.10 wheel brings its CUDA libraries
-# (about 3 GB, a few minutes to install); only the CPU is used. Frames are decoded through
+# (about 3 GB, a few minutes to install); only the CPU is used. TorchRL stays at 0.14.1 here
+# (0.15 needs torch >= 2.11). Frames are decoded through
 # lerobot's `pyav` backend: its default, torchcodec, needs system FFmpeg libraries.
 #
 # Usage:   bash scripts/lerobot_env.sh              # build (if missing) + run the tests
@@ -21,12 +22,16 @@ CHECK="import lerobot.datasets.lerobot_dataset, sureflow_rl.data.lerobot, pyarro
 if [[ ! -x "$VENV/bin/python" ]] || ! "$VENV/bin/python" -c "$CHECK" 2>/dev/null; then
     echo "[lerobot_env] building $VENV with $PYTHON"
     "$PYTHON" -m venv "$VENV"
-    # One resolve: lerobot with its own pins (torch, torchvision, av 15, datasets 4), this repo
-    # without extras, TorchRL / tensordict at the main venv's versions, the format libraries at
-    # theirs (constraints.txt).
-    pins=$(grep -E '^(torchrl|tensordict|pyarrow|av)==' constraints.txt | tr '\n' ' ')
+    # One resolve: lerobot with its own pins (torch 2.10, torchvision, av 15, datasets 4), the
+    # format libraries at the main venv's versions (constraints.txt) and TorchRL 0.14.1: the
+    # main venv's torchrl 0.15 needs torch >= 2.11, and what these tests import of this repo
+    # (sureflow_rl.data.lerobot) runs on both. So this repo goes in without its dependencies,
+    # which are listed here instead.
+    pins=$(grep -E '^(pyarrow|av)==' constraints.txt | tr '\n' ' ')
     "$VENV/bin/python" -m pip install -q --progress-bar off "lerobot==0.4.4" $pins \
-        "pytest>=7" "pytest-timeout>=2" -e .
+        "torchrl==0.14.1" "tensordict==0.14.3" "hydra-core>=1.3" "omegaconf>=2.3" "tqdm>=4.60" \
+        "matplotlib>=3.7" "safetensors>=0.4" "pytest>=7" "pytest-timeout>=2"
+    "$VENV/bin/python" -m pip install -q --progress-bar off --no-deps -e .
     "$VENV/bin/python" -c "$CHECK"
     echo "[lerobot_env] install took $(( $(date +%s) - t0 )) s"
 else

@@ -22,6 +22,7 @@ from .normalization import Normalizer
 from .resnet_gn import ResNet18GN
 from .sampling import euler_sample, urflow_refine
 from .time_embedding import TimeEmbedding
+from .torchrl_flow import SUREFlowVelocityNetwork, make_flow_matching_policy
 from .uncertainty import gate_horizon, sample_spread, select_candidates, step_logvar
 
 __all__ = [
@@ -43,12 +44,14 @@ __all__ = [
     "SUREFlowActor",
     "SUREFlowConfig",
     "SUREFlowNetwork",
+    "SUREFlowVelocityNetwork",
     "TaskEncoder",
     "TimeEmbedding",
     "URFlowHeads",
     "chunk_executor",
     "euler_sample",
     "gate_horizon",
+    "make_flow_matching_policy",
     "make_task_encoder",
     "sample_spread",
     "select_candidates",
