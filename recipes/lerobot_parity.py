@@ -89,8 +89,8 @@ def train_arm(arm: str, tcfg: DictConfig) -> dict[str, Any]:
     train_time = time.perf_counter() - t0
     results = trainer.evaluate(train_time, compare_refinement=True)
     utils.write_outputs(trainer.out_dir, results, trainer.history)
-    entry = {"arm": arm, "config": config, "results": results, "history": trainer.history,
-             "wall_time_s": time.perf_counter() - t0}
+    entry = {"arm": arm, "commit": git_commit(), "config": config, "results": results,
+             "history": trainer.history, "wall_time_s": time.perf_counter() - t0}
     write_json(marker, entry)
     return entry
 
@@ -194,6 +194,14 @@ def plot(out: Path, summary: Mapping[str, Any]) -> None:
     fig.savefig(out / "training.png", dpi=110)
 
 
+def versions() -> dict[str, str]:
+    """The versions of the libraries the two arms differ through (TorchRL's column mapping, the
+    parquet and video libraries)."""
+    from importlib.metadata import version
+
+    return {name: version(name) for name in ("torchrl", "tensordict", "pyarrow", "av")}
+
+
 def run_parity(cfg: DictConfig) -> dict[str, Any]:
     t0 = time.perf_counter()
     work = Path(cfg.work_dir or cache_root() / "runs" / "lerobot_parity")
@@ -207,7 +215,7 @@ def run_parity(cfg: DictConfig) -> dict[str, Any]:
     tasks = list(arms["original"]["results"]["tasks"])
     summary = {
         "benchmark": "lerobot_parity", "command": command_line(), "commit": git_commit(),
-        "machine": machine(), "preset": str(base.model.preset),
+        "machine": machine(), "versions": versions(), "preset": str(base.model.preset),
         "train_config_name": cfg.train_config_name,
         "train_overrides": list(cfg.train_overrides), "num_threads": int(cfg.num_threads),
         "tolerance": tolerance, "tasks": tasks, "export": exported,
@@ -218,6 +226,7 @@ def run_parity(cfg: DictConfig) -> dict[str, Any]:
                         "task and setting on the same seeds in both arms. Parity: |difference| < "
                         f"{tolerance} and its 95% interval (Bonett-Price) contains 0."),
         "comparisons": comparisons,
+        "trained_at": {arm: arms[arm].get("commit") for arm in ARMS},
         "wall_time_s": {"this_invocation": time.perf_counter() - t0,
                         **{arm: arms[arm]["wall_time_s"] for arm in ARMS}},
         "arms": arms,
