@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import json
 import logging
-import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -96,18 +95,11 @@ def train_run(name: str, train_cfg: DictConfig, out_dir: Path, reuse: bool) -> d
     cfg.out_dir = str(run_dir)
     cfg_dict = OmegaConf.to_container(cfg, resolve=True)
     marker = run_dir / "ablation_run.json"
-    if reuse and marker.is_file():
-        previous = json.loads(marker.read_text())
-        if previous.get("config") == cfg_dict:
-            log.info("ablation %s: reusing %s", name, run_dir)
-            return previous
-    t0 = time.perf_counter()
-    trainer = utils.make_trainer(cfg)
-    trainer.train()
-    train_time = time.perf_counter() - t0
-    results = trainer.evaluate(train_time,
-                               compare_refinement=bool(cfg.eval.compare_refinement))
-    utils.write_outputs(trainer.out_dir, results, trainer.history)
+    previous = utils.finished_run(marker, cfg_dict) if reuse else None
+    if previous is not None:
+        log.info("ablation %s: reusing %s", name, run_dir)
+        return previous
+    trainer, results, train_time = utils.train_and_evaluate(cfg)
     entry = {
         "name": name,
         "run_dir": str(run_dir),

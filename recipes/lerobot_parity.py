@@ -49,7 +49,7 @@ def arm_config(cfg: DictConfig, arm: str, work: Path) -> DictConfig:
     from hydra import compose
 
     overrides = [*cfg.train_overrides, f"train.num_threads={int(cfg.num_threads)}",
-                 "resume=true", f"out_dir={work / arm}"]
+                 "resume=true", "eval.compare_refinement=true", f"out_dir={work / arm}"]
     if arm == "lerobot":
         overrides += ["dataset.source=lerobot", f"dataset.dir={work / 'export'}",
                       f"dataset.import_dir={work / 'import'}"]
@@ -78,17 +78,12 @@ def train_arm(arm: str, tcfg: DictConfig) -> dict[str, Any]:
     run_dir = Path(tcfg.out_dir)
     marker = run_dir / "parity_run.json"
     config = OmegaConf.to_container(tcfg, resolve=True)
-    if marker.is_file():
-        previous = json.loads(marker.read_text())
-        if previous["config"] == config:
-            log.info("arm %s: reusing %s", arm, run_dir)
-            return previous
+    previous = utils.finished_run(marker, config)
+    if previous is not None:
+        log.info("arm %s: reusing %s", arm, run_dir)
+        return previous
     t0 = time.perf_counter()
-    trainer = utils.make_trainer(tcfg)
-    trainer.train()
-    train_time = time.perf_counter() - t0
-    results = trainer.evaluate(train_time, compare_refinement=True)
-    utils.write_outputs(trainer.out_dir, results, trainer.history)
+    trainer, results, _ = utils.train_and_evaluate(tcfg)
     entry = {"arm": arm, "commit": git_commit(), "config": config, "results": results,
              "history": trainer.history, "wall_time_s": time.perf_counter() - t0}
     write_json(marker, entry)

@@ -439,6 +439,28 @@ def make_trainer(cfg: DictConfig) -> Trainer:
     return trainer
 
 
+def finished_run(marker: Path, config: dict[str, Any]) -> dict[str, Any] | None:
+    """The entry a finished run wrote to ``marker`` (JSON with a ``"config"``) if it was trained
+    from ``config``, else None (no marker, or another config: the run is trained again)."""
+    if not marker.is_file():
+        return None
+    previous = json.loads(marker.read_text())
+    return previous if previous.get("config") == config else None
+
+
+def train_and_evaluate(cfg: DictConfig) -> tuple[Trainer, dict[str, Any], float]:
+    """The main job's run of ``cfg`` in this process: trains (resuming when ``cfg.resume``),
+    evaluates with refinement on (and off when ``eval.compare_refinement``) and writes the run's
+    outputs (:func:`write_outputs`); returns the trainer, the results and the training time."""
+    t0 = time.perf_counter()
+    trainer = make_trainer(cfg)
+    trainer.train()
+    train_time = time.perf_counter() - t0
+    results = trainer.evaluate(train_time, compare_refinement=bool(cfg.eval.compare_refinement))
+    write_outputs(trainer.out_dir, results, trainer.history)
+    return trainer, results, train_time
+
+
 def write_outputs(out_dir: Path, results: dict, history: list[dict]) -> None:
     """``results.json``, ``results.csv``, ``success.png`` (95% intervals) and ``training.png``
     of a training run (``recipes/train.py``, ``recipes/ablations.py``)."""
