@@ -27,5 +27,7 @@ if [[ $full == 1 ]]; then
   # module-scoped fixtures (a shared recipe run) are built once
   tier=(-n auto --dist loadfile)
 fi
+# numpy's OpenBLAS single-threaded (tests/conftest.py says why), set before numpy loads
+export OPENBLAS_NUM_THREADS="${OPENBLAS_NUM_THREADS:-1}"
 # ${a[@]+"${a[@]}"}: an empty array expands to nothing under `set -u` (bash < 4.4 too)
 exec .venv/bin/python -m pytest -q --doctest-modules ${tier[@]+"${tier[@]}"} ${args[@]+"${args[@]}"}

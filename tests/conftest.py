@@ -7,6 +7,11 @@ from pathlib import Path
 from types import ModuleType
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+# numpy's OpenBLAS threads, in these processes and the recipe / benchmark processes the tests start
+# (they inherit the variable): beside the other pytest worker and a benchmark's busy process on
+# 2 cores, their spin-waiting made each small BLAS call take a scheduler slice, and one
+# matplotlib tight_layout of a 3-step run took 14 minutes. Torch's threads are set per test.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import pytest
 import torch
