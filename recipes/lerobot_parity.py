@@ -34,7 +34,7 @@ import utils  # recipes/utils.py: the script's directory is on sys.path
 from omegaconf import DictConfig, OmegaConf
 
 from sureflow_rl._cache_root import cache_root
-from sureflow_rl.evaluation.statistics import paired_comparison
+from sureflow_rl.evaluation.statistics import compare_task_outcomes
 from sureflow_rl.training.run_records import command_line, git_commit, machine, write_json
 
 log = logging.getLogger("sureflow_rl.lerobot_parity")
@@ -97,27 +97,17 @@ def outcomes(results: Mapping[str, Any], setting: str) -> dict[str, tuple[list, 
 
 def compare(original: Mapping[str, Any], lerobot: Mapping[str, Any], setting: str,
             tolerance: float) -> dict[str, Any]:
-    """``lerobot - original`` paired over every episode of ``setting``, pooled and per task.
+    """``lerobot - original`` paired over every episode of ``setting``, pooled and per task
+    (``compare_task_outcomes``), with the parity verdict on the pooled difference.
 
     Raises:
         ValueError: the arms were evaluated on different tasks or episode seeds.
     """
-    a, b = outcomes(lerobot, setting), outcomes(original, setting)
-    if list(a) != list(b):
-        raise ValueError(f"lerobot_parity: the arms evaluated different tasks {list(a)} and "
-                         f"{list(b)}.")
-    pooled_a, pooled_b, per_task = [], [], {}
-    for task, (seeds, succ) in a.items():
-        if seeds != b[task][0]:
-            raise ValueError(f"lerobot_parity: task {task!r} was evaluated on different episode "
-                             "seeds in the two arms: the outcomes are not paired.")
-        per_task[task] = paired_comparison(succ, b[task][1])
-        pooled_a += succ
-        pooled_b += b[task][1]
-    overall = paired_comparison(pooled_a, pooled_b)
+    c = compare_task_outcomes(outcomes(lerobot, setting), outcomes(original, setting))
+    overall = c["overall"]
     lo, hi = overall["difference_ci"]
     overall["parity"] = bool(abs(overall["difference"]) < tolerance and lo <= 0.0 <= hi)
-    return {"overall": overall, "per_task": per_task}
+    return c
 
 
 def format_table(summary: Mapping[str, Any]) -> str:

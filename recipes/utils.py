@@ -451,7 +451,8 @@ def finished_run(marker: Path, config: dict[str, Any]) -> dict[str, Any] | None:
 def train_and_evaluate(cfg: DictConfig) -> tuple[Trainer, dict[str, Any], float]:
     """The main job's run of ``cfg`` in this process: trains (resuming when ``cfg.resume``),
     evaluates with refinement on (and off when ``eval.compare_refinement``) and writes the run's
-    outputs (:func:`write_outputs`); returns the trainer, the results and the training time."""
+    outputs (:func:`write_outputs`); returns the trainer, the results and the seconds from
+    set-up (demonstrations, model) to the end of training."""
     t0 = time.perf_counter()
     trainer = make_trainer(cfg)
     trainer.train()

@@ -52,6 +52,7 @@ from sureflow_rl.evaluation.runner import (
 )
 from sureflow_rl.evaluation.statistics import (
     compare_evaluations,
+    compare_task_outcomes,
     paired_comparison,
     wilson_interval,
 )
@@ -69,6 +70,7 @@ __all__ = [
     "TaskEvaluation",
     "calibration_metrics",
     "compare_evaluations",
+    "compare_task_outcomes",
     "episode_seed",
     "evaluate",
     "evaluate_calibration",

@@ -47,6 +47,7 @@ __all__ = [
     "bootstrap_mean_of_groups",
     "bootstrap_top_k",
     "compare_evaluations",
+    "compare_task_outcomes",
     "holm_correction",
     "paired_comparison",
     "wilson_interval",
@@ -124,9 +125,46 @@ def paired_comparison(a: Sequence[bool], b: Sequence[bool], z: float = _Z95) -> 
     }
 
 
+def compare_task_outcomes(
+    a: Mapping[str, tuple[Sequence[int], Sequence[bool]]],
+    b: Mapping[str, tuple[Sequence[int], Sequence[bool]]],
+) -> dict[str, Any]:
+    """:func:`paired_comparison` of two settings given per task as ``(episode seeds,
+    successes)``, per task and pooled over tasks (``a`` first).
+
+    Returns:
+        ``{"overall": ..., "per_task": {task: ...}}``; with equal episode counts per task,
+        ``overall``'s rates are the means of the per-task rates.
+
+    Raises:
+        ValueError: the two have different tasks, or a task's episodes have different seeds
+            (then the outcomes are not paired; the message names the task).
+
+    Examples:
+        >>> c = compare_task_outcomes({"t": ([1, 2], [True, True])}, {"t": ([1, 2], [True, False])})
+        >>> c["overall"]["difference"], c["per_task"]["t"]["discordant"]
+        (0.5, [1, 0])
+    """
+    if list(a) != list(b):
+        raise ValueError(f"compare_task_outcomes: different tasks {list(a)} and {list(b)}.")
+    per_task, pooled_a, pooled_b = {}, [], []
+    for task, (seeds, successes) in a.items():
+        other_seeds, other = b[task]
+        if list(seeds) != list(other_seeds):
+            raise ValueError(
+                f"compare_task_outcomes: task {task!r} was evaluated on different episode seeds "
+                f"({list(seeds)[:3]}... vs {list(other_seeds)[:3]}...): the outcomes are not "
+                "paired."
+            )
+        per_task[task] = paired_comparison(successes, other)
+        pooled_a += list(successes)
+        pooled_b += list(other)
+    return {"overall": paired_comparison(pooled_a, pooled_b), "per_task": per_task}
+
+
 def compare_evaluations(a, b) -> dict[str, Any]:
-    """:func:`paired_comparison` of two :class:`~sureflow_rl.evaluation.EvaluationResult` s run
-    on the same tasks and episode seeds (e.g. refinement on vs off), per task and pooled.
+    """:func:`compare_task_outcomes` of two :class:`~sureflow_rl.evaluation.EvaluationResult` s
+    run on the same tasks and episode seeds (e.g. refinement on vs off), per task and pooled.
 
     Returns:
         ``{"overall": ..., "per_task": {task: ...}}`` (each a :func:`paired_comparison` dict,
@@ -137,22 +175,10 @@ def compare_evaluations(a, b) -> dict[str, Any]:
         ValueError: the two results have different tasks, or a task's episodes have different
             seeds (then the outcomes are not paired; the message names the task).
     """
-    if list(a.per_task) != list(b.per_task):
-        raise ValueError(
-            f"compare_evaluations: different tasks {list(a.per_task)} and {list(b.per_task)}."
-        )
-    per_task, pooled_a, pooled_b = {}, [], []
-    for task, ra in a.per_task.items():
-        rb = b.per_task[task]
-        if ra.seeds != rb.seeds:
-            raise ValueError(
-                f"compare_evaluations: task {task!r} was evaluated on different episode seeds "
-                f"({ra.seeds[:3]}... vs {rb.seeds[:3]}...): the outcomes are not paired."
-            )
-        per_task[task] = paired_comparison(ra.successes, rb.successes)
-        pooled_a += ra.successes
-        pooled_b += rb.successes
-    return {"overall": paired_comparison(pooled_a, pooled_b), "per_task": per_task}
+    return compare_task_outcomes(
+        {task: (r.seeds, r.successes) for task, r in a.per_task.items()},
+        {task: (r.seeds, r.successes) for task, r in b.per_task.items()},
+    )
 
 
 def _percentile_interval(draws: np.ndarray, level: float) -> list[float]:
