@@ -41,6 +41,14 @@ settings:
   best_lowest_logvar: {candidates: "${candidates}", selection: lowest_logvar}
   best_closest_to_mean: {candidates: "${candidates}", selection: closest_to_mean}
 
+# Each setting against the control that separates its use of the uncertainty from re-planning
+# more often (a gate vs the fixed horizon with its planning calls) or from sampling more (best of
+# N vs the candidate closest to the candidates' mean), paired; Holm over these comparisons
+controls:
+  gate_logvar: fixed_logvar
+  gate_spread: fixed_spread
+  best_lowest_logvar: best_closest_to_mean
+
 tune:
   episodes: 10              # held-out episodes per task (Meta-World: episode seeds of another base)
   eval_seed: 1000           # their seed base (the evaluation's is the training seed)
@@ -67,12 +75,18 @@ benchmarks:
     protocol: metaworld_table1          # the recipe whose protocol and preset train the policies
     groups: [hard, very_hard]
     settings: null                      # null: every setting above
+    tune_reference: null                # null: tune.reference
+    warning_reference: null             # null: warning.reference
   libero:
     protocol: libero_suite
     groups: [libero_spatial]
-    # off, paper and at most the three settings that did best on Meta-World (fixed after the
-    # Meta-World runs, before these); first_of_n scores the failure warning
-    settings: ["off", first_of_n, paper]
+    # off, paper and at most the three settings that did best on Meta-World, fixed after the
+    # Meta-World runs and before these: of the uses of the uncertainty, the head gate (+3.2
+    # points there) with its matched fixed horizon, and best of N by the head (+1.4); its other
+    # control, the first candidate, is off
+    settings: ["off", paper, gate_logvar, fixed_logvar, best_lowest_logvar]
+    tune_reference: "off"       # the gate's held-out scores from off (it records the head's)
+    warning_reference: "off"    # the warning on off's episodes (head and refinement rate)
 
 hydra:
   run:
