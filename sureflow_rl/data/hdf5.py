@@ -48,9 +48,10 @@ from typing import Any, Union
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from tensordict import NestedKey, TensorDict
 from torchrl.data.vla import ACTION_KEY, IMAGE_KEY, OBSERVATION_KEY, STATE_KEY
+
+from sureflow_rl.data.images import parse_image_size, resize_images
 
 _has_h5py = importlib.util.find_spec("h5py") is not None
 
@@ -135,17 +136,6 @@ def _normalize_key_map(
         seen.add(dst_t)
         out.append((sources, dst_t if len(dst_t) > 1 else dst_t[0]))
     return out
-
-
-def _image_size(image_size: int | Sequence[int] | None) -> tuple[int, int] | None:
-    if image_size is None:
-        return None
-    if isinstance(image_size, int):
-        return (image_size, image_size)
-    size = tuple(int(s) for s in image_size)
-    if len(size) != 2 or min(size) <= 0:
-        raise ValueError(f"image_size must be an int or (H, W), got {image_size!r}.")
-    return size  # type: ignore[return-value]
 
 
 def list_hdf5_files(paths_or_dir: str | os.PathLike | Iterable[str | os.PathLike]) -> list[Path]:
@@ -372,16 +362,7 @@ def _read_image(data: np.ndarray, flip: bool, size: tuple[int, int] | None) -> t
         # TorchRL's LiberoEnv(flip_image=True)
         data = data[:, ::-1, ::-1]
     img = torch.from_numpy(np.ascontiguousarray(data)).permute(0, 3, 1, 2)  # [T, 3, H, W]
-    return _resize_images(img, size).contiguous()
-
-
-def _resize_images(img: torch.Tensor, size: tuple[int, int] | None) -> torch.Tensor:
-    """uint8 ``[T, 3, H, W]`` resized to ``size`` (antialiased bilinear; ``None``: as is)."""
-    if size is None or tuple(img.shape[-2:]) == size:
-        return img
-    out = F.interpolate(img.float(), size=size, mode="bilinear", antialias=True,
-                        align_corners=False)
-    return out.round_().clamp_(0, 255).to(torch.uint8)
+    return resize_images(img, size).contiguous()
 
 
 def _read_episode(
@@ -451,7 +432,7 @@ def read_hdf5_demos(
         open_the_drawer torch.Size([5, 3, 16, 16])
     """
     h5py = _require_h5py()
-    size = _image_size(image_size)
+    size = parse_image_size(image_size)
     km = _normalize_key_map(LIBERO_KEY_MAP if key_map is None else key_map)
     demos = validate_hdf5(
         path, key_map, action_key=action_key, image_keys=image_keys, instruction=instruction
@@ -514,7 +495,7 @@ def import_hdf5(
     from sureflow_rl.data.storage import DemonstrationWriter
 
     files = list_hdf5_files(paths_or_dir)
-    size = _image_size(image_size)
+    size = parse_image_size(image_size)
     km = _normalize_key_map(LIBERO_KEY_MAP if key_map is None else key_map)
     # validate every file up front: a broken file must not leave a half-written dataset behind
     validated = [

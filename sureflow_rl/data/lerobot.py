@@ -57,7 +57,7 @@ from tensordict import NestedKey, TensorDictBase
 from torchrl.data.datasets.lerobot import lerobot_columns_to_tensordict
 from torchrl.data.vla import ACTION_KEY
 
-from sureflow_rl.data.hdf5 import _image_size, _resize_images
+from sureflow_rl.data.images import parse_image_size, resize_images
 
 logger = logging.getLogger(__name__)
 
@@ -828,7 +828,7 @@ def read_lerobot_episodes(
     if episodes is None:
         episodes = validate_lerobot(root, key_map, task_names=task_names)
     fps = float(info["fps"])
-    size = _image_size(image_size)
+    size = parse_image_size(image_size)
     vector_cols = [c for c in columns if info["features"][c]["dtype"] != "video"]
     readers = {c: _VideoReader(fps) for c in columns if info["features"][c]["dtype"] == "video"}
     table_path, columns_np, order, frame = None, {}, None, None
@@ -850,7 +850,7 @@ def read_lerobot_episodes(
             for col, reader in readers.items():
                 path, start = ep.videos[col]
                 frames = torch.from_numpy(reader.read(path, start, ep.length))
-                data[col] = _resize_images(frames.permute(0, 3, 1, 2).contiguous(), size)
+                data[col] = resize_images(frames.permute(0, 3, 1, 2).contiguous(), size)
             yield ep, lerobot_columns_to_tensordict(data, key_map=columns)
     finally:
         for reader in readers.values():
