@@ -90,6 +90,24 @@ def test_machine_info():
     assert _timing.is_noisy(3.0, 2) and not _timing.is_noisy(1.0, 2)
 
 
+_compare_runs = _load("compare_runs.py", "_bench_compare_runs")
+
+
+def test_compare_runs_pairs_rounds_and_takes_the_median_ratio():
+    old = [{"train": {"cpu": {"samples_per_s": v}}, "quick": True} for v in (100.0, 200.0, 100.0)]
+    new = [{"train": {"cpu": {"samples_per_s": v}}, "quick": True} for v in (110.0, 180.0, 150.0)]
+    row = _compare_runs.compare(old, new)["train.cpu.samples_per_s"]
+    # per round 1.1, 0.9, 1.5: the median pairs round i with round i (not 140 / 133.3)
+    assert row["old"] == [100.0, 200.0, 100.0] and row["ratio_new_over_old"] == pytest.approx(1.1)
+    assert "| `train.cpu.samples_per_s` | 100 / 200 / 100 | 110 / 180 / 150 | x1.10 |" in (
+        _compare_runs.markdown(_compare_runs.compare(old, new)))
+
+
+def test_compare_runs_refuses_unequal_rounds():
+    with pytest.raises(ValueError, match="1 old and 2 new"):
+        _compare_runs.compare([{"a": 1.0}], [{"a": 1.0}, {"a": 2.0}])
+
+
 @pytest.mark.slow
 def test_inference_tiny(tmp_path):
     res = _script("run.py", "--tiny", "--sections", "inference", tmp_path=tmp_path)
