@@ -119,7 +119,7 @@ def test_actor_spec_matches_forward_and_select_out_keys():
 def test_actor_spec_spares_the_collector_a_discovery_call():
     from torchrl.collectors import Collector
     from torchrl.data import Composite, Unbounded
-    from torchrl.envs import EnvBase
+    from torchrl.envs import EnvBase, InitTracker, TransformedEnv
 
     cfg = SUREFlowConfig.preset("tiny", cameras=(), use_language=False)
 
@@ -142,7 +142,9 @@ def test_actor_spec_spares_the_collector_a_discovery_call():
             return seed
 
     actor = SUREFlowActor(cfg).eval().set_sampling(flow_steps=2)
-    collector = Collector(StateEnv(), actor, frames_per_batch=3, total_frames=3)
+    # TorchRL 0.15's collector warns when a policy's env lacks InitTracker (0.16 appends one)
+    env = TransformedEnv(StateEnv(), InitTracker())
+    collector = Collector(env, actor, frames_per_batch=3, total_frames=3)
     # constructing the collector made no sampling call: nothing was accumulated
     assert actor.refinement_summary() == {}
     batch = next(iter(collector))
