@@ -34,7 +34,7 @@ import utils  # recipes/utils.py: the script's directory is on sys.path
 from omegaconf import DictConfig, OmegaConf
 
 from sureflow_rl._cache_root import cache_root
-from sureflow_rl.evaluation.statistics import paired_comparison
+from sureflow_rl.evaluation.statistics import compare_task_outcomes
 from sureflow_rl.training.run_records import command_line, git_commit, machine, write_json
 
 log = logging.getLogger("sureflow_rl.lerobot_parity")
@@ -49,7 +49,7 @@ def arm_config(cfg: DictConfig, arm: str, work: Path) -> DictConfig:
     from hydra import compose
 
     overrides = [*cfg.train_overrides, f"train.num_threads={int(cfg.num_threads)}",
-                 "resume=true", f"out_dir={work / arm}"]
+                 "resume=true", "eval.compare_refinement=true", f"out_dir={work / arm}"]
     if arm == "lerobot":
         overrides += ["dataset.source=lerobot", f"dataset.dir={work / 'export'}",
                       f"dataset.import_dir={work / 'import'}"]
@@ -78,19 +78,14 @@ def train_arm(arm: str, tcfg: DictConfig) -> dict[str, Any]:
     run_dir = Path(tcfg.out_dir)
     marker = run_dir / "parity_run.json"
     config = OmegaConf.to_container(tcfg, resolve=True)
-    if marker.is_file():
-        previous = json.loads(marker.read_text())
-        if previous["config"] == config:
-            log.info("arm %s: reusing %s", arm, run_dir)
-            return previous
+    previous = utils.finished_run(marker, config)
+    if previous is not None:
+        log.info("arm %s: reusing %s", arm, run_dir)
+        return previous
     t0 = time.perf_counter()
-    trainer = utils.make_trainer(tcfg)
-    trainer.train()
-    train_time = time.perf_counter() - t0
-    results = trainer.evaluate(train_time, compare_refinement=True)
-    utils.write_outputs(trainer.out_dir, results, trainer.history)
-    entry = {"arm": arm, "config": config, "results": results, "history": trainer.history,
-             "wall_time_s": time.perf_counter() - t0}
+    trainer, results, _ = utils.train_and_evaluate(tcfg)
+    entry = {"arm": arm, "commit": git_commit(), "config": config, "results": results,
+             "history": trainer.history, "wall_time_s": time.perf_counter() - t0}
     write_json(marker, entry)
     return entry
 
@@ -102,27 +97,17 @@ def outcomes(results: Mapping[str, Any], setting: str) -> dict[str, tuple[list, 
 
 def compare(original: Mapping[str, Any], lerobot: Mapping[str, Any], setting: str,
             tolerance: float) -> dict[str, Any]:
-    """``lerobot - original`` paired over every episode of ``setting``, pooled and per task.
+    """``lerobot - original`` paired over every episode of ``setting``, pooled and per task
+    (``compare_task_outcomes``), with the parity verdict on the pooled difference.
 
     Raises:
         ValueError: the arms were evaluated on different tasks or episode seeds.
     """
-    a, b = outcomes(lerobot, setting), outcomes(original, setting)
-    if list(a) != list(b):
-        raise ValueError(f"lerobot_parity: the arms evaluated different tasks {list(a)} and "
-                         f"{list(b)}.")
-    pooled_a, pooled_b, per_task = [], [], {}
-    for task, (seeds, succ) in a.items():
-        if seeds != b[task][0]:
-            raise ValueError(f"lerobot_parity: task {task!r} was evaluated on different episode "
-                             "seeds in the two arms: the outcomes are not paired.")
-        per_task[task] = paired_comparison(succ, b[task][1])
-        pooled_a += succ
-        pooled_b += b[task][1]
-    overall = paired_comparison(pooled_a, pooled_b)
+    c = compare_task_outcomes(outcomes(lerobot, setting), outcomes(original, setting))
+    overall = c["overall"]
     lo, hi = overall["difference_ci"]
     overall["parity"] = bool(abs(overall["difference"]) < tolerance and lo <= 0.0 <= hi)
-    return {"overall": overall, "per_task": per_task}
+    return c
 
 
 def format_table(summary: Mapping[str, Any]) -> str:
@@ -194,6 +179,14 @@ def plot(out: Path, summary: Mapping[str, Any]) -> None:
     fig.savefig(out / "training.png", dpi=110)
 
 
+def versions() -> dict[str, str]:
+    """The versions of the libraries the two arms differ through (TorchRL's column mapping, the
+    parquet and video libraries)."""
+    from importlib.metadata import version
+
+    return {name: version(name) for name in ("torchrl", "tensordict", "pyarrow", "av")}
+
+
 def run_parity(cfg: DictConfig) -> dict[str, Any]:
     t0 = time.perf_counter()
     work = Path(cfg.work_dir or cache_root() / "runs" / "lerobot_parity")
@@ -207,7 +200,7 @@ def run_parity(cfg: DictConfig) -> dict[str, Any]:
     tasks = list(arms["original"]["results"]["tasks"])
     summary = {
         "benchmark": "lerobot_parity", "command": command_line(), "commit": git_commit(),
-        "machine": machine(), "preset": str(base.model.preset),
+        "machine": machine(), "versions": versions(), "preset": str(base.model.preset),
         "train_config_name": cfg.train_config_name,
         "train_overrides": list(cfg.train_overrides), "num_threads": int(cfg.num_threads),
         "tolerance": tolerance, "tasks": tasks, "export": exported,
@@ -218,6 +211,7 @@ def run_parity(cfg: DictConfig) -> dict[str, Any]:
                         "task and setting on the same seeds in both arms. Parity: |difference| < "
                         f"{tolerance} and its 95% interval (Bonett-Price) contains 0."),
         "comparisons": comparisons,
+        "trained_at": {arm: arms[arm].get("commit") for arm in ARMS},
         "wall_time_s": {"this_invocation": time.perf_counter() - t0,
                         **{arm: arms[arm]["wall_time_s"] for arm in ARMS}},
         "arms": arms,

@@ -7,8 +7,8 @@
 # (about 3.5 GB to download, 8.5 GB once installed, a few minutes); only the CPU is used. The
 # build stops before it starts when the disk has less than LEROBOT_MIN_FREE_GB (12) free, rather
 # than half-way through pip with "No space left on device"; the downloads are not cached.
-# Frames are decoded through lerobot's `pyav` backend: its default, torchcodec, needs system
-# FFmpeg libraries.
+# TorchRL stays at 0.14.1 here (0.15 needs torch >= 2.11). Frames are decoded through lerobot's
+# `pyav` backend: its default, torchcodec, needs system FFmpeg libraries.
 #
 # Usage:   bash scripts/lerobot_env.sh              # build (if missing) + run the tests
 #          LEROBOT_SKIP_TESTS=1 bash scripts/lerobot_env.sh
@@ -33,12 +33,16 @@ if [[ ! -x "$VENV/bin/python" ]] || ! "$VENV/bin/python" -c "$CHECK" 2>/dev/null
     fi
     echo "[lerobot_env] building $VENV with $PYTHON (${free_gb} GB free)"
     "$PYTHON" -m venv "$VENV"
-    # One resolve: lerobot with its own pins (torch, torchvision, av 15, datasets 4), this repo
-    # without extras, TorchRL / tensordict at the main venv's versions, the format libraries at
-    # theirs (constraints.txt).
-    pins=$(grep -E '^(torchrl|tensordict|pyarrow|av)==' constraints.txt | tr '\n' ' ')
+    # One resolve: lerobot with its own pins (torch 2.10, torchvision, av 15, datasets 4), the
+    # format libraries at the main venv's versions (constraints.txt) and TorchRL 0.14.1: the
+    # main venv's torchrl 0.15 needs torch >= 2.11, and what these tests import of this repo
+    # (sureflow_rl.data.lerobot) runs on both. So this repo goes in without its dependencies,
+    # which are listed here instead.
+    pins=$(grep -E '^(pyarrow|av)==' constraints.txt | tr '\n' ' ')
     "$VENV/bin/python" -m pip install -q --progress-bar off --no-cache-dir "lerobot==0.4.4" $pins \
-        "pytest>=7" "pytest-timeout>=2" -e .
+        "torchrl==0.14.1" "tensordict==0.14.3" "hydra-core>=1.3" "omegaconf>=2.3" "tqdm>=4.60" \
+        "matplotlib>=3.7" "safetensors>=0.4" "pytest>=7" "pytest-timeout>=2"
+    "$VENV/bin/python" -m pip install -q --progress-bar off --no-deps -e .
     "$VENV/bin/python" -c "$CHECK"
     echo "[lerobot_env] install took $(( $(date +%s) - t0 )) s"
 else
