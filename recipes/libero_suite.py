@@ -16,7 +16,11 @@ Stages (``stages``, in order; each skips what is already done):
 - ``core``: one multi-task policy per suite (``presets.<preset>``, the offline MiniLM language
   encoder), evaluated from init states ``0 .. eval.episodes - 1`` (``init_state_mode="episode"``)
   with URFlow refinement on and off, on the same init states and seeds.
-- ``libero_pro``: the same checkpoint under the LIBERO-PRO perturbations (``libero_pro``).
+- ``libero_pro``: the same checkpoint under the LIBERO-PRO perturbations (``libero_pro``), and
+  the perturbations of ``libero_pro.original_instructions`` (``task``) again with each task's
+  unperturbed instruction (condition ``"task/original_instruction"``): the perturbed scene and
+  goal, the instruction the policy was trained on; paired with the perturbation's own column, it
+  tells whether the policy follows the new instruction or does what it was trained to do there.
 
 Records are :class:`~sureflow_rl.evaluation.records.EvaluationRecord` s in
 ``<results_dir>/seed<seed>/<suite>.json`` (LIBERO-PRO: ``condition`` = the perturbation); after
@@ -61,6 +65,22 @@ log = logging.getLogger("sureflow_rl.libero_suite")
 
 STAGES = ("expert", "collect", "core", "libero_pro")
 MODEL, KIND = "sureflow", "multi_task"
+#: The condition suffix of a LIBERO-PRO perturbation evaluated under the unperturbed instruction.
+ORIGINAL_INSTRUCTION = "/original_instruction"
+
+
+def condition_perturbation(condition: str) -> tuple[str, bool]:
+    """``(perturbation, under the original instruction)`` of a record's condition.
+
+    Examples:
+        >>> condition_perturbation("task/original_instruction")
+        ('task', True)
+        >>> condition_perturbation("object")
+        ('object', False)
+    """
+    if condition.endswith(ORIGINAL_INSTRUCTION):
+        return condition[: -len(ORIGINAL_INSTRUCTION)], True
+    return condition, False
 
 
 def suite_tasks(cfg: DictConfig, suite: str, perturbation: str | None = None) -> list[str]:
@@ -121,7 +141,8 @@ def episode_init_states(record: EvaluationRecord) -> dict[str, Any]:
     chooses), marked ``init_states_reported: false``."""
     if record.init_state_indices:
         return {"init_states": list(record.init_state_indices), "init_states_reported": True}
-    count = init_state_count(record.group, record.task, record.condition)
+    count = init_state_count(record.group, record.task,
+                             condition_perturbation(record.condition)[0])
     return {"init_states": [i % count for i in range(len(record.successes))],
             "init_states_reported": False}
 
@@ -169,27 +190,38 @@ class LiberoRun:
         self._evaluate_all(suite, "", list(self.cfg.eval.settings), int(self.cfg.eval.episodes))
 
     def libero_pro(self, suite: str) -> None:
-        for perturbation in self.cfg.libero_pro.perturbations:
-            self._evaluate_all(suite, str(perturbation), list(self.cfg.libero_pro.settings),
+        conditions = [str(p) for p in self.cfg.libero_pro.perturbations] + [
+            f"{p}{ORIGINAL_INSTRUCTION}" for p in self.cfg.libero_pro.get("original_instructions")
+            or []]
+        for condition in conditions:
+            self._evaluate_all(suite, condition, list(self.cfg.libero_pro.settings),
                                int(self.cfg.libero_pro.episodes))
 
     # ------------------------------------------------------------------ policies
     def _evaluate_all(self, suite: str, condition: str, settings: Sequence[str],
                       episodes: int) -> None:
-        tasks = suite_tasks(self.cfg, suite, condition or None)
+        perturbation, original_instruction = condition_perturbation(condition)
+        tasks = suite_tasks(self.cfg, suite, perturbation or None)
         steps = int(self.preset.train_steps)
         todo = [(t, s) for t in tasks for s in settings
                 if not self.store.has(self._key(t, s, steps, condition))]
         if not todo:
             return
         tcfg = self.train_config(suite)
-        if condition:
-            OmegaConf.update(tcfg, "env.kwargs.perturbation", condition, force_add=True)
+        if perturbation:
+            OmegaConf.update(tcfg, "env.kwargs.perturbation", perturbation, force_add=True)
         # LIBERO-PRO rewords instructions (semantic, task): the saved embedding table of the
         # trained instructions cannot embed them, the frozen text encoder itself can
         actor = self._trained_actor(suite, tcfg, steps, "original" if condition else "saved")
         for task, setting in todo:
-            self._evaluate(actor, tcfg, suite, task, setting, steps, condition, episodes)
+            task_cfg = tcfg
+            if original_instruction:  # the perturbed scene and goal, the trained instruction
+                from sureflow_rl.envs.libero import resolve_libero_task
+
+                task_cfg = tcfg.copy()
+                OmegaConf.update(task_cfg, "env.kwargs.instruction",
+                                 resolve_libero_task(task, suite).instruction, force_add=True)
+            self._evaluate(actor, task_cfg, suite, task, setting, steps, condition, episodes)
 
     def _key(self, task: str, setting: str, step: int, condition: str) -> tuple:
         return record_key(MODEL, KIND, task, self.seed, setting, step, condition)
@@ -255,7 +287,37 @@ def libero_pro_table(records: Sequence[EvaluationRecord], cfg: DictConfig) -> di
                       "average": {s: sum(row[p][s]["success_rate"] for p in ps) / len(ps)
                                   for s, ps in over.items() if ps},
                       "average_over": {s: ps for s, ps in over.items() if ps},
-                      "paired": paired, "paper": PUBLISHED_LIBERO_PRO.get(suite)}
+                      "paired": paired, "paper": PUBLISHED_LIBERO_PRO.get(suite),
+                      "original_instruction": original_instruction_table(records, cfg, suite)}
+    return out
+
+
+def original_instruction_table(records: Sequence[EvaluationRecord], cfg: DictConfig,
+                               suite: str) -> dict[str, Any]:
+    """Per perturbation of ``libero_pro.original_instructions`` and setting: its column under the
+    original instruction minus its own column (the new instruction), paired over the same init
+    states and seeds (:func:`~sureflow_rl.evaluation.statistics.compare_task_outcomes`), pooled
+    over the tasks evaluated in both.
+
+    Raises:
+        ValueError: a task's two evaluations ran on different episode seeds.
+    """
+    from sureflow_rl.evaluation.statistics import compare_task_outcomes
+
+    out: dict[str, Any] = {}
+    for p in cfg.libero_pro.get("original_instructions") or []:
+        for setting in cfg.libero_pro.settings:
+            def outcomes(condition: str) -> dict[str, tuple[list[int], list[bool]]]:
+                return {r.task: (list(r.episode_seeds), list(r.successes)) for r in records
+                        if r.group == suite and r.condition == condition
+                        and r.setting == setting}
+
+            new, original = outcomes(str(p)), outcomes(f"{p}{ORIGINAL_INSTRUCTION}")
+            both = sorted(set(new) & set(original))
+            if both:
+                c = compare_task_outcomes({t: original[t] for t in both},
+                                          {t: new[t] for t in both})
+                out.setdefault(str(p), {})[str(setting)] = {"tasks": both, **c}
     return out
 
 
@@ -331,7 +393,34 @@ def format_tables(summary: dict[str, Any], cfg: DictConfig) -> str:
     if pro_tests:
         lines += ["### LIBERO-PRO, per suite and perturbation", "", format_paired(
             {"paired": {KIND: {MODEL: pro_tests}}, "model_comparisons": []})]
+    lines += _original_instruction_lines(h["libero_pro"])
     return "\n".join(lines) + "\n"
+
+
+def _original_instruction_lines(pro: dict[str, Any]) -> list[str]:
+    rows = [(suite, p, setting, c) for suite, row in pro.items()
+            for p, by_setting in row.get("original_instruction", {}).items()
+            for setting, c in by_setting.items()]
+    if not rows:
+        return []
+    lines = ["", "### A perturbed task under its original instruction", "",
+             "The perturbed scene and goal (success is the perturbed task's), the policy told "
+             "the new instruction or the one it was trained on, on the same init states and "
+             "seeds. A difference near 0: the instruction does not change what the policy "
+             "does there, so its success under the new one is not instruction following.", "",
+             "| suite | perturbation | setting | new instruction % [95% CI] | original "
+             "instruction % [95% CI] | original - new, points [95% CI] | only original / only "
+             "new | McNemar p |", "|---" * 8 + "|"]
+    for suite, p, setting, c in rows:
+        o = c["overall"]
+        def pct(rate, ci):  # noqa: E306
+            return f"{100 * rate:.1f} [{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]"
+        lo, hi = o["difference_ci"]
+        lines.append(f"| {suite} | {p} | {setting} | {pct(o['rate_b'], o['ci_b'])} | "
+                     f"{pct(o['rate_a'], o['ci_a'])} | {100 * o['difference']:+.1f} "
+                     f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | {o['discordant'][0]} / "
+                     f"{o['discordant'][1]} | {o['mcnemar_p']:.3g} |")
+    return lines
 
 
 def _expert_lines(expert: dict[str, Any]) -> list[str]:

@@ -49,6 +49,9 @@ libero_pro:
   perturbations: [object, position, semantic, task]
   episodes: 10                       # per task and perturbation
   settings: [refine, no_refine]   # refinement on and off on the same init states (a paired test)
+  # these perturbations again under each task's unperturbed instruction (same init states and
+  # seeds): does the policy follow the new instruction, or do what it was trained to do there?
+  original_instructions: [task]
 
 presets:
   cpu:

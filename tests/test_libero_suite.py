@@ -21,7 +21,8 @@ def _run(tmp: Path, *extra: str, results: Path | None = None) -> CompletedProces
         "preset=tiny", "limit_tasks=1", "expert.init_states=2",
         "demos_per_task=1", "eval.episodes=2", "eval.max_steps=20",
         "eval.settings=[refine,no_refine,renoise]", "libero_pro.episodes=1",
-        "libero_pro.perturbations=[object]", f"results_dir={results or tmp / 'results'}",
+        "libero_pro.perturbations=[object,task]", "libero_pro.original_instructions=[task]",
+        f"results_dir={results or tmp / 'results'}",
         f"work_dir={tmp / 'work'}", f"demos_dir={tmp / 'demos'}", *extra,
     ]
     return run_script(SCRIPT, args, timeout=900)
@@ -44,26 +45,76 @@ def test_every_stage_writes_its_results(run):
     assert summary["collection"]["libero_spatial"]["per_task"][TASK]["successes"] == 1
     eps = {(e["setting"], e["condition"]): e for e in summary["episodes"]}
     assert set(eps) == ({(s, "") for s in ("refine", "no_refine", "renoise")}
-                        | {(s, "object") for s in ("refine", "no_refine")})
+                        | {(s, c) for s in ("refine", "no_refine")
+                           for c in ("object", "task", "task/original_instruction")})
     # refinement on and off from the same init states and seeds
     assert eps["refine", ""]["episode_seeds"] == eps["no_refine", ""]["episode_seeds"]
     assert eps["refine", ""]["init_states"] == [0, 1]  # as the env reported them
     assert eps["refine", ""]["init_states_reported"]
     assert all(n <= 20 for e in eps.values() for n in e["lengths"])  # eval.max_steps
     pro = summary["libero_pro"]["libero_spatial"]
-    assert pro["average_over"] == {"refine": ["object"], "no_refine": ["object"]}
+    # Table II's average is over the perturbations' own columns, not the original-instruction one
+    assert pro["average_over"] == {"refine": ["object", "task"], "no_refine": ["object", "task"]}
     assert pro["paper"]["object"] == 0.92
     assert set(pro["paired"]["object"]) == {"refine_vs_no_refine"}
-    pro_successes = eps["refine", "object"]["successes"]  # 1 episode: the rate is 0 or 1
-    assert pro["average"]["refine"] == pro["perturbations"]["object"]["refine"]["success_rate"]
-    assert pro["average"]["refine"] == sum(pro_successes)
+    pro_successes = [eps["refine", c]["successes"][0] for c in ("object", "task")]  # 1 episode
+    assert pro["average"]["refine"] == sum(pro_successes) / 2
+    # the task column again under the original instruction, on the same init states and seeds
+    original = eps["no_refine", "task/original_instruction"]
+    assert original["episode_seeds"] == eps["no_refine", "task"]["episode_seeds"]
+    assert original["init_states"] == eps["no_refine", "task"]["init_states"]
+    assert pro["original_instruction"]["task"]["no_refine"]["tasks"] == [TASK]
     table = (run / "results" / "table.md").read_text()
     assert "LIBERO-PRO" in table and "refine vs no_refine" in table
     assert "| suite | expert (50 init states) | refine | no_refine | renoise | paper |" in table
     assert "| libero_spatial object |" in table  # LIBERO-PRO's paired test
+    assert "### A perturbed task under its original instruction" in table
     expert_rows = table.split("scripted expert per task")[1].split("\n\n")[1]
     assert f"| {TASK} | " in expert_rows and "| 2 |" in expert_rows  # 2 init states
     assert (run / "results" / "libero_spatial_per_task.png").stat().st_size > 0
+
+
+def _pro_record(task: str, setting: str, condition: str, successes: list[bool], seeds=None):
+    from sureflow_rl.evaluation.records import EvaluationRecord
+
+    seeds = seeds or list(range(len(successes)))
+    return EvaluationRecord(model="sureflow", kind="multi_task", group="libero_spatial",
+                            task=task, seed=0, setting=setting, train_step=8000, final=True,
+                            episode_seeds=seeds, successes=successes,
+                            lengths=[10] * len(successes), condition=condition)
+
+
+def test_a_task_under_its_original_instruction_is_paired_with_its_perturbed_column(monkeypatch):
+    monkeypatch.syspath_prepend(str(ROOT / "recipes"))
+    from libero_suite import (
+        _original_instruction_lines,
+        condition_perturbation,
+        original_instruction_table,
+    )
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.create({"libero_pro": {"original_instructions": ["task"],
+                                           "settings": ["no_refine"]}})
+    records = [  # task a: the new instruction 2 of 4, the original 4 of 4; task b: 1 and 1
+        _pro_record("a", "no_refine", "task", [True, False, True, False]),
+        _pro_record("a", "no_refine", "task/original_instruction", [True] * 4),
+        _pro_record("b", "no_refine", "task", [True, False, False, False]),
+        _pro_record("b", "no_refine", "task/original_instruction", [False, True, False, False]),
+        _pro_record("a", "no_refine", "object", [False] * 4),  # another column: not paired
+    ]
+    c = original_instruction_table(records, cfg, "libero_spatial")["task"]["no_refine"]
+    assert c["tasks"] == ["a", "b"]
+    o = c["overall"]  # original - new, over the 8 paired episodes
+    assert (o["rate_a"], o["rate_b"]) == (0.625, 0.375) and o["difference"] == 0.25
+    assert o["discordant"] == [3, 1]  # only under the original / only under the new
+    assert condition_perturbation("task/original_instruction") == ("task", True)
+    row = _original_instruction_lines({"libero_spatial": {"original_instruction": {
+        "task": {"no_refine": c}}}})[-1]
+    assert row.startswith("| libero_spatial | task | no_refine | 37.5 [") and "| +25.0 [" in row
+    records[1] = _pro_record("a", "no_refine", "task/original_instruction", [True] * 4,
+                             seeds=[7, 8, 9, 10])
+    with pytest.raises(ValueError, match="task 'a' was evaluated on different episode seeds"):
+        original_instruction_table(records, cfg, "libero_spatial")
 
 
 @pytest.mark.libero
@@ -147,7 +198,7 @@ def test_a_run_of_another_suite_keeps_the_earlier_suites_tables(run, tmp_path):
     summary = json.loads((results / "summary.json").read_text())
     assert summary["suites"] == ["libero_spatial", "libero_object"]
     assert TASK in summary["expert"]["libero_spatial"]["tasks"]
-    assert summary["libero_pro"]["libero_spatial"]["average_over"]["refine"] == ["object"]
+    assert summary["libero_pro"]["libero_spatial"]["average_over"]["refine"] == ["object", "task"]
     assert {e["group"] for e in summary["episodes"]} == {"libero_spatial"}
     table = (results / "table.md").read_text()
     assert f"| {TASK} | " in table and "| libero_spatial object |" in table
