@@ -4,6 +4,8 @@ door, a knob, its joint read from the MuJoCo model)."""
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from sureflow_rl.collectors.libero_experts.goals import LiberoJointGoal
@@ -11,6 +13,7 @@ from sureflow_rl.collectors.libero_experts.scene import (
     _R_DOWN,
     _robosuite_env,
     _rot_z,
+    _rotvec,
     _Scene,
     _wrist_yaw,
 )
@@ -34,6 +37,15 @@ def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
 def _unit(v: np.ndarray) -> np.ndarray:
     n = float(np.linalg.norm(v))
     return v / n if n > 1e-9 else v
+
+
+class _JointPlan(NamedTuple):
+    """One episode's plan of a :class:`LiberoJointExpert`."""
+
+    start: np.ndarray  # the first waypoint (the hand comes down to it from above)
+    rot: np.ndarray  # the hand's rotation throughout
+    motion: np.ndarray | None = None  # the part's motion, horizontal (push, press, pull)
+    reach: np.ndarray | None = None  # pull: where the hand goes in to from ``start``
 
 
 class _JointScene(_Scene):
@@ -64,8 +76,12 @@ class _JointScene(_Scene):
         self.body = int(model.jnt_bodyid[self.joint])
         self._qadr = int(model.jnt_qposadr[self.joint])
         self.limits = tuple(float(v) for v in model.jnt_range[self.joint])
-        self.q_goal, self.up = self._joint_goal(rs.get_object(owner), goal)
+        fixture = rs.get_object(owner)
+        self.q_goal, self.up = self._joint_goal(fixture, goal)
         self.geoms = self._collision_geoms(self.body)
+        # the rest of the fixture (a cabinet's other drawers and handles, its frame)
+        root = model.body_name2id(fixture.root_body)
+        self.fixture_geoms = np.setdiff1d(self._collision_geoms(root), self.geoms)
         self._init_robot(rs)
 
     @staticmethod
@@ -131,10 +147,23 @@ class _JointScene(_Scene):
         return (not self.slide) and abs(_unit(self.axis)[2]) > 0.9 and float(
             np.max(hi[:2] - lo[:2])) < 0.15
 
-    def geom_boxes(self) -> list[tuple[np.ndarray, np.ndarray]]:
-        """World bounding box of each collision geom of the part."""
-        corners = self.corners(self.geoms).reshape(-1, 8, 3)
+    def geom_boxes(self, geoms: np.ndarray | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
+        """World bounding box of each collision geom of the part (or of ``geoms``)."""
+        geoms = self.geoms if geoms is None else geoms
+        if not len(geoms):
+            return []
+        corners = self.corners(geoms).reshape(-1, 8, 3)
         return [(c.min(0), c.max(0)) for c in corners]
+
+    def covered(self, box, height: float, margin: float = 0.01) -> bool:
+        """Whether a geom of the rest of the fixture lies above ``box`` (its footprint grown by
+        ``margin``) within ``height`` of its top: a hand coming down on it would stop there."""
+        lo, hi = box
+        for g_lo, g_hi in self.geom_boxes(self.fixture_geoms):
+            over = np.all(g_lo[:2] < hi[:2] + margin) and np.all(g_hi[:2] > lo[:2] - margin)
+            if over and hi[2] < g_lo[2] < hi[2] + height:
+                return True
+        return False
 
 
 class LiberoJointExpert(_ScriptedExpert):
@@ -185,6 +214,9 @@ class LiberoJointExpert(_ScriptedExpert):
     lead = 0.05  # pressing: the hand's goal ahead of it along the motion (m)
     max_slip = 0.015  # pressing: the hand this far ahead of the handle has slid (m)
     max_represses = 3
+    pull_pitch = 0.2  # rad: pulling, the tool axis below horizontal (the hand's lower end up)
+    pull_offset = 0.004  # pulling: the grasp this far out of the handle's middle (m)
+    pull_standoff = 0.08  # pulling: the hand comes down this far in front of the handle (m)
 
     def __init__(self, env, goal: LiberoJointGoal, **kwargs):
         super().__init__(env, goal, **kwargs)
@@ -194,8 +226,10 @@ class LiberoJointExpert(_ScriptedExpert):
 
     def _restart(self) -> None:
         super()._restart()
-        self._plan = None  # (first waypoint, gripper rotation, motion direction or None)
-        self._mode = None  # "push", "press" or "grasp"
+        self._plan = None  # a _JointPlan
+        self._mode = None  # "push", "press", "pull" or "grasp"
+        self._inside = False  # pull: the hand has come down in front of the handle
+        self._hold_at = None
         self._press_z = None
         self._held = 0
         self._represses = 0
@@ -207,8 +241,8 @@ class LiberoJointExpert(_ScriptedExpert):
     def _sign(self, scene: _JointScene) -> float:
         return 1.0 if scene.remaining() > 0 else -1.0
 
-    def _plan_grasp(self, scene: _JointScene):
-        """A top-down grasp of the handle / knob: ``(point, rotation)``."""
+    def _plan_grasp(self, scene: _JointScene) -> _JointPlan:
+        """A top-down grasp of the handle / knob."""
         boxes = scene.geom_boxes()
         if scene.is_knob():
             top = max(hi[2] for _, hi in boxes)
@@ -217,7 +251,7 @@ class LiberoJointExpert(_ScriptedExpert):
                                     enumerate(boxes) if hi[2] > top - 0.02])
             yaw = self._narrow_yaw(upper[:, :2] - scene.anchor[:2])
             point = np.array([*scene.anchor[:2], top - self.grasp_depth])
-            return point, _rot_z(yaw) @ _R_DOWN
+            return _JointPlan(point, _rot_z(yaw) @ _R_DOWN)
         sign = self._sign(scene)
         handle, face = self._handle(scene, boxes, sign)
         lo, hi = handle
@@ -229,7 +263,7 @@ class LiberoJointExpert(_ScriptedExpert):
         point = center + m_xy * (gap + self.finger_reach)
         point[2] = hi[2] - self.grasp_depth
         yaw = np.arctan2(-m_xy[0], m_xy[1])  # the closing axis (world y at yaw 0) along m
-        return point, _rot_z(yaw) @ _R_DOWN
+        return _JointPlan(point, _rot_z(yaw) @ _R_DOWN)
 
     @staticmethod
     def _extent(box, direction: np.ndarray) -> tuple[float, float]:
@@ -274,7 +308,7 @@ class LiberoJointExpert(_ScriptedExpert):
         extent = proj.max(0) - proj.min(0)
         return float(yaws[int(np.argmin(extent + 0.02 * np.abs(yaws)))])
 
-    def _plan_push(self, scene: _JointScene):
+    def _plan_push(self, scene: _JointScene) -> _JointPlan:
         """Where the closed gripper starts pushing from, tilted into the push."""
         sign = self._sign(scene)
         boxes = scene.geom_boxes()
@@ -304,21 +338,27 @@ class LiberoJointExpert(_ScriptedExpert):
         yaw = np.arctan2(m_xy[1], m_xy[0])  # the closing axis across the push: the thin side leads
         rot = _rot_z(_wrist_yaw(scene, start, yaw, self.wrist_margin)) @ _R_DOWN
         lean = _axis_angle(_unit(np.cross(np.array([0.0, 0.0, -1.0]), m_xy)), self.push_tilt)
-        return start, lean @ rot, m_xy
+        return _JointPlan(start, lean @ rot, m_xy)
 
     # ----------------------------------------------------------------- control
     def _act(self, scene: _JointScene) -> np.ndarray:
         if self._plan is None:
             self._plan = self._make_plan(scene)
-        start, rot = self._plan[0], self._plan[1]
+        plan = self._plan
+        start, rot = plan.start, plan.rot
         mode = self._mode
-        grip = -1.0 if mode == "grasp" else 1.0
+        grip = -1.0 if mode in ("grasp", "pull") else 1.0
         phase = self._phase
         if phase == 0:
             action, arrived = self._travel(scene, start, rot, grip)
             if not arrived:
                 return action
             self._next(phase := 1)
+        if phase == 1 and mode == "pull":  # down in front of the handle, then in to it
+            action = self._reach_in(scene)
+            if action is not None:
+                return action
+            self._next(phase := 2)
         if phase == 1:  # descend onto the handle / beside the face
             # pressing: aim below the handle's top, it stops the hand
             goal = start - np.array([0.0, 0.0, 0.03 if mode == "press" else 0.0])
@@ -330,7 +370,7 @@ class LiberoJointExpert(_ScriptedExpert):
                 return self._goto(scene, goal, rot, grip)
         if phase == 2:  # close on the handle / knob
             if self._count < self.close_steps:
-                return self._goto(scene, start, rot, 1.0)
+                return self._goto(scene, start if plan.reach is None else plan.reach, rot, 1.0)
             self._next(phase := 3)
         if phase == 3:
             return self._move(scene)
@@ -339,24 +379,65 @@ class LiberoJointExpert(_ScriptedExpert):
                 return self._goto(scene, np.array([*scene.eef[:2], self._hold_z]), scene.eef_rot,
                                   -1.0)
             self._next(5)
-        back = np.zeros(3) if self._plan[2] is None else -0.03 * self._plan[2]
+        if mode == "pull" and (scene.eef - self._hold_at)[:2] @ plan.motion[:2] < self.pull_standoff:
+            # out of the handle along the pull before rising: the open fingers straddle it
+            goal = self._hold_at + plan.motion * (self.pull_standoff + 0.01)
+            return self._goto(scene, goal, rot, -1.0)
+        back = np.zeros(3) if plan.motion is None or mode == "pull" else -0.03 * plan.motion
         goal = np.array([*(scene.eef[:2] + back[:2] * (scene.eef[2] < self._hold_z + 0.03)),
                          self._hold_z + self.hover])
         return self._goto(scene, goal, scene.eef_rot, -1.0)
 
-    def _make_plan(self, scene: _JointScene):
-        """``(first waypoint, gripper rotation, motion direction or None)`` for this episode's
-        mode: push (``Close``), press (``Open`` of a drawer) or grasp (a knob, a door)."""
+    def _make_plan(self, scene: _JointScene) -> _JointPlan:
+        """This episode's plan and mode: push (``Close``), press (``Open`` of a drawer), pull
+        (``Open`` of a drawer whose handle is covered from above) or grasp (a knob, a door)."""
         if self.goal.relation == "close":
             self._mode = "push"
             return self._plan_push(scene)
         if scene.slide and not scene.is_knob():
+            handle, _ = self._handle(scene, scene.geom_boxes(), self._sign(scene))
+            if scene.covered(handle, self.hover):
+                self._mode = "pull"
+                return self._plan_pull(scene, handle)
             self._mode = "press"
             return self._plan_press(scene)
         self._mode = "grasp"
-        return (*self._plan_grasp(scene), None)
+        return self._plan_grasp(scene)
 
-    def _plan_press(self, scene: _JointScene):
+    def _plan_pull(self, scene: _JointScene, handle) -> _JointPlan:
+        """A horizontal grasp of a drawer's handle: the hand pointing into the drawer (pitched
+        down by ``pull_pitch``), the closing axis about vertical (the fingers above and below
+        the handle), ``pull_standoff`` in front of the handle; in to it, close, pull."""
+        center = 0.5 * (handle[0] + handle[1])
+        m = scene.motion(center, self._sign(scene))
+        m_xy = _unit(np.array([m[0], m[1], 0.0]))
+        reach = center + m_xy * self.pull_offset
+        pitch = self.pull_pitch
+        tool = _unit(-m_xy * np.cos(pitch) - np.array([0.0, 0.0, np.sin(pitch)]))
+        up = np.array([0.0, 0.0, 1.0])
+        closing = _unit(up - (up @ tool) * tool)
+        # columns: the closing axis, the third axis, the tool axis; of the two closing axes
+        # (a parallel gripper is symmetric) the one the hand turns to least
+        rots = [np.stack([c, np.cross(tool, c), tool], axis=1) for c in (closing, -closing)]
+        rot = min(rots, key=lambda r: float(np.linalg.norm(_rotvec(r @ scene.eef_rot.T))))
+        return _JointPlan(reach + m_xy * self.pull_standoff, rot, m_xy, reach)
+
+    def _reach_in(self, scene: _JointScene) -> np.ndarray | None:
+        """Pull mode's descent: down to the plan's start, then in to the handle; ``None`` once
+        the hand is at the handle (or stopped on the way in)."""
+        plan = self._plan
+        if not self._inside:
+            if float(np.linalg.norm(scene.eef - plan.start)) < self.xy_tol or (
+                    self._count > self.phase_timeout):
+                self._inside = True
+                self._count, self._prev, self._stalled = 0, None, 0
+            return self._goto(scene, plan.start, plan.rot, -1.0)
+        if float(np.linalg.norm(scene.eef - plan.reach)) < 0.005 or self._stall(
+                scene.eef) or self._count > self.phase_timeout:
+            return None
+        return self._goto(scene, plan.reach, plan.rot, -1.0)
+
+    def _plan_press(self, scene: _JointScene) -> _JointPlan:
         """Above the handle's top, the closing axis across the motion (both fingers on it)."""
         sign = self._sign(scene)
         handle, _ = self._handle(scene, scene.geom_boxes(), sign)
@@ -365,7 +446,7 @@ class LiberoJointExpert(_ScriptedExpert):
         m_xy = _unit(np.array([m[0], m[1], 0.0]))
         start = np.array([center[0], center[1], handle[1][2]])
         yaw = _wrist_yaw(scene, start, float(np.arctan2(m_xy[1], m_xy[0])), self.wrist_margin)
-        return start, _rot_z(yaw) @ _R_DOWN, m_xy
+        return _JointPlan(start, _rot_z(yaw) @ _R_DOWN, m_xy)
 
     def _slipped(self, scene: _JointScene) -> bool:
         """A pressing hand ``max_slip`` ahead of the handle it presses on."""
@@ -373,7 +454,7 @@ class LiberoJointExpert(_ScriptedExpert):
             return False
         handle, _ = self._handle(scene, scene.geom_boxes(), self._sign(scene))
         center = 0.5 * (handle[0] + handle[1])
-        return float((scene.eef - center)[:2] @ self._plan[2][:2]) > self.max_slip
+        return float((scene.eef - center)[:2] @ self._plan.motion[:2]) > self.max_slip
 
     def _move(self, scene: _JointScene) -> np.ndarray:
         """Drives the joint towards its goal: along a drawer's axis, about a hinge."""
@@ -385,7 +466,7 @@ class LiberoJointExpert(_ScriptedExpert):
         stalled = self._stall(scene.q, tol=2e-4)
         if (self._held >= self.hold_steps and (near or self._mode == "push")) or (
                 holds and stalled) or self._count > 3 * self.phase_timeout:
-            self._hold_z = scene.eef[2]
+            self._hold_z, self._hold_at = scene.eef[2], scene.eef
             self._next(4)
             return self._goto(scene, scene.eef, scene.eef_rot, -1.0)
         if not holds and self._slipped(scene) and self._represses < self.max_represses:
@@ -398,12 +479,12 @@ class LiberoJointExpert(_ScriptedExpert):
         rest = scene.remaining()
         if scene.slide:
             if self._mode == "press":
-                goal = eef + self._plan[2] * min(abs(rest) + 0.005, self.lead)
+                goal = eef + self._plan.motion * min(abs(rest) + 0.005, self.lead)
                 goal[2] = self._press_z
-                return self._goto(scene, goal, self._plan[1], grip)
+                return self._goto(scene, goal, self._plan.rot, grip)
             through = self.push_through if self._mode == "push" else 0.0
             step = scene.axis * (rest + np.sign(rest) * through)
-            return self._goto(scene, eef + step, self._plan[1], grip)
+            return self._goto(scene, eef + step, self._plan.rot, grip)
         turn = float(np.clip(rest + np.sign(rest) * (0.1 if self._mode == "push" else 0.0),
                              -self.max_turn, self.max_turn))
         spin = _axis_angle(_unit(scene.axis), turn)
