@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -177,3 +178,71 @@ def test_turns_the_stove_on_and_puts_the_moka_pot_on_it(libero):
         libero, "KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it", "libero_10", 0)
     assert [g.relation for g in expert.plan] == ["turnon", "on"]
     assert td["next", "success"].any() and expert.current == 1
+
+
+@pytest.mark.libero
+def test_opens_a_drawer_whose_handle_is_under_another_by_pulling_it(libero):
+    # the top drawer's handle lies 6 cm over the middle one's: a hand coming down on the middle
+    # handle stops on the top one, so the middle handle is grasped from the front and pulled
+    expert, td = _rollout(libero, "open_the_middle_drawer_of_the_cabinet", "libero_goal", 0)
+    joint = expert.experts[0]
+    assert joint._mode == "pull"
+    tool = joint._plan.rot[:, 2]
+    assert abs(tool[2]) < 0.3 and float(tool @ joint._plan.motion) < -0.9  # into the drawer
+    assert td["next", "success"].any(), "the middle drawer was not opened"
+
+
+def _goal_scene(libero, task, init_state):
+    env = libero.make_libero_env(task, "libero_goal", image_size=8, wrist_camera=None,
+                                 render_images=False, seed=0, init_state_mode="episode")
+    env.set_episode_index(init_state)
+    env.reset()
+    return env
+
+
+@pytest.mark.libero
+def test_an_object_the_opened_drawer_would_cover_is_moved_out_first(libero):
+    from sureflow_rl.collectors.libero_experts.scene import _robosuite_env, _Scene
+
+    env = _goal_scene(libero, "open_the_top_drawer_and_put_the_bowl_inside", 2)
+    try:
+        rs = _robosuite_env(env)
+        expert = libero_experts.make_libero_expert(env.task_files.name, env=env)
+        plan = [e.goal for e in expert._make_plan(rs)]
+        assert [type(g).__name__ for g in plan] == [
+            "LiberoClearGoal", "LiberoJointGoal", "LiberoPickPlaceGoal"]
+        clear, opening, place = plan
+        assert clear.obj == place.obj == "akita_black_bowl_1"
+        part = libero_experts._JointScene(rs, opening)
+        scene = _Scene(rs, place)
+        lo, hi = scene.box(scene.obj_geoms)
+        p_lo, p_hi = part.opened_box()
+        # where it stands now the opened drawer would hang over it ...
+        assert np.all(lo[:2] < p_hi[:2]) and np.all(p_lo[:2] < hi[:2])
+        # ... at the clearing point it leaves the hand's margin around it
+        shift = np.array(clear.point[:2]) - scene.obj_pos[:2]
+        margin = expert.clear_margin
+        apart = (lo[:2] + shift - margin >= p_hi[:2]) | (p_lo[:2] >= hi[:2] + shift + margin)
+        assert apart.any() and np.linalg.norm(shift) <= 0.16
+    finally:
+        env.close()
+
+
+@pytest.mark.libero
+def test_a_drawer_that_opens_away_from_the_object_needs_no_clearing(libero):
+    from sureflow_rl.collectors.libero_experts.scene import _robosuite_env
+    from sureflow_rl.collectors.libero_experts.sequential import _clear_goal, _opener
+
+    env = _goal_scene(libero, "open_the_top_drawer_and_put_the_bowl_inside", 2)
+    try:
+        rs = _robosuite_env(env)
+        place = libero_experts.make_libero_expert(env.task_files.name, env=env).goals[0]
+        part = libero_experts._JointScene(rs, _opener(rs, place))
+        assert _clear_goal(rs, part, place, 0.02) is not None
+        lo, hi = part.opened_box()
+        away = np.array([0.0, -0.5, 0.0])  # the same drawer half a metre further back
+        moved = SimpleNamespace(opened_box=lambda: (lo + away, hi + away),
+                                geom_boxes=part.geom_boxes)
+        assert _clear_goal(rs, moved, place, 0.02) is None
+    finally:
+        env.close()

@@ -141,7 +141,30 @@ class LiberoJointGoal:
         return [self.relation, self.target]
 
 
-LiberoGoal = LiberoPickPlaceGoal | LiberoJointGoal
+@dataclass(frozen=True)
+class LiberoClearGoal:
+    """Not a BDDL goal: move ``obj`` to ``point`` on the surface it stands on, out from under a
+    part that is about to open over it (a drawer that would hang over a bowl a later goal picks).
+
+    Attributes:
+        task: the task, for error messages.
+        obj: the object to move.
+        point: ``(x, y, z)``: where its origin goes, ``z`` the surface it is put down on.
+    """
+
+    task: str
+    obj: str
+    point: tuple[float, float, float]
+    relation: str = "on"  # put down as for an ``On``
+    target: None = None
+
+    @property
+    def predicate(self) -> None:
+        """None: no predicate of the env says it is done (the expert's release does)."""
+        return None
+
+
+LiberoGoal = LiberoPickPlaceGoal | LiberoJointGoal | LiberoClearGoal
 
 
 def parse_libero_goals(problem: Mapping, task: str | None = None) -> list[LiberoGoal]:

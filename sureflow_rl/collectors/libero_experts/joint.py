@@ -155,6 +155,13 @@ class _JointScene(_Scene):
         corners = self.corners(geoms).reshape(-1, 8, 3)
         return [(c.min(0), c.max(0)) for c in corners]
 
+    def opened_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """World bounding box of a drawer (a slide) moved to its goal: where it will be."""
+        shift = self.axis * (self.q_goal - self.q)
+        boxes = self.geom_boxes()
+        return (np.min([b[0] for b in boxes], 0) + shift,
+                np.max([b[1] for b in boxes], 0) + shift)
+
     def covered(self, box, height: float, margin: float = 0.01) -> bool:
         """Whether a geom of the rest of the fixture lies above ``box`` (its footprint grown by
         ``margin``) within ``height`` of its top: a hand coming down on it would stop there."""
@@ -211,7 +218,7 @@ class LiberoJointExpert(_ScriptedExpert):
     max_turn = 0.3  # rad a hinge's goal leads its position by at most
     hold_steps = 3
     press_depth = -0.02  # pressing on a drawer's handle: below where the hand came to rest (m)
-    lead = 0.05  # pressing: the hand's goal ahead of it along the motion (m)
+    lead = 0.1  # pressing: the hand's goal ahead of it along the motion (m)
     max_slip = 0.015  # pressing: the hand this far ahead of the handle has slid (m)
     max_represses = 3
     pull_pitch = 0.2  # rad: pulling, the tool axis below horizontal (the hand's lower end up)

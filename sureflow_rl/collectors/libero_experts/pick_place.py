@@ -11,6 +11,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
 from sureflow_rl.collectors.libero_experts.goals import (
+    LiberoClearGoal,
     LiberoPickPlaceGoal,
     parse_pick_place_goal,
 )
@@ -103,6 +104,7 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
     max_opening = 0.07  # wider than this (narrowest horizontal extent, m): grasp at the rim
     carry_clearance = 0.06  # object bottom above the target's top while carrying (m)
     lift_height = 0.12  # minimum lift of the object above where it rested (m)
+    clear_lift = 0.03  # the lift of an object moved out of the way (a LiberoClearGoal, m)
     place_clearance = 0.01  # object bottom above the target surface at release (m)
     close_steps = 10
     release_steps = 6
@@ -126,7 +128,7 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
         is_init_key: NestedKey = "is_init",
         gain: float = 10.0,
         max_retries: int = 2,
-        goal: LiberoPickPlaceGoal | None = None,
+        goal: LiberoPickPlaceGoal | LiberoClearGoal | None = None,
         slot: Sequence[float] | None = None,
     ):
         super().__init__()
@@ -352,6 +354,9 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
             self._grasp[0][2] + self.lift_height,
             target_top + self.carry_clearance + grasp_above_bottom,
         )
+        if isinstance(self.goal, LiberoClearGoal):
+            # moved a few centimetres to a free point beside it: barely lifted
+            self._carry_z = self._grasp[0][2] + self.clear_lift
 
     def _moved(self, scene: _Scene) -> bool:
         pos, rot = self._planned_pose

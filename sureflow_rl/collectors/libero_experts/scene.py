@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
-from sureflow_rl.collectors.libero_experts.goals import LiberoPickPlaceGoal
+from sureflow_rl.collectors.libero_experts.goals import LiberoClearGoal, LiberoPickPlaceGoal
 
 # The gripper's top-down orientation in LIBERO's world frame (what the robot starts with, up to a
 # few degrees): tool z points down, the fingers close along world y.
@@ -122,7 +122,8 @@ class _EpisodeStarts:
 class _Scene:
     """Privileged poses of one episode's objects (body ids and geoms are per MjSim)."""
 
-    def __init__(self, rs, goal: LiberoPickPlaceGoal, slot: Sequence[float] | None = None):
+    def __init__(self, rs, goal: LiberoPickPlaceGoal | LiberoClearGoal,
+                 slot: Sequence[float] | None = None):
         self.rs = rs
         self.sim = rs.sim
         self.goal = goal
@@ -133,7 +134,9 @@ class _Scene:
                 f"the scene ({sorted(rs.objects_dict)})."
             )
         self.obj_body = rs.obj_body_id[goal.obj]
-        if goal.target in rs.obj_body_id:
+        if isinstance(goal, LiberoClearGoal):  # a point on the table, no body
+            self.target_site = self.target_body = None
+        elif goal.target in rs.obj_body_id:
             self.target_site = None
             self.target_body = rs.obj_body_id[goal.target]
         elif goal.target in rs.object_sites_dict:
@@ -224,6 +227,8 @@ class _Scene:
     def target_point(self) -> np.ndarray:
         """Where the object's origin has to go (x, y) and the surface it lands on (z)."""
         data = self.sim.data
+        if isinstance(self.goal, LiberoClearGoal):
+            return np.array(self.goal.point, dtype=float)
         if self.target_site is not None:
             pos = np.array(data.get_site_xpos(self.target_site))
             site = self.rs.object_sites_dict[self.target_site]

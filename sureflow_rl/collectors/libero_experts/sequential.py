@@ -8,12 +8,13 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from sureflow_rl.collectors.libero_experts.goals import (
+    LiberoClearGoal,
     LiberoGoal,
     LiberoJointGoal,
     LiberoPickPlaceGoal,
     parse_libero_goals,
 )
-from sureflow_rl.collectors.libero_experts.joint import LiberoJointExpert
+from sureflow_rl.collectors.libero_experts.joint import LiberoJointExpert, _JointScene
 from sureflow_rl.collectors.libero_experts.pick_place import LiberoPickPlaceExpert
 from sureflow_rl.collectors.libero_experts.push import LiberoPushExpert
 from sureflow_rl.collectors.libero_experts.scene import (
@@ -58,6 +59,7 @@ class LiberoSequentialExpert(TensorDictModuleBase):
     """
 
     spread = 0.55  # objects sharing an ``On`` region: up to this far along its diagonal
+    clear_margin = 0.02  # the open hand's room around an object an opened drawer must leave (m)
 
     def __init__(self, env, **kwargs):
         super().__init__()
@@ -101,7 +103,26 @@ class LiberoSequentialExpert(TensorDictModuleBase):
             if opener is not None and opener not in goals and opener not in self.goals:
                 goals.append(opener)
             goals.append(goal)
+        goals = self._clear_first(rs, goals)
         return [self._expert(rs, g, self._slot(g)) for g in goals]
+
+    def _clear_first(self, rs, goals: list[LiberoGoal]) -> list[LiberoGoal]:
+        """``goals`` with a :class:`LiberoClearGoal` before each ``Open`` of a drawer that would
+        cover an object a later goal picks (the hand could not come down on it)."""
+        if getattr(rs, "sim", None) is None:
+            return goals
+        out: list[LiberoGoal] = []
+        for i, goal in enumerate(goals):
+            if isinstance(goal, LiberoJointGoal) and goal.relation == "open":
+                part = _JointScene(rs, goal)
+                if part.slide and not part.is_knob():
+                    for later in goals[i + 1:]:
+                        if isinstance(later, LiberoPickPlaceGoal):
+                            clear = _clear_goal(rs, part, later, self.clear_margin)
+                            if clear is not None:
+                                out.append(clear)
+            out.append(goal)
+        return out
 
     def _slot(self, goal: LiberoGoal) -> tuple[float, float] | None:
         """Where an ``On`` goal's object goes in a region several objects are put on: spread
@@ -127,6 +148,8 @@ class LiberoSequentialExpert(TensorDictModuleBase):
 
     def _done(self, rs, k: int) -> bool:
         expert = self.experts[k]
+        if isinstance(expert.goal, LiberoClearGoal):  # moved and let go (no predicate to hold)
+            return expert.phase == "retreat" and expert.released()
         return bool(rs._eval_predicate(expert.goal.predicate)) and expert.released()
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -136,6 +159,42 @@ class LiberoSequentialExpert(TensorDictModuleBase):
         while self._current < len(self.experts) - 1 and self._done(rs, self._current):
             self._current += 1
         return self.experts[self._current](tensordict)
+
+
+def _clear_goal(rs, part: _JointScene, goal: LiberoPickPlaceGoal,
+                margin: float) -> LiberoClearGoal | None:
+    """Where ``goal``'s object goes first when ``part`` opened would come within ``margin`` of
+    it (seen from above): the nearest point (2 to 15 cm away; of equal distances, the one
+    towards the robot) where the opened part leaves it ``margin`` and nothing else stands within
+    1 cm. ``None`` when the opened part leaves it room, or no such point is found."""
+    scene = _Scene(rs, goal)
+    lo, hi = scene.box(scene.obj_geoms)
+    p_lo, p_hi = part.opened_box()
+
+    def near(a_lo, a_hi, b_lo, b_hi, m: float) -> bool:  # the boxes' footprints within m
+        return bool(np.all(a_lo[:2] - m < b_hi[:2]) and np.all(b_lo[:2] < a_hi[:2] + m))
+
+    if not near(lo, hi, p_lo, p_hi, margin):
+        return None
+    # the other objects and fixtures at the object's height (the table under it is none)
+    others = [b for g in scene.obstacle_geoms if len(g) for b in part.geom_boxes(g)]
+    others = [(b_lo, b_hi) for b_lo, b_hi in others if b_lo[2] < hi[2] and b_hi[2] > lo[2] + 0.005]
+    home = scene.base[:2] - scene.obj_pos[:2]
+    home = home / max(float(np.linalg.norm(home)), 1e-9)
+    angles = np.deg2rad(np.arange(0, 360, 22.5))
+    dirs = np.stack([np.cos(angles), np.sin(angles), np.zeros_like(angles)], 1)
+    dirs = dirs[np.argsort(-(dirs[:, :2] @ home))]  # towards the robot first
+    for dist in np.arange(0.02, 0.155, 0.01):
+        for d in dirs:
+            v = d * dist
+            if near(lo + v, hi + v, p_lo, p_hi, margin):
+                continue
+            if any(near(lo + v, hi + v, b_lo, b_hi, 0.01) for b_lo, b_hi in others):
+                continue
+            point = scene.obj_pos + v
+            return LiberoClearGoal(task=goal.task, obj=goal.obj,
+                                   point=(float(point[0]), float(point[1]), float(lo[2])))
+    return None
 
 
 def _opener(rs, goal: LiberoGoal) -> LiberoJointGoal | None:
