@@ -13,7 +13,9 @@ task's BDDL goal, the object, fixture and target poses and the fixtures' joints 
 - :class:`LiberoPushExpert`: an ``On <object> <region>`` whose object is too wide to grasp and flat
   (a plate), dragged over the table.
 - :class:`LiberoSequentialExpert`: any goal of those predicates, one sub-expert at a time (joint
-  goals that open or turn first, ``Close`` last, an ``Open`` before placing into a closed part).
+  goals that open or turn first, ``Close`` last, an ``Open`` before placing into a closed part,
+  an object a drawer would hang over once open moved out of the way first:
+  :class:`LiberoClearGoal`).
 
 :func:`make_libero_expert` (``make_expert("libero", ...)``) picks the expert for a task's goal;
 a predicate none scripts raises ``ValueError`` naming the task and the predicate
@@ -46,6 +48,7 @@ from sureflow_rl.collectors.libero_experts.goals import (
     JOINT_RELATIONS,
     PICK_PLACE_RELATIONS,
     SUPPORTED_RELATIONS,
+    LiberoClearGoal,
     LiberoGoal,
     LiberoJointGoal,
     LiberoPickPlaceGoal,
@@ -74,6 +77,7 @@ __all__ = [
     "PHASES",
     "PICK_PLACE_RELATIONS",
     "SUPPORTED_RELATIONS",
+    "LiberoClearGoal",
     "LiberoGoal",
     "LiberoJointExpert",
     "LiberoJointGoal",

@@ -187,6 +187,11 @@ class LiberoJointExpert(_ScriptedExpert):
       most along the opening motion. The closed gripper comes down on its top, presses on it
       (``press_depth`` below where it came to rest) and drags it along the joint's axis; a hand
       that slid ``max_slip`` ahead of the handle presses again (at most ``max_represses``).
+      A handle with another part of the fixture within ``hover`` over it (the top drawer's
+      handle over the middle one's) is pulled instead: the hand pointing into the drawer
+      (``pull_pitch`` below horizontal), its closing axis about vertical, comes down
+      ``pull_standoff`` in front of the handle, goes in to it, closes and pulls; after letting
+      go it backs out along the pull before rising.
     - ``Open`` of a door (a hinge that is no knob): a top-down grasp of the handle, the inner
       finger aimed at the gap between the handle and the panel, then a turn about the hinge
       (scripted, not measured: no suite task opens a door).
@@ -196,9 +201,10 @@ class LiberoJointExpert(_ScriptedExpert):
       handle; a door's panel at three quarters of its width), tilted by ``push_tilt`` so that
       the fingertips lead and the hand stays clear of the fixture's front.
 
-    Phases (:data:`JOINT_PHASES`): approach (above the first waypoint), descend, grasp (close the
-    gripper; skipped when pushing or pressing), move (along the joint until the goal holds and
-    the joint is near its goal, or it stops while it holds), release, retreat (up).
+    Phases (:data:`JOINT_PHASES`): approach (above the first waypoint), descend (pulling: and in
+    to the handle), grasp (close the gripper; skipped when pushing or pressing), move (along the
+    joint until the goal holds and the joint is near its goal, or it stops while it holds),
+    release, retreat (up).
 
     Args:
         env: the LIBERO env (as for :class:`LiberoPickPlaceExpert`).
@@ -386,7 +392,8 @@ class LiberoJointExpert(_ScriptedExpert):
                 return self._goto(scene, np.array([*scene.eef[:2], self._hold_z]), scene.eef_rot,
                                   -1.0)
             self._next(5)
-        if mode == "pull" and (scene.eef - self._hold_at)[:2] @ plan.motion[:2] < self.pull_standoff:
+        if mode == "pull" and float(
+                (scene.eef - self._hold_at)[:2] @ plan.motion[:2]) < self.pull_standoff:
             # out of the handle along the pull before rising: the open fingers straddle it
             goal = self._hold_at + plan.motion * (self.pull_standoff + 0.01)
             return self._goto(scene, goal, rot, -1.0)

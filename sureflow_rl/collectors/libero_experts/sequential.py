@@ -39,9 +39,13 @@ class LiberoSequentialExpert(TensorDictModuleBase):
     Order: the BDDL's, except that ``Open`` / ``TurnOn`` / ``TurnOff`` come first and ``Close``
     last (a drawer or a door is closed once what goes inside is in), and that an ``In`` / ``On``
     whose region belongs to a closed part (a drawer) is preceded by an ``Open`` of it when the
-    goal has none. The next sub-expert takes over once the current predicate holds (the env's own
-    ``_eval_predicate``) and the hand has let go and risen -- at once for a predicate that holds
-    before it was scripted. The episode succeeds when all hold (LIBERO's conjunction).
+    goal has none, and that an object a later goal picks, which a drawer opened would come within
+    ``clear_margin`` of (seen from above: every hand over it would stand in the drawer), is first
+    moved out of the way (:class:`LiberoClearGoal`, scripted by :class:`LiberoPickPlaceExpert`:
+    lifted ``clear_lift``, put down at the nearest free point; done once let go). The next
+    sub-expert takes over once the current predicate holds (the env's own ``_eval_predicate``)
+    and the hand has let go and risen -- at once for a predicate that holds before it was
+    scripted. The episode succeeds when all hold (LIBERO's conjunction).
 
     Args:
         env: as for :class:`LiberoPickPlaceExpert`.
