@@ -2,14 +2,18 @@
 
     .venv-libero/bin/python recipes/libero_suite.py                       # LIBERO-Spatial, cpu
     .venv-libero/bin/python recipes/libero_suite.py 'suites=[libero_object]'
-    .venv-libero/bin/python recipes/libero_suite.py 'suites=[libero_10]'   # its scripted tasks
+    .venv-libero/bin/python recipes/libero_suite.py 'suites=[libero_goal]'
+    .venv-libero/bin/python recipes/libero_suite.py 'suites=[libero_10]'   # Fig. 4a's suite
     .venv-libero/bin/python recipes/libero_suite.py preset=tiny limit_tasks=1   # a smoke run
 
 Stages (``stages``, in order; each skips what is already done):
 
-- ``expert``: the scripted pick-and-place expert
+- ``expert``: the scripted expert
   (:func:`~sureflow_rl.collectors.libero_experts.check_libero_expert`) from each of the suite's
-  evaluation init states, nothing rendered: ``<results_dir>/expert/<suite>.json``, per task.
+  evaluation init states and from ``expert.placements`` placements its sampler draws (seeded
+  apart from the demonstrations'), nothing rendered: ``<results_dir>/expert/<suite>.json``, per
+  task and expert version (``EXPERT_VERSIONS["libero"]``; an earlier version's figures are kept
+  beside the new ones).
 - ``collect``: ``demos_per_task`` expert demonstrations per task from freshly sampled, seeded
   placements (``init_state_mode="sampled"``: never an evaluation init state), both cameras and
   the proprio, into the per-task demonstration cache.
@@ -28,7 +32,9 @@ each stage: ``summary.json`` (expert rates, per-episode outcomes with their init
 per task and suite with 95% intervals, paired tests, the LIBERO-PRO table, success vs horizon:
 the paper's Fig. 4a), ``table.md``, PNGs, over every suite with results in ``results_dir`` (a
 run of ``suites=[libero_object]`` after LIBERO-Spatial keeps both). ``tasks.<suite>`` picks a
-suite's tasks by index (the default picks LIBERO-10's six scripted ones).
+suite's tasks by index (default: all of them). Checkpoints live in ``work_dir`` (default: the
+user cache, ``<cache>/runs/libero_suite``), demonstrations in the per-task cache: a new checkout
+resumes them.
 """
 from __future__ import annotations
 
@@ -44,9 +50,9 @@ import hydra
 import utils  # recipes/utils.py: the script's directory is on sys.path
 from omegaconf import DictConfig, OmegaConf
 
+from sureflow_rl._cache_root import cache_root
 from sureflow_rl.evaluation.published import PUBLISHED_LIBERO_PRO, PUBLISHED_LIBERO_TABLE1
 from sureflow_rl.evaluation.records import EvaluationRecord, pooled_success_within, record_key
-from sureflow_rl.evaluation.statistics import wilson_interval
 from sureflow_rl.evaluation.tables import format_paired, summarize_table1
 from sureflow_rl.training.run_records import (
     Invocations,
@@ -163,19 +169,28 @@ class LiberoRun:
 
     # ------------------------------------------------------------------ stages
     def expert(self, suite: str) -> None:
-        from sureflow_rl.collectors.libero_experts import check_libero_expert
+        from sureflow_rl.collectors.libero_experts import check_libero_expert, expert_check_file
+        from sureflow_rl.collectors.policies import EXPERT_VERSIONS
 
         path = Path(self.cfg.results_dir) / "expert" / f"{suite}.json"
-        done = read_json(path, {"suite": suite, "tasks": {}})
+        done = expert_check_file(read_json(path, None), suite, EXPERT_VERSIONS["libero"])
+        n_init, n_placed = int(self.cfg.expert.init_states), int(self.cfg.expert.placements)
+        runs = []  # (record key, what, check_libero_expert's arguments)
+        if n_init:
+            runs.append(("tasks", "init states", {"init_states": range(n_init), "seed": self.seed}))
+        if n_placed:  # of another seed than the demonstrations' placements
+            runs.append(("placements", "sampled placements", {
+                "placements": n_placed, "seed": int(self.cfg.expert.placement_seed) + self.seed}))
         for task in suite_tasks(self.cfg, suite):
-            if task in done["tasks"]:
-                continue
-            check = check_libero_expert(task, suite, range(int(self.cfg.expert.init_states)),
-                                        seed=self.seed)
-            done["tasks"][task] = asdict(check)
-            write_json(path, done)
-            log.info("expert %s/%s: %.0f%% of %d init states (%.0f s)", suite, task,
-                     100 * check.success_rate, len(check.successes), check.time_s)
+            for kind, what, kwargs in runs:
+                if task in done[kind]:
+                    continue
+                check = check_libero_expert(task, suite, **kwargs)
+                done[kind][task] = asdict(check)
+                write_json(path, done)
+                log.info("expert v%d %s/%s: %.0f%% of %d %s (%.0f s)", done["expert_version"],
+                         suite, task, 100 * check.success_rate, len(check.successes), what,
+                         check.time_s)
 
     def collect(self, suite: str) -> None:
         summary = utils.collect_scripted(self.train_config(suite), suite_tasks(self.cfg, suite))
@@ -249,19 +264,13 @@ class LiberoRun:
 
 # ---------------------------------------------------------------------- summary
 def expert_summary(cfg: DictConfig) -> dict[str, Any]:
-    out = {}
-    for suite in cfg.suites:
-        data = read_json(Path(cfg.results_dir) / "expert" / f"{suite}.json", {"tasks": {}})
-        tasks = {}
-        for task, d in data["tasks"].items():
-            k, n = sum(d["successes"]), len(d["successes"])
-            tasks[task] = {"success_rate": k / n, "ci": list(wilson_interval(k, n)),
-                           "init_states": d["init_states"], "successes": d["successes"],
-                           "lengths": d["lengths"], "time_s": d["time_s"]}
-        rates = [t["success_rate"] for t in tasks.values()]
-        out[suite] = {"tasks": tasks, "mean": sum(rates) / len(rates) if rates else None,
-                      "min": min(rates) if rates else None}
-    return out
+    """Per suite :func:`~sureflow_rl.collectors.libero_experts.summarize_expert_checks` of its
+    expert record (the current expert's rates, and those of the versions before it)."""
+    from sureflow_rl.collectors.libero_experts import summarize_expert_checks
+
+    return {suite: summarize_expert_checks(
+        read_json(Path(cfg.results_dir) / "expert" / f"{suite}.json", {"tasks": {}}))
+        for suite in cfg.suites}
 
 
 def libero_pro_table(records: Sequence[EvaluationRecord], cfg: DictConfig) -> dict[str, Any]:
@@ -424,20 +433,41 @@ def _original_instruction_lines(pro: dict[str, Any]) -> list[str]:
 
 
 def _expert_lines(expert: dict[str, Any]) -> list[str]:
-    """Per suite and task: the scripted expert's success from the evaluation init states
-    (nothing rendered), with its Wilson 95% interval, the episodes and the time it took."""
+    """Per suite and task: the scripted expert's success from the evaluation init states and
+    from sampled placements (nothing rendered), with Wilson 95% intervals, the episodes and the
+    time it took, beside the init-state rate of each earlier expert version."""
     lines = []
     for suite, entry in expert.items():
-        if not entry["tasks"]:
+        placed, earlier = entry.get("placements", {"tasks": {}}), entry.get("earlier", {})
+        tasks = list(dict.fromkeys([*entry["tasks"], *placed["tasks"]]))
+        if not tasks:
             continue
-        lines += ["", f"### {suite}: scripted expert per task (evaluation init states, "
-                  "nothing rendered)", "", "| task | success | init states | time (s) |",
-                  "|---|---|---|---|"]
-        for task, t in entry["tasks"].items():
-            lines.append(f"| {task} | {_pct(t)} | {len(t['init_states'])} | {t['time_s']:.0f} |")
-        lines.append(f"| mean of {len(entry['tasks'])} tasks (lowest {100 * entry['min']:.0f}) | "
-                     f"{100 * entry['mean']:.1f} | | "
-                     f"{sum(t['time_s'] for t in entry['tasks'].values()):.0f} |")
+        old = [f"expert v{v}: init states" for v in earlier]
+        lines += ["", f"### {suite}: scripted expert v{entry.get('expert_version', 1)} per task "
+                  "(nothing rendered)", "",
+                  "| task | init states | sampled placements | " + "".join(f"{o} | " for o in old)
+                  + "time (s) |", "|---" * (4 + len(old)) + "|"]
+
+        def cell(t: dict | None) -> str:
+            return "-" if t is None else f"{_pct(t)} ({t['episodes']})"
+
+        for task in tasks:
+            now, pl = entry["tasks"].get(task), placed["tasks"].get(task)
+            before = [cell(e["tasks"].get(task)) + (
+                " (now below)" if e["tasks"].get(task, {}).get("below_earlier_ci") else "")
+                for e in earlier.values()]
+            time_s = sum(t["time_s"] for t in (now, pl) if t is not None)
+            lines.append(f"| {task} | {cell(now)} | {cell(pl)} | "
+                         + "".join(f"{b} | " for b in before) + f"{time_s:.0f} |")
+
+        def mean(block: dict) -> str:
+            if block.get("mean") is None:
+                return "-"
+            return f"{100 * block['mean']:.1f} (lowest {100 * block['min']:.0f})"
+
+        total = sum(t["time_s"] for b in (entry, placed) for t in b["tasks"].values())
+        lines.append(f"| mean of the tasks | {mean(entry)} | {mean(placed)} | "
+                     + "".join(f"{mean(e)} | " for e in earlier.values()) + f"{total:.0f} |")
     return lines
 
 
@@ -572,6 +602,8 @@ def make_plots(out: Path, summary: dict[str, Any], cfg: DictConfig) -> None:
 def main(cfg: DictConfig) -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
     utils.check_stages(cfg, STAGES)
+    if cfg.work_dir is None:  # the user cache: a later checkout resumes the same runs
+        cfg.work_dir = str(cache_root() / "runs" / "libero_suite")
     for field in ("eval.settings", "libero_pro.settings"):
         for setting in OmegaConf.select(cfg, field):
             check_setting(str(setting), field)

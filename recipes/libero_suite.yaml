@@ -2,7 +2,8 @@
 # with the LIBERO venv: bash scripts/libero_env.sh builds .venv-libero):
 #   .venv-libero/bin/python recipes/libero_suite.py                        # LIBERO-Spatial, cpu preset
 #   .venv-libero/bin/python recipes/libero_suite.py 'suites=[libero_object]'
-#   .venv-libero/bin/python recipes/libero_suite.py 'suites=[libero_10]'   # the scripted tasks (Fig. 4a)
+#   .venv-libero/bin/python recipes/libero_suite.py 'suites=[libero_goal]'
+#   .venv-libero/bin/python recipes/libero_suite.py 'suites=[libero_10]'   # the long-horizon suite (Fig. 4a)
 #   .venv-libero/bin/python recipes/libero_suite.py demos_per_task=50 eval.episodes=50   # the paper's counts
 # Interrupted? Run the same command again: finished parts are never recomputed.
 defaults:
@@ -11,16 +12,13 @@ defaults:
 
 preset: cpu
 seeds: [0]
-suites: [libero_spatial]             # libero_spatial | libero_object | libero_10 (its `tasks`)
-work_dir: outputs/libero_suite       # checkpoints and saved policies (large; not committed)
+suites: [libero_spatial]             # libero_spatial | libero_object | libero_goal | libero_10
+work_dir: null                       # checkpoints and saved policies (null: <cache>/runs/libero_suite)
 results_dir: results/libero          # JSON records, summary.json, tables, PNGs
 demos_dir: null                      # the per-task demonstration cache (null: ~/.cache/sureflow_rl/demos, shared with train.py)
 demos_per_task: 20                   # scripted, from freshly sampled placements (the paper: 50 human demos)
 limit_tasks: null                    # an int: only the first N tasks of each suite (smoke runs)
-tasks:                               # per suite, the task indices run (absent: all of them)
-  # LIBERO-10's tasks made of On / In predicates only, which the scripted expert does (the
-  # others turn a stove on or close a drawer / microwave: docs/libero.md)
-  libero_10: [0, 1, 4, 5, 6, 7]
+tasks: {}                            # per suite, the task indices run (absent: all of them)
 train_config_name: config
 train_overrides: []
 
@@ -34,6 +32,8 @@ stages: [expert, collect, core, libero_pro]
 
 expert:
   init_states: 50                    # all of the suite's evaluation init states
+  placements: 50                     # and this many placements its own sampler draws
+  placement_seed: 1000               # their seed (+ the run's): apart from the demonstrations'
 
 eval:
   episodes: 20                       # per task and setting: init states 0..19 (LIBERO: 50)

@@ -181,3 +181,31 @@ def test_sequential_expert_puts_both_objects_in_the_basket(libero):
         assert not td["next", "success"][: len(td) // 2].any()  # not done after the first object
     finally:
         env.close()
+
+
+def _check(successes):
+    return {"successes": successes, "lengths": [10] * len(successes), "time_s": 1.0,
+            "init_states": list(range(len(successes)))}
+
+
+def test_an_expert_record_of_another_version_is_kept_as_earlier():
+    old = {"suite": "s", "tasks": {"t": _check([True] * 10)}}  # no version stated: version 1
+    new = libero_experts.expert_check_file(old, "s", 2)
+    assert new["expert_version"] == 2 and new["tasks"] == {} and new["placements"] == {}
+    assert new["earlier"]["1"]["tasks"] == old["tasks"]
+    new["tasks"]["t"] = _check([True])
+    again = libero_experts.expert_check_file(new, "s", 2)  # the same version: kept as it is
+    assert again["tasks"] == new["tasks"] and list(again["earlier"]) == ["1"]
+
+
+def test_expert_summary_flags_a_rate_below_the_earlier_interval():
+    data = {"expert_version": 2,
+            "tasks": {"a": _check([True] * 7 + [False] * 3), "b": _check([True] * 10)},
+            "placements": {"a": _check([True, False])},
+            "earlier": {"1": {"tasks": {"a": _check([True] * 20), "b": _check([True] * 20)}}}}
+    out = libero_experts.summarize_expert_checks(data)
+    assert out["tasks"]["a"]["success_rate"] == 0.7 and out["min"] == 0.7
+    assert out["mean"] == pytest.approx(0.85) and out["placements"]["mean"] == 0.5
+    earlier = out["earlier"]["1"]["tasks"]
+    # 20 / 20 before: Wilson's lower bound 0.84, above 0.7 but not above 1.0
+    assert earlier["a"]["below_earlier_ci"] and not earlier["b"]["below_earlier_ci"]

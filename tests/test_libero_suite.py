@@ -18,7 +18,7 @@ TASK = "pick_up_the_black_bowl_between_the_plate_and_the_ramekin_and_place_it_on
 
 def _run(tmp: Path, *extra: str, results: Path | None = None) -> CompletedProcess:
     args = [
-        "preset=tiny", "limit_tasks=1", "expert.init_states=2",
+        "preset=tiny", "limit_tasks=1", "expert.init_states=2", "expert.placements=1",
         "demos_per_task=1", "eval.episodes=2", "eval.max_steps=20",
         "eval.settings=[refine,no_refine,renoise]", "libero_pro.episodes=1",
         "libero_pro.perturbations=[object,task]", "libero_pro.original_instructions=[task]",
@@ -42,6 +42,9 @@ def test_every_stage_writes_its_results(run):
     summary = json.loads((run / "results" / "summary.json").read_text())
     expert = summary["expert"]["libero_spatial"]["tasks"][TASK]
     assert expert["init_states"] == [0, 1] and len(expert["successes"]) == 2
+    placed = summary["expert"]["libero_spatial"]["placements"]["tasks"][TASK]
+    assert placed["init_states"] == [] and placed["episodes"] == 1
+    assert placed["placement_seed"] == 1000  # expert.placement_seed + the run's seed (0)
     assert summary["collection"]["libero_spatial"]["per_task"][TASK]["successes"] == 1
     eps = {(e["setting"], e["condition"]): e for e in summary["episodes"]}
     assert set(eps) == ({(s, "") for s in ("refine", "no_refine", "renoise")}
@@ -69,8 +72,8 @@ def test_every_stage_writes_its_results(run):
     assert "| suite | expert (50 init states) | refine | no_refine | renoise | paper |" in table
     assert "| libero_spatial object |" in table  # LIBERO-PRO's paired test
     assert "### A perturbed task under its original instruction" in table
-    expert_rows = table.split("scripted expert per task")[1].split("\n\n")[1]
-    assert f"| {TASK} | " in expert_rows and "| 2 |" in expert_rows  # 2 init states
+    expert_rows = table.split("per task (nothing rendered)")[1].split("\n\n")[1]
+    assert f"| {TASK} | " in expert_rows and "(2) | " in expert_rows  # 2 init states
     assert (run / "results" / "libero_spatial_per_task.png").stat().st_size > 0
 
 

@@ -38,12 +38,18 @@ Modules (everything public is importable from this package):
 - ``joint``: :class:`LiberoJointExpert` and the fixture part it moves (``_JointScene``).
 - ``push``: :class:`LiberoPushExpert`.
 - ``sequential``: :class:`LiberoSequentialExpert` and :func:`make_libero_expert`.
-- ``check``: :func:`check_libero_expert` (:class:`ExpertCheck`).
+- ``check``: :func:`check_libero_expert` (:class:`ExpertCheck`), the per-suite record of such
+  checks across expert versions (:func:`expert_check_file`, :func:`summarize_expert_checks`).
 """
 
 from __future__ import annotations
 
-from sureflow_rl.collectors.libero_experts.check import ExpertCheck, check_libero_expert
+from sureflow_rl.collectors.libero_experts.check import (
+    ExpertCheck,
+    check_libero_expert,
+    expert_check_file,
+    summarize_expert_checks,
+)
 from sureflow_rl.collectors.libero_experts.goals import (
     JOINT_RELATIONS,
     PICK_PLACE_RELATIONS,
@@ -87,8 +93,10 @@ __all__ = [
     "LiberoSequentialExpert",
     "libero_pick_place_goal",
     "check_libero_expert",
+    "expert_check_file",
     "make_libero_expert",
     "parse_libero_goals",
     "parse_pick_place_goal",
     "parse_pick_place_goals",
+    "summarize_expert_checks",
 ]
