@@ -51,7 +51,11 @@ import utils  # recipes/utils.py: the script's directory is on sys.path
 from omegaconf import DictConfig, OmegaConf
 
 from sureflow_rl._cache_root import cache_root
-from sureflow_rl.evaluation.published import PUBLISHED_LIBERO_PRO, PUBLISHED_LIBERO_TABLE1
+from sureflow_rl.evaluation.published import (
+    PUBLISHED_LIBERO_PRO,
+    PUBLISHED_LIBERO_PRO_AVERAGE,
+    PUBLISHED_LIBERO_TABLE1,
+)
 from sureflow_rl.evaluation.records import EvaluationRecord, pooled_success_within, record_key
 from sureflow_rl.evaluation.tables import format_paired, summarize_table1
 from sureflow_rl.training.run_records import (
@@ -273,6 +277,28 @@ def expert_summary(cfg: DictConfig) -> dict[str, Any]:
         for suite in cfg.suites}
 
 
+def suite_average(records: Sequence[EvaluationRecord], cells: Sequence[str]) -> dict[str, Any]:
+    """The average over the suites' cells (Table I: a suite's tasks; Table II: a suite's
+    perturbation columns): every record a task of one pooled group, so the rate is the mean over
+    all tasks (with equally many tasks per suite, the mean of the suites'), its interval a
+    bootstrap over them, and the settings paired on the same init states and seeds. ``cells``:
+    the groups (``"<suite>"`` or ``"<suite> <perturbation>"``) the records cover."""
+    import dataclasses
+
+    if not records:
+        return {}
+    pooled = [dataclasses.replace(r, group="average",
+                                  task=f"{r.group}/{r.condition}/{r.task}") for r in records]
+    table = summarize_table1(pooled, {"average": sorted({r.task for r in pooled})},
+                             n_boot=2000)
+    final = table["table"][KIND][MODEL]["average"]["final"]
+    paired = {name: t["average"] for name, t in table["paired"].get(KIND, {}).get(MODEL, {})
+              .items() if "average" in t}
+    return {"cells": list(cells), "n_tasks": len({r.task for r in pooled}),
+            "settings": {s: {"success_rate": f["success_rate"], "ci": f["ci"]}
+                         for s, f in final.items()}, "paired": paired}
+
+
 def libero_pro_table(records: Sequence[EvaluationRecord], cfg: DictConfig) -> dict[str, Any]:
     """Table II layout: per suite, the success rate (0-1) under each perturbation and setting
     (``libero_pro.settings``) with a bootstrap interval over tasks, and per setting the average
@@ -357,6 +383,12 @@ def format_tables(summary: dict[str, Any], cfg: DictConfig) -> str:
         lines.append(f"| {label} | {'-' if ex is None else f'{100 * ex:.1f}'} | "
                      + "".join(f"{_pct(core.get(st))} | " for st in settings)
                      + f"{PUBLISHED_LIBERO_TABLE1.get(suite, '-')} |")
+    average = h["average"]["core"]
+    if average and len(average["cells"]) > 1:  # one suite: its own row says it
+        n = len(average["cells"])
+        lines.append(f"| average of {n} suite{'s' * (n > 1)} ({average['n_tasks']} tasks) | | "
+                     + "".join(f"{_pct(average['settings'].get(st))} | " for st in settings)
+                     + f"{PUBLISHED_LIBERO_TABLE1['average'] if n == 4 else '-'} |")
     lines += _expert_lines(h["expert"])
     for suite in cfg.suites:
         rows = _per_task_rows(h, cfg, suite)
@@ -391,9 +423,25 @@ def format_tables(summary: dict[str, Any], cfg: DictConfig) -> str:
             avg = row["average"].get(setting)
             lines.append(f"| {suite} | {setting} | " + " | ".join(cells)
                          + f" | {'-' if avg is None else f'{avg:.2f}'} | {ref} |")
+    pro_average = h["average"]["libero_pro"]
+    several = pro_average and len({c.split()[0] for c in pro_average["cells"]}) > 1
+    for setting in cfg.libero_pro.settings if several else []:
+        f = pro_average["settings"].get(setting)
+        cell = "-" if f is None else f"{f['success_rate']:.2f} [{f['ci'][0]:.2f}, {f['ci'][1]:.2f}]"
+        lines.append(f"| average of {len(pro_average['cells'])} columns | {setting} | "
+                     + " | ".join("" for _ in perts) + f" | {cell} | "
+                     f"{PUBLISHED_LIBERO_PRO_AVERAGE:.2f} |")
     lines += ["", "The paper's LIBERO-PRO average (0.49) is over 20 cells, `environment` "
-              "included; ours is over the columns above.", "",
+              "included; ours is over the columns above (the average row: over every task of "
+              "every column, a bootstrap over them).", "",
               "## Paired tests (same init states and seeds)", "", format_paired(h["core"])]
+    merged: dict[str, dict] = {}  # {"<a>_vs_<b>": {"Table I average": test, ...}}
+    for part, label in (("core", "Table I average"), ("libero_pro", "Table II average")):
+        for name, t in h["average"][part].get("paired", {}).items():
+            merged.setdefault(name, {})[label] = t
+    if merged:
+        lines += ["### Averages over the suites", "", format_paired(
+            {"paired": {KIND: {MODEL: merged}}, "model_comparisons": []})]
     pro_tests: dict[str, dict] = {}  # {"<a>_vs_<b>": {"<suite> <perturbation>": test}}
     for suite, row in h["libero_pro"].items():
         for p, tests in row["paired"].items():
@@ -505,6 +553,7 @@ def write_summary(cfg: DictConfig, store: RecordStore, runs: Sequence[LiberoRun]
     cfg = OmegaConf.merge(cfg, {"suites": summary_suites(cfg, store)})
     records = list(store.records.values())
     core = [r for r in records if not r.condition]
+    pro = [r for r in records if r.condition in cfg.libero_pro.perturbations]
     groups = {s: sorted({r.task for r in core if r.group == s}) for s in cfg.suites}
     summary = {
         **store.header, "suites": list(cfg.suites),
@@ -518,6 +567,10 @@ def write_summary(cfg: DictConfig, store: RecordStore, runs: Sequence[LiberoRun]
         "core": (summarize_table1(core, groups, n_boot=2000) if core
                  else {"table": {}, "paired": {}, "per_task": {}, "model_comparisons": []}),
         "libero_pro": libero_pro_table(records, cfg),
+        # Table I's and Table II's averages over the suites evaluated
+        "average": {"core": suite_average(core, sorted({r.group for r in core})),
+                    "libero_pro": suite_average(pro, sorted({f"{r.group} {r.condition}"
+                                                             for r in pro}))},
         "success_vs_horizon": horizon_analysis(records, cfg),
         "episodes": [{**{k: v for k, v in r.to_dict().items()
                          if k not in ("refinement_trace", "init_state_indices")},

@@ -77,11 +77,12 @@ def test_every_stage_writes_its_results(run):
     assert (run / "results" / "libero_spatial_per_task.png").stat().st_size > 0
 
 
-def _pro_record(task: str, setting: str, condition: str, successes: list[bool], seeds=None):
+def _pro_record(task: str, setting: str, condition: str, successes: list[bool], seeds=None,
+                group: str = "libero_spatial"):
     from sureflow_rl.evaluation.records import EvaluationRecord
 
     seeds = seeds or list(range(len(successes)))
-    return EvaluationRecord(model="sureflow", kind="multi_task", group="libero_spatial",
+    return EvaluationRecord(model="sureflow", kind="multi_task", group=group,
                             task=task, seed=0, setting=setting, train_step=8000, final=True,
                             episode_seeds=seeds, successes=successes,
                             lengths=[10] * len(successes), condition=condition)
@@ -118,6 +119,27 @@ def test_a_task_under_its_original_instruction_is_paired_with_its_perturbed_colu
                              seeds=[7, 8, 9, 10])
     with pytest.raises(ValueError, match="task 'a' was evaluated on different episode seeds"):
         original_instruction_table(records, cfg, "libero_spatial")
+
+
+def test_the_average_over_suites_pools_their_tasks_and_pairs_the_settings(monkeypatch):
+    monkeypatch.syspath_prepend(str(ROOT / "recipes"))
+    from libero_suite import suite_average
+
+    records = [  # the same task name in two suites stays two tasks
+        _pro_record("a", "refine", "", [True, False, True, False], group="libero_spatial"),
+        _pro_record("a", "no_refine", "", [True] * 4, group="libero_spatial"),
+        _pro_record("a", "refine", "", [False] * 4, group="libero_goal"),
+        _pro_record("a", "no_refine", "", [True, True, True, False], group="libero_goal"),
+    ]
+    out = suite_average(records, ["libero_goal", "libero_spatial"])
+    assert out["n_tasks"] == 2 and out["cells"] == ["libero_goal", "libero_spatial"]
+    rates = {s: f["success_rate"] for s, f in out["settings"].items()}
+    assert rates == {"refine": 0.25, "no_refine": 0.875}  # the mean of the suites' rates
+    lo, hi = out["settings"]["refine"]["ci"]
+    assert lo <= 0.25 <= hi
+    (test,) = out["paired"].values()  # refine against no_refine, on the same 8 episodes
+    assert test["discordant"] == [0, 5]
+    assert suite_average([], []) == {}
 
 
 @pytest.mark.libero
