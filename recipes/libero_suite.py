@@ -439,7 +439,7 @@ def format_tables(summary: dict[str, Any], cfg: DictConfig) -> str:
     for part, label in (("core", "Table I average"), ("libero_pro", "Table II average")):
         for name, t in h["average"][part].get("paired", {}).items():
             merged.setdefault(name, {})[label] = t
-    if merged:
+    if merged and len(h["average"]["core"].get("cells", [])) > 1:
         lines += ["### Averages over the suites", "", format_paired(
             {"paired": {KIND: {MODEL: merged}}, "model_comparisons": []})]
     pro_tests: dict[str, dict] = {}  # {"<a>_vs_<b>": {"<suite> <perturbation>": test}}
