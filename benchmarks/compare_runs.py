@@ -89,6 +89,10 @@ def compare(old: list[dict], new: list[dict]) -> dict[str, dict[str, Any]]:
     return out
 
 
+def _rounds(values: list[float]) -> str:
+    return " / ".join(f"{v:.3g}" for v in values)
+
+
 def markdown(table: dict[str, dict[str, Any]], keys=HEADLINE) -> str:
     """The headline figures as a Markdown table (old and new per round, median ratio)."""
     lines = ["| figure | old (per round) | new (per round) | new / old (median per round) |",
@@ -97,9 +101,8 @@ def markdown(table: dict[str, dict[str, Any]], keys=HEADLINE) -> str:
         if key not in table:
             continue
         row = table[key]
-        fmt = lambda values: " / ".join(f"{v:.3g}" for v in values)  # noqa: E731
         ratio = row["ratio_new_over_old"]
-        lines.append(f"| `{key}` | {fmt(row['old'])} | {fmt(row['new'])} | "
+        lines.append(f"| `{key}` | {_rounds(row['old'])} | {_rounds(row['new'])} | "
                      f"{'-' if ratio is None else f'x{ratio:.2f}'} |")
     return "\n".join(lines) + "\n"
 

@@ -35,6 +35,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from sureflow_rl._cache_root import cache_root
 from sureflow_rl.evaluation.statistics import compare_task_outcomes
+from sureflow_rl.evaluation.tables import percent_ci, points_ci
 from sureflow_rl.training.run_records import command_line, git_commit, machine, write_json
 
 log = logging.getLogger("sureflow_rl.lerobot_parity")
@@ -119,13 +120,9 @@ def format_table(summary: Mapping[str, Any]) -> str:
              "|---|---|---|---|---|---|---|"]
     for setting, c in summary["comparisons"].items():
         o = c["overall"]
-
-        def pct(rate, ci):
-            return f"{100 * rate:.1f} [{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]"
-
-        lo, hi = o["difference_ci"]
-        lines.append(f"| {setting} | {pct(o['rate_b'], o['ci_b'])} | {pct(o['rate_a'], o['ci_a'])}"
-                     f" | {100 * o['difference']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}] | "
+        lines.append(f"| {setting} | {percent_ci(o['rate_b'], o['ci_b'])} | "
+                     f"{percent_ci(o['rate_a'], o['ci_a'])} | "
+                     f"{points_ci(o['difference'], o['difference_ci'])} | "
                      f"{o['discordant'][0]}, {o['discordant'][1]} | {o['mcnemar_p']:.3g} | "
                      f"{'yes' if o['parity'] else 'no'} |")
     losses = ", ".join(f"{arm} {summary['arms'][arm]['history'][-1]['loss_flow_matching']:.4f}"

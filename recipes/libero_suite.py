@@ -47,7 +47,12 @@ from omegaconf import DictConfig, OmegaConf
 from sureflow_rl.evaluation.published import PUBLISHED_LIBERO_PRO, PUBLISHED_LIBERO_TABLE1
 from sureflow_rl.evaluation.records import EvaluationRecord, pooled_success_within, record_key
 from sureflow_rl.evaluation.statistics import wilson_interval
-from sureflow_rl.evaluation.tables import format_paired, summarize_table1
+from sureflow_rl.evaluation.tables import (
+    format_paired,
+    percent_ci,
+    points_ci,
+    summarize_table1,
+)
 from sureflow_rl.training.run_records import (
     Invocations,
     RecordStore,
@@ -322,10 +327,7 @@ def original_instruction_table(records: Sequence[EvaluationRecord], cfg: DictCon
 
 
 def _pct(fig: dict | None) -> str:
-    if not fig:
-        return "-"
-    lo, hi = fig["ci"]
-    return f"{100 * fig['success_rate']:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]"
+    return percent_ci(fig["success_rate"], fig["ci"]) if fig else "-"
 
 
 def format_tables(summary: dict[str, Any], cfg: DictConfig) -> str:
@@ -413,13 +415,10 @@ def _original_instruction_lines(pro: dict[str, Any]) -> list[str]:
              "new | McNemar p |", "|---" * 8 + "|"]
     for suite, p, setting, c in rows:
         o = c["overall"]
-        def pct(rate, ci):  # noqa: E306
-            return f"{100 * rate:.1f} [{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]"
-        lo, hi = o["difference_ci"]
-        lines.append(f"| {suite} | {p} | {setting} | {pct(o['rate_b'], o['ci_b'])} | "
-                     f"{pct(o['rate_a'], o['ci_a'])} | {100 * o['difference']:+.1f} "
-                     f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | {o['discordant'][0]} / "
-                     f"{o['discordant'][1]} | {o['mcnemar_p']:.3g} |")
+        lines.append(f"| {suite} | {p} | {setting} | {percent_ci(o['rate_b'], o['ci_b'])} | "
+                     f"{percent_ci(o['rate_a'], o['ci_a'])} | "
+                     f"{points_ci(o['difference'], o['difference_ci'])} | "
+                     f"{o['discordant'][0]} / {o['discordant'][1]} | {o['mcnemar_p']:.3g} |")
     return lines
 
 

@@ -57,6 +57,8 @@ __all__ = [
     "format_paired",
     "format_table1",
     "like_with_like",
+    "percent_ci",
+    "points_ci",
     "summarize_table1",
 ]
 
@@ -284,12 +286,31 @@ def _plain(d: Any) -> Any:
 
 
 # ---------------------------------------------------------------------------------- table
+def percent_ci(rate: float, ci: Sequence[float]) -> str:
+    """A success rate (0-1) and its interval in percent, as the tables print them.
+
+    Examples:
+        >>> percent_ci(0.95, (0.888, 0.978))
+        '95.0 [88.8, 97.8]'
+    """
+    return f"{100 * rate:.1f} [{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]"
+
+
+def points_ci(difference: float, ci: Sequence[float]) -> str:
+    """A difference of two rates (0-1) and its interval in signed percentage points.
+
+    Examples:
+        >>> points_ci(-0.027, (-0.045, -0.009))
+        '-2.7 [-4.5, -0.9]'
+    """
+    return f"{100 * difference:+.1f} [{100 * ci[0]:+.1f}, {100 * ci[1]:+.1f}]"
+
+
 def _cell(fig: Mapping[str, Any] | None) -> str:
     if fig is None:
         return "–"
-    lo, hi = fig["ci"]
     mark = "" if fig.get("complete", True) else "*"
-    return f"{100 * fig['success_rate']:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]{mark}"
+    return percent_ci(fig["success_rate"], fig["ci"]) + mark
 
 
 def _row(label: str, scopes: Mapping[str, Any], figure: str, setting: str) -> str | None:
@@ -432,11 +453,10 @@ def format_paired(summary: Mapping[str, Any]) -> str:
 
     def add(policies: str, label: str, tests: Mapping[str, Any]) -> None:
         for scope, t in tests.items():
-            lo, hi = t["difference_ci"]
             lines.append(
                 f"| {policies} | {label} | {scope} | {t['n_tasks']} | {t['n']} | "
                 f"{100 * t['rate_a']:.1f} | {100 * t['rate_b']:.1f} | "
-                f"{100 * t['difference']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}] | "
+                f"{points_ci(t['difference'], t['difference_ci'])} | "
                 f"{t['discordant'][0]} / {t['discordant'][1]} | {_p(t['mcnemar_p'])} |"
             )
 
