@@ -15,8 +15,9 @@ Stages (``stages``, in order; each skips what is done):
 - ``train``: the policies (resuming from their newest checkpoint).
 - ``tune``: per group, the reference setting (``tune.reference``) on held-out episodes (Meta-World:
   episode seeds of the base ``tune.eval_seed``; LIBERO: sampled placements, never an evaluation
-  init state); the threshold grid of every gate = ``tune.quantiles`` of its per-call score there
-  (``logvar_mean`` for the head's gate, ``spread`` for the spread's); each threshold evaluated on
+  init state); the threshold grid of every gate = ``tune.quantiles`` (or the benchmark's
+  ``quantiles``) of its per-call score there (``logvar_mean`` for the head's gate, ``spread``
+  for the spread's); each threshold evaluated on
   the held-out episodes; the best kept (ties: the higher threshold, fewer planning calls) in
   ``<benchmark>/choices.json``.
 - ``evaluate``: every setting on the evaluation episodes. A fixed horizon ``matched_to`` a gate
@@ -227,6 +228,7 @@ class Study:
         name = str(self.bench.get("tune_reference") or self.cfg.tune.reference)
         reference = self.settings.get(name) or StudySetting.from_dict(
             name, OmegaConf.to_container(self.cfg.settings, resolve=True)[name])
+        quantiles = list(self.bench.get("quantiles") or self.cfg.tune.quantiles)
         for group, tasks in self.groups.items():
             chosen = self.choices.setdefault(group, {})
             gates = [s for s in self.settings.values() if s.needs_tuning and s.name not in chosen]
@@ -236,9 +238,9 @@ class Study:
             for gate in gates:
                 score = GATE_SCORES[gate.gate]
                 values = [v for r in ref for ep in r.calls for v in ep[score]]
-                grid = threshold_grid(values, list(self.cfg.tune.quantiles))
+                grid = threshold_grid(values, quantiles)
                 results = []
-                for q, thr in zip(self.cfg.tune.quantiles, grid):
+                for q, thr in zip(quantiles, grid):
                     recs = [self.evaluate(self.tuning, group, t, gate, label=f"{gate.name}@q{q:g}",
                                           threshold=thr, held_out=True) for t in tasks]
                     ok = [s for r in recs for s in r.successes]

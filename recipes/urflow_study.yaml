@@ -76,16 +76,20 @@ benchmarks:
     groups: [hard, very_hard]
     settings: null                      # null: every setting above
     tune_reference: null                # null: tune.reference
+    quantiles: null                     # null: tune.quantiles
     warning_reference: null             # null: warning.reference
   libero:
     protocol: libero_suite
     groups: [libero_spatial]
     # off, paper and at most the three settings that did best on Meta-World, fixed after the
-    # Meta-World runs and before these: of the uses of the uncertainty, the head gate (+3.2
-    # points there) with its matched fixed horizon, and best of N by the head (+1.4); its other
-    # control, the first candidate, is off
-    settings: ["off", paper, gate_logvar, fixed_logvar, best_lowest_logvar]
+    # Meta-World runs and before any LIBERO evaluation: the head gate (+3.2 points there) with
+    # its matched fixed horizon. Best of N by the head (+1.4, +1.8 against its control) was cut
+    # when the held-out runs showed the gate at q0.5 costs 2.4x off per episode (98 planning
+    # calls): with it the study would exceed its 10 h budget (Meta-World 4.9 h, the LIBERO policy
+    # 0.5 h and its held-out reference 0.3 h leave 4.3 h)
+    settings: ["off", paper, gate_logvar, fixed_logvar]
     tune_reference: "off"       # the gate's held-out scores from off (it records the head's)
+    quantiles: [0.8, 0.95]      # the budget again: q0.5 re-plans every 1.7 steps (296 s per task)
     warning_reference: "off"    # the warning on off's episodes (head and refinement rate)
 
 hydra:
