@@ -55,7 +55,8 @@ def check_libero_expert(
         init_states: init-state indices (default: all of the task's, 50 in the LIBERO suites).
         placements: instead of init states, this many sampled placements (seeded by ``seed``).
         max_episode_steps: the episode limit (default: the suite's).
-        seed: seeds the simulator (and the placements).
+        seed: the run's seed: episode ``i`` is seeded ``episode_seed(seed, task, i)``, as the
+            evaluation seeds its episode ``i`` (the placements: ``i`` counts them).
 
     Raises:
         ValueError: both ``init_states`` and ``placements`` given.
@@ -68,6 +69,7 @@ def check_libero_expert(
     import time
 
     from sureflow_rl.envs.libero import make_libero_env
+    from sureflow_rl.evaluation.runner import episode_seed
 
     if placements is not None and init_states is not None:
         raise ValueError(
@@ -86,7 +88,11 @@ def check_libero_expert(
         else:
             ids = [None] * int(placements)
         successes, lengths = [], []
-        for i in ids:
+        for j, i in enumerate(ids):
+            # seeded per episode as the evaluation seeds its episode ``i`` (LIBERO places the
+            # fixtures anew at every reset from np.random; an init state restores the objects
+            # only): the expert sees the scene the policy's episode ``i`` starts from
+            env.set_seed(episode_seed(seed, env.task_files.name, j if i is None else int(i)))
             if i is not None:
                 env.set_episode_index(int(i))
             td = env.rollout(env.max_episode_steps, expert, break_when_any_done=True)
