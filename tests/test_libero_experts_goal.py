@@ -246,3 +246,14 @@ def test_a_drawer_that_opens_away_from_the_object_needs_no_clearing(libero):
         assert _clear_goal(rs, moved, place, 0.02) is None
     finally:
         env.close()
+
+
+@pytest.mark.libero
+def test_an_expert_check_episode_does_not_depend_on_the_episodes_before(libero):
+    # LIBERO places the fixtures anew at every reset and an init state restores only the
+    # objects: each episode is seeded as the evaluation seeds it, so init state 2 stands among
+    # the same fixtures after init state 1 as in a fresh env (seeded once, it did not)
+    task = "push_the_plate_to_the_front_of_the_stove"
+    alone = libero_experts.check_libero_expert(task, "libero_goal", [2])
+    after = libero_experts.check_libero_expert(task, "libero_goal", [1, 2])
+    assert after.lengths[1:] == alone.lengths and after.successes[1:] == alone.successes
