@@ -257,3 +257,29 @@ def test_an_expert_check_episode_does_not_depend_on_the_episodes_before(libero):
     alone = libero_experts.check_libero_expert(task, "libero_goal", [2])
     after = libero_experts.check_libero_expert(task, "libero_goal", [1, 2])
     assert after.lengths[1:] == alone.lengths and after.successes[1:] == alone.successes
+
+
+@pytest.mark.libero
+def test_a_sequence_is_planned_once_the_objects_have_landed(libero):
+    # LIBERO-10's living room 2, init state 4: after the reset's settle steps the milk and the
+    # orange juice are still falling onto the table (the cream cheese ends up between them)
+    from sureflow_rl.collectors.libero_experts.scene import _max_object_speed, _robosuite_env
+
+    env = libero.make_libero_env(1, "libero_10", image_size=8, wrist_camera=None,
+                                 render_images=False, seed=0, init_state_mode="episode")
+    try:
+        env.set_episode_index(4)
+        td = env.reset()
+        expert = libero_experts.make_libero_expert(env.task_files.name, env=env)
+        rs = _robosuite_env(env)
+        assert _max_object_speed(rs.sim, rs=rs) > 0.02
+        td = expert(td)
+        assert expert.experts == [] and td["action"][:6].abs().max() == 0  # held still
+        for _ in range(60):
+            if expert.experts:
+                break
+            td = env.step(td)["next"]
+            td = expert(td)
+        assert expert.experts and _max_object_speed(rs.sim, rs=rs) < 0.02
+    finally:
+        env.close()

@@ -327,18 +327,24 @@ class _Scene:
         return self._offset
 
     def max_object_speed(self) -> float:
-        """The fastest movable object's speed (m/s; its angular speed counted as that of a point
-        5 cm from its center)."""
-        bodies = self.movable_bodies
-        if not len(bodies):
-            return 0.0
-        cvel = np.asarray(self.sim.data.cvel[bodies])  # [B, 6]: angular, linear
-        return float(max(np.linalg.norm(cvel[:, 3:], axis=1).max(),
-                         0.05 * np.linalg.norm(cvel[:, :3], axis=1).max()))
+        """The fastest movable object's speed (:func:`_max_object_speed`)."""
+        return _max_object_speed(self.sim, self.movable_bodies)
 
     def gripper_width(self) -> float:
         left, right = (self.sim.data.body_xpos[f] for f in self.fingers)
         return float(np.linalg.norm(np.asarray(right) - np.asarray(left)))
+
+
+def _max_object_speed(sim, bodies: np.ndarray | None = None, rs=None) -> float:
+    """The fastest of ``bodies``' speeds (default: ``rs``' movable objects), m/s; an angular
+    speed counted as that of a point 5 cm from the body's center."""
+    if bodies is None:
+        bodies = np.array([rs.obj_body_id[n] for n in rs.objects_dict], dtype=int)
+    if not len(bodies):
+        return 0.0
+    cvel = np.asarray(sim.data.cvel[bodies])  # [B, 6]: angular, linear
+    return float(max(np.linalg.norm(cvel[:, 3:], axis=1).max(),
+                     0.05 * np.linalg.norm(cvel[:, :3], axis=1).max()))
 
 
 def _wrist_yaw(scene: _Scene, point: np.ndarray, yaw: float, wrist_margin: float) -> float:

@@ -20,8 +20,11 @@ from sureflow_rl.collectors.libero_experts.push import LiberoPushExpert
 from sureflow_rl.collectors.libero_experts.scene import (
     _episode_env,
     _EpisodeStarts,
+    _hold,
+    _max_object_speed,
     _robosuite_env,
     _Scene,
+    _write_action,
 )
 from sureflow_rl.envs._common import ACTION_KEY
 
@@ -29,7 +32,9 @@ from sureflow_rl.envs._common import ACTION_KEY
 class LiberoSequentialExpert(TensorDictModuleBase):
     """Scripts a LIBERO goal of one or more predicates, one sub-expert at a time.
 
-    The sub-experts (each planned at the start of an episode, from the simulator's state):
+    The sub-experts (each planned at the start of an episode, from the simulator's state, once
+    the objects have come to rest: ``LiberoPickPlaceExpert.settle_speed``, at most
+    ``max_settle_steps`` with the hand held still):
 
     - :class:`LiberoPickPlaceExpert` for an ``On`` / ``In`` predicate,
     - :class:`LiberoPushExpert` for an ``On <object> <region>`` whose object is too wide to grasp
@@ -88,6 +93,7 @@ class LiberoSequentialExpert(TensorDictModuleBase):
     def _restart(self) -> None:
         self._current = 0
         self.experts = []
+        self._waited = 0  # steps held still for the scene to settle before planning
 
     @property
     def current(self) -> int:
@@ -159,6 +165,13 @@ class LiberoSequentialExpert(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         rs = _episode_env(self, tensordict)
         if not self.experts:
+            # plan on a scene at rest (objects may still be landing after the reset): what is
+            # moved out of the way first depends on where everything lies
+            speed = _max_object_speed(rs.sim, rs=rs)
+            if speed >= LiberoPickPlaceExpert.settle_speed and (
+                    self._waited < LiberoPickPlaceExpert.max_settle_steps):
+                self._waited += 1
+                return _write_action(tensordict, self.out_keys[0], _hold())
             self.experts = self._make_plan(rs)
         while self._current < len(self.experts) - 1 and self._done(rs, self._current):
             self._current += 1
