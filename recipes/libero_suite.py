@@ -309,15 +309,15 @@ def original_instruction_table(records: Sequence[EvaluationRecord], cfg: DictCon
     """
     from sureflow_rl.evaluation.statistics import compare_task_outcomes
 
+    def outcomes(condition: str, setting: str) -> dict[str, tuple[list[int], list[bool]]]:
+        return {r.task: (list(r.episode_seeds), list(r.successes)) for r in records
+                if r.group == suite and r.condition == condition and r.setting == setting}
+
     out: dict[str, Any] = {}
     for p in cfg.libero_pro.get("original_instructions") or []:
         for setting in cfg.libero_pro.settings:
-            def outcomes(condition: str) -> dict[str, tuple[list[int], list[bool]]]:
-                return {r.task: (list(r.episode_seeds), list(r.successes)) for r in records
-                        if r.group == suite and r.condition == condition
-                        and r.setting == setting}
-
-            new, original = outcomes(str(p)), outcomes(f"{p}{ORIGINAL_INSTRUCTION}")
+            new = outcomes(str(p), setting)
+            original = outcomes(f"{p}{ORIGINAL_INSTRUCTION}", setting)
             both = sorted(set(new) & set(original))
             if both:
                 c = compare_task_outcomes({t: original[t] for t in both},

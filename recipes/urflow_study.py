@@ -17,9 +17,8 @@ Stages (``stages``, in order; each skips what is done):
   episode seeds of the base ``tune.eval_seed``; LIBERO: sampled placements, never an evaluation
   init state); the threshold grid of every gate = ``tune.quantiles`` (or the benchmark's
   ``quantiles``) of its per-call score there (``logvar_mean`` for the head's gate, ``spread``
-  for the spread's); each threshold evaluated on
-  the held-out episodes; the best kept (ties: the higher threshold, fewer planning calls) in
-  ``<benchmark>/choices.json``.
+  for the spread's); each threshold evaluated on the held-out episodes; the best kept (ties: the
+  higher threshold, fewer planning calls) in ``<benchmark>/choices.json``.
 - ``evaluate``: every setting on the evaluation episodes. A fixed horizon ``matched_to`` a gate
   gets the ``replan_interval`` whose planning calls match the gate's
   (:func:`~sureflow_rl.evaluation.urflow_study.matched_interval`), also kept in ``choices.json``.
