@@ -223,9 +223,42 @@ def test_an_object_the_opened_drawer_would_cover_is_moved_out_first(libero):
         shift = np.array(clear.point[:2]) - scene.obj_pos[:2]
         margin = expert.clear_margin
         apart = (lo[:2] + shift - margin >= p_hi[:2]) | (p_lo[:2] >= hi[:2] + shift + margin)
-        assert apart.any() and np.linalg.norm(shift) <= 0.16
+        assert apart.any() and np.linalg.norm(shift) <= expert.clear_reach + 0.005
     finally:
         env.close()
+
+
+@pytest.mark.libero
+def test_a_boxed_in_object_is_moved_out_beyond_its_neighbours(libero):
+    # init state 4, seeded as the evaluation seeds it: the bowl stands between the plate, the
+    # wine bottle and the cream cheese, and the first free point lies 20 cm towards the robot
+    from sureflow_rl.collectors.libero_experts.scene import _robosuite_env, _Scene
+    from sureflow_rl.evaluation.runner import episode_seed
+
+    env = libero.make_libero_env("open_the_top_drawer_and_put_the_bowl_inside", "libero_goal",
+                                 image_size=8, wrist_camera=None, render_images=False, seed=0,
+                                 init_state_mode="episode")
+    try:
+        env.set_seed(episode_seed(0, env.task_files.name, 4))
+        env.set_episode_index(4)
+        env.reset()
+        rs = _robosuite_env(env)
+        expert = libero_experts.make_libero_expert(env.task_files.name, env=env)
+        plan = [e.goal for e in expert._make_plan(rs)]
+        assert type(plan[0]).__name__ == "LiberoClearGoal"
+        shift = np.array(plan[0].point[:2]) - _Scene(rs, plan[-1]).obj_pos[:2]
+        assert 0.15 < np.linalg.norm(shift) <= expert.clear_reach + 0.005
+    finally:
+        env.close()
+
+
+@pytest.mark.libero
+def test_a_grasp_whose_hand_would_cross_a_fixture_on_the_carry_is_ranked_last(libero):
+    # "put the bowl on the plate", init state 8: a rim grasp on the bowl's side towards the
+    # cabinet puts the hand across the top drawer's handle on the way to the plate (it stuck
+    # there until the episode's end); the hand on the far side carries it in ~100 steps
+    check = libero_experts.check_libero_expert("put_the_bowl_on_the_plate", "libero_goal", [8])
+    assert check.successes == [True] and check.lengths[0] < 150
 
 
 @pytest.mark.libero

@@ -209,7 +209,7 @@ class LiberoJointExpert(_ScriptedExpert):
     Args:
         env: the LIBERO env (as for :class:`LiberoPickPlaceExpert`).
         goal: the joint goal.
-        out_key / is_init_key / gain: as for :class:`LiberoPickPlaceExpert`.
+        out_key / is_init_key / gain / travel_gain: as for :class:`LiberoPickPlaceExpert`.
 
     Raises:
         ValueError: the goal's part has no slide / hinge joint or its fixture declares no range

@@ -16,6 +16,8 @@ from sureflow_rl.collectors.libero_experts.goals import (
     parse_pick_place_goal,
 )
 from sureflow_rl.collectors.libero_experts.scene import (
+    GAIN,
+    TRAVEL_GAIN,
     _R_DOWN,
     _ROT_SCALE,
     _episode_env,
@@ -52,7 +54,9 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
     3. ``lift``: up to the carry height; if the object did not come along, open and start over
        with the next grasp (at most ``max_retries`` times; also when ``approach`` does not
        arrive within ``phase_timeout`` steps).
-    4. ``carry``: move the object (its origin, with the offset measured in hand) above the target.
+    4. ``carry``: move the object (its origin, with the offset measured in hand) above the target;
+       an object that slipped ``drop_shift`` out of place in the hand is grasped again (as a
+       retry) where it fell.
     5. ``lower``: lower it until its bottom is ``place_clearance`` above the target surface (or
        until it stops moving down).
     6. ``release``: open the gripper for ``release_steps`` steps.
@@ -62,7 +66,9 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
     world): an object narrower than ``max_opening`` is grasped at its center, the fingers closing
     across its narrowest horizontal extent; a wider one (a bowl) at its rim, one finger inside
     and one outside, on one of four sides. The candidates are ordered by the clearance between
-    the open hand and every other object or fixture, then by the distance to the robot's base
+    the open hand and every other object or fixture, at the grasp and along the straight carry
+    to the target (a hand across a cabinet's handles on the way stops there), then by the
+    distance to the robot's base
     (the arm is near full extension at the far end of LIBERO's tables); the wrist turns by
     ``yaw``, or by ``yaw + 180`` degrees where ``yaw`` would bring its last joint within
     ``wrist_margin`` of the joint's limit. If the object moves before it is grasped (a bowl
@@ -77,7 +83,9 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
             unbatched, possibly inside a ``TransformedEnv``).
         out_key: the action key.
         is_init_key: the episode-start flag read when present.
-        gain: proportional gain from position error (m) to the unit action.
+        gain: proportional gain from position error (m) to the unit action where the hand
+            comes down (descend, lower).
+        travel_gain: the same on the moves through free space (approach, lift, carry, retreat).
         max_retries: grasp attempts after the first one.
         goal: the goal to script (default: the task's single ``On`` / ``In`` goal; one of
             several, for :class:`LiberoSequentialExpert`).
@@ -113,6 +121,7 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
     rot_tol = 0.06  # rad
     stall_steps = 4  # lowering: this many steps with < 1 mm of motion ends it
     phase_timeout = 60  # steps in one moving phase before moving on
+    drop_shift = 0.03  # carrying: the object this far (m) from where the lift left it in the hand
     replan_shift = 0.01  # the object moved this far (m) or turned 10 degrees before the grasp
     max_replans = 5  # per episode
     wrist_margin = 0.4  # rad from the last wrist joint's limit, predicted: grasp turned by 180
@@ -126,7 +135,8 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
         *,
         out_key: NestedKey = ACTION_KEY,
         is_init_key: NestedKey = "is_init",
-        gain: float = 10.0,
+        gain: float = GAIN,
+        travel_gain: float = TRAVEL_GAIN,
         max_retries: int = 2,
         goal: LiberoPickPlaceGoal | LiberoClearGoal | None = None,
         slot: Sequence[float] | None = None,
@@ -143,6 +153,7 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
         self.in_keys = [is_init_key]
         self.out_keys = [out_key]
         self.gain = float(gain)
+        self.travel_gain = float(travel_gain)
         self.max_retries = int(max_retries)
         self.slot = None if slot is None else tuple(float(v) for v in slot)
         self._starts = _EpisodeStarts()
@@ -164,6 +175,7 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
         self._planned_pose = None  # (position, rotation) of the object the grasps are for
         self._grasp = None  # (grasp point [3], gripper rotation [3, 3])
         self._grasped_at = None  # (gripper z, object z) when the gripper closed
+        self._held = None  # the object's origin relative to the gripper once lifted
         self._carry_z = None
         self._hold_z = None
         self._prev_z = None
@@ -295,12 +307,24 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
         return per_geom[keep].reshape(-1, 3) if keep.any() else None
 
     def _score(self, scene: _Scene, point: np.ndarray, yaw: float, cost: float = 0.0) -> float:
-        """Ranks a grasp: a hand clear of the other objects first, then the side nearer the
-        robot (the arm is close to full extension at the far end of LIBERO's tables), less
-        ``cost`` (how far an off-centre grasp is from the centred one)."""
+        """Ranks a grasp: a hand clear of the other objects, at the grasp and on the way to the
+        target, first; then the side nearer the robot (the arm is close to full extension at
+        the far end of LIBERO's tables), less ``cost`` (how far an off-centre grasp is from the
+        centred one)."""
         clear = min(self._hand_clearance(scene, point, yaw), 0.03) / 0.03
+        path = min(self._carry_clearance(scene, point, yaw), 0.03) / 0.03
         reach = float(np.linalg.norm(point[:2] - scene.base[:2]))
-        return 2.0 * clear - 5.0 * reach - cost
+        return 2.0 * clear + 2.0 * path - 5.0 * reach - cost
+
+    def _carry_clearance(self, scene: _Scene, point: np.ndarray, yaw: float) -> float:
+        """The open hand's least clearance on the straight carry from ``point`` to the target, at
+        the lowest height the carry starts at (the lift hands over 3 cm short of it)."""
+        z = self._carry_height(scene, point) - 0.03
+        shift = np.array([*(scene.target_point()[:2] - scene.obj_pos[:2]), 0.0])
+        # the first and last sixth are left out: the object lifted from / lowered onto its
+        # neighbours (the target's own region, a drawer's case) is not on the way
+        return min(self._hand_clearance(scene, np.array([*point[:2], z]) + f * shift, yaw)
+                   for f in np.linspace(1 / 6, 5 / 6, 5))
 
     def _off_centre_grasps(self, center, corners, z, yaws, extent, best) -> list[tuple]:
         """Grasps of a narrow object whose centred grasp (at ``center``) leaves the hand on
@@ -345,18 +369,19 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
             self._candidates = self._grasp_candidates(scene)
         self._planned_pose = (scene.obj_pos, scene.obj_rot)
         self._grasp = self._candidates[self._retries % len(self._candidates)]
-        lo, _ = scene.box(scene.obj_geoms)
-        grasp_above_bottom = self._grasp[0][2] - lo[2]
-        target_top = scene.target_point()[2]
-        if scene.target_geoms is not None:
-            target_top = max(target_top, scene.box(scene.target_geoms)[1][2])
-        self._carry_z = max(
-            self._grasp[0][2] + self.lift_height,
-            target_top + self.carry_clearance + grasp_above_bottom,
-        )
+        self._carry_z = self._carry_height(scene, self._grasp[0])
         if isinstance(self.goal, LiberoClearGoal):
             # moved a few centimetres to a free point beside it: barely lifted
             self._carry_z = self._grasp[0][2] + self.clear_lift
+
+    def _carry_height(self, scene: _Scene, point: np.ndarray) -> float:
+        """The hand's height while carrying the object grasped at ``point``: ``lift_height``
+        over the grasp, and the object's bottom ``carry_clearance`` over the target's top."""
+        lo, _ = scene.box(scene.obj_geoms)
+        top = scene.target_point()[2]
+        if scene.target_geoms is not None:
+            top = max(top, scene.box(scene.target_geoms)[1][2])
+        return max(point[2] + self.lift_height, top + self.carry_clearance + point[2] - lo[2])
 
     def _moved(self, scene: _Scene) -> bool:
         pos, rot = self._planned_pose
@@ -370,6 +395,7 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
         self._retries += 1
         self._candidates = None  # the object may have moved: plan again from its pose
         self._grasp = None
+        self._held = None
         self._phase, self._count, self._waited = 0, 0, 0
         return True
 
@@ -432,6 +458,12 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
                     # the object stayed behind: open and try another grasp from its new pose
                     return np.concatenate([np.zeros(6), [-1.0]])
                 phase, self._count = 4, 0
+                self._held = scene.obj_pos - eef
+        if phase == 4 and self._held is not None and np.linalg.norm(
+                scene.obj_pos - eef - self._held) > self.drop_shift and self._retry():
+            # it slipped out of the hand on the way (a bowl held at a tilted rim): grasp it
+            # again where it fell rather than carry nothing to the target
+            return np.concatenate([np.zeros(6), [-1.0]])
         if phase in (4, 5):
             target = scene.target_point()
             if not self._slid:
@@ -472,7 +504,8 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
         if phase == 7:  # retreat upwards
             goal = np.array([eef[0], eef[1], self._hold_z + self.hover])
         self._phase = phase
-        delta = np.clip(self.gain * (goal - eef), -1.0, 1.0)
+        gain = self.travel_gain if phase in (0, 3, 4, 7) else self.gain  # free-space moves
+        delta = np.clip(gain * (goal - eef), -1.0, 1.0)
         rot_delta = np.clip(_rotvec(rot @ scene.eef_rot.T) / _ROT_SCALE, -1.0, 1.0)
         return np.concatenate([delta, rot_delta, [grip]])
 

@@ -34,7 +34,8 @@ class LiberoPushExpert(_ScriptedExpert):
     steps (or the object stops moving while it holds), then up.
 
     Args:
-        env / goal / out_key / is_init_key / gain: as for :class:`LiberoPickPlaceExpert`.
+        env / goal / out_key / is_init_key / gain / travel_gain: as for
+            :class:`LiberoPickPlaceExpert`.
     """
 
     max_opening = 0.07  # as LiberoPickPlaceExpert's: wider than this in every direction (m)

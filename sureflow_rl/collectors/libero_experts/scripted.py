@@ -9,6 +9,8 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
 from sureflow_rl.collectors.libero_experts.scene import (
+    GAIN,
+    TRAVEL_GAIN,
     _ROT_SCALE,
     _episode_env,
     _EpisodeStarts,
@@ -38,7 +40,8 @@ class _ScriptedExpert(TensorDictModuleBase):
     wrist_margin = 0.4  # rad from the last wrist joint's limit: the hand turned by 180 degrees
 
     def __init__(self, env, goal, *, out_key: NestedKey = ACTION_KEY,
-                 is_init_key: NestedKey = "is_init", gain: float = 10.0):
+                 is_init_key: NestedKey = "is_init", gain: float = GAIN,
+                 travel_gain: float = TRAVEL_GAIN):
         super().__init__()
         # a TorchRL env is an nn.Module: keep it out of the expert's submodules
         object.__setattr__(self, "env", env)
@@ -46,6 +49,7 @@ class _ScriptedExpert(TensorDictModuleBase):
         self.in_keys = [is_init_key]
         self.out_keys = [out_key]
         self.gain = float(gain)
+        self.travel_gain = float(travel_gain)
         self._starts = _EpisodeStarts()
         self.reset()
 
@@ -73,7 +77,8 @@ class _ScriptedExpert(TensorDictModuleBase):
             self._scene.eef[2] >= self._hold_z + 0.5 * self.hover)
 
     def _goto(self, scene: _Scene, goal: np.ndarray, rot: np.ndarray, grip: float) -> np.ndarray:
-        delta = np.clip(self.gain * (goal - scene.eef), -1.0, 1.0)
+        gain = self.travel_gain if self.phase in ("approach", "retreat") else self.gain
+        delta = np.clip(gain * (goal - scene.eef), -1.0, 1.0)
         rot_delta = np.clip(_rotvec(rot @ scene.eef_rot.T) / _ROT_SCALE, -1.0, 1.0)
         return np.concatenate([delta, rot_delta, [grip]])
 

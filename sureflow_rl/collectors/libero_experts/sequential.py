@@ -47,15 +47,15 @@ class LiberoSequentialExpert(TensorDictModuleBase):
     goal has none, and that an object a later goal picks, which a drawer opened would come within
     ``clear_margin`` of (seen from above: every hand over it would stand in the drawer), is first
     moved out of the way (:class:`LiberoClearGoal`, scripted by :class:`LiberoPickPlaceExpert`:
-    lifted ``clear_lift``, put down at the nearest free point; done once let go). The next
-    sub-expert takes over once the current predicate holds (the env's own ``_eval_predicate``)
-    and the hand has let go and risen -- at once for a predicate that holds before it was
-    scripted. The episode succeeds when all hold (LIBERO's conjunction).
+    lifted ``clear_lift``, put down at the nearest free point within ``clear_reach``; done once
+    let go). The next sub-expert takes over once the current predicate holds (the env's own
+    ``_eval_predicate``) and the hand has let go and risen -- at once for a predicate that holds
+    before it was scripted. The episode succeeds when all hold (LIBERO's conjunction).
 
     Args:
         env: as for :class:`LiberoPickPlaceExpert`.
-        **kwargs: forwarded to every sub-expert (``out_key``, ``is_init_key``, ``gain``;
-            ``max_retries`` to the pick-and-place ones).
+        **kwargs: forwarded to every sub-expert (``out_key``, ``is_init_key``, ``gain``,
+            ``travel_gain``; ``max_retries`` to the pick-and-place ones).
 
     Raises:
         ValueError: a predicate the experts do not script (names the task and it).
@@ -69,6 +69,8 @@ class LiberoSequentialExpert(TensorDictModuleBase):
 
     spread = 0.55  # objects sharing an ``On`` region: up to this far along its diagonal
     clear_margin = 0.02  # the open hand's room around an object an opened drawer must leave (m)
+    clear_reach = 0.25  # how far an object moved out of the way may go (m): objects around it
+    # often leave the first free point 15-22 cm away, towards the robot
 
     def __init__(self, env, **kwargs):
         super().__init__()
@@ -128,7 +130,8 @@ class LiberoSequentialExpert(TensorDictModuleBase):
                 if part.slide and not part.is_knob():
                     for later in goals[i + 1:]:
                         if isinstance(later, LiberoPickPlaceGoal):
-                            clear = _clear_goal(rs, part, later, self.clear_margin)
+                            clear = _clear_goal(rs, part, later, self.clear_margin,
+                                                self.clear_reach)
                             if clear is not None:
                                 out.append(clear)
             out.append(goal)
@@ -178,10 +181,10 @@ class LiberoSequentialExpert(TensorDictModuleBase):
         return self.experts[self._current](tensordict)
 
 
-def _clear_goal(rs, part: _JointScene, goal: LiberoPickPlaceGoal,
-                margin: float) -> LiberoClearGoal | None:
+def _clear_goal(rs, part: _JointScene, goal: LiberoPickPlaceGoal, margin: float,
+                reach: float = 0.25) -> LiberoClearGoal | None:
     """Where ``goal``'s object goes first when ``part`` opened would come within ``margin`` of
-    it (seen from above): the nearest point (2 to 15 cm away; of equal distances, the one
+    it (seen from above): the nearest point (2 cm to ``reach`` away; of equal distances, the one
     towards the robot) where the opened part leaves it ``margin`` and nothing else stands within
     1 cm. ``None`` when the opened part leaves it room, or no such point is found."""
     scene = _Scene(rs, goal)
@@ -201,7 +204,7 @@ def _clear_goal(rs, part: _JointScene, goal: LiberoPickPlaceGoal,
     angles = np.deg2rad(np.arange(0, 360, 22.5))
     dirs = np.stack([np.cos(angles), np.sin(angles), np.zeros_like(angles)], 1)
     dirs = dirs[np.argsort(-(dirs[:, :2] @ home))]  # towards the robot first
-    for dist in np.arange(0.02, 0.155, 0.01):
+    for dist in np.arange(0.02, reach + 0.005, 0.01):
         for d in dirs:
             v = d * dist
             if near(lo + v, hi + v, p_lo, p_hi, margin):
