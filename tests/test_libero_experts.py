@@ -209,3 +209,33 @@ def test_expert_summary_flags_a_rate_below_the_earlier_interval():
     earlier = out["earlier"]["1"]["tasks"]
     # 20 / 20 before: Wilson's lower bound 0.84, above 0.7 but not above 1.0
     assert earlier["a"]["below_earlier_ci"] and not earlier["b"]["below_earlier_ci"]
+
+
+@pytest.mark.libero
+def test_an_object_that_slips_out_of_the_hand_on_the_way_is_grasped_again(libero):
+    # the bowl is put back on the table under the carrying hand (as a bowl held at a tilted rim
+    # falls out of it): the expert grasps it again where it lies instead of carrying nothing to
+    # the plate
+    env = libero.make_libero_env(0, "libero_spatial", image_size=8, wrist_camera=None,
+                                 render_images=False, seed=0)
+    try:
+        expert = libero_experts.make_libero_expert(env.task_files.name, env=env)
+        td = env.reset()
+        rs = env.robosuite_env  # after the (hard) reset: its simulator is the new one
+        addr = rs.sim.model.get_joint_qpos_addr(rs.objects_dict[expert.goal.obj].joints[0])
+        rest = rs.sim.data.qpos[addr[0]:addr[1]].copy()
+        carried, success = 0, False
+        for _ in range(env.max_episode_steps):
+            td = env.step(expert(td))
+            success = bool(td["next", "success"])
+            if success:
+                break
+            carried += expert.phase == "carry"
+            if carried == 5 and expert._retries == 0:
+                rs.sim.data.qpos[addr[0]:addr[1]] = rest  # dropped where it was picked up
+                rs.sim.data.qvel[:] = 0.0
+                rs.sim.forward()
+            td = td["next"]
+        assert carried >= 5 and expert._retries >= 1 and success
+    finally:
+        env.close()

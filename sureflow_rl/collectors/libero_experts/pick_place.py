@@ -21,7 +21,7 @@ from sureflow_rl.collectors.libero_experts.scene import (
     _R_DOWN,
     _ROT_SCALE,
     _episode_env,
-    _EpisodeStarts,
+    _set_up_expert,
     _hand_clearance,
     _hold,
     _robosuite_env,
@@ -142,21 +142,14 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
         slot: Sequence[float] | None = None,
     ):
         super().__init__()
-        # a TorchRL env is an nn.Module: keep it out of the expert's submodules (state_dict,
-        # .to(), ...), the expert only reads its simulator
-        object.__setattr__(self, "env", env)
         rs = _robosuite_env(env)
         task = getattr(getattr(env, "task_files", None), "name", None)
-        self.goal = parse_pick_place_goal(rs.parsed_problem, task=task) if goal is None else goal
+        goal = parse_pick_place_goal(rs.parsed_problem, task=task) if goal is None else goal
+        _set_up_expert(self, env, goal, out_key, is_init_key, gain, travel_gain)
         if getattr(rs, "sim", None) is not None:
             _Scene(rs, self.goal)  # the goal's object and target exist in the scene
-        self.in_keys = [is_init_key]
-        self.out_keys = [out_key]
-        self.gain = float(gain)
-        self.travel_gain = float(travel_gain)
         self.max_retries = int(max_retries)
         self.slot = None if slot is None else tuple(float(v) for v in slot)
-        self._starts = _EpisodeStarts()
         self.reset()
 
     # ----------------------------------------------------------------- episode state

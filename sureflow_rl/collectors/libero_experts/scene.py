@@ -101,6 +101,20 @@ def _rot_z(yaw: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+def _set_up_expert(expert, env, goal, out_key, is_init_key, gain: float,
+                   travel_gain: float) -> None:
+    """What every single-goal LIBERO expert holds: its env (kept out of its submodules: a TorchRL
+    env is an ``nn.Module``, and the expert only reads its simulator), goal, keys, gains and
+    episode-start tracker."""
+    object.__setattr__(expert, "env", env)
+    expert.goal = goal
+    expert.in_keys = [is_init_key]
+    expert.out_keys = [out_key]
+    expert.gain = float(gain)
+    expert.travel_gain = float(travel_gain)
+    expert._starts = _EpisodeStarts()
+
+
 class _EpisodeStarts:
     """Tells the first call of an episode from the next step of the same one.
 

@@ -13,7 +13,7 @@ from sureflow_rl.collectors.libero_experts.scene import (
     TRAVEL_GAIN,
     _ROT_SCALE,
     _episode_env,
-    _EpisodeStarts,
+    _set_up_expert,
     _rotvec,
     _Scene,
     _write_action,
@@ -43,14 +43,7 @@ class _ScriptedExpert(TensorDictModuleBase):
                  is_init_key: NestedKey = "is_init", gain: float = GAIN,
                  travel_gain: float = TRAVEL_GAIN):
         super().__init__()
-        # a TorchRL env is an nn.Module: keep it out of the expert's submodules
-        object.__setattr__(self, "env", env)
-        self.goal = goal
-        self.in_keys = [is_init_key]
-        self.out_keys = [out_key]
-        self.gain = float(gain)
-        self.travel_gain = float(travel_gain)
-        self._starts = _EpisodeStarts()
+        _set_up_expert(self, env, goal, out_key, is_init_key, gain, travel_gain)
         self.reset()
 
     def reset(self) -> None:
