@@ -428,7 +428,7 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
                 self._prev_z, self._stalled = None, 0
             elif self._count > self.phase_timeout and self._retry():
                 # out of reach or blocked (the hand on a fixture): another grasp
-                return np.concatenate([np.zeros(6), [-1.0]])
+                return _hold()
         if phase == 1:  # descend
             goal = point.copy()
             if abs(eef[2] - goal[2]) < self.z_tol or self._stall(eef) or (
@@ -449,14 +449,14 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
                 obj_rise = scene.obj_pos[2] - self._grasped_at[1]
                 if obj_rise < 0.5 * eef_rise and self._retry():
                     # the object stayed behind: open and try another grasp from its new pose
-                    return np.concatenate([np.zeros(6), [-1.0]])
+                    return _hold()
                 phase, self._count = 4, 0
                 self._held = scene.obj_pos - eef
         if phase == 4 and self._held is not None and np.linalg.norm(
                 scene.obj_pos - eef - self._held) > self.drop_shift and self._retry():
             # it slipped out of the hand on the way (a bowl held at a tilted rim): grasp it
             # again where it fell rather than carry nothing to the target
-            return np.concatenate([np.zeros(6), [-1.0]])
+            return _hold()
         if phase in (4, 5):
             target = scene.target_point()
             if not self._slid:

@@ -22,10 +22,10 @@ _ROT_SCALE = 0.5
 # proportional gains from position error (m) to the unit action (saturating at 1): ``GAIN`` where
 # the hand comes down on, presses or lowers onto something; ``TRAVEL_GAIN`` on the moves through
 # free space (approach, lift, carry, retreat), where the hand slows down within 7 cm of the goal
-# instead of 10. The travel gain saves 20-35 steps over a three-goal LIBERO-Goal sequence (move
-# a bowl out, open the top drawer, put the bowl inside: 246-294 of its 300 steps; at 10 it ran
-# out of them at four of four traced init states); at 15 everywhere, a bowl lowered onto the
-# plate landed on its rim and slid off in 3 of 20 episodes
+# instead of 10. A three-goal LIBERO-Goal sequence (move a bowl out, open the top drawer, put
+# the bowl inside) then ends within its 300 steps in 17 of 20 checked episodes (262-299 steps);
+# at 10 everywhere it ran out of them at four of four traced init states; at 15 everywhere, a
+# bowl lowered onto the plate landed on its rim and slid off in 3 of 20 episodes
 GAIN = 10.0
 TRAVEL_GAIN = 15.0
 _CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
