@@ -316,3 +316,139 @@ def test_a_sequence_is_planned_once_the_objects_have_landed(libero):
         assert expert.experts and _max_object_speed(rs.sim, rs=rs) < 0.02
     finally:
         env.close()
+
+
+# ------------------------------------------------------------------ enclosed regions (a microwave)
+
+
+def test_box_distance_is_the_gap_or_minus_the_least_overlap():
+    from sureflow_rl.collectors.libero_experts.scene import _box_distance
+
+    gaps = np.array([[0.03, 0.04, -0.1],      # apart: 5 cm diagonally
+                     [-0.01, -0.02, -0.05]])  # overlapping: 1 cm out along x frees them
+    assert np.allclose(_box_distance(gaps), [0.05, 0.0])
+    assert np.allclose(_box_distance(gaps, signed=True), [0.05, -0.01])
+
+
+def _one_geom_scene(half, yaw):
+    from sureflow_rl.collectors.libero_experts.scene import _Scene
+
+    c, s = np.cos(yaw), np.sin(yaw)
+    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    sim = SimpleNamespace(model=SimpleNamespace(geom_aabb=np.array([[0.0, 0.0, 0.0, *half]])),
+                          data=SimpleNamespace(geom_xmat=rot.reshape(1, 9),
+                                               geom_xpos=np.zeros((1, 3))))
+    scene = _Scene.__new__(_Scene)
+    scene.sim = sim
+    return scene, rot
+
+
+def test_corners_in_pieces_tile_the_box_and_bound_a_turned_door_tightly():
+    # a door panel 26 cm wide, 2.4 cm thick, swung 14 degrees off an axis: its bounding box
+    # along the world axes is 8.6 cm deep, the boxes of its four pieces 3.9 cm each
+    half = np.array([0.13, 0.012, 0.09])
+    scene, rot = _one_geom_scene(half, np.deg2rad(14))
+    whole = scene.corners(np.array([0]))
+    pieces = scene.corners(np.array([0]), pieces=4).reshape(4, 8, 3)
+    assert np.array_equal(scene.corners(np.array([0]), pieces=1), whole)
+    local = pieces @ rot  # back in the geom's frame: inside the box, tiling its long side
+    assert np.all(np.abs(local) <= half + 1e-12)
+    assert np.allclose(sorted(local[:, :, 0].min(1)), [-0.13, -0.065, 0.0, 0.065])
+    depth = lambda c: np.ptp(c[..., 1], axis=-1)  # noqa: E731  (extent along world y)
+    assert depth(whole) > 0.085 and np.all(depth(pieces) < 0.04)
+
+
+def _microwave_env(libero, init_state=0):
+    env = libero.make_libero_env(
+        "KITCHEN_SCENE6_put_the_yellow_and_white_mug_in_the_microwave_and_close_it", "libero_10",
+        image_size=8, wrist_camera=None, render_images=False, seed=0,
+        init_state_mode="episode")
+    env.set_episode_index(init_state)
+    return env
+
+
+def _door(rs):
+    model = rs.sim.model
+    return model.get_joint_qpos_addr("microwave_1_microjoint")
+
+
+@pytest.mark.libero
+def test_the_microwave_is_entered_from_its_door_side_and_a_basket_from_above(libero):
+    from sureflow_rl.collectors.libero_experts.scene import _robosuite_env, _Scene
+
+    env = _microwave_env(libero)
+    try:
+        env.reset()
+        rs = _robosuite_env(env)
+        goal = libero_experts.LiberoPickPlaceGoal("t", "in", "white_yellow_mug_1",
+                                                  "microwave_1_heating_region")
+        case, out, floor = _Scene(rs, goal).enclosure()
+        # the opening faces -y (the door's side); the mug stands on the floor plate's top,
+        # 2.4 cm over the microwave's base
+        assert np.allclose(out, [0.0, -1.0], atol=1e-6)
+        base = rs.sim.data.body_xpos[rs.obj_body_id["microwave_1"]][2]
+        assert floor == pytest.approx(base + 0.024, abs=1e-3)
+    finally:
+        env.close()
+    env = libero.make_libero_env(0, "libero_object", image_size=8, wrist_camera=None,
+                                 render_images=False, seed=0, init_state_mode="episode")
+    try:
+        env.reset()
+        rs = _robosuite_env(env)
+        goal = libero_experts.parse_pick_place_goal(rs.parsed_problem, task="t")
+        assert _Scene(rs, goal).enclosure() is None  # a basket: lowered into from above
+    finally:
+        env.close()
+
+
+def _run(env, expert, td, steps):
+    for _ in range(steps):
+        out = env.step(expert(td))
+        if out["next", "success"].any():
+            return True
+        td = env.step_mdp(out)
+    return False
+
+
+@pytest.mark.libero
+def test_puts_the_mug_in_the_microwave_by_its_handle_and_closes_the_door(libero):
+    # the heating region lies 14.4 cm under the microwave's top and the mug is 10.3 cm tall:
+    # held by its rim the hand would stand under the top; held by the handle (the far end of
+    # the mug from the opening) it stays outside while the mug slides in
+    from sureflow_rl.collectors.libero_experts.scene import _robosuite_env
+
+    env = _microwave_env(libero)
+    try:
+        td = env.reset()
+        expert = libero_experts.make_libero_expert(env.task_files.name, env=env)
+        assert _run(env, expert, td, env.max_episode_steps)
+        assert [g.relation for g in expert.plan] == ["in", "close"]
+        place = expert.experts[0]
+        out = place._scene.enclosure()[1]
+        point = place._grasp[0]
+        mug = _robosuite_env(env).sim.data.body_xpos[place._scene.obj_body]
+        assert (point[:2] - mug[:2]) @ out > 0.05  # grasped ~6 cm out, on the handle
+    finally:
+        env.close()
+
+
+@pytest.mark.libero
+def test_a_door_swung_back_into_the_way_is_pushed_wide_first(libero):
+    # the door 14 degrees short of square stands where the hand holding the mug by its handle
+    # has to be at the opening (every grasp's placement overlaps it): pushed to the end of its
+    # range, then the mug goes in and the door is closed
+    from sureflow_rl.collectors.libero_experts.scene import _robosuite_env
+
+    env = _microwave_env(libero)
+    try:
+        td = env.reset()
+        rs = _robosuite_env(env)
+        rs.sim.data.qpos[_door(rs)] = -1.325
+        rs.sim.forward()
+        expert = libero_experts.make_libero_expert(env.task_files.name, env=env)
+        assert _run(env, expert, td, env.max_episode_steps)
+        first = expert.plan[0]
+        assert first.relation == "open" and first.wide and first.target == "microwave_1"
+        assert [g.relation for g in expert.plan[1:]] == ["in", "close"]
+    finally:
+        env.close()

@@ -43,7 +43,7 @@ COLLECTION_POLICIES = ("expert", "random")
 #: whenever a change to its expert (:mod:`~sureflow_rl.collectors.experts`,
 #: :mod:`~sureflow_rl.collectors.libero_experts`) changes the actions it takes, so that cached
 #: demonstrations of the old expert are never reused.
-EXPERT_VERSIONS = {"metaworld": 1, "robosuite": 1, "libero": 2}
+EXPERT_VERSIONS = {"metaworld": 1, "robosuite": 1, "libero": 3}
 
 # Entries collection's attempt seeder writes into every step (root-level: the storage does not
 # keep them); the random policy seeds its draws with them

@@ -129,11 +129,14 @@ class LiberoJointGoal:
         relation: ``"open"``, ``"close"``, ``"turnon"`` or ``"turnoff"`` (the BDDL predicate).
         target: a fixture with a joint (``"microwave_1"``, ``"flat_stove_1"``) or the region of
             one of its parts (``"wooden_cabinet_1_middle_region"``: the middle drawer).
+        wide: an ``open`` to the end of the part's open range, pushed (a door swung wide to
+            make room at an opening; no BDDL predicate: done once the hand lets go).
     """
 
     task: str
     relation: str
     target: str
+    wide: bool = False
 
     @property
     def predicate(self) -> list[str]:

@@ -108,7 +108,7 @@ class _JointScene(_Scene):
             )
         lo, hi = min(want), max(want)
         up = float(np.mean(want)) > float(np.mean(away))
-        if goal.relation == "close":
+        if goal.relation == "close" or goal.wide:
             # pushed to the joint's limit: the closed range ends at it (or within millimetres)
             return (self.limits[1] if up else self.limits[0]), up
         if goal.relation == "open":
@@ -200,6 +200,10 @@ class LiberoJointExpert(_ScriptedExpert):
     - ``Close``: the closed gripper pushes the part's face along the closing motion (a drawer's
       handle; a door's panel at three quarters of its width), tilted by ``push_tilt`` so that
       the fingertips lead and the hand stays clear of the fixture's front.
+    - A wide ``Open`` of a door (``LiberoJointGoal.wide``): pushed as ``Close`` is, the other way,
+      to the end of the joint's range.
+    - A hand whose straight way to the first waypoint crosses the part (a door swung open
+      towards it) travels ``over_margin`` above the part's top.
 
     Phases (:data:`JOINT_PHASES`): approach (above the first waypoint), descend (pulling: and in
     to the handle), grasp (close the gripper; skipped when pushing or pressing), move (along the
@@ -230,6 +234,7 @@ class LiberoJointExpert(_ScriptedExpert):
     pull_pitch = 0.2  # rad: pulling, the tool axis below horizontal (the hand's lower end up)
     pull_offset = 0.004  # pulling: the grasp this far out of the handle's middle (m)
     pull_standoff = 0.08  # pulling: the hand comes down this far in front of the handle (m)
+    over_margin = 0.06  # the approach above a part its way crosses (m)
 
     def __init__(self, env, goal: LiberoJointGoal, **kwargs):
         super().__init__(env, goal, **kwargs)
@@ -246,6 +251,7 @@ class LiberoJointExpert(_ScriptedExpert):
         self._press_z = None
         self._held = 0
         self._represses = 0
+        self._over = None  # the approach's least height (0.0: the way crosses no part)
 
     def _make_scene(self, rs) -> _JointScene:
         return _JointScene(rs, self.goal)
@@ -363,7 +369,9 @@ class LiberoJointExpert(_ScriptedExpert):
         grip = -1.0 if mode in ("grasp", "pull") else 1.0
         phase = self._phase
         if phase == 0:
-            action, arrived = self._travel(scene, start, rot, grip)
+            if self._over is None:
+                self._over = self._over_height(scene, start)
+            action, arrived = self._travel(scene, start, rot, grip, over=self._over or None)
             if not arrived:
                 return action
             self._next(phase := 1)
@@ -402,10 +410,24 @@ class LiberoJointExpert(_ScriptedExpert):
                          self._hold_z + self.hover])
         return self._goto(scene, goal, scene.eef_rot, -1.0)
 
+    def _over_height(self, scene: _JointScene, start: np.ndarray) -> float:
+        """The height the hand travels at to ``start`` when the straight way there crosses the
+        part (a door swung open towards the hand: it would push it further open), ``over_margin``
+        above the part's top; 0.0 when the way crosses none of it."""
+        if scene.slide or scene.is_knob():
+            return 0.0  # a drawer's front, a knob: the hand comes to them from the robot's side
+        boxes = scene.geom_boxes()
+        way = scene.eef[:2] + np.linspace(0.0, 1.0, 21)[:, None] * (start - scene.eef)[:2]
+        for lo, hi in boxes:
+            inside = np.all((lo[:2] - 0.02 <= way) & (way <= hi[:2] + 0.02), axis=1)
+            if inside[1:-1].any():  # not where it starts or ends
+                return max(b[1][2] for b in boxes) + self.over_margin
+        return 0.0
+
     def _make_plan(self, scene: _JointScene) -> _JointPlan:
         """This episode's plan and mode: push (``Close``), press (``Open`` of a drawer), pull
         (``Open`` of a drawer whose handle is covered from above) or grasp (a knob, a door)."""
-        if self.goal.relation == "close":
+        if self.goal.relation == "close" or (self.goal.wide and not scene.slide):
             self._mode = "push"
             return self._plan_push(scene)
         if scene.slide and not scene.is_knob():
@@ -474,9 +496,10 @@ class LiberoJointExpert(_ScriptedExpert):
         """Drives the joint towards its goal: along a drawer's axis, about a hinge."""
         grip = 1.0
         rs = scene.rs
-        holds = bool(rs._eval_predicate(self.goal.predicate))
-        self._held = self._held + 1 if holds else 0
         near = abs(scene.remaining()) < 0.1 * (scene.limits[1] - scene.limits[0])
+        # swung wide: the predicate (open) held before; the range's end is the goal
+        holds = near if self.goal.wide else bool(rs._eval_predicate(self.goal.predicate))
+        self._held = self._held + 1 if holds else 0
         stalled = self._stall(scene.q, tol=2e-4)
         if (self._held >= self.hold_steps and (near or self._mode == "push")) or (
                 holds and stalled) or self._count > 3 * self.phase_timeout:

@@ -22,6 +22,7 @@ from sureflow_rl.collectors.libero_experts.scene import (
     _ROT_SCALE,
     _episode_env,
     _set_up_expert,
+    _box_distance,
     _hand_clearance,
     _hold,
     _robosuite_env,
@@ -126,6 +127,9 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
     max_replans = 5  # per episode
     wrist_margin = 0.4  # rad from the last wrist joint's limit, predicted: grasp turned by 180
     min_clearance = 0.015  # a centred grasp with the open hand closer to another object: search
+    min_room = 0.005  # enclosed regions: placements with this much room (m) rank equal
+    pieces = 4  # enclosed regions: the fixture's geoms cut so (a door swung part-way)
+    slide_tol = 0.002  # enclosed regions: the slide in ends this close to the placement (m)
     settle_speed = 0.02  # plan once every movable object is slower than this (m/s)
     max_settle_steps = 40  # or once this many steps were spent waiting
 
@@ -193,6 +197,8 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
     def _grasp_candidates(self, scene: _Scene) -> list[tuple[np.ndarray, np.ndarray]]:
         """Grasps ``(point [3], gripper rotation [3, 3])`` for the object's current pose, best
         first."""
+        if scene.enclosure() is not None:
+            return self._enclosed_grasps(scene)
         corners = scene.corners(scene.obj_geoms)
         lo, hi = corners.min(0), corners.max(0)
         center = scene.obj_pos
@@ -231,20 +237,86 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
         if not grasps:
             # wider than the opening in every direction (a bowl): one finger inside the rim,
             # one outside, on any of four sides
-            for yaw in (0.0, -np.pi / 2):
-                i = int(np.argmin(np.abs(yaws - yaw)))
-                axis = np.array([*axes[i], 0.0])
-                radius = 0.5 * (proj[:, i].max() - proj[:, i].min()) - self.rim_inset
-                for sign in (1.0, -1.0):
-                    point = center + sign * radius * axis
-                    # the rim's height there (a tilted bowl's rim is not level)
-                    near = np.linalg.norm(corners[:, :2] - point[:2], axis=1) < 0.025
-                    top = corners[near, 2].max() if near.any() else hi[2]
-                    z_rim = max(top - self.grasp_depth, lo[2])
-                    grasps.append((np.array([point[0], point[1], z_rim]), yaws[i]))
+            grasps = self._rim_grasps(scene, corners)
 
         grasps.sort(key=lambda g: self._score(scene, g[0], g[1]), reverse=True)
         return self._oriented(scene, grasps)
+
+    def _rim_grasps(self, scene: _Scene, corners: np.ndarray | None = None
+                    ) -> list[tuple[np.ndarray, float]]:
+        """Grasps of a wide open object's rim, one finger inside and one outside, on four
+        sides; ``corners``: of the geoms at the grasp height (default: all the object's)."""
+        full = scene.corners(scene.obj_geoms)
+        lo, hi = full.min(0), full.max(0)
+        corners = full if corners is None else corners
+        center = scene.obj_pos
+        yaws = np.deg2rad(np.arange(-90, 90, 3))
+        axes = np.stack([-np.sin(yaws), np.cos(yaws)], 1)
+        proj = (corners[:, :2] - center[:2]) @ axes.T  # [C, Y]
+        grasps = []
+        for yaw in (0.0, -np.pi / 2):
+            i = int(np.argmin(np.abs(yaws - yaw)))
+            axis = np.array([*axes[i], 0.0])
+            radius = 0.5 * (proj[:, i].max() - proj[:, i].min()) - self.rim_inset
+            for sign in (1.0, -1.0):
+                point = center + sign * radius * axis
+                # the rim's height there (a tilted bowl's rim is not level)
+                near = np.linalg.norm(corners[:, :2] - point[:2], axis=1) < 0.025
+                top = corners[near, 2].max() if near.any() else hi[2]
+                z_rim = max(top - self.grasp_depth, lo[2])
+                grasps.append((np.array([point[0], point[1], z_rim]), yaws[i]))
+        return grasps
+
+    def _enclosed_grasps(self, scene: _Scene) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Grasps for an enclosed ``In`` region (:meth:`_Scene.enclosure`: the object slides in
+        through an opening under a cover), each with where in the region the object goes: the
+        hand has to stay outside, so a grasp far out on the object's side facing the opening
+        (a mug's handle) is what makes the placement possible. Ranked by the room of their
+        best placement (:meth:`_placement`), then as :meth:`_score` ranks them; the placements
+        are kept in ``self._placements`` (same order)."""
+        grasps = self._rim_grasps(scene) + self._handle_grasps(scene)
+        lo, hi = scene.box(scene.obj_geoms)
+        if min(hi[:2] - lo[:2]) <= self.max_opening:
+            grasps.append((np.array([*scene.obj_pos[:2], hi[2] - self.grasp_depth]), 0.0))
+        planned = [(g, *self._placement(scene, g[0], g[1])) for g in grasps]
+        planned.sort(key=lambda p: (min(p[2], self.min_room), self._score(scene, *p[0][:2])),
+                     reverse=True)
+        self._placements = [p[1] for p in planned]
+        self.best_room = max((p[2] for p in planned), default=-np.inf)
+        return self._oriented(scene, [p[0] for p in planned])
+
+    def _placement(self, scene: _Scene, point: np.ndarray, yaw: float
+                   ) -> tuple[np.ndarray, float]:
+        """Where in an enclosed region the object grasped at ``point`` goes (its origin, x y)
+        and the room it leaves there: the least of the open hand's clearance, the object's
+        clearance from the fixture's walls and top, and how far its origin is inside the region
+        (a grid over the region; the best room)."""
+        case, _, floor = scene.enclosure()
+        center, size = scene.region_box()
+        obj = scene.corners(scene.obj_geoms).reshape(-1, 8, 3)
+        lift = floor + self.place_clearance - obj[:, :, 2].min()  # the object on the floor
+        walls = scene.corners(scene.target_geoms, self.pieces).reshape(-1, 8, 3)
+        w_lo, w_hi = walls.min(1), walls.max(1)
+        walls_up = w_hi[:, 2] > floor + 1e-3  # the floor itself is no wall
+        w_lo, w_hi = w_lo[walls_up], w_hi[walls_up]
+        o_lo, o_hi = obj.min(1), obj.max(1)
+        best, room = center[:2].copy(), -np.inf
+        steps = np.linspace(-0.9, 0.9, 13)
+        for u in steps:
+            for v in steps:
+                xy = center[:2] + size[:2] * np.array([u, v])
+                shift = np.array([*(xy - scene.obj_pos[:2]), lift])
+                gap = np.maximum(w_lo[None] - (o_hi + shift)[:, None],
+                                 (o_lo + shift)[:, None] - w_hi[None])  # [O, W, 3]
+                fit = float(_box_distance(gap, signed=True).min())
+                depth = float(np.min(size[:2] - np.abs(xy - center[:2])))
+                # signed: where nothing is free, the least overlap still ranks the placements
+                hand = _hand_clearance(scene, point + shift, yaw, self.hover, self.pieces,
+                                       signed=True)
+                r = min(fit, depth, hand)
+                if r > room:
+                    best, room = xy, r
+        return best, room
 
     @staticmethod
     def _open_top(scene: _Scene) -> bool:
@@ -361,7 +433,10 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
         if self._candidates is None:
             self._candidates = self._grasp_candidates(scene)
         self._planned_pose = (scene.obj_pos, scene.obj_rot)
-        self._grasp = self._candidates[self._retries % len(self._candidates)]
+        k = self._retries % len(self._candidates)
+        self._grasp = self._candidates[k]
+        if scene.enclosure() is not None:
+            scene.set_placement(self._placements[k])
         self._carry_z = self._carry_height(scene, self._grasp[0])
         if isinstance(self.goal, LiberoClearGoal):
             # moved a few centimetres to a free point beside it: barely lifted
@@ -479,8 +554,14 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
             if self._slid and not np.allclose(scene.entry(), 0.0):
                 # lowered beside the opening: slide in at this height
                 goal[2] = self._slide_z
-                if np.linalg.norm(scene.obj_pos[:2] - target[:2]) < self.xy_tol or self._stall(
-                        eef) or self._count > self.phase_timeout:
+                # a drawer's slide ends as the hand stops going down; an enclosure's (a long
+                # horizontal slide) once it stops getting closer
+                enclosed = scene.enclosure() is not None
+                stalled = self._stall_xy(scene, target) if enclosed else self._stall(eef)
+                # an enclosure leaves millimetres inside its region: slide all the way
+                tol = self.slide_tol if enclosed else self.xy_tol
+                if np.linalg.norm(scene.obj_pos[:2] - target[:2]) < tol or stalled or (
+                        self._count > self.phase_timeout):
                     phase, self._count = 6, 0
                     self._hold_z = eef[2]
             elif drop < self.z_tol or self._stall(eef) or self._count > self.phase_timeout:
@@ -510,6 +591,17 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
             return True
         self._waited += 1
         return False
+
+    def _stall_xy(self, scene: _Scene, target: np.ndarray) -> bool:
+        """Whether the object stopped getting closer to ``target`` (x, y) while sliding."""
+        dist = float(np.linalg.norm(scene.obj_pos[:2] - target[:2]))
+        # slower than 0.3 mm a step: the hand's speed near the target is gain x distance
+        if self._prev_z is not None and self._prev_z - dist < 3e-4:
+            self._stalled += 1
+        else:
+            self._stalled = 0
+        self._prev_z = dist
+        return self._stalled >= self.stall_steps
 
     def _stall(self, eef: np.ndarray) -> bool:
         """Whether the gripper stopped moving down (resting on something)."""

@@ -171,6 +171,7 @@ class _Scene:
                 f"LIBERO task {goal.task!r}: goal target {goal.target!r} is neither an object, a "
                 f"fixture nor a region of the scene."
             )
+        self.placement = None  # set_placement
         self.obj_geoms = self._collision_geoms(self.obj_body)
         self.target_geoms = (
             self._collision_geoms(self.target_body) if self.target_body is not None else None
@@ -213,11 +214,22 @@ class _Scene:
         )
         return geoms
 
-    def corners(self, geoms: np.ndarray) -> np.ndarray:
-        """World positions of the corners of the geoms' local bounding boxes, ``[8 G, 3]``."""
+    def corners(self, geoms: np.ndarray, pieces: int = 1) -> np.ndarray:
+        """World positions of the corners of the geoms' local bounding boxes, ``[8 G, 3]``;
+        with ``pieces`` > 1, of that many boxes each geom's box is cut into along its longest
+        side, ``[8 G pieces, 3]`` (a turned plate, a door swung part-way, is then bounded
+        tightly by the boxes a caller takes along its own axes)."""
         data, model = self.sim.data, self.sim.model
         aabb = model.geom_aabb[geoms]  # [G, 6]: center, half size (geom frame)
-        local = aabb[:, None, :3] + _CORNERS[None] * aabb[:, None, 3:]  # [G, 8, 3]
+        center, half = aabb[:, :3], aabb[:, 3:]
+        if pieces > 1:
+            # [G, P, 3]: the pieces' centers along the longest local side, their half sizes
+            long = np.eye(3)[np.argmax(half, axis=1)] * half  # [G, 3]
+            frac = (2 * np.arange(pieces) + 1) / pieces - 1.0  # [P] in (-1, 1)
+            center = (center[:, None] + frac[None, :, None] * long[:, None]).reshape(-1, 3)
+            half = np.repeat(half - long * (1 - 1 / pieces), pieces, axis=0)
+            geoms = np.repeat(geoms, pieces)
+        local = center[:, None] + _CORNERS[None] * half[:, None]  # [G, 8, 3]
         rot = data.geom_xmat[geoms].reshape(-1, 3, 3)
         world = data.geom_xpos[geoms][:, None] + np.einsum("gij,gkj->gki", rot, local)
         return world.reshape(-1, 3)
@@ -259,6 +271,12 @@ class _Scene:
             if self.goal.relation == "in":
                 # the object's origin must end inside the region box: aim at its lower part
                 pos[2] = pos[2] - size[2]
+                enclosed = self.enclosure()
+                if enclosed is not None:
+                    # on the enclosure's floor, where the chosen grasp leaves the hand outside
+                    pos[2] = max(pos[2], enclosed[2])
+                    if self.placement is not None:
+                        pos[:2] = self.placement
             elif isinstance(self.goal, LiberoPickPlaceGoal):
                 pos[:2] = pos[:2] + self._free_offset(pos, size)
             return pos
@@ -273,10 +291,10 @@ class _Scene:
         if getattr(self, "_entry", None) is not None:
             return self._entry
         self._entry = np.zeros(2)
-        drawer = self._drawer()
+        drawer = self._drawer() or self.enclosure()
         if drawer is None:
             return self._entry
-        case_geoms, out = drawer
+        case_geoms, out = drawer[:2]
         front = float((self.corners(case_geoms)[:, :2] @ out).max())
         target = self.target_point()[:2]
         inner = float(((self.corners(self.obj_geoms)[:, :2] - self.obj_pos[:2]) @ -out).max())
@@ -284,6 +302,64 @@ class _Scene:
         if short > 0:
             self._entry = out * short
         return self._entry
+
+    def set_placement(self, xy: np.ndarray | None) -> None:
+        """Where in an enclosed ``In`` region (:meth:`enclosure`) the object's origin goes (the
+        grasp decides it: the hand has to stay outside); ``None``: the region's center."""
+        self.placement = None if xy is None else np.asarray(xy, dtype=float)
+        self._entry = None  # lowered outside the opening: depends on where it goes
+
+    def region_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """The target region site's center and its half size along the world axes."""
+        data = self.sim.data
+        site = self.rs.object_sites_dict[self.target_site]
+        rot = np.array(data.get_site_xmat(self.target_site)).reshape(3, 3)
+        return np.array(data.get_site_xpos(self.target_site)), np.abs(rot @ site.size)
+
+    def enclosure(self) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """For an ``In`` region under a fixture's cover, open on one side (a microwave): the
+        fixture's static collision geoms, the horizontal direction out of the opening and the
+        height of the floor in the region; ``None`` for a region open from above or a drawer's.
+
+        The object cannot come down into such a region: it is lowered outside the opening and
+        slides in (:meth:`entry`), held so that the hand stays outside (the grasp and the
+        placement are chosen together: ``LiberoPickPlaceExpert``). The opening is the side
+        where a horizontal ray from the region's center meets none of the static geoms (of
+        several, the one facing the robot)."""
+        if getattr(self, "_enclosure", False) is not False:
+            return self._enclosure
+        self._enclosure = None
+        if (self.goal.relation != "in" or self.target_site is None or self.target_body is None
+                or self._drawer() is not None):
+            return None
+        model = self.sim.model
+        case = np.array([g for g in self._collision_geoms(self.target_body)
+                         if not self._moves(int(model.geom_bodyid[g]))], dtype=int)
+        if not len(case):
+            return None
+        center, _ = self.region_box()
+        per_geom = self.corners(case).reshape(-1, 8, 3)
+        lo, hi = per_geom.min(1), per_geom.max(1)
+        over = np.all((lo[:, :2] <= center[:2]) & (center[:2] <= hi[:, :2]), axis=1)
+        if not np.any(over & (lo[:, 2] > center[2])):
+            return None  # nothing over the region: the object comes down into it
+        below = over & (hi[:, 2] <= center[2])
+        floor = float(hi[below, 2].max()) if below.any() else -np.inf
+        level = (lo[:, 2] <= center[2]) & (center[2] <= hi[:, 2])  # walls at mid-height
+        rot = np.asarray(self.sim.data.body_xmat[self.target_body]).reshape(3, 3)
+        steps = np.linspace(0.0, 0.5, 51)[:, None]
+        opening = []
+        for axis in (rot[:2, 0], -rot[:2, 0], rot[:2, 1], -rot[:2, 1]):
+            axis = axis / max(float(np.linalg.norm(axis)), 1e-9)
+            ray = center[:2] + steps * axis  # [S, 2], 1 cm apart: the walls are thicker
+            hit = (lo[level, None, :2] <= ray) & (ray <= hi[level, None, :2])  # [G, S, 2]
+            if not hit.all(-1).any():
+                opening.append(axis)
+        if not opening:
+            return None
+        out = max(opening, key=lambda a: float(a @ (self.base[:2] - center[:2])))
+        self._enclosure = (case, out, floor)
+        return self._enclosure
 
     def _drawer(self) -> tuple[np.ndarray, np.ndarray] | None:
         """For an ``In`` region on a drawer (a body on a slide joint): the collision geoms of the
@@ -402,9 +478,12 @@ def _wrist_yaw(scene: _Scene, point: np.ndarray, yaw: float, wrist_margin: float
     return min(clear, key=turn)
 
 
-def _hand_clearance(scene: _Scene, point: np.ndarray, yaw: float, hover: float) -> float:
+def _hand_clearance(scene: _Scene, point: np.ndarray, yaw: float, hover: float,
+                    pieces: int = 1, signed: bool = False) -> float:
     """Distance between the scene's obstacles and the hand at ``point`` turned by ``yaw`` (0: they
-    touch): two boxes, the open fingers and the hand above them up to ``hover`` and 10 cm more."""
+    touch; ``signed``: minus the least depth the boxes overlap by): two boxes, the open fingers
+    and the hand above them up to ``hover`` and 10 cm more; the obstacles' geoms as boxes along
+    the hand's axes (of ``pieces`` pieces each: :meth:`_Scene.corners`)."""
     c, s = np.cos(yaw), np.sin(yaw)
     # hand frame: u = the closing axis, v = across it, z up; (low, high) of two boxes:
     # the open fingers, and the hand above them up to the hover height
@@ -417,9 +496,19 @@ def _hand_clearance(scene: _Scene, point: np.ndarray, yaw: float, hover: float) 
     for geoms in scene.obstacle_geoms:
         if not len(geoms):
             continue
-        local = (scene.corners(geoms) - point).reshape(-1, 8, 3) @ frame.T  # [G, 8, 3]
+        local = (scene.corners(geoms, pieces) - point).reshape(-1, 8, 3) @ frame.T  # [G, 8, 3]
         g_lo, g_hi = local.min(1), local.max(1)
         for b_lo, b_hi in boxes:
-            gap = np.maximum(np.maximum(b_lo - g_hi, g_lo - b_hi), 0.0)
-            best = min(best, float(np.linalg.norm(gap, axis=1).min()))
+            gap = np.maximum(b_lo - g_hi, g_lo - b_hi)  # [G, 3], < 0 where they overlap
+            best = min(best, float(_box_distance(gap, signed).min()))
     return best
+
+
+def _box_distance(gap: np.ndarray, signed: bool = False) -> np.ndarray:
+    """The distance between boxes from their per-axis gaps ``[..., 3]`` (negative where their
+    extents overlap): 0 for boxes that overlap, or with ``signed`` minus the least overlap (how
+    far one has to move out of the other)."""
+    dist = np.linalg.norm(np.maximum(gap, 0.0), axis=-1)
+    if signed:
+        dist = np.where(np.all(gap < 0.0, axis=-1), gap.max(-1), dist)
+    return dist

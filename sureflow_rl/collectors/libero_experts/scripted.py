@@ -89,13 +89,17 @@ class _ScriptedExpert(TensorDictModuleBase):
         self._phase, self._count = phase, 0
         self._prev, self._stalled = None, 0
 
-    def _travel(self, scene: _Scene, point: np.ndarray, rot: np.ndarray, grip: float):
-        """Approach: above ``point`` at no lower height than the hand's, turned to ``rot``;
-        the action and whether it has arrived."""
+    def _travel(self, scene: _Scene, point: np.ndarray, rot: np.ndarray, grip: float,
+                over: float | None = None):
+        """Approach: above ``point`` at no lower height than the hand's (nor than ``over``
+        until it is there: a part the way crosses), turned to ``rot``; the action and whether
+        it has arrived."""
         eef = scene.eef
         goal = point + np.array([0.0, 0.0, self.hover])
         if np.linalg.norm((eef - goal)[:2]) > 0.03:
             goal[2] = max(goal[2], eef[2])  # never sweep down through the scene
+            if over is not None:
+                goal[2] = max(goal[2], over)
         rot_err = np.linalg.norm(_rotvec(rot @ scene.eef_rot.T))
         arrived = (np.linalg.norm((eef - goal)[:2]) < self.xy_tol
                    and abs(eef[2] - goal[2]) < 0.02 and rot_err < self.rot_tol)

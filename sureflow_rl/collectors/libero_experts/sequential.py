@@ -116,7 +116,42 @@ class LiberoSequentialExpert(TensorDictModuleBase):
                 goals.append(opener)
             goals.append(goal)
         goals = self._clear_first(rs, goals)
+        goals = self._swing_wide_first(rs, goals)
         return [self._expert(rs, g, self._slot(g)) for g in goals]
+
+    def _swing_wide_first(self, rs, goals: list[LiberoGoal]) -> list[LiberoGoal]:
+        """``goals`` with a wide ``Open`` (:class:`LiberoJointGoal` ``wide``) of a fixture's door
+        before each ``In`` of its enclosed region (:meth:`_Scene.enclosure`) where no grasp
+        leaves ``LiberoPickPlaceExpert.min_room`` for the hand outside the opening (the door
+        swung part-way back stands where the hand has to be)."""
+        if getattr(rs, "sim", None) is None:
+            return goals
+        out: list[LiberoGoal] = []
+        for goal in goals:
+            door = self._door_in_the_way(rs, goal)
+            if door is not None:
+                out.append(LiberoJointGoal(task=goal.task, relation="open", target=door,
+                                           wide=True))
+            out.append(goal)
+        return out
+
+    def _door_in_the_way(self, rs, goal: LiberoGoal) -> str | None:
+        """The fixture whose door to swing wide before ``goal`` (see :meth:`_swing_wide_first`),
+        or ``None``."""
+        if not isinstance(goal, LiberoPickPlaceGoal) or goal.relation != "in":
+            return None
+        scene = _Scene(rs, goal)
+        if scene.enclosure() is None or scene.target_body is None:
+            return None
+        parent = rs.object_sites_dict[goal.target].parent_name
+        joints = getattr(rs.get_object(parent), "joints", None) or []
+        model = rs.sim.model
+        if not any(j in model.joint_names and model.jnt_type[model.joint_name2id(j)] == 3
+                   for j in joints):
+            return None  # no door to swing
+        expert = LiberoPickPlaceExpert(self.env, goal=goal, **self._kwargs)
+        expert._grasp_candidates(scene)
+        return parent if expert.best_room < expert.min_room else None
 
     def _clear_first(self, rs, goals: list[LiberoGoal]) -> list[LiberoGoal]:
         """``goals`` with a :class:`LiberoClearGoal` before each ``Open`` of a drawer that would
@@ -161,7 +196,8 @@ class LiberoSequentialExpert(TensorDictModuleBase):
 
     def _done(self, rs, k: int) -> bool:
         expert = self.experts[k]
-        if isinstance(expert.goal, LiberoClearGoal):  # moved and let go (no predicate to hold)
+        if isinstance(expert.goal, LiberoClearGoal) or getattr(expert.goal, "wide", False):
+            # moved and let go (no predicate to hold: the door was open before)
             return expert.phase == "retreat" and expert.released()
         return bool(rs._eval_predicate(expert.goal.predicate)) and expert.released()
 
