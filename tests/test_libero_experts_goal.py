@@ -393,6 +393,7 @@ def test_the_microwave_is_entered_from_its_door_side_and_a_basket_from_above(lib
     env = libero.make_libero_env(0, "libero_object", image_size=8, wrist_camera=None,
                                  render_images=False, seed=0, init_state_mode="episode")
     try:
+        env.set_episode_index(0)
         env.reset()
         rs = _robosuite_env(env)
         goal = libero_experts.parse_pick_place_goal(rs.parsed_problem, task="t")

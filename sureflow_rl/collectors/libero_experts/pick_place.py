@@ -20,9 +20,9 @@ from sureflow_rl.collectors.libero_experts.scene import (
     TRAVEL_GAIN,
     _R_DOWN,
     _ROT_SCALE,
+    _box_distance,
     _episode_env,
     _set_up_expert,
-    _box_distance,
     _hand_clearance,
     _hold,
     _robosuite_env,
@@ -74,6 +74,12 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
     ``yaw``, or by ``yaw + 180`` degrees where ``yaw`` would bring its last joint within
     ``wrist_margin`` of the joint's limit. If the object moves before it is grasped (a bowl
     tipping off the ramekin), the grasp is planned again.
+
+    An ``In`` region under a fixture's cover, open on one side (:meth:`_Scene.enclosure`: a
+    microwave) is entered sideways: the object is lowered outside the opening and slides in,
+    held by a grasp (rim, or a part sticking out: a handle) that keeps the hand outside; the
+    grasp and where in the region the object goes are chosen together, for the most room
+    (:meth:`_placement`).
 
     A new episode is detected from ``"is_init"`` (:class:`~torchrl.envs.InitTracker`) when the
     tensordict has it, and otherwise from the simulator (a new ``MjSim`` or the step counter going
@@ -291,7 +297,7 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
         and the room it leaves there: the least of the open hand's clearance, the object's
         clearance from the fixture's walls and top, and how far its origin is inside the region
         (a grid over the region; the best room)."""
-        case, _, floor = scene.enclosure()
+        _, _, floor = scene.enclosure()
         center, size = scene.region_box()
         obj = scene.corners(scene.obj_geoms).reshape(-1, 8, 3)
         lift = floor + self.place_clearance - obj[:, :, 2].min()  # the object on the floor
