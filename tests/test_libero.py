@@ -315,6 +315,28 @@ def test_sampled_placements_are_seeded_and_not_init_states(libero):
 
 
 @pytest.mark.libero
+def test_a_sampled_placement_with_a_sampled_joint_depends_on_the_seed_alone(libero):
+    # the microwave's door starts open at a sampled angle: LIBERO drew it once more at every
+    # hard reset (its joint samplers piled up), so the same seed gave another door angle and
+    # mug position at every reset, and a placement depended on the episodes before it
+    import numpy as np
+
+    env = libero.make_libero_env(9, "libero_10", image_size=8, wrist_camera=None,
+                                 render_images=False, seed=0, init_state_mode="sampled")
+    try:
+        qpos = []
+        for seed in (123, 7, 123):
+            env.set_seed(seed)
+            env.reset()
+            qpos.append(env.sim.data.qpos.copy())
+        assert np.array_equal(qpos[0], qpos[2])
+        assert not np.allclose(qpos[0], qpos[1])
+        assert len(env.robosuite_env.object_property_initializers) == 1  # the door's, once
+    finally:
+        env.close()
+
+
+@pytest.mark.libero
 def test_episode_mode_restores_the_episodes_init_state(libero):
     import numpy as np
 

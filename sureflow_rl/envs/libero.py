@@ -466,6 +466,27 @@ def _gate_camera_observables(robosuite_env, render) -> None:
             robosuite_env.modify_observable(names[0], "sensor", sensors[0])
 
 
+def _keep_property_samplers_per_model(robosuite_env) -> None:
+    """Makes a sampled placement depend on the seed alone.
+
+    LIBERO's ``_setup_placement_initializer`` (run by every hard reset's ``_load_model``)
+    appends the samplers of the initial joint states (an open door, a closed drawer, a stove
+    switched off) to ``object_property_initializers`` without emptying it: after ``n`` resets each
+    joint state is drawn ``n`` times, the last draw wins, and every later draw of the placement is
+    shifted. So the same seed gave another placement at every reset (three resets after
+    ``set_seed(123)``: three door angles and mug positions), and an episode's placement depended
+    on how many ran before it. Here the list is emptied before each model is built; the samplers
+    are LIBERO's, drawn once per reset. (Init-state episodes overwrite what the samplers drew.)
+    """
+    load = robosuite_env._load_model
+
+    def load_model():
+        robosuite_env.object_property_initializers = []
+        return load()
+
+    robosuite_env._load_model = load_model
+
+
 @functools.cache
 def _libero_env_class():
     """Builds the ``LiberoEnv`` subclass lazily (TorchRL's libero module imports fine without
@@ -609,6 +630,7 @@ def _libero_env_class():
                 env = super()._build_env(
                     task_suite, task_id, camera_height, camera_width, env_kwargs
                 )
+            _keep_property_samplers_per_model(env.env)
             if not self._render_images:
                 # before any reset: the observations of every reset and step then render nothing
                 _gate_camera_observables(env.env, lambda: False)  # black frames
