@@ -251,7 +251,7 @@ class LiberoJointExpert(_ScriptedExpert):
         self._press_z = None
         self._held = 0
         self._represses = 0
-        self._over = None  # the approach's least height (0.0: the way crosses no part)
+        self._over = None  # the approach's least height (None: the way crosses no part)
 
     def _make_scene(self, rs) -> _JointScene:
         return _JointScene(rs, self.goal)
@@ -363,15 +363,14 @@ class LiberoJointExpert(_ScriptedExpert):
     def _act(self, scene: _JointScene) -> np.ndarray:
         if self._plan is None:
             self._plan = self._make_plan(scene)
+            self._over = self._over_height(scene, self._plan.start)
         plan = self._plan
         start, rot = plan.start, plan.rot
         mode = self._mode
         grip = -1.0 if mode in ("grasp", "pull") else 1.0
         phase = self._phase
         if phase == 0:
-            if self._over is None:
-                self._over = self._over_height(scene, start)
-            action, arrived = self._travel(scene, start, rot, grip, over=self._over or None)
+            action, arrived = self._travel(scene, start, rot, grip, over=self._over)
             if not arrived:
                 return action
             self._next(phase := 1)
@@ -410,19 +409,19 @@ class LiberoJointExpert(_ScriptedExpert):
                          self._hold_z + self.hover])
         return self._goto(scene, goal, scene.eef_rot, -1.0)
 
-    def _over_height(self, scene: _JointScene, start: np.ndarray) -> float:
+    def _over_height(self, scene: _JointScene, start: np.ndarray) -> float | None:
         """The height the hand travels at to ``start`` when the straight way there crosses the
         part (a door swung open towards the hand: it would push it further open), ``over_margin``
-        above the part's top; 0.0 when the way crosses none of it."""
+        above the part's top; ``None`` when the way crosses none of it."""
         if scene.slide or scene.is_knob():
-            return 0.0  # a drawer's front, a knob: the hand comes to them from the robot's side
+            return None  # a drawer's front, a knob: the hand comes to them from the robot's side
         boxes = scene.geom_boxes()
         way = scene.eef[:2] + np.linspace(0.0, 1.0, 21)[:, None] * (start - scene.eef)[:2]
         for lo, hi in boxes:
             inside = np.all((lo[:2] - 0.02 <= way) & (way <= hi[:2] + 0.02), axis=1)
             if inside[1:-1].any():  # not where it starts or ends
                 return max(b[1][2] for b in boxes) + self.over_margin
-        return 0.0
+        return None
 
     def _make_plan(self, scene: _JointScene) -> _JointPlan:
         """This episode's plan and mode: push (``Close``), press (``Open`` of a drawer), pull

@@ -599,23 +599,21 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
         return False
 
     def _stall_xy(self, scene: _Scene, target: np.ndarray) -> bool:
-        """Whether the object stopped getting closer to ``target`` (x, y) while sliding."""
-        dist = float(np.linalg.norm(scene.obj_pos[:2] - target[:2]))
-        # slower than 0.3 mm a step: the hand's speed near the target is gain x distance
-        if self._prev_z is not None and self._prev_z - dist < 3e-4:
-            self._stalled += 1
-        else:
-            self._stalled = 0
-        self._prev_z = dist
-        return self._stalled >= self.stall_steps
+        """Whether the object stopped getting closer to ``target`` (x, y) while sliding: by less
+        than 0.3 mm a step (the hand's speed near the target is gain x distance)."""
+        return self._stall_down(float(np.linalg.norm(scene.obj_pos[:2] - target[:2])), 3e-4)
 
     def _stall(self, eef: np.ndarray) -> bool:
         """Whether the gripper stopped moving down (resting on something)."""
-        if self._prev_z is not None and self._prev_z - eef[2] < 1e-3:
+        return self._stall_down(eef[2], 1e-3)
+
+    def _stall_down(self, value: float, tol: float) -> bool:
+        """Whether ``value`` went down by less than ``tol`` a step for ``stall_steps`` steps."""
+        if self._prev_z is not None and self._prev_z - value < tol:
             self._stalled += 1
         else:
             self._stalled = 0
-        self._prev_z = eef[2]
+        self._prev_z = value
         return self._stalled >= self.stall_steps
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

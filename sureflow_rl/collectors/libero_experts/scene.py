@@ -291,10 +291,10 @@ class _Scene:
         if getattr(self, "_entry", None) is not None:
             return self._entry
         self._entry = np.zeros(2)
-        drawer = self._drawer() or self.enclosure()
-        if drawer is None:
+        opening = self._drawer() or self.enclosure()  # (case geoms, out of the opening, ...)
+        if opening is None:
             return self._entry
-        case_geoms, out = drawer[:2]
+        case_geoms, out = opening[:2]
         front = float((self.corners(case_geoms)[:, :2] @ out).max())
         target = self.target_point()[:2]
         inner = float(((self.corners(self.obj_geoms)[:, :2] - self.obj_pos[:2]) @ -out).max())
