@@ -18,7 +18,7 @@ from sureflow_rl.evaluation.urflow_study import (
     threshold_grid,
     warning_analysis,
 )
-from sureflow_rl.evaluation.urflow_study_report import recommended_settings
+from sureflow_rl.evaluation.urflow_study_report import format_warning, recommended_settings
 from sureflow_rl.modules import SUREFlowActor, SUREFlowConfig
 
 
@@ -120,6 +120,20 @@ def test_warning_analysis_finds_an_informative_score_within_tasks():
     lo, hi = out["noise"]["first3"]["within_task_auroc_ci"]
     assert lo < 0.5 < hi
     assert out["s"]["call2"]["episodes"] == 120
+
+
+def test_warning_table_names_a_score_the_reference_does_not_record():
+    rng = np.random.default_rng(0)
+    ok = (rng.random(40) < 0.5).tolist()
+    # one chunk drawn per call: the spread of the samples is NaN (None in the record)
+    calls = [{"s": [float(rng.standard_normal())] * 3, "spread": [math.nan] * 3,
+              "steps": [0, 10, 20]} for _ in ok]
+    out = warning_analysis([record("off", "t", ok, calls=calls)], ["s", "spread"], ks=(1,),
+                           calls_at=(0,), n_boot=50)
+    text = format_warning({"reference": "off", **out})
+    assert "| s | first1 |" in text
+    assert "| spread |" not in text
+    assert "Not recorded on the `off` episodes: `spread`." in text
 
 
 def test_records_write_nan_statistics_as_none():

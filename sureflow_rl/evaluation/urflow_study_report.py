@@ -180,12 +180,17 @@ def format_controls(vs_control: Mapping[str, Any]) -> str:
 
 
 def format_warning(warning: Mapping[str, Any]) -> str:
-    """The failure-warning table (Markdown)."""
+    """The failure-warning table (Markdown); a score the reference's episodes do not record
+    (the spread of one drawn chunk) is named below it instead of a row of dashes per entry."""
     lines = ["| score | from | episodes (failures) | pooled AUROC [95% CI] | within-task AUROC "
              "[95% CI] (tasks) | task identity alone | failures flagged at 10% false alarms "
              "| warning step (median) |", "|---|---|---|---|---|---|---|---|"]
+    absent = []
     for score, entries in warning.items():
         if score == "reference":
+            continue
+        if entries and all(e["episodes"] == 0 for e in entries.values()):
+            absent.append(score)
             continue
         for which, e in entries.items():
             if "pooled_auroc" not in e:
@@ -202,6 +207,9 @@ def format_warning(warning: Mapping[str, Any]) -> str:
                 f"{e['pooled_auroc']:.3f} [{pc[0]:.3f}, {pc[1]:.3f}] | "
                 f"{e['within_task_auroc']:.3f} [{wc[0]:.3f}, {wc[1]:.3f}] ({e['n_tasks']}) | "
                 f"{e['task_identity_auroc']:.3f} | {flagged} | {step} |")
+    if absent:
+        lines += ["", f"Not recorded on the `{warning.get('reference', 'reference')}` episodes: "
+                  + ", ".join(f"`{s}`" for s in absent) + "."]
     return "\n".join(lines) + "\n"
 
 
