@@ -156,3 +156,17 @@ def test_against_controls_pairs_each_setting_with_its_control_and_holm_corrects(
     assert list(out) == ["gate", "best"] and out["gate"]["control"] == "fixed"
     assert out["gate"]["discordant"] == [30, 0] and out["best"]["discordant"] == [0, 0]
     assert out["gate"]["mcnemar_p_holm"] == pytest.approx(2 * out["gate"]["mcnemar_p"])
+
+
+def test_observation_batch_uses_a_known_instruction_of_a_precomputed_encoder():
+    import torch
+
+    from sureflow_rl.evaluation.urflow_study import observation_batch
+    from sureflow_rl.modules.language import PrecomputedTaskEncoder
+
+    cfg = SUREFlowConfig.preset("tiny", cameras=(), state_dim=3, task_embedding_dim=4)
+    encoder = PrecomputedTaskEncoder({"pick up the bowl": torch.zeros(4)})
+    actor = SUREFlowActor(cfg, task_encoder=encoder)
+    td = observation_batch(actor, 2, "pick_up_the_bowl")  # a task's name, not its instruction
+    assert td[actor.tensor_keys.instruction] == ["pick up the bowl"] * 2
+    actor(td)  # an unknown instruction would raise KeyError

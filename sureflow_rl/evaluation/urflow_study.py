@@ -383,8 +383,8 @@ def _warning_entry(eps, name, k, j, false_alarm, n_boot) -> dict[str, Any]:
 def observation_batch(actor, batch: int, task: str):
     """A ``[batch]`` observation tensordict with every key ``actor`` reads (zero images and
     state; as the instruction ``task``, or the first instruction of a task encoder with a fixed
-    ``vocabulary`` that lacks it): the input of :func:`planning_cost` (the cost of a planning
-    call does not depend on the values)."""
+    list of instructions that lacks it: a LIBERO task's name is not its instruction): the input
+    of :func:`planning_cost` (the cost of a planning call does not depend on the values)."""
     import torch
     from tensordict import TensorDict
 
@@ -396,10 +396,22 @@ def observation_batch(actor, batch: int, task: str):
     if cfg.use_proprio:
         td.set(actor.tensor_keys.state, torch.zeros(batch, cfg.state_dim))
     if cfg.use_language:
-        vocabulary = list(getattr(actor.task_encoder, "vocabulary", None) or [task])
-        instruction = task if task in vocabulary else vocabulary[0]
+        instruction = task
+        known = _known_instructions(actor.task_encoder)
+        if known and task not in known:
+            instruction = known[0]
         td.set_non_tensor(actor.tensor_keys.instruction, [instruction] * batch)
     return td
+
+
+def _known_instructions(encoder) -> list[str]:
+    """The fixed instructions of a task encoder (a learned ``vocabulary`` or a precomputed
+    table's ``instructions``); empty for an encoder that embeds any text."""
+    for attribute in ("vocabulary", "instructions"):
+        known = getattr(encoder, attribute, None)
+        if known:
+            return list(known)
+    return []
 
 
 def planning_cost(actor, settings: Sequence[StudySetting], *, task: str, batch: int = 4,
