@@ -396,22 +396,12 @@ def observation_batch(actor, batch: int, task: str):
     if cfg.use_proprio:
         td.set(actor.tensor_keys.state, torch.zeros(batch, cfg.state_dim))
     if cfg.use_language:
-        instruction = task
-        known = _known_instructions(actor.task_encoder)
-        if known and task not in known:
-            instruction = known[0]
+        from sureflow_rl.modules.language import fixed_instructions
+
+        known = fixed_instructions(actor.task_encoder)
+        instruction = known[0] if known and task not in known else task
         td.set_non_tensor(actor.tensor_keys.instruction, [instruction] * batch)
     return td
-
-
-def _known_instructions(encoder) -> list[str]:
-    """The fixed instructions of a task encoder (a learned ``vocabulary`` or a precomputed
-    table's ``instructions``); empty for an encoder that embeds any text."""
-    for attribute in ("vocabulary", "instructions"):
-        known = getattr(encoder, attribute, None)
-        if known:
-            return list(known)
-    return []
 
 
 def planning_cost(actor, settings: Sequence[StudySetting], *, task: str, batch: int = 4,

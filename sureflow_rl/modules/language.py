@@ -46,6 +46,7 @@ __all__ = [
     "MiniLMTextEncoder",
     "PrecomputedTaskEncoder",
     "TaskEncoder",
+    "fixed_instructions",
     "load_table",
     "make_task_encoder",
     "precompute_table",
@@ -580,6 +581,23 @@ _ENCODERS = {
     "clip": CLIPTextEncoder,
     "minilm": MiniLMTextEncoder,
 }
+
+
+def fixed_instructions(encoder: nn.Module | None) -> list[str] | None:
+    """The instructions an encoder with a fixed set knows: a learned encoder's ``vocabulary``,
+    a precomputed table's ``instructions``; ``None`` for one that embeds any text (or none).
+
+    Examples:
+        >>> fixed_instructions(LearnedTaskEncoder(["open", "close"], 4))
+        ['open', 'close']
+        >>> fixed_instructions(None) is None
+        True
+    """
+    if isinstance(encoder, LearnedTaskEncoder):
+        return list(encoder.vocabulary)
+    if isinstance(encoder, PrecomputedTaskEncoder):
+        return list(encoder.instructions)
+    return None
 
 
 def make_task_encoder(kind: str, **kwargs: Any) -> TaskEncoder:

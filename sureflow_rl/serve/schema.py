@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from sureflow_rl.modules.language import LearnedTaskEncoder, PrecomputedTaskEncoder
+from sureflow_rl.modules.language import fixed_instructions
 
 from .noise import MAX_NOISE_INDEX, NOISE_MODES, NoiseRow
 from .wire import PROTOCOL, PROTOCOL_VERSION, key_name, key_to_wire
@@ -198,13 +198,9 @@ class PolicySchema:
         if actor.state_normalizer is not None:
             inputs.append(InputSpec(keys.state, "state", (cfg.state_dim,)))
         encoder = actor.task_encoder
-        instructions = None
+        instructions = fixed_instructions(encoder)
         if encoder is not None:
             inputs.append(InputSpec(keys.instruction, "instruction", (), ("str",)))
-            if isinstance(encoder, LearnedTaskEncoder):
-                instructions = list(encoder.vocabulary)
-            elif isinstance(encoder, PrecomputedTaskEncoder):
-                instructions = list(encoder.instructions)
         stats = [k for k in actor.out_keys if k not in (keys.action_chunk, keys.action)]
         outputs = {"action_chunk": keys.action_chunk, "action": keys.action,
                    "refinement": {k[-1] if isinstance(k, tuple) else k: k for k in stats}}

@@ -48,6 +48,7 @@ from sureflow_rl.modules.language import (
     MiniLMTextEncoder,
     PrecomputedTaskEncoder,
     TaskEncoder,
+    fixed_instructions,
     make_task_encoder,
 )
 from sureflow_rl.training.checkpoint import CheckpointManager, load_checkpoint, write_atomic
@@ -246,12 +247,10 @@ class PolicySpec:
         te = actor.task_encoder
         if te is not None:
             encoder = _describe_task_encoder(te)
-            if isinstance(te, LearnedTaskEncoder):
-                instructions = list(te.vocabulary)
-            elif isinstance(te, PrecomputedTaskEncoder):
-                instructions = list(te.instructions)
-            elif isinstance(te, TaskEncoder):
-                instructions = list(te._cache)  # the instructions it has embedded so far
+            instructions = fixed_instructions(te)
+            if instructions is None:
+                # the instructions it has embedded so far
+                instructions = list(te._cache) if isinstance(te, TaskEncoder) else []
         norm = {"action": actor.action_normalizer.mode}
         norm["state"] = (
             actor.state_normalizer.mode if actor.state_normalizer is not None else "meanstd"
