@@ -202,11 +202,14 @@ class LiberoRun:
                          check.time_s)
 
     def collect(self, suite: str) -> None:
+        from sureflow_rl.collectors.policies import EXPERT_VERSIONS
+
         summary = utils.collect_scripted(self.train_config(suite), suite_tasks(self.cfg, suite))
         path = Path(self.cfg.results_dir) / "collection" / f"{suite}.json"
         if summary.reused and path.is_file():
             return  # keep the record of the run that collected them (its times)
         write_json(path, {"suite": suite, "demos_per_task": int(self.cfg.demos_per_task),
+                          "expert_version": EXPERT_VERSIONS["libero"],
                           "source": "scripted expert, sampled placements (init_state_mode="
                                     "'sampled')", **summary.to_dict()})
 
@@ -375,20 +378,21 @@ def format_tables(summary: dict[str, Any], cfg: DictConfig) -> str:
              "states 0.." f"{int(cfg.eval.episodes) - 1}; percent [95% CI]", ""]
     settings = list(cfg.eval.settings)
     lines += ["## Success rate (Table I, LIBERO columns)", "",
-              "| suite | expert (50 init states) | " + " | ".join(settings) + " | paper |",
-              "|---" * (len(settings) + 3) + "|"]
+              "| suite | expert (50 init states) | demos from | " + " | ".join(settings)
+              + " | paper |", "|---" * (len(settings) + 4) + "|"]
     for suite in cfg.suites:
         core = h["core"]["table"].get(KIND, {}).get(MODEL, {}).get(suite, {}).get("final", {})
-        ex = h["expert"][suite]["mean"]
+        ex = h["expert"][suite]
         n, total = len(suite_tasks(cfg, suite)), len(list_libero_tasks(suite))
         label = suite if n == total else f"{suite} ({n} of {total} tasks)"
-        lines.append(f"| {label} | {'-' if ex is None else f'{100 * ex:.1f}'} | "
+        rate = "-" if ex["mean"] is None else f"{100 * ex['mean']:.1f} (v{ex['expert_version']})"
+        lines.append(f"| {label} | {rate} | {_demos_from(h['collection'].get(suite))} | "
                      + "".join(f"{_pct(core.get(st))} | " for st in settings)
                      + f"{PUBLISHED_LIBERO_TABLE1.get(suite, '-')} |")
     average = h["average"]["core"]
     if average and len(average["cells"]) > 1:  # one suite: its own row says it
         n = len(average["cells"])
-        lines.append(f"| average of {n} suite{'s' * (n > 1)} ({average['n_tasks']} tasks) | | "
+        lines.append(f"| average of {n} suite{'s' * (n > 1)} ({average['n_tasks']} tasks) | | | "
                      + "".join(f"{_pct(average['settings'].get(st))} | " for st in settings)
                      + f"{PUBLISHED_LIBERO_TABLE1['average'] if n == 4 else '-'} |")
     lines += _expert_lines(h["expert"])
@@ -454,6 +458,15 @@ def format_tables(summary: dict[str, Any], cfg: DictConfig) -> str:
             {"paired": {KIND: {MODEL: pro_tests}}, "model_comparisons": []})]
     lines += _original_instruction_lines(h["libero_pro"])
     return "\n".join(lines) + "\n"
+
+
+def _demos_from(collection: dict | None) -> str:
+    """Which expert version the suite's demonstrations (and so its policy) came from: a policy
+    keeps the expert it was trained on when the expert changes later."""
+    if not collection:
+        return "-"
+    version = collection.get("expert_version")
+    return "expert (version not recorded)" if version is None else f"expert v{version}"
 
 
 def _original_instruction_lines(pro: dict[str, Any]) -> list[str]:

@@ -69,12 +69,26 @@ def test_every_stage_writes_its_results(run):
     assert pro["original_instruction"]["task"]["no_refine"]["tasks"] == [TASK]
     table = (run / "results" / "table.md").read_text()
     assert "LIBERO-PRO" in table and "refine vs no_refine" in table
-    assert "| suite | expert (50 init states) | refine | no_refine | renoise | paper |" in table
+    assert ("| suite | expert (50 init states) | demos from | refine | no_refine | renoise "
+            "| paper |") in table
+    from sureflow_rl.collectors.policies import EXPERT_VERSIONS
+
+    version = EXPERT_VERSIONS["libero"]  # the expert rate's version and the demonstrations'
+    assert f"(v{version}) | expert v{version} | " in table.split("| libero_spatial (1 of")[1]
     assert "| libero_spatial object |" in table  # LIBERO-PRO's paired test
     assert "### A perturbed task under its original instruction" in table
     expert_rows = table.split("per task (nothing rendered)")[1].split("\n\n")[1]
     assert f"| {TASK} | " in expert_rows and "(2) | " in expert_rows  # 2 init states
     assert (run / "results" / "libero_spatial_per_task.png").stat().st_size > 0
+
+
+def test_table_i_names_the_expert_a_suites_demonstrations_came_from(monkeypatch):
+    monkeypatch.syspath_prepend(str(ROOT / "recipes"))
+    from libero_suite import _demos_from
+
+    assert _demos_from({"expert_version": 1, "per_task": {}}) == "expert v1"
+    assert _demos_from({"per_task": {}}) == "expert (version not recorded)"
+    assert _demos_from(None) == "-"  # no demonstrations collected
 
 
 def _pro_record(task: str, setting: str, condition: str, successes: list[bool], seeds=None,
