@@ -29,6 +29,7 @@ dataset:
   lerobot_key_map: null # for source=lerobot: {column: key}, e.g. {observation.images.top:
                         # [observation, image]}; null: every column, by LeRobot's names
   num_envs: 2
+  task_workers: 1       # tasks collected at once, a process and core each (LIBERO's expert: 1 env)
   stop_after_success: 10
   env_kwargs: {}        # make_env options of the demonstration envs, over env.kwargs (cache key)
   in_memory: true

@@ -13,7 +13,7 @@ Stages (``stages``, in order; each skips what is already done):
   evaluation init states and from ``expert.placements`` placements its sampler draws (seeded
   apart from the demonstrations'), nothing rendered: ``<results_dir>/expert/<suite>.json``, per
   task and expert version (``EXPERT_VERSIONS["libero"]``; an earlier version's figures are kept
-  beside the new ones).
+  beside the new ones); ``expert.workers`` checks run at once, a process and core each.
 - ``collect``: ``demos_per_task`` expert demonstrations per task from freshly sampled, seeded
   placements (``init_state_mode="sampled"``: never an evaluation init state), both cameras and
   the proprio, into the per-task demonstration cache.
@@ -178,6 +178,7 @@ class LiberoRun:
 
     # ------------------------------------------------------------------ stages
     def expert(self, suite: str) -> None:
+        from sureflow_rl.collectors import map_in_processes
         from sureflow_rl.collectors.libero_experts import check_libero_expert, expert_check_file
         from sureflow_rl.collectors.policies import EXPERT_VERSIONS
 
@@ -190,16 +191,20 @@ class LiberoRun:
         if n_placed:  # of another seed than the demonstrations' placements
             runs.append(("placements", "sampled placements", {
                 "placements": n_placed, "seed": int(self.cfg.expert.placement_seed) + self.seed}))
-        for task in suite_tasks(self.cfg, suite):
-            for kind, what, kwargs in runs:
-                if task in done[kind]:
-                    continue
-                check = check_libero_expert(task, suite, **kwargs)
-                done[kind][task] = asdict(check)
-                write_json(path, done)
-                log.info("expert v%d %s/%s: %.0f%% of %d %s (%.0f s)", done["expert_version"],
-                         suite, task, 100 * check.success_rate, len(check.successes), what,
-                         check.time_s)
+        tasks = suite_tasks(self.cfg, suite)
+        todo = [(task, kind, what, kwargs) for task in tasks for kind, what, kwargs in runs
+                if task not in done[kind]]
+        for (task, kind, what, _), check in map_in_processes(
+                functools.partial(check_libero_expert, suite=suite),
+                [((task,), kwargs) for task, _, _, kwargs in todo],
+                int(self.cfg.expert.get("workers", 1)), items=todo):
+            done[kind][task] = asdict(check)
+            # checks finish in any order with several workers: the record keeps the suite's
+            done[kind] = {t: done[kind][t] for t in tasks if t in done[kind]} | done[kind]
+            write_json(path, done)
+            log.info("expert v%d %s/%s: %.0f%% of %d %s (%.0f s)", done["expert_version"],
+                     suite, task, 100 * check.success_rate, len(check.successes), what,
+                     check.time_s)
 
     def collect(self, suite: str) -> None:
         from sureflow_rl.collectors.policies import EXPERT_VERSIONS

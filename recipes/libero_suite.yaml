@@ -17,6 +17,7 @@ work_dir: null                       # checkpoints and saved policies (null: <ca
 results_dir: results/libero          # JSON records, summary.json, tables, PNGs
 demos_dir: null                      # the per-task demonstration cache (null: ~/.cache/sureflow_rl/demos, shared with train.py)
 demos_per_task: 20                   # scripted, from freshly sampled placements (the paper: 50 human demos)
+collect_workers: 1                   # tasks collected at once, a process and core each
 limit_tasks: null                    # an int: only the first N tasks of each suite (smoke runs)
 tasks: {}                            # per suite, the task indices run (absent: all of them)
 train_config_name: config
@@ -34,6 +35,7 @@ expert:
   init_states: 50                    # all of the suite's evaluation init states
   placements: 50                     # and this many placements its own sampler draws
   placement_seed: 1000               # their seed (+ the run's): apart from the demonstrations'
+  workers: 1                         # checks run at once, one process and core each
 
 eval:
   episodes: 20                       # per task and setting: init states 0..19 (LIBERO: 50)

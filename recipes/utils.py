@@ -166,6 +166,7 @@ def collect_scripted(cfg: DictConfig, tasks: Sequence[str]):
         image_size=int(cfg.env.image_size),
         seed=int(cfg.seed),
         num_envs=int(cfg.dataset.num_envs),
+        task_workers=int(cfg.dataset.get("task_workers", 1)),
         stop_after_success=cfg.dataset.stop_after_success,
         max_episode_steps=cfg.env.max_episode_steps,
         env_kwargs=collection_env_kwargs(cfg),
@@ -563,6 +564,7 @@ def libero_train_config(cfg: DictConfig, seed: int, suite: str, tasks: Sequence[
         "dataset.demos_per_task": int(cfg.demos_per_task),
         "dataset.env_kwargs": {"init_state_mode": "sampled"},
         "dataset.num_envs": 1,  # the expert reads its env's simulator
+        "dataset.task_workers": int(cfg.collect_workers),  # several tasks at once instead
         "dataset.stop_after_success": None,  # LIBERO ends an episode at its success
         "model.task_encoder": "minilm",  # offline weights; LIBERO-PRO rewords the tasks
         "train.steps": int(preset.train_steps), "train.eval_every": 0,

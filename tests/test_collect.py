@@ -342,6 +342,24 @@ def test_metaworld_same_demonstrations_for_any_num_envs(tmp_path, pixels):
     _assert_equal(_leaves(runs[0].dataset()), _leaves(runs[1].dataset()))
 
 
+@pytest.mark.slow  # spawns worker processes
+def test_metaworld_same_demonstrations_for_any_task_workers(tmp_path):
+    pytest.importorskip("metaworld")
+    tasks = ["push-v3", "reach-v3"]
+    runs = [collect_demonstrations("metaworld", tasks, 2, tmp_path / f"w{w}", pixels=False,
+                                   num_envs=1, progress=False, max_episode_steps=150,
+                                   task_workers=w)
+            for w in (1, 2)]
+    assert list(runs[1].per_task) == tasks and not runs[1].reused  # the tasks' order
+    _assert_equal(_leaves(runs[0].dataset()), _leaves(runs[1].dataset()))
+
+
+def test_task_workers_refuse_a_policy_that_does_not_pickle(tmp_path):
+    with pytest.raises(ValueError, match="do not pickle"):
+        _collect(tmp_path, policy=lambda task, env: oracle(task, env), task_workers=2)
+    assert not (tmp_path / "toy").exists()  # refused before anything was written
+
+
 # -- the request as a dataclass; the cache keys of existing caches ----------------------------
 def test_cache_entry_names_are_stable():
     """The digests name entries already on disk: a refactoring that changes them orphans every

@@ -32,6 +32,7 @@ _EXPORTS = {
     "task_seed": "demonstrations",
     "COLLECTION_POLICIES": "policies",
     "make_collection_policy": "policies",
+    "map_in_processes": "workers",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -55,7 +55,7 @@ import os
 import shutil
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -575,6 +575,11 @@ class CollectionOptions:
         frames_per_poll: env steps per env copy between the collector's trajectory checks.
         overwrite: redo the requested tasks' cache entries even when they are complete.
         progress: show a tqdm bar.
+        task_workers: tasks collected at once, each in a spawned single-threaded process
+            (:func:`~sureflow_rl.collectors.workers.map_in_processes`): for experts that act in
+            one unbatched env (LIBERO's), the way to use several cores. A task's
+            demonstrations depend on its seeds only, not on this. Needs a picklable request
+            (a named policy, no local ``env_factory``).
 
     Examples:
         >>> CollectionOptions(num_envs=4, parallel=False).num_envs
@@ -588,11 +593,13 @@ class CollectionOptions:
     frames_per_poll: int = 16
     overwrite: bool = False
     progress: bool = True
+    task_workers: int = 1
 
     def __post_init__(self) -> None:
-        if int(self.num_envs) < 1:
-            raise ValueError(f"num_envs must be >= 1, got {self.num_envs}.")
-        object.__setattr__(self, "num_envs", int(self.num_envs))
+        for name in ("num_envs", "task_workers"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}.")
+            object.__setattr__(self, name, int(getattr(self, name)))
 
 
 def _optional_int(value: int | None) -> int | None:
@@ -622,6 +629,7 @@ def collect_demonstrations(
     frames_per_poll: int = 16,
     mp_start_method: str | None = None,
     step_timeout: float = 300.0,
+    task_workers: int = 1,
 ) -> CollectionSummary:
     """Collect (or reuse from the cache) ``demos_per_task`` successful episodes per task.
 
@@ -630,7 +638,8 @@ def collect_demonstrations(
     ``pixels``, ``image_size``, ``seed``, ``max_attempts_factor``, ``stop_after_success``,
     ``require_success``, ``policy``, ``max_episode_steps``, ``env_kwargs``, ``env_factory``)
     and of a :class:`CollectionOptions` (how: ``num_envs``, ``parallel``, ``mp_start_method``,
-    ``step_timeout``, ``frames_per_poll``, ``overwrite``, ``progress``), documented there.
+    ``step_timeout``, ``frames_per_poll``, ``overwrite``, ``progress``, ``task_workers``),
+    documented there.
 
     Args:
         simulator: see :class:`CollectionRequest`.
@@ -647,8 +656,8 @@ def collect_demonstrations(
     Keyword Args:
         stop_after_success / require_success / policy / max_episode_steps / env_kwargs /
             env_factory: see :class:`CollectionRequest`.
-        parallel / overwrite / frames_per_poll / mp_start_method / step_timeout: see
-            :class:`CollectionOptions`.
+        parallel / overwrite / frames_per_poll / mp_start_method / step_timeout /
+            task_workers: see :class:`CollectionOptions`.
 
     Returns:
         a :class:`CollectionSummary` (per task: counts, cache entry, whether it was reused);
@@ -674,7 +683,7 @@ def collect_demonstrations(
     options = CollectionOptions(
         num_envs=num_envs, parallel=parallel, mp_start_method=mp_start_method,
         step_timeout=step_timeout, frames_per_poll=frames_per_poll, overwrite=overwrite,
-        progress=progress,
+        progress=progress, task_workers=task_workers,
     )
     return collect_request(request, tasks, out_dir, options)
 
@@ -707,14 +716,21 @@ def collect_request(
     bar = _progress_bar(options, len(tasks) * request.demos_per_task, request.simulator)
     try:
         with _torch_process_state():
+            todo = []
             for task in tasks:
-                stats = _collect_or_reuse(request, task, root, options, bar)
+                stats = _cached_stats(request, task, root, options)
+                if stats is None:
+                    todo.append(task)
+                    continue
                 summary.per_task[task] = stats
-                if bar is not None and stats.reused:
+                if bar is not None:
                     bar.update(stats.successes)
+            for task, stats in _collect_tasks(request, todo, root, options, bar):
+                summary.per_task[task] = stats
     finally:
         if bar is not None:
             bar.close()
+    summary.per_task = {t: summary.per_task[t] for t in tasks}  # the tasks' order
     summary.reused = all(s.reused for s in summary.per_task.values())
     if not any(s.path for s in summary.per_task.values()):
         raise RuntimeError(
@@ -741,22 +757,53 @@ def _progress_bar(options: CollectionOptions, total: int, simulator: str):
     return tqdm(total=total, desc=f"collect {simulator}", unit="demo")
 
 
-def _collect_or_reuse(
-    request: CollectionRequest, task: str, root: Path, options: CollectionOptions, bar
-) -> TaskCollectionStats:
-    """The stats of ``task``: read from its complete cache entry, or collected into it."""
+def _cached_stats(
+    request: CollectionRequest, task: str, root: Path, options: CollectionOptions
+) -> TaskCollectionStats | None:
+    """The stats of ``task``'s complete cache entry; None: it is to be collected."""
+    if options.overwrite:
+        return None
     key = request.task_request(task)
-    entry = entry_path(root, key)
-    if not options.overwrite:
-        for cached_key in (key, legacy_request(key)):
-            if cached_key is None:
-                continue
-            cached = entry_path(root, cached_key)
-            if dataset_status(cached) not in ("missing", "empty"):
-                stats = _stats_from_entry(load_entry(cached, cached_key), task)
-                logger.info("Task %s: reusing the cached demonstrations at %s.", task, cached)
-                return stats
-    return _collect_task(request, task, entry, options, bar)
+    for cached_key in (key, legacy_request(key)):
+        if cached_key is None:
+            continue
+        cached = entry_path(root, cached_key)
+        if dataset_status(cached) not in ("missing", "empty"):
+            stats = _stats_from_entry(load_entry(cached, cached_key), task)
+            logger.info("Task %s: reusing the cached demonstrations at %s.", task, cached)
+            return stats
+    return None
+
+
+def _collect_tasks(
+    request: CollectionRequest, tasks: Sequence[str], root: Path, options: CollectionOptions,
+    bar,
+) -> Iterator[tuple[str, TaskCollectionStats]]:
+    """``(task, stats)`` of each task collected: in this process, or (``task_workers > 1``)
+    in worker processes, as they finish."""
+    if options.task_workers <= 1 or len(tasks) <= 1:
+        for task in tasks:
+            yield task, _collect_task(request, task, entry_path(root, request.task_request(task)),
+                                      options, bar)
+        return
+    from sureflow_rl.collectors.workers import map_in_processes
+
+    # a worker's own bar would interleave with this one: it advances per finished task
+    quiet = replace(options, progress=False, task_workers=1)
+    calls = [((request, task, root, quiet), {}) for task in tasks]
+    for task, stats in map_in_processes(_collect_in_worker, calls, options.task_workers,
+                                        items=list(tasks)):
+        if bar is not None:
+            bar.update(stats.successes)
+        yield task, stats
+
+
+def _collect_in_worker(
+    request: CollectionRequest, task: str, root: Path, options: CollectionOptions
+) -> TaskCollectionStats:
+    with _torch_process_state():
+        return _collect_task(request, task, entry_path(root, request.task_request(task)),
+                             options, None)
 
 
 def _make_batched_env(fns, *, parallel: bool, mp_start_method, step_timeout: float) -> EnvBase:
