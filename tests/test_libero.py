@@ -429,6 +429,22 @@ def test_collection_records_the_placement_of_every_demonstration(libero, tmp_pat
 
 
 @pytest.mark.libero
+@pytest.mark.slow  # spawns worker processes
+def test_two_tasks_collected_at_once_give_the_demonstrations_of_one_process(libero, tmp_path):
+    from sureflow_rl.collectors import collect_demonstrations
+
+    tasks = libero.list_libero_tasks(SUITE)[1:3]
+    runs = [collect_demonstrations(
+        "libero", tasks, 1, tmp_path / f"w{w}", pixels=False, image_size=8, progress=False,
+        env_kwargs={"suite": SUITE, "init_state_mode": "sampled", "wrist_camera": None},
+        task_workers=w) for w in (1, 2)]
+    for task in tasks:  # the same placements, and the same steps
+        assert runs[0].per_task[task].episodes == runs[1].per_task[task].episodes
+    one, two = (r.dataset().data for r in runs)
+    assert one.shape == two.shape and bool((one == two).all())
+
+
+@pytest.mark.libero
 def test_no_committed_demonstration_started_from_an_evaluation_init_state(libero):
     """Train/test disjointness read from the data: every placement of the committed collection
     record against every init state of its task (the evaluation starts episode i from init
