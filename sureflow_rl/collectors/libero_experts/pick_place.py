@@ -181,7 +181,7 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
         self._held = None  # the object's origin relative to the gripper once lifted
         self._carry_z = None
         self._hold_z = None
-        self._prev_z = None
+        self._prev_value = None  # what _stall_down watches: a height or an xy distance
         self._stalled = 0
         self._waited = 0  # steps spent waiting for the scene to settle before planning
         self._slid = False  # lowered outside a drawer's case, sliding in (or no need to)
@@ -506,7 +506,7 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
                 and rot_err < self.rot_tol
             ):
                 phase, self._count = 1, 0
-                self._prev_z, self._stalled = None, 0
+                self._prev_value, self._stalled = None, 0
             elif self._count > self.phase_timeout and self._retry():
                 # out of reach or blocked (the hand on a fixture): another grasp
                 return _hold()
@@ -551,7 +551,7 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
                 and abs(eef[2] - goal[2]) < 0.03
             ) or self._count > self.phase_timeout:
                 phase, self._count = 5, 0
-                self._prev_z, self._stalled = None, 0
+                self._prev_value, self._stalled = None, 0
         if phase == 5:  # lower onto / into the target
             grip = 1.0
             bottom = scene.box(scene.obj_geoms)[0][2]
@@ -573,7 +573,7 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
             elif drop < self.z_tol or self._stall(eef) or self._count > self.phase_timeout:
                 if not self._slid and not np.allclose(scene.entry(), 0.0):
                     self._slid, self._slide_z = True, eef[2] - drop
-                    self._count, self._prev_z, self._stalled = 0, None, 0
+                    self._count, self._prev_value, self._stalled = 0, None, 0
                 else:
                     phase, self._count = 6, 0
                     self._hold_z = eef[2]
@@ -609,11 +609,11 @@ class LiberoPickPlaceExpert(TensorDictModuleBase):
 
     def _stall_down(self, value: float, tol: float) -> bool:
         """Whether ``value`` went down by less than ``tol`` a step for ``stall_steps`` steps."""
-        if self._prev_z is not None and self._prev_z - value < tol:
+        if self._prev_value is not None and self._prev_value - value < tol:
             self._stalled += 1
         else:
             self._stalled = 0
-        self._prev_z = value
+        self._prev_value = value
         return self._stalled >= self.stall_steps
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
