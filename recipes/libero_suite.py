@@ -202,6 +202,7 @@ class LiberoRun:
             # checks finish in any order with several workers: the record keeps the suite's
             done[kind] = {t: done[kind][t] for t in tasks if t in done[kind]} | done[kind]
             write_json(path, done)
+            self.logs.flush()  # the stage's wall time so far: a killed run keeps it
             log.info("expert v%d %s/%s: %.0f%% of %d %s (%.0f s)", done["expert_version"],
                      suite, task, 100 * check.success_rate, len(check.successes), what,
                      check.time_s)
