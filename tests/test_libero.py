@@ -444,20 +444,25 @@ def test_two_tasks_collected_at_once_give_the_demonstrations_of_one_process(libe
     assert one.shape == two.shape and bool((one == two).all())
 
 
+COLLECTIONS = sorted((Path(__file__).resolve().parents[1] / "results" / "libero"
+                      / "collection").glob("*.json"))
+
+
 @pytest.mark.libero
-def test_no_committed_demonstration_started_from_an_evaluation_init_state(libero):
-    """Train/test disjointness read from the data: every placement of the committed collection
+@pytest.mark.parametrize("path", COLLECTIONS, ids=[p.stem for p in COLLECTIONS])
+def test_no_committed_demonstration_started_from_an_evaluation_init_state(libero, path):
+    """Train/test disjointness read from the data: every placement of a committed collection
     record against every init state of its task (the evaluation starts episode i from init
     state i): none is within 1e-3 of one."""
     import json
 
     import numpy as np
 
-    path = Path(__file__).resolve().parents[1] / "results" / "libero" / "collection"
-    per_task = json.loads((path / f"{SUITE}.json").read_text())["per_task"]
-    assert sorted(per_task) == sorted(libero.list_libero_tasks(SUITE))
+    suite = path.stem
+    per_task = json.loads(path.read_text())["per_task"]
+    assert sorted(per_task) == sorted(libero.list_libero_tasks(suite))
     for task, record in per_task.items():
-        init = libero.load_libero_init_states(libero.resolve_libero_task(task, SUITE))
+        init = libero.load_libero_init_states(libero.resolve_libero_task(task, suite))
         placements = np.array([e["placement"] for e in record["episodes"]])
         assert len(placements) == record["successes"] and placements.shape[1] == init.shape[1]
         assert all(e["init_state_index"] == -1 for e in record["episodes"])
