@@ -241,11 +241,12 @@ class LiberoRun:
         if not todo:
             return
         tcfg = self.train_config(suite)
-        if perturbation:
-            OmegaConf.update(tcfg, "env.kwargs.perturbation", perturbation, force_add=True)
         # LIBERO-PRO rewords instructions (semantic, task): the saved embedding table of the
         # trained instructions cannot embed them, the frozen text encoder itself can
         actor = self._trained_actor(suite, tcfg, steps, "original" if condition else "saved")
+        if perturbation:  # evaluated in the perturbed scenes; trained on the suite's own
+            tcfg = tcfg.copy()
+            OmegaConf.update(tcfg, "env.kwargs.perturbation", perturbation, force_add=True)
         for task, setting in todo:
             task_cfg = tcfg
             if original_instruction:  # the perturbed scene and goal, the trained instruction

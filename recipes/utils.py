@@ -151,29 +151,43 @@ def lerobot_dataset(cfg: DictConfig, tasks: Sequence[str]) -> DemonstrationDatas
     return dataset
 
 
+def scripted_request(cfg: DictConfig):
+    """The :class:`~sureflow_rl.collectors.CollectionRequest` of ``cfg``'s scripted
+    demonstrations (what decides the data, hence the per-task cache entries)."""
+    from sureflow_rl.collectors import CollectionRequest
+
+    return CollectionRequest(
+        cfg.env.simulator, int(cfg.dataset.demos_per_task), pixels=not cfg.state_only,
+        image_size=int(cfg.env.image_size), seed=int(cfg.seed),
+        stop_after_success=cfg.dataset.stop_after_success,
+        max_episode_steps=cfg.env.max_episode_steps, env_kwargs=collection_env_kwargs(cfg),
+    )
+
+
 def collect_scripted(cfg: DictConfig, tasks: Sequence[str]):
     """Collects (or reuses from the cache ``dataset.dir``; null: the user cache) the scripted
     demonstrations of
     ``tasks`` that ``make_dataset`` trains on; returns the ``CollectionSummary``."""
-    from sureflow_rl.collectors import collect_demonstrations
+    from sureflow_rl.collectors import CollectionOptions, collect_request
 
-    summary = collect_demonstrations(
-        cfg.env.simulator,
-        list(tasks),
-        int(cfg.dataset.demos_per_task),
-        cfg.dataset.dir,  # None: the user cache (sureflow_rl.collectors.cache.default_cache_dir)
-        pixels=not cfg.state_only,
-        image_size=int(cfg.env.image_size),
-        seed=int(cfg.seed),
-        num_envs=int(cfg.dataset.num_envs),
-        task_workers=int(cfg.dataset.get("task_workers", 1)),
-        stop_after_success=cfg.dataset.stop_after_success,
-        max_episode_steps=cfg.env.max_episode_steps,
-        env_kwargs=collection_env_kwargs(cfg),
-        progress=True,
-    )
+    options = CollectionOptions(num_envs=int(cfg.dataset.num_envs),
+                                task_workers=int(cfg.dataset.get("task_workers", 1)))
+    # dataset.dir None: the user cache (sureflow_rl.collectors.cache.default_cache_dir)
+    summary = collect_request(scripted_request(cfg), list(tasks), cfg.dataset.dir, options)
     log.info("demonstrations:\n%s", summary.table())
     return summary
+
+
+def demonstrations_id(cfg: DictConfig, tasks: Sequence[str]) -> dict[str, str] | None:
+    """Per task, the name of the demonstration cache entry ``cfg`` trains on (the digest of
+    its request: expert version, seeds, sizes, ...), computed without collecting anything;
+    None for a dataset that is not scripted."""
+    from sureflow_rl.collectors.cache import entry_path
+
+    if cfg.dataset.source != "scripted":
+        return None
+    request = scripted_request(cfg)
+    return {str(t): entry_path(Path(), request.task_request(str(t))).name for t in tasks}
 
 
 # ---------------------------------------------------------------------------- policy
@@ -584,7 +598,10 @@ def trained_actor(logs: SeedLogs, name: str, tcfg: DictConfig, steps: int,
     """The policy ``name`` trained to ``steps``: loaded when ``logs`` says it is done and its
     saved policy exists (``task_encoder`` as in ``load_trained_policy``: ``"original"`` embeds
     instructions it was not trained on), else trained (resuming from its newest checkpoint) and
-    logged."""
+    logged. ``tcfg.out_dir`` is claimed for ``tcfg``'s demonstrations first
+    (:func:`claim_out_dir`): a policy or checkpoint trained on others is never loaded."""
+    data = demonstrations_id(tcfg, tcfg.env.tasks)
+    claim_out_dir(Path(tcfg.out_dir), data)
     policy_dir = Path(tcfg.out_dir) / "policy"
     entry = logs.training.get(name)
     if entry and entry["steps"] == steps and (policy_dir / "config.json").is_file():
@@ -593,8 +610,48 @@ def trained_actor(logs: SeedLogs, name: str, tcfg: DictConfig, steps: int,
     trainer = make_trainer(tcfg)
     t0 = time.perf_counter()
     trainer.train()
-    logs.log_training(name, trainer, time.perf_counter() - t0)
+    logs.log_training(name, trainer, time.perf_counter() - t0, demonstrations=data)
     return trainer.ema.module
+
+
+#: ``<out_dir>/<DEMONSTRATIONS_MARKER>``: the demonstrations a run's checkpoints and policy
+#: were trained on (:func:`demonstrations_id`).
+DEMONSTRATIONS_MARKER = "demonstrations.json"
+
+
+def claim_out_dir(out_dir: Path, data: dict[str, str] | None) -> None:
+    """Records in ``out_dir`` that its checkpoints and policy are trained on ``data``, or checks
+    that they are. Recipes share training directories in the user cache (the URFlow study
+    trains into the benchmark recipe's), so a directory's policy may come from other
+    demonstrations than a run asks for (an earlier expert version, other counts).
+
+    Raises:
+        ConfigError: ``out_dir`` holds checkpoints or a policy trained on other
+            demonstrations, or on demonstrations it does not record.
+    """
+    if data is None:
+        return
+    marker = out_dir / DEMONSTRATIONS_MARKER
+    found = _read_marker(marker)
+    trained = any((out_dir / "checkpoints").glob("*.pt")) or (out_dir / "policy").exists()
+    if found is None and not trained:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        marker.write_text(json.dumps({"demonstrations": data}, indent=1, sort_keys=True))
+        return
+    if found != data:
+        what = "does not record its demonstrations" if found is None else (
+            f"was trained on other demonstrations ({marker}: "
+            f"{sorted(set(found.items()) - set(data.items()))[:3]} ...)")
+        raise ConfigError(
+            f"{out_dir} holds checkpoints or a policy that {what}; this run trains on "
+            f"{sorted(data.items())[:3]} ...: move it away or set work_dir to another "
+            "directory (nothing was loaded or overwritten).")
+
+
+def _read_marker(marker: Path) -> dict[str, str] | None:
+    if not marker.is_file():
+        return None
+    return json.loads(marker.read_text())["demonstrations"]
 
 
 def evaluate_record(actor: SUREFlowActor, tcfg: DictConfig, task: str, *, refine: bool,

@@ -124,8 +124,11 @@ class SeedLogs:
         # (stage, its time before the open block, the block's start): see flush()
         self._open: tuple[str, float, float] | None = None
 
-    def log_training(self, name: str, trainer, seconds: float) -> None:
+    def log_training(self, name: str, trainer, seconds: float, **fields: Any) -> None:
+        """Adds ``trainer``'s run to entry ``name`` (steps, tasks, time, size, history) with
+        ``fields`` (e.g. the demonstrations it was trained on)."""
         entry = self.training.get(name, {"train_time_s": 0.0})
+        entry.update(**fields)
         entry.update(
             steps=int(trainer.step), tasks=list(trainer.tasks),
             train_time_s=float(entry["train_time_s"]) + seconds,
