@@ -135,8 +135,8 @@ class Table1Run:
     def _trainer(self, tcfg: DictConfig):
         return utils.make_trainer(tcfg)
 
-    def _log_training(self, name: str, trainer, seconds: float) -> None:
-        self.logs.log_training(name, trainer, seconds)
+    def _log_training(self, name: str, trainer, seconds: float, **fields) -> None:
+        self.logs.log_training(name, trainer, seconds, **fields)
 
     def single_task_policy(self, group: str, task: str) -> None:
         """One policy for ``task``: evaluations every ``eval_every`` steps and at the end."""
@@ -147,6 +147,8 @@ class Table1Run:
             return
         name = f"sureflow/single_task/{task}"
         tcfg = self.train_config(name, [task], steps, "sureflow")
+        data = utils.demonstrations_id(tcfg, tcfg.env.tasks)
+        utils.claim_out_dir(Path(tcfg.out_dir), data)  # its checkpoints are this run's
         trainer = self._trainer(tcfg)
         for point in points:
             if not self.missing("sureflow", "single_task", [task], settings, point):
@@ -159,7 +161,7 @@ class Table1Run:
                 )
             t0 = time.perf_counter()
             trainer.train(until=point)
-            self._log_training(name, trainer, time.perf_counter() - t0)
+            self._log_training(name, trainer, time.perf_counter() - t0, demonstrations=data)
             for setting in settings:
                 self.evaluate(trainer.ema.module, tcfg, model="sureflow", kind="single_task",
                               group=group, task=task, setting=setting, step=point,
