@@ -29,7 +29,7 @@ from sureflow_rl.data import (
 )
 from sureflow_rl.modules import SUREFlowActor
 from sureflow_rl.training import PolicySpec, Trainer, load_trained_policy
-from sureflow_rl.training.run_records import ConfigError, SeedLogs
+from sureflow_rl.training.run_records import ConfigError, SeedLogs, read_json, write_json
 
 log = logging.getLogger("sureflow_rl.recipes")
 
@@ -632,11 +632,10 @@ def claim_out_dir(out_dir: Path, data: dict[str, str] | None) -> None:
     if data is None:
         return
     marker = out_dir / DEMONSTRATIONS_MARKER
-    found = _read_marker(marker)
+    found = read_json(marker, {}).get("demonstrations")
     trained = any((out_dir / "checkpoints").glob("*.pt")) or (out_dir / "policy").exists()
     if found is None and not trained:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        marker.write_text(json.dumps({"demonstrations": data}, indent=1, sort_keys=True))
+        write_json(marker, {"demonstrations": data})
         return
     if found != data:
         what = "does not record its demonstrations" if found is None else (
@@ -646,12 +645,6 @@ def claim_out_dir(out_dir: Path, data: dict[str, str] | None) -> None:
             f"{out_dir} holds checkpoints or a policy that {what}; this run trains on "
             f"{sorted(data.items())[:3]} ...: move it away or set work_dir to another "
             "directory (nothing was loaded or overwritten).")
-
-
-def _read_marker(marker: Path) -> dict[str, str] | None:
-    if not marker.is_file():
-        return None
-    return json.loads(marker.read_text())["demonstrations"]
 
 
 def evaluate_record(actor: SUREFlowActor, tcfg: DictConfig, task: str, *, refine: bool,
