@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import logging
 import os
-import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
@@ -135,8 +134,8 @@ class Table1Run:
     def _trainer(self, tcfg: DictConfig):
         return utils.make_trainer(tcfg)
 
-    def _log_training(self, name: str, trainer, seconds: float, **fields) -> None:
-        self.logs.log_training(name, trainer, seconds, **fields)
+    def _log_training(self, name: str, trainer, **fields) -> None:
+        self.logs.log_training(name, trainer, **fields)
 
     def single_task_policy(self, group: str, task: str) -> None:
         """One policy for ``task``: evaluations every ``eval_every`` steps and at the end."""
@@ -150,6 +149,7 @@ class Table1Run:
         data = utils.demonstrations_id(tcfg, tcfg.env.tasks)
         utils.claim_out_dir(Path(tcfg.out_dir), data)  # its checkpoints are this run's
         trainer = self._trainer(tcfg)
+        trainer.on_checkpoint = lambda _: self.logs.flush()  # a killed run keeps the stage time
         for point in points:
             if not self.missing("sureflow", "single_task", [task], settings, point):
                 continue
@@ -159,9 +159,8 @@ class Table1Run:
                     f"checkpoint in {tcfg.out_dir}/checkpoints is at step {trainer.step}; "
                     "delete that run directory to retrain it."
                 )
-            t0 = time.perf_counter()
             trainer.train(until=point)
-            self._log_training(name, trainer, time.perf_counter() - t0, demonstrations=data)
+            self._log_training(name, trainer, demonstrations=data)
             for setting in settings:
                 self.evaluate(trainer.ema.module, tcfg, model="sureflow", kind="single_task",
                               group=group, task=task, setting=setting, step=point,

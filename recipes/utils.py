@@ -410,10 +410,11 @@ def set_threads(cfg: DictConfig):
 
 
 # ---------------------------------------------------------------------------- training
-def make_trainer(cfg: DictConfig) -> Trainer:
+def make_trainer(cfg: DictConfig, on_checkpoint=None) -> Trainer:
     """The :class:`~sureflow_rl.training.Trainer` of ``cfg`` (``recipes/config.yaml``'s
     schema): threads, seed, device, DDP, tasks, dataset, actor, replay buffer, loss, optimizer,
-    logger and evaluation; resumed from ``out_dir/checkpoints`` when ``cfg.resume``."""
+    logger and evaluation; resumed from ``out_dir/checkpoints`` when ``cfg.resume``.
+    ``on_checkpoint`` is the trainer's (called after each checkpoint)."""
     from sureflow_rl.training import distributed as dist_utils
 
     threads = set_threads(cfg)  # an adaptive thread count, or None (fixed)
@@ -446,7 +447,7 @@ def make_trainer(cfg: DictConfig) -> Trainer:
         logger=make_logger(cfg) if dist_utils.is_main_process() else None, threads=threads,
         evaluate_fn=evaluate_fn, eval_every=int(cfg.train.eval_every or 0),
         eval_episodes=min(5, int(cfg.eval.episodes_per_task)),
-        config=OmegaConf.to_container(cfg, resolve=True),
+        config=OmegaConf.to_container(cfg, resolve=True), on_checkpoint=on_checkpoint,
     )
     if cfg.resume:
         trainer.resume()
@@ -607,10 +608,9 @@ def trained_actor(logs: SeedLogs, name: str, tcfg: DictConfig, steps: int,
     if entry and entry["steps"] == steps and (policy_dir / "config.json").is_file():
         actor, _ = load_trained_policy(policy_dir, task_encoder=task_encoder)
         return actor
-    trainer = make_trainer(tcfg)
-    t0 = time.perf_counter()
+    trainer = make_trainer(tcfg, on_checkpoint=lambda _: logs.flush())
     trainer.train()
-    logs.log_training(name, trainer, time.perf_counter() - t0, demonstrations=data)
+    logs.log_training(name, trainer, demonstrations=data)
     return trainer.ema.module
 
 

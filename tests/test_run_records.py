@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import time
+import types
 from pathlib import Path
 
 import pytest
@@ -41,6 +42,29 @@ def test_stage_time_adds_up_over_resumed_runs(tmp_path):
     added = _on_disk(tmp_path)["core"] - before
     assert before >= 0.05
     assert 0.05 <= added <= block
+
+
+def _trained(step: int, seconds: float, untimed: int = 0):
+    import torch  # a stand-in trainer: log_training reads these attributes only
+    actor = torch.nn.Linear(2, 2)
+    actor.config = types.SimpleNamespace(use_mgad=True, use_urflow=True)
+    return types.SimpleNamespace(step=step, tasks=["a"], train_time_s=seconds,
+                                 untimed_steps=untimed, actor=actor, history=[])
+
+
+def test_log_training_records_the_trainers_time_over_its_resumes(tmp_path):
+    logs = run_records.SeedLogs(tmp_path)
+    logs.log_training("p", _trained(2, 3.0, untimed=1), demonstrations="d")
+    # a later run resumed from the checkpoint: its trainer carries the earlier time already
+    logs.log_training("p", _trained(4, 5.0))
+    entry = json.loads((tmp_path / "training.json").read_text())["p"]
+    assert (entry["steps"], entry["train_time_s"], entry["demonstrations"]) == (4, 5.0, "d")
+    assert "untimed_steps" not in entry
+
+
+def test_log_training_names_the_untimed_steps(tmp_path):
+    run_records.SeedLogs(tmp_path).log_training("p", _trained(4, 2.0, untimed=2))
+    assert json.loads((tmp_path / "training.json").read_text())["p"]["untimed_steps"] == 2
 
 
 def test_a_stage_inside_a_stage_is_an_error(tmp_path):

@@ -2,6 +2,8 @@
 uninterrupted one does; evaluations along the way run the EMA policy; bad arguments are named."""
 from __future__ import annotations
 
+import logging
+import time
 import types
 
 import pytest
@@ -63,6 +65,53 @@ def test_the_saved_policy_is_the_ema_policy(dataset, tmp_path):
     for (ka, a), (kb, b) in zip(trainer.ema.module.state_dict().items(),
                                 saved.state_dict().items()):
         assert ka == kb and torch.equal(a, b), ka
+
+
+def test_the_training_time_carries_over_a_resume(dataset, tmp_path):
+    first = _trainer(dataset, tmp_path / "run")
+    first.train(until=2)
+    again = _trainer(dataset, tmp_path / "run")
+    again.resume()
+    # the checkpoint's time, not this process's: a killed run's steps stay counted
+    assert again.train_time_s == first.train_time_s > 0
+    again.train()
+    assert again.train_time_s > first.train_time_s and again.untimed_steps == 0
+
+
+def test_a_checkpoint_without_the_time_leaves_its_steps_untimed(dataset, tmp_path, caplog):
+    first = _trainer(dataset, tmp_path / "run")
+    first.train(until=2)
+    path = first.ckpt.checkpoints()[-1]
+    payload = torch.load(path, weights_only=True)
+    del payload["train_time_s"], payload["untimed_steps"]
+    torch.save(payload, path)
+    again = _trainer(dataset, tmp_path / "run")
+    with caplog.at_level(logging.WARNING):
+        again.resume()
+    assert (again.untimed_steps, again.train_time_s) == (2, 0.0)
+    assert "does not record the training time of its 2 steps" in caplog.text
+
+
+def test_on_checkpoint_runs_after_each_checkpoint_is_written(dataset, tmp_path):
+    seen = []
+
+    def on_checkpoint(trainer):
+        seen.append((trainer.step, trainer.ckpt.checkpoints()[-1].name))
+
+    _trainer(dataset, tmp_path / "run", ckpt_every=2, on_checkpoint=on_checkpoint).train()
+    assert seen == [(2, "ckpt_000000002.pt"), (4, "ckpt_000000004.pt")]
+
+
+def test_evaluations_along_the_way_are_not_training_time(dataset, tmp_path):
+    def evaluate_fn(policy, *, refine=True, episodes=None):
+        time.sleep(0.5)
+        return types.SimpleNamespace(success_rate=0.5)
+
+    trainer = _trainer(dataset, tmp_path / "run", steps=5, evaluate_fn=evaluate_fn,
+                       eval_every=2)
+    t0 = time.perf_counter()
+    trainer.train()
+    assert 0 < trainer.train_time_s <= time.perf_counter() - t0 - 2 * 0.5
 
 
 def test_resume_without_a_checkpoint_starts_from_scratch(dataset, tmp_path):

@@ -124,14 +124,15 @@ class SeedLogs:
         # (stage, its time before the open block, the block's start): see flush()
         self._open: tuple[str, float, float] | None = None
 
-    def log_training(self, name: str, trainer, seconds: float, **fields: Any) -> None:
-        """Adds ``trainer``'s run to entry ``name`` (steps, tasks, time, size, history) with
-        ``fields`` (e.g. the demonstrations it was trained on)."""
-        entry = self.training.get(name, {"train_time_s": 0.0})
+    def log_training(self, name: str, trainer, **fields: Any) -> None:
+        """Writes ``trainer``'s run as entry ``name`` (steps, tasks, training time over every
+        run it resumed from, size, history) with ``fields`` (e.g. the demonstrations it was
+        trained on)."""
+        entry = self.training.get(name, {})
         entry.update(**fields)
         entry.update(
             steps=int(trainer.step), tasks=list(trainer.tasks),
-            train_time_s=float(entry["train_time_s"]) + seconds,
+            train_time_s=float(trainer.train_time_s),
             params=int(sum(p.numel() for p in trainer.actor.parameters())),
             use_mgad=bool(trainer.actor.config.use_mgad),
             use_urflow=bool(trainer.actor.config.use_urflow),
@@ -139,6 +140,10 @@ class SeedLogs:
                                         "logvar_max", "samples_per_s") if k in h}
                      for h in trainer.history],
         )
+        if trainer.untimed_steps:  # resumed from a checkpoint that did not carry the time
+            entry["untimed_steps"] = int(trainer.untimed_steps)
+        else:
+            entry.pop("untimed_steps", None)
         self.training[name] = entry
         write_json(self.training_path, self.training)
         self.flush()

@@ -83,6 +83,15 @@ class Trainer:
         eval_episodes: episodes per task of the evaluations along the way.
         config: the training config as a plain dict (saved in checkpoints and the policy).
         progress: show a progress bar.
+        on_checkpoint: called with the trainer after each checkpoint is written (e.g. to write
+            a run's wall-time log, so that a run killed later keeps the time up to it).
+
+    Attributes:
+        train_time_s: wall time of the updates up to :attr:`step` (evaluations along the way
+            excluded), summed over the runs resumed from: checkpoints carry it. Steps redone
+            after a killed run count once, from the checkpoint they resume.
+        untimed_steps: the first steps whose time is unknown (a checkpoint written without
+            ``train_time_s``); 0 when every step is timed.
 
     Examples:
         Two updates of a tiny policy on a small demonstration dataset:
@@ -138,6 +147,7 @@ class Trainer:
         eval_episodes: int = 5,
         config: Mapping[str, Any] | None = None,
         progress: bool = True,
+        on_checkpoint: Callable[[Trainer], None] | None = None,
     ) -> None:
         if int(steps) < 1:
             raise ValueError(f"steps={steps}: a run trains at least one step.")
@@ -177,7 +187,10 @@ class Trainer:
         self.eval_episodes = int(eval_episodes)
         self.config = dict(config) if config is not None else {}
         self.progress = bool(progress)
+        self.on_checkpoint = on_checkpoint
         self.step = 0
+        self.train_time_s = 0.0
+        self.untimed_steps = 0
         self.history: list[dict] = []
         self.update = torch.compile(self._update) if compile else self._update
 
@@ -199,6 +212,8 @@ class Trainer:
             policy_spec=self.spec.to_dict(),
             config=self.config,
             history=self.history,
+            train_time_s=self.train_time_s,
+            untimed_steps=self.untimed_steps,
         )
 
     def resume(self) -> int:
@@ -214,6 +229,13 @@ class Trainer:
             replay_buffer=self.rb,
         )
         self.history = list(payload.get("history", []))
+        if "train_time_s" in payload:
+            self.train_time_s = float(payload["train_time_s"])
+            self.untimed_steps = int(payload.get("untimed_steps", 0))
+        else:  # written before checkpoints carried it: the time of its steps is not known
+            self.train_time_s, self.untimed_steps = 0.0, self.step
+            log.warning("%s does not record the training time of its %d steps: train_time_s "
+                        "counts the steps after them only", payload["_path"], self.step)
         log.info("resumed from %s at step %d", payload["_path"], self.step)
         return self.step
 
@@ -259,6 +281,7 @@ class Trainer:
                    desc="train", dynamic_ncols=True,
                    disable=not (self.is_main and self.progress))
         t_log, n_log = time.perf_counter(), 0
+        t_mark = t_log  # train_time_s is counted up to here
         for _ in bar:
             batch = self.rb.sample().to(self.device)
             losses, grad_norm = self.update(batch)
@@ -283,21 +306,29 @@ class Trainer:
                                 s_max=f"{row['logvar_max']:.2f}",
                                 sps=f"{row['samples_per_s']:.0f}")
                 t_log, n_log = time.perf_counter(), 0
+            now = time.perf_counter()
+            self.train_time_s, t_mark = self.train_time_s + now - t_mark, now
             if self.is_main and self.ckpt_every and self.step % self.ckpt_every == 0:
-                self.ckpt.save(self.step, self.state())
+                self._checkpoint()
             if (self.is_main and self.eval_every and self.step % self.eval_every == 0
                     and self.step < total_steps):
                 res = self.evaluate_fn(self.ema.module, refine=True, episodes=self.eval_episodes)
                 if self.logger is not None:
                     self.logger.log_scalar("eval/success_rate", res.success_rate, step=self.step)
                 self.actor.train()
+                t_mark = time.perf_counter()  # the evaluation is not training time
         if self.is_main and (
             not self.ckpt.checkpoints()
             or not self.ckpt.checkpoints()[-1].name.endswith(f"{self.step:09d}.pt")
         ):
-            self.ckpt.save(self.step, self.state())
+            self._checkpoint()
         if self.is_main and self.step == total_steps:
             self.save_policy()
+
+    def _checkpoint(self) -> None:
+        self.ckpt.save(self.step, self.state())
+        if self.on_checkpoint is not None:
+            self.on_checkpoint(self)
 
     # ------------------------------------------------------------------ evaluation
     def evaluate(self, train_time: float, *, compare_refinement: bool = True) -> dict:
