@@ -3,6 +3,7 @@ commit / dirty / init-state fields."""
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import subprocess
 from pathlib import Path
@@ -45,7 +46,10 @@ def test_the_committed_results_still_load(benchmark):
         pytest.skip(f"no committed records under results/{benchmark}")
     store = RecordStore(results, header={})
     assert store.records
-    assert all(r.commit == "" and r.dirty is False for r in store.records.values())
+    # written before records carried their provenance ("", False), or with a full commit hash
+    for key, r in store.records.items():
+        assert r.commit == "" or re.fullmatch(r"[0-9a-f]{40}", r.commit), (key, r.commit)
+        assert isinstance(r.dirty, bool), (key, r.dirty)
 
 
 def test_no_committed_metaworld_evaluation_episode_reuses_a_demonstration_seed():
