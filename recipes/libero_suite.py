@@ -292,6 +292,22 @@ def expert_summary(cfg: DictConfig) -> dict[str, Any]:
         for suite in cfg.suites}
 
 
+def complete_cells(records: Sequence[EvaluationRecord], cfg: DictConfig,
+                   settings: Sequence[str]) -> list[EvaluationRecord]:
+    """The records of the cells (a suite's core evaluation, or one of its LIBERO-PRO columns)
+    evaluated on every task of the cell in every one of ``settings``: a run stopped mid-stage
+    leaves a cell partial, and an average over it would weigh its tasks done so far only."""
+    cells: dict[tuple[str, str], list[EvaluationRecord]] = {}
+    for r in records:
+        cells.setdefault((r.group, r.condition), []).append(r)
+    out = []
+    for (suite, condition), recs in cells.items():
+        tasks = set(suite_tasks(cfg, suite, condition_perturbation(condition)[0] or None))
+        if all({r.task for r in recs if r.setting == s} == tasks for s in settings):
+            out += recs
+    return out
+
+
 def suite_average(records: Sequence[EvaluationRecord], cells: Sequence[str]) -> dict[str, Any]:
     """The average over the suites' cells (Table I: a suite's tasks; Table II: a suite's
     perturbation columns): every record a task of one pooled group, so the rate is the mean over
@@ -332,7 +348,10 @@ def libero_pro_table(records: Sequence[EvaluationRecord], cfg: DictConfig) -> di
                       for s, f in table["table"][KIND][MODEL][p]["final"].items()}
             tests = table["paired"].get(KIND, {}).get(MODEL, {})
             paired[p] = {name: t[p] for name, t in tests.items() if p in t}
-        over = {s: [p for p, v in row.items() if s in v] for s in cfg.libero_pro.settings}
+        # a suite's average: once every column is evaluated on all of its tasks
+        over = {s: list(row) for s in cfg.libero_pro.settings
+                if all(s in row.get(p, {}) and row[p][s]["n_tasks"]
+                       == len(suite_tasks(cfg, suite, p)) for p in cfg.libero_pro.perturbations)}
         out[suite] = {"perturbations": row,
                       "average": {s: sum(row[p][s]["success_rate"] for p in ps) / len(ps)
                                   for s, ps in over.items() if ps},
@@ -371,6 +390,11 @@ def original_instruction_table(records: Sequence[EvaluationRecord], cfg: DictCon
     return out
 
 
+def _partial(done: int, total: int) -> str:
+    """The mark of a cell evaluated on ``done`` of its ``total`` tasks (left out of averages)."""
+    return "" if done >= total else f" ({done} of {total} tasks)"
+
+
 def _pct(fig: dict | None) -> str:
     return percent_ci(fig["success_rate"], fig["ci"]) if fig else "-"
 
@@ -394,7 +418,9 @@ def format_tables(summary: dict[str, Any], cfg: DictConfig) -> str:
         label = suite if n == total else f"{suite} ({n} of {total} tasks)"
         rate = "-" if ex["mean"] is None else f"{100 * ex['mean']:.1f} (v{ex['expert_version']})"
         lines.append(f"| {label} | {rate} | {_demos_from(h['collection'].get(suite))} | "
-                     + "".join(f"{_pct(core.get(st))} | " for st in settings)
+                     + "".join(f"{_pct(core.get(st))}"
+                               f"{_partial(core[st]['n_tasks'], n) if st in core else ''} | "
+                               for st in settings)
                      + f"{PUBLISHED_LIBERO_TABLE1.get(suite, '-')} |")
     average = h["average"]["core"]
     if average and len(average["cells"]) > 1:  # one suite: its own row says it
@@ -431,8 +457,10 @@ def format_tables(summary: dict[str, Any], cfg: DictConfig) -> str:
             cells = []
             for p in perts:
                 f = row["perturbations"].get(p, {}).get(setting)
+                n = len(suite_tasks(cfg, suite, p))
                 cells.append("-" if f is None else
-                             f"{f['success_rate']:.2f} [{f['ci'][0]:.2f}, {f['ci'][1]:.2f}]")
+                             f"{f['success_rate']:.2f} [{f['ci'][0]:.2f}, {f['ci'][1]:.2f}]"
+                             + _partial(f["n_tasks"], n))
             avg = row["average"].get(setting)
             lines.append(f"| {suite} | {setting} | " + " | ".join(cells)
                          + f" | {'-' if avg is None else f'{avg:.2f}'} | {ref} |")
@@ -445,8 +473,8 @@ def format_tables(summary: dict[str, Any], cfg: DictConfig) -> str:
                      + " | ".join("" for _ in perts) + f" | {cell} | "
                      f"{PUBLISHED_LIBERO_PRO_AVERAGE:.2f} |")
     lines += ["", "The paper's LIBERO-PRO average (0.49) is over 20 cells, `environment` "
-              "included; ours is over the columns above (the average row: over every task of "
-              "every column, a bootstrap over them).", "",
+              "included; ours is over the columns above evaluated on all of their tasks (the "
+              "average row: over every task of those columns, a bootstrap over them).", "",
               "## Paired tests (same init states and seeds)", "", format_paired(h["core"])]
     merged: dict[str, dict] = {}  # {"<a>_vs_<b>": {"Table I average": test, ...}}
     for part, label in (("core", "Table I average"), ("libero_pro", "Table II average")):
@@ -573,6 +601,8 @@ def write_summary(cfg: DictConfig, store: RecordStore, runs: Sequence[LiberoRun]
     records = list(store.records.values())
     core = [r for r in records if not r.condition]
     pro = [r for r in records if r.condition in cfg.libero_pro.perturbations]
+    core_done = complete_cells(core, cfg, list(cfg.eval.settings))
+    pro_done = complete_cells(pro, cfg, list(cfg.libero_pro.settings))
     groups = {s: sorted({r.task for r in core if r.group == s}) for s in cfg.suites}
     summary = {
         **store.header, "suites": list(cfg.suites),
@@ -587,9 +617,10 @@ def write_summary(cfg: DictConfig, store: RecordStore, runs: Sequence[LiberoRun]
                  else {"table": {}, "paired": {}, "per_task": {}, "model_comparisons": []}),
         "libero_pro": libero_pro_table(records, cfg),
         # Table I's and Table II's averages over the suites evaluated
-        "average": {"core": suite_average(core, sorted({r.group for r in core})),
-                    "libero_pro": suite_average(pro, sorted({f"{r.group} {r.condition}"
-                                                             for r in pro}))},
+        # (over the complete cells only: a partial one is marked in its own row)
+        "average": {"core": suite_average(core_done, sorted({r.group for r in core_done})),
+                    "libero_pro": suite_average(pro_done, sorted({f"{r.group} {r.condition}"
+                                                                  for r in pro_done}))},
         "success_vs_horizon": horizon_analysis(records, cfg),
         "episodes": [{**{k: v for k, v in r.to_dict().items()
                          if k not in ("refinement_trace", "init_state_indices")},

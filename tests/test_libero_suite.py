@@ -156,6 +156,24 @@ def test_the_average_over_suites_pools_their_tasks_and_pairs_the_settings(monkey
     assert suite_average([], []) == {}
 
 
+def test_only_cells_evaluated_on_all_their_tasks_enter_the_averages(monkeypatch):
+    monkeypatch.syspath_prepend(str(ROOT / "recipes"))
+    import libero_suite
+
+    monkeypatch.setattr(libero_suite, "suite_tasks", lambda cfg, suite, p=None: ["a", "b"])
+    done = [_pro_record(t, s, "", [True], group="libero_spatial")
+            for t in "ab" for s in ("refine", "no_refine")]
+    # a run stopped mid-stage: task b has only its refine evaluation
+    partial = [_pro_record("a", s, "", [False], group="libero_goal")
+               for s in ("refine", "no_refine")] + [
+        _pro_record("b", "refine", "", [False], group="libero_goal")]
+    pro = [_pro_record(t, s, "object", [True], group="libero_goal")
+           for t in "ab" for s in ("refine", "no_refine")]
+    kept = libero_suite.complete_cells(done + partial + pro, None, ["refine", "no_refine"])
+    assert kept == done + pro
+    assert libero_suite._partial(1, 2) == " (1 of 2 tasks)" and libero_suite._partial(2, 2) == ""
+
+
 @pytest.mark.libero
 def test_an_unknown_setting_fails_before_any_stage(tmp_path):
     """The recipe's ``main``, in this process, refuses the setting before any stage."""
