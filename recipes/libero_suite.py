@@ -343,15 +343,16 @@ def libero_pro_table(records: Sequence[EvaluationRecord], cfg: DictConfig) -> di
             if not recs:
                 continue
             table = summarize_table1(recs, {p: sorted({r.task for r in recs})}, n_boot=2000)
+            total = len(suite_tasks(cfg, suite, p))  # the column's tasks, evaluated or not
             row[p] = {s: {"success_rate": f["success_rate"], "ci": f["ci"],
-                          "n_tasks": f["n_tasks"]}
+                          "n_tasks": f["n_tasks"], "tasks_total": total}
                       for s, f in table["table"][KIND][MODEL][p]["final"].items()}
             tests = table["paired"].get(KIND, {}).get(MODEL, {})
             paired[p] = {name: t[p] for name, t in tests.items() if p in t}
         # a suite's average: once every column is evaluated on all of its tasks
         over = {s: list(row) for s in cfg.libero_pro.settings
-                if all(s in row.get(p, {}) and row[p][s]["n_tasks"]
-                       == len(suite_tasks(cfg, suite, p)) for p in cfg.libero_pro.perturbations)}
+                if all(s in row.get(p, {}) and row[p][s]["n_tasks"] == row[p][s]["tasks_total"]
+                       for p in cfg.libero_pro.perturbations)}
         out[suite] = {"perturbations": row,
                       "average": {s: sum(row[p][s]["success_rate"] for p in ps) / len(ps)
                                   for s, ps in over.items() if ps},
@@ -457,10 +458,9 @@ def format_tables(summary: dict[str, Any], cfg: DictConfig) -> str:
             cells = []
             for p in perts:
                 f = row["perturbations"].get(p, {}).get(setting)
-                n = len(suite_tasks(cfg, suite, p))
                 cells.append("-" if f is None else
                              f"{f['success_rate']:.2f} [{f['ci'][0]:.2f}, {f['ci'][1]:.2f}]"
-                             + _partial(f["n_tasks"], n))
+                             + _partial(f["n_tasks"], f["tasks_total"]))
             avg = row["average"].get(setting)
             lines.append(f"| {suite} | {setting} | " + " | ".join(cells)
                          + f" | {'-' if avg is None else f'{avg:.2f}'} | {ref} |")

@@ -132,7 +132,8 @@ class Table1Run:
         return utils.trained_actor(self.logs, name, tcfg, steps)
 
     def _trainer(self, tcfg: DictConfig):
-        return utils.make_trainer(tcfg)
+        # flushing the stage time at each checkpoint: a killed run keeps it
+        return utils.make_trainer(tcfg, on_checkpoint=lambda _: self.logs.flush())
 
     def _log_training(self, name: str, trainer, **fields) -> None:
         self.logs.log_training(name, trainer, **fields)
@@ -149,7 +150,6 @@ class Table1Run:
         data = utils.demonstrations_id(tcfg, tcfg.env.tasks)
         utils.claim_out_dir(Path(tcfg.out_dir), data)  # its checkpoints are this run's
         trainer = self._trainer(tcfg)
-        trainer.on_checkpoint = lambda _: self.logs.flush()  # a killed run keeps the stage time
         for point in points:
             if not self.missing("sureflow", "single_task", [task], settings, point):
                 continue
