@@ -647,13 +647,69 @@ def _per_task_rows(summary: dict[str, Any], cfg: DictConfig, suite: str) -> list
     return rows
 
 
-def make_plots(out: Path, summary: dict[str, Any], cfg: DictConfig) -> None:
-    """Per suite: success per task, refinement on vs off with Wilson 95% intervals
-    (``<suite>_per_task.png``), and success vs horizon (``<suite>_success_vs_horizon.png``)."""
+def plot_libero_pro(path: Path, libero_pro: dict[str, Any], settings: Sequence[str],
+                    title: str) -> list[tuple[str, str]]:
+    """Table II as bars: per suite and perturbation, the success (0-1) of each setting with its
+    bootstrap 95% interval over tasks, the paper's figure as a black tick. Only columns evaluated
+    on all of their tasks are drawn (a partial one would read as a result).
+
+    Args:
+        path: the PNG written (nothing is written when no column is complete).
+        libero_pro: ``summary["libero_pro"]`` (:func:`libero_pro_table`).
+        settings: the settings drawn, one bar each.
+        title: the figure's title.
+
+    Returns:
+        the ``(suite, perturbation)`` columns drawn, in order.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    cells = [(suite, p) for suite, entry in libero_pro.items()
+             for p, col in entry["perturbations"].items()
+             if all(s in col and col[s]["n_tasks"] == col[s]["tasks_total"] for s in settings)]
+    if not cells:
+        return []
+    fig, ax = plt.subplots(figsize=(max(5.0, 0.7 * len(cells) + 2), 4.0))
+    width = 0.8 / len(settings)
+    centres = [i + 0.4 - width / 2 for i in range(len(cells))]
+    for j, setting in enumerate(settings):
+        col = [libero_pro[suite]["perturbations"][p][setting] for suite, p in cells]
+        ys = [c["success_rate"] for c in col]
+        err = [[y - c["ci"][0] for y, c in zip(ys, col)], [c["ci"][1] - y for y, c in zip(ys, col)]]
+        ax.bar([i + width * j for i in range(len(cells))], ys, width=width, yerr=err, capsize=2,
+               label=setting)
+    paper = [(x, v) for x, (suite, p) in zip(centres, cells)
+             if (v := (libero_pro[suite].get("paper") or {}).get(p)) is not None]
+    if paper:
+        ax.plot(*zip(*paper), "k_", markersize=14, mew=2, linestyle="none", label="paper")
+    ax.set_xticks(centres)
+    ax.set_xticklabels([f"{suite.removeprefix('libero_')}\n{p}" for suite, p in cells],
+                       fontsize=7)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("success (bootstrap 95% over tasks)")
+    ax.set_title(title, fontsize=8)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return cells
+
+
+def make_plots(out: Path, summary: dict[str, Any], cfg: DictConfig) -> None:
+    """Per suite: success per task, refinement on vs off with Wilson 95% intervals
+    (``<suite>_per_task.png``), and success vs horizon (``<suite>_success_vs_horizon.png``);
+    LIBERO-PRO's complete columns beside the paper's figures (``libero_pro.png``)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    plot_libero_pro(out / "libero_pro.png", summary["libero_pro"], list(cfg.libero_pro.settings),
+                    f"LIBERO-PRO: preset {cfg.preset}, {summary['image_size']} px, "
+                    f"{cfg.libero_pro.episodes} episodes per task")
 
     for suite, entry in summary["success_vs_horizon"].items():
         if not entry["settings"]:

@@ -80,6 +80,7 @@ def test_every_stage_writes_its_results(run):
     expert_rows = table.split("per task (nothing rendered)")[1].split("\n\n")[1]
     assert f"| {TASK} | " in expert_rows and "(2) | " in expert_rows  # 2 init states
     assert (run / "results" / "libero_spatial_per_task.png").stat().st_size > 0
+    assert (run / "results" / "libero_pro.png").stat().st_size > 0  # both columns complete
 
 
 def test_table_i_names_the_expert_a_suites_demonstrations_came_from(monkeypatch):
@@ -172,6 +173,27 @@ def test_only_cells_evaluated_on_all_their_tasks_enter_the_averages(monkeypatch)
     kept = libero_suite.complete_cells(done + partial + pro, None, ["refine", "no_refine"])
     assert kept == done + pro
     assert libero_suite._partial(1, 2) == " (1 of 2 tasks)" and libero_suite._partial(2, 2) == ""
+
+
+def test_the_libero_pro_plot_draws_only_columns_evaluated_on_all_their_tasks(monkeypatch,
+                                                                          tmp_path):
+    monkeypatch.syspath_prepend(str(ROOT / "recipes"))
+    from libero_suite import plot_libero_pro
+
+    def col(n_tasks):
+        return {s: {"success_rate": 0.5, "ci": [0.3, 0.7], "n_tasks": n_tasks, "tasks_total": 10}
+                for s in ("refine", "no_refine")}
+
+    pro = {"libero_spatial": {"perturbations": {"object": col(10), "task": col(4)},
+                              "paper": {"object": 0.92, "task": 0.0}},
+           "libero_goal": {"perturbations": {}, "paper": {"object": 0.93}}}
+    path = tmp_path / "libero_pro.png"
+    assert plot_libero_pro(path, pro, ["refine", "no_refine"], "t") == [("libero_spatial", "object")]
+    assert path.stat().st_size > 0
+    pro["libero_spatial"]["perturbations"]["object"]["refine"]["n_tasks"] = 9
+    other = tmp_path / "none.png"
+    assert plot_libero_pro(other, pro, ["refine", "no_refine"], "t") == []
+    assert not other.exists()
 
 
 @pytest.mark.libero
