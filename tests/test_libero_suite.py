@@ -188,7 +188,8 @@ def test_the_libero_pro_plot_draws_only_columns_evaluated_on_all_their_tasks(mon
                               "paper": {"object": 0.92, "task": 0.0}},
            "libero_goal": {"perturbations": {}, "paper": {"object": 0.93}}}
     path = tmp_path / "libero_pro.png"
-    assert plot_libero_pro(path, pro, ["refine", "no_refine"], "t") == [("libero_spatial", "object")]
+    drawn = plot_libero_pro(path, pro, ["refine", "no_refine"], "t")
+    assert drawn == [("libero_spatial", "object")]
     assert path.stat().st_size > 0
     pro["libero_spatial"]["perturbations"]["object"]["refine"]["n_tasks"] = 9
     other = tmp_path / "none.png"
