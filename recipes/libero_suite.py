@@ -351,7 +351,7 @@ def libero_pro_table(records: Sequence[EvaluationRecord], cfg: DictConfig) -> di
             paired[p] = {name: t[p] for name, t in tests.items() if p in t}
         # a suite's average: once every column is evaluated on all of its tasks
         over = {s: list(row) for s in cfg.libero_pro.settings
-                if all(s in row.get(p, {}) and row[p][s]["n_tasks"] == row[p][s]["tasks_total"]
+                if all(_evaluated_on_all_tasks(row.get(p, {}).get(s))
                        for p in cfg.libero_pro.perturbations)}
         out[suite] = {"perturbations": row,
                       "average": {s: sum(row[p][s]["success_rate"] for p in ps) / len(ps)
@@ -360,6 +360,12 @@ def libero_pro_table(records: Sequence[EvaluationRecord], cfg: DictConfig) -> di
                       "paired": paired, "paper": PUBLISHED_LIBERO_PRO.get(suite),
                       "original_instruction": original_instruction_table(records, cfg, suite)}
     return out
+
+
+def _evaluated_on_all_tasks(cell: dict[str, Any] | None) -> bool:
+    """Whether one setting's entry of a LIBERO-PRO column (:func:`libero_pro_table`) covers
+    all of the column's tasks (``None``: not evaluated)."""
+    return cell is not None and cell["n_tasks"] == cell["tasks_total"]
 
 
 def original_instruction_table(records: Sequence[EvaluationRecord], cfg: DictConfig,
@@ -669,7 +675,7 @@ def plot_libero_pro(path: Path, libero_pro: dict[str, Any], settings: Sequence[s
 
     cells = [(suite, p) for suite, entry in libero_pro.items()
              for p, col in entry["perturbations"].items()
-             if all(s in col and col[s]["n_tasks"] == col[s]["tasks_total"] for s in settings)]
+             if all(_evaluated_on_all_tasks(col.get(s)) for s in settings)]
     if not cells:
         return []
     fig, ax = plt.subplots(figsize=(max(5.0, 0.7 * len(cells) + 2), 4.0))
